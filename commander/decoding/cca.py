@@ -1,0 +1,182 @@
+"""Standard CCA (Kim et al. 2023 Eqs. 1–3), its per-user weights (Eqs. 4–6) and FBCCA.
+
+CCA's largest canonical correlation between a window ``X (C, N)`` and the
+references ``Y_k (2 N_h, N)`` is the largest singular value of ``Q_x^T Q_y``,
+where ``Q`` are orthonormal bases of the centred column spaces (QR).  The
+references' bases are cached per window length, and every window and every
+frequency is handled in one batched matrix product and one batched SVD.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+from scipy import signal
+
+from commander.decoding.base import Decoder, as_batch, check_labels
+
+
+def references(freqs: np.ndarray, rate: float, n_samples: int, n_harmonics: int) -> np.ndarray:
+    """Sin/cos references of Eq. 1.
+
+    Returns
+    -------
+    (n_freqs, 2 * n_harmonics, n_samples) float64, rows ``sin(2π h f t), cos(2π h f t)`` for
+    ``h = 1..n_harmonics`` and ``t = 1/fs .. N/fs``.
+    """
+    t = np.arange(1, n_samples + 1) / rate
+    h = np.arange(1, n_harmonics + 1)
+    arg = 2 * np.pi * np.asarray(freqs)[:, None, None] * h[None, :, None] * t[None, None, :]
+    out = np.empty((len(freqs), 2 * n_harmonics, n_samples))
+    out[:, 0::2] = np.sin(arg)
+    out[:, 1::2] = np.cos(arg)
+    return out
+
+
+@lru_cache(maxsize=64)
+def _reference_basis(freqs: tuple[float, ...], rate: float, n_samples: int,
+                     n_harmonics: int) -> np.ndarray:
+    """Orthonormal bases ``(n_freqs, n_samples, 2 N_h)`` of the centred references."""
+    y = references(np.array(freqs), rate, n_samples, n_harmonics)
+    y = y - y.mean(axis=2, keepdims=True)
+    q, _ = np.linalg.qr(np.swapaxes(y, 1, 2))
+    q.setflags(write=False)
+    return q
+
+
+def _basis(X: np.ndarray) -> np.ndarray:
+    """Orthonormal bases ``(n, N, C)`` of centred windows ``X (n, C, N)``."""
+    Xc = X - X.mean(axis=2, keepdims=True)
+    q, _ = np.linalg.qr(np.swapaxes(Xc, 1, 2))
+    return q
+
+
+def cca_correlations(X: np.ndarray, freqs: np.ndarray, rate: float,
+                     n_harmonics: int = 5) -> np.ndarray:
+    """Largest canonical correlation per window and frequency (Eq. 2).
+
+    Parameters
+    ----------
+    X : (n, C, N) windows
+    freqs : (K,) Hz
+    rate : Hz
+    n_harmonics : N_h
+
+    Returns
+    -------
+    (n, K) correlations in [0, 1]
+    """
+    qy = _reference_basis(tuple(float(f) for f in freqs), float(rate), X.shape[2],
+                          int(n_harmonics))
+    qx = _basis(X)
+    m = np.swapaxes(qx, 1, 2)[:, None] @ qy[None]  # (n, K, C, 2Nh)
+    return np.linalg.svd(m, compute_uv=False)[..., 0]
+
+
+class CCADecoder(Decoder):
+    """Standard CCA: ``argmax_k rho_k`` (Eq. 3); needs no calibration.
+
+    Parameters
+    ----------
+    n_harmonics
+        N_h, number of harmonics in the references (the paper uses 5).
+    """
+
+    name = "cca"
+
+    def __init__(self, freqs, rate: float, n_harmonics: int = 5) -> None:
+        super().__init__(freqs, rate)
+        harmonics_ok = int(np.floor((rate / 2 - 1e-9) / self.freqs.max()))
+        self.n_harmonics = max(1, min(int(n_harmonics), harmonics_ok))
+
+    def score(self, X: np.ndarray) -> np.ndarray:
+        Xb, single = as_batch(X)
+        r = cca_correlations(Xb, self.freqs, self.rate, self.n_harmonics)
+        return r[0] if single else r
+
+
+def correlation_weights(counts: np.ndarray, n_target: float, floor: float = 0.5) -> np.ndarray:
+    """Per-user weights of Eq. 5 from detection counts.
+
+    Parameters
+    ----------
+    counts : (K,) how often standard CCA chose each block during calibration (n_k)
+    n_target : how often each block was the target (n_t)
+    floor : counts are clamped to at least this, because Eq. 5 divides by n_k and a block
+        never chosen would otherwise get an infinite weight
+
+    Returns
+    -------
+    (K,) weights ``ω_k ∝ n_t / n_k`` normalised to norm ``sqrt(K)`` (the norm of all ones).
+    """
+    n = np.maximum(np.asarray(counts, dtype=np.float64), floor)
+    k = n.size
+    w = n_target / n
+    return np.sqrt(k) / (n_target * np.sqrt(np.sum(1.0 / n**2))) * w
+
+
+class WeightedCCADecoder(CCADecoder):
+    """CCA with the per-user correlation weights: ``argmax_k ω_k rho_k`` (Eq. 6).
+
+    ``fit`` learns ω from labelled trials as in the paper's calibration (Eqs. 4–5);
+    the weights can also be given directly (loaded from a calibration file).
+    """
+
+    name = "cca_weighted"
+    calibrated = True
+
+    def __init__(self, freqs, rate: float, n_harmonics: int = 5,
+                 weights: np.ndarray | None = None) -> None:
+        super().__init__(freqs, rate, n_harmonics)
+        self.weights = np.ones(self.n_classes) if weights is None else np.asarray(weights, float)
+        if self.weights.shape != (self.n_classes,):
+            raise ValueError(f"weights has shape {self.weights.shape}, expected "
+                             f"({self.n_classes},)")
+        self.counts: np.ndarray | None = None
+
+    def fit(self, X: np.ndarray, y: np.ndarray) -> WeightedCCADecoder:
+        Xb, _ = as_batch(X)
+        y = check_labels(y, self.n_classes, len(Xb))
+        pred = np.argmax(super().score(Xb), axis=1)
+        self.counts = np.bincount(pred, minlength=self.n_classes)
+        n_target = len(y) / self.n_classes
+        self.weights = correlation_weights(self.counts, n_target)
+        return self
+
+    def score(self, X: np.ndarray) -> np.ndarray:
+        return super().score(X) * self.weights
+
+
+class FBCCADecoder(Decoder):
+    """Filter-bank CCA (Chen et al. 2015): CCA in sub-bands ``[m f_0, f_top]``, combined
+    as ``sum_m (m^-a + b) rho_m^2``.
+
+    Parameters
+    ----------
+    n_bands : number of sub-bands N_b
+    a, b : sub-band weight exponent and offset (1.25 and 0.25 in Chen et al.)
+    """
+
+    name = "fbcca"
+
+    def __init__(self, freqs, rate: float, n_harmonics: int = 5, n_bands: int = 5,
+                 a: float = 1.25, b: float = 0.25) -> None:
+        super().__init__(freqs, rate)
+        self.cca = CCADecoder(freqs, rate, n_harmonics)
+        top = min(90.0, 0.45 * rate)
+        base = max(self.freqs.min() - 2.0, 1.0)
+        edges = [m * base for m in range(1, n_bands + 1) if m * base < top - 4.0]
+        self.sos = [signal.cheby1(4, 0.5, [lo, top], "bandpass", fs=rate, output="sos")
+                    for lo in edges]
+        m = np.arange(1, len(self.sos) + 1)
+        self.band_weights = m ** (-a) + b
+
+    def score(self, X: np.ndarray) -> np.ndarray:
+        Xb, single = as_batch(X)
+        total = np.zeros((len(Xb), self.n_classes))
+        pad = min(Xb.shape[2] - 1, 3 * 9)
+        for w, sos in zip(self.band_weights, self.sos, strict=True):
+            xf = signal.sosfiltfilt(sos, Xb, axis=2, padlen=pad)
+            total += w * self.cca.score(xf) ** 2
+        return total[0] if single else total

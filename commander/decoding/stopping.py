@@ -1,0 +1,160 @@
+"""Dynamic stopping and the "no control" outcome.
+
+A gaze trial's window grows from its onset.  At each step length ``L_i``
+(e.g. 0.5, 0.75, ... 4 s) the decoder scores the first ``L_i`` seconds and the
+stopper decides as soon as the margin of the top score over the runner-up
+reaches that step's threshold; at the last step it decides anyway, unless the
+top score is below the "no control" threshold, in which case the operator is
+taken to be looking at no block and nothing is sent.
+
+Thresholds are learned from labelled calibration scores: per step, the
+smallest margin above which the decisions were at least ``target_accuracy``
+correct; the no-control threshold is the top score that only ``rest_pass``
+of rest trials (looking at no block) exceeded.
+
+The stopper is pure: :meth:`DynamicStopper.decide` takes the samples since the
+onset and returns a :class:`~commander.decoding.base.Decision`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from commander.decoding.base import Decision, Decoder, Outcome, margin
+
+
+@dataclass(frozen=True)
+class StoppingRule:
+    """Learned thresholds of a :class:`DynamicStopper`.
+
+    Attributes
+    ----------
+    steps_s : (n_steps,) window lengths in seconds, increasing
+    margins : (n_steps,) margin thresholds (inf = never stop at that step)
+    no_control : top-score threshold at the last step (None = always choose a block)
+    """
+
+    steps_s: tuple[float, ...]
+    margins: tuple[float, ...]
+    no_control: float | None = None
+
+
+def learn_margins(scores_by_step: Sequence[np.ndarray], y: np.ndarray,
+                  target_accuracy: float) -> tuple[float, ...]:
+    """Per step, the smallest margin whose accepted decisions reach ``target_accuracy``.
+
+    Parameters
+    ----------
+    scores_by_step : n_steps arrays ``(n_trials, n_classes)`` (held-out scores)
+    y : (n_trials,) true classes
+    target_accuracy : required precision of early decisions (0..1)
+    """
+    out = []
+    for s in scores_by_step:
+        m = margin(s)
+        ok = np.argmax(s, axis=1) == y
+        order = np.argsort(-m)
+        # precision of "accept the top j" for every j
+        prec = np.cumsum(ok[order]) / np.arange(1, len(m) + 1)
+        good = np.nonzero(prec >= target_accuracy)[0]
+        # need at least a few accepted trials, or the estimate is noise
+        good = good[good >= min(4, len(m) - 1)]
+        out.append(float(m[order[good[-1]]]) if good.size else float("inf"))
+    return tuple(out)
+
+
+def learn_no_control(rest_scores: np.ndarray | None, rest_pass: float) -> float | None:
+    """Top-score threshold that only ``rest_pass`` of rest windows exceed (None if no rest)."""
+    if rest_scores is None or len(rest_scores) == 0:
+        return None
+    return float(np.quantile(rest_scores.max(axis=1), 1.0 - rest_pass))
+
+
+class DynamicStopper:
+    """Decide as soon as the evidence suffices (pure).
+
+    Parameters
+    ----------
+    decoder : a fitted decoder
+    rule : learned thresholds
+    """
+
+    def __init__(self, decoder: Decoder, rule: StoppingRule) -> None:
+        if len(rule.steps_s) != len(rule.margins) or not rule.steps_s:
+            raise ValueError("rule needs one margin per step and at least one step")
+        self.decoder = decoder
+        self.rule = rule
+        self._n = [int(round(s * decoder.rate)) for s in rule.steps_s]
+
+    @property
+    def max_s(self) -> float:
+        return self.rule.steps_s[-1]
+
+    def decide(self, window: np.ndarray) -> Decision:
+        """Decision from the samples since the onset.
+
+        Parameters
+        ----------
+        window : (n_channels, n_samples) filtered samples from the gaze onset on
+
+        Returns
+        -------
+        Decision
+            ``UNDECIDED`` while no step's threshold is met and the maximum
+            window has not been reached; ``BLOCK`` or ``NO_CONTROL`` otherwise.
+        """
+        n_have = window.shape[1]
+        last = -1
+        for i, n in enumerate(self._n):
+            if n <= n_have:
+                last = i
+        if last < 0:
+            return Decision(Outcome.UNDECIDED, None, np.zeros(0), 0.0, n_have / self.decoder.rate,
+                            "window shorter than the first step")
+        n = self._n[last]
+        s = self.decoder.score(window[:, :n])
+        m = float(margin(s))
+        top = int(np.argmax(s))
+        step_s = self.rule.steps_s[last]
+        if last == len(self._n) - 1:
+            if self.rule.no_control is not None and s[top] < self.rule.no_control:
+                return Decision(Outcome.NO_CONTROL, None, s, m, step_s,
+                                "top score below the no-control threshold")
+            return Decision(Outcome.BLOCK, top, s, m, step_s, "maximum window")
+        if m >= self.rule.margins[last]:
+            return Decision(Outcome.BLOCK, top, s, m, step_s, "margin reached")
+        return Decision(Outcome.UNDECIDED, None, s, m, step_s, "margin below threshold")
+
+    def simulate(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Run the rule over whole trials ``X (n, C, N >= max)``, as if growing online.
+
+        Returns
+        -------
+        choice : (n,) chosen class, or -1 for no control
+        time_s : (n,) window length at which each decision was made
+        """
+        choice = np.full(len(X), -1)
+        when = np.full(len(X), self.max_s)
+        pending = np.ones(len(X), bool)
+        for i, n in enumerate(self._n):
+            if not pending.any():
+                break
+            idx = np.nonzero(pending)[0]
+            s = self.decoder.score(X[idx, :, :n])
+            m = margin(s)
+            top = np.argmax(s, axis=1)
+            if i == len(self._n) - 1:
+                accept = np.ones(len(idx), bool)
+                if self.rule.no_control is not None:
+                    accept = s[np.arange(len(idx)), top] >= self.rule.no_control
+            else:
+                accept = m >= self.rule.margins[i]
+            sel = idx[accept]
+            choice[sel] = top[accept]
+            when[idx] = self.rule.steps_s[i]
+            pending[idx] = False
+            pending[idx[~accept]] = i < len(self._n) - 1
+        return choice, when
