@@ -210,10 +210,10 @@ def test_stale_reply_does_not_move_the_machine() -> None:
 def test_diagram_is_generated_from_the_tables() -> None:
     text = fsm.mermaid_diagram()
     assert text.startswith("stateDiagram-v2\n")
-    for (substep, block), action in fsm.BLOCK_TABLE.items():
+    for (substep, _block), action in fsm.BLOCK_TABLE.items():
         if isinstance(action, fsm.Goto):
             assert f"{substep.value} --> {action.target.value} :" in text
-    for (substep, kind), target in fsm.REPLY_TABLE.items():
+    for (substep, _kind), target in fsm.REPLY_TABLE.items():
         if target is not substep:
             assert f"{substep.value} --> {target.value} :" in text
     assert "reply failed" in text

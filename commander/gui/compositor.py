@@ -1,0 +1,254 @@
+"""The compositor: the frame the screen shows at a given flip time.
+
+Pure in the sense that matters: :meth:`Compositor.compose` returns a new
+``(H, W, 3)`` uint8 RGB array that depends only on its arguments and the
+configuration.  It memoises the parts that change slowly (the scaled video,
+one symbol layer per substep, the indicator and ring overlays), which never
+changes what it returns.
+
+Layers, bottom to top:
+
+1. the newest video frame, scaled to the canvas (letterboxed by default) and
+   multiplied by ``video_alpha`` over the stimulus window's black background —
+   the paper's two windows superimposed by transparency (Kim et al. §2.2);
+2. the substep's symbols (opaque, outlined), the dotted rings of unassigned
+   blocks and the block numbers;
+3. the green ring around the decided block, the lower-right indicator (the
+   substep's colour and caption, the trial phase), any notice;
+4. six opaque discs whose value comes from the flip time alone (DESIGN §4):
+   ``L = ½(1 + sin(2π f (t_flip − t_onset) + φ))``, written as
+   ``round(255 · L^(1/γ))`` in all three channels.
+
+Because the discs are painted last and opaque, the video under them cannot
+change their luminance: every pixel of a disc has exactly the value the
+formula gives (the bound the tests check is zero code values).  Only the discs
+change from one display frame to the next, so a frame costs one copy of the
+cached background plus six small masked fills; the background is rebuilt only
+when the video frame, the substep, the trial phase or the decided block
+changes.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from commander.fsm import FsmState, PreShape, Substep, assignments
+from commander.gui.config import GuiConfig
+from commander.gui.layout import CanvasLayout, luminance_to_value, resolve_layout
+from commander.gui.symbols import (
+    BLACK,
+    GREEN,
+    INDICATOR,
+    ORANGE,
+    RED,
+    WHITE,
+    Layer,
+    symbol_layer,
+)
+
+
+class TrialPhase(enum.Enum):
+    """Where a gaze trial is; the indicator shows it (Kim et al. §2.2)."""
+
+    IDLE = ""  # between trials (the robot moves); no caption
+    ONSET = "on"  # the trial has begun; the flicker phase restarts here
+    GAZE = "ing"  # gazing
+    RESULT = "result"  # the decided block's number (or "-" for no control)
+
+
+@dataclass(frozen=True, slots=True)
+class TrialView:
+    """The trial as the GUI shows it.
+
+    Attributes
+    ----------
+    onset : float
+        The trial's onset on the flip clock, s; the flicker phase is zero here.
+    phase : TrialPhase
+        What the indicator says.
+    decided : int or None
+        The decided block (1..6) while ``phase`` is ``RESULT``; ``None`` there
+        means "no control".
+    """
+
+    onset: float = 0.0
+    phase: TrialPhase = TrialPhase.IDLE
+    decided: int | None = None
+
+    def caption(self) -> str:
+        """The indicator's trial text: "on", "ing", "3", "-" or ""."""
+        if self.phase is TrialPhase.RESULT:
+            return "-" if self.decided is None else str(self.decided)
+        return self.phase.value
+
+
+def block_luminance(layout: CanvasLayout, t_flip: float, onset: float) -> np.ndarray:
+    """``½(1 + sin(2π f (t_flip − onset) + φ))`` per block, shape ``(n_blocks,)``."""
+    tau = t_flip - onset
+    return 0.5 * (1.0 + np.sin(2.0 * np.pi * layout.freqs_hz * tau + layout.phases_rad))
+
+
+class Compositor:
+    """Builds presented frames for one canvas configuration.
+
+    Parameters
+    ----------
+    config : GuiConfig
+        Canvas size, video opacity and fit, gamma, block layout.
+    """
+
+    def __init__(self, config: GuiConfig) -> None:
+        self.config = config
+        self.layout = resolve_layout(config)
+        self._symbols: dict[Substep, Layer] = {}
+        self._video_key: object = None
+        self._video_ref: np.ndarray | None = None
+        self._video_canvas: np.ndarray | None = None
+        self._bg_key: object = None
+        self._bg: np.ndarray | None = None
+
+    # -- cached layers -----------------------------------------------------
+
+    def symbols(self, substep: Substep) -> Layer:
+        """The static symbol layer of ``substep`` (built once)."""
+        layer = self._symbols.get(substep)
+        if layer is None:
+            layer = self._symbols[substep] = symbol_layer(substep, self.layout)
+        return layer
+
+    def _video(self, frame: np.ndarray | None) -> np.ndarray:
+        # Identity of the frame object: receivers hand over a new array per
+        # decoded frame; we hold a reference so the id cannot be reused.
+        key = None if frame is None else (id(frame), frame.shape)
+        if self._video_canvas is not None and key == self._video_key:
+            return self._video_canvas
+        cfg, h, w = self.config, self.layout.height, self.layout.width
+        canvas = np.zeros((h, w, 3), np.uint8)
+        if frame is None:
+            canvas[:] = 24
+            put_text(canvas, "no video", (w / 2, h / 2), 0.05 * h, (150, 150, 150))
+        else:
+            if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8:
+                raise ValueError(
+                    f"video frame must be (H, W, 3) uint8 RGB, got {frame.shape} {frame.dtype}"
+                )
+            # Scale the opacity at the source size: it is the cheaper one.
+            src = cv2.convertScaleAbs(frame, alpha=cfg.video_alpha) if cfg.video_alpha < 1 \
+                else frame
+            fh, fw = frame.shape[:2]
+            if cfg.video_fit == "stretch":
+                tw, th = w, h
+            else:
+                s = min(w / fw, h / fh)
+                tw, th = max(1, int(round(fw * s))), max(1, int(round(fh * s)))
+            x0, y0 = (w - tw) // 2, (h - th) // 2
+            interp = cv2.INTER_AREA if tw < fw else cv2.INTER_LINEAR
+            canvas[y0:y0 + th, x0:x0 + tw] = cv2.resize(src, (tw, th), interpolation=interp)
+        self._video_key, self._video_ref, self._video_canvas = key, frame, canvas
+        return canvas
+
+    def background(self, video_frame: np.ndarray | None, state: FsmState, trial: TrialView,
+                   status: str | None = None) -> np.ndarray:
+        """Everything but the discs (cached; do not modify the returned array)."""
+        video = self._video(video_frame)
+        key = (self._video_key, state.substep, state.posture, state.notice, trial.phase,
+               trial.decided, status)
+        if self._bg is not None and key == self._bg_key:
+            return self._bg
+        bg = video.copy()
+        layer = self.symbols(state.substep)
+        cv2.copyTo(layer.rgb, layer.mask, bg)
+        self._draw_overlay(bg, state, trial, status)
+        self._bg_key, self._bg = key, bg
+        return bg
+
+    def _draw_overlay(self, img: np.ndarray, state: FsmState, trial: TrialView,
+                      status: str | None) -> None:
+        lay = self.layout
+        u = lay.symbol_size
+        # The chosen posture, marked while postures are on show.
+        for b, action in zip(lay.blocks, assignments(state.substep), strict=True):
+            if isinstance(action, PreShape) and action.posture is state.posture:
+                cx, cy = b.symbol_centre
+                cv2.rectangle(img, (int(cx - 0.62 * u), int(cy - 0.62 * u)),
+                              (int(cx + 0.62 * u), int(cy + 0.62 * u)), ORANGE,
+                              max(1, int(4 * lay.scale)), cv2.LINE_AA)
+        # The decided block: a green ring (Fig. 4F).
+        if trial.phase is TrialPhase.RESULT and trial.decided is not None:
+            b = lay.blocks[trial.decided - 1]
+            ring = int(round(b.radius + 0.2 * u))
+            cv2.circle(img, (b.cx, b.cy), ring, GREEN, max(2, int(round(10 * lay.scale))),
+                       cv2.LINE_AA)
+        # The indicator: substep colour and caption, trial phase.
+        colour, caption, ink = INDICATOR[state.substep]
+        x, y, w, h = lay.indicator
+        cv2.rectangle(img, (x, y), (x + w, y + h), colour, -1)
+        cv2.rectangle(img, (x, y), (x + w, y + h), BLACK, max(1, int(3 * lay.scale)))
+        put_text(img, caption, (x + w / 2, y + 0.28 * h), 0.2 * h, ink, outline=False)
+        text = trial.caption()
+        if text:
+            put_text(img, text, (x + w / 2, y + 0.68 * h), 0.32 * h, ink, outline=False)
+        # Notices (refusals, failures) and link status, lower left.
+        lines = [s for s in (status, state.notice) if s]
+        for k, s in enumerate(lines):
+            put_text(img, s, None, 0.028 * lay.height, RED,
+                       left=(int(0.02 * lay.width), int(lay.height * (0.96 - 0.045 * k))))
+
+    # -- per frame ---------------------------------------------------------
+
+    def luminance(self, t_flip: float, onset: float) -> np.ndarray:
+        """The six blocks' luminance at ``t_flip``, shape ``(n_blocks,)`` in [0, 1]."""
+        return block_luminance(self.layout, t_flip, onset)
+
+    def compose(self, t_flip: float, video_frame: np.ndarray | None, state: FsmState,
+                trial: TrialView, status: str | None = None) -> np.ndarray:
+        """The frame shown at flip time ``t_flip``.
+
+        Parameters
+        ----------
+        t_flip : float
+            The flip (presentation) time on the stimulus clock, s.
+        video_frame : np.ndarray or None
+            The newest decoded video frame ``(h, w, 3)`` uint8 RGB, any size;
+            ``None`` before the first one.  Must not be modified afterwards.
+        state : FsmState
+            The substep FSM's state (substep, posture, notice).
+        trial : TrialView
+            Trial onset, phase and decided block.
+        status : str, optional
+            A link/video status line ("video stale", "executor lost").
+
+        Returns
+        -------
+        np.ndarray
+            ``(H, W, 3)`` uint8 RGB, a new array.
+        """
+        out = self.background(video_frame, state, trial, status).copy()
+        values = luminance_to_value(self.luminance(t_flip, trial.onset),
+                                    self.config.display_gamma)
+        for b, v in zip(self.layout.blocks, values, strict=True):
+            out[b.rows, b.cols][b.disc] = v
+        return out
+
+
+def put_text(img: np.ndarray, s: str, centre: tuple[float, float] | None, height: float,
+               color: tuple[int, int, int], outline: bool = True,
+               left: tuple[int, int] | None = None) -> None:
+    """Put text of cap height ``height`` px centred on ``centre`` (or from ``left``)."""
+    from commander.gui.symbols import FONT
+
+    fs = max(0.25, height / 22.0)
+    t = max(1, int(round(fs * 1.6)))
+    (w, h), _ = cv2.getTextSize(s, FONT, fs, t)
+    if left is not None:
+        org = left
+    else:
+        assert centre is not None
+        org = (int(round(centre[0] - w / 2)), int(round(centre[1] + h / 2)))
+    if outline:
+        cv2.putText(img, s, org, FONT, fs, BLACK, t + max(2, int(fs * 2)), cv2.LINE_AA)
+    cv2.putText(img, s, org, FONT, fs, WHITE if color is None else color, t, cv2.LINE_AA)

@@ -1,0 +1,157 @@
+"""Presenters: where composited frames go. A registry of plug-ins, imported lazily.
+
+=========  ===============================================  ==================
+name       what                                             needs
+=========  ===============================================  ==================
+window     a vsync-locked window for a person               pygame (extra
+                                                            ``display``)
+recorder   writes every frame to a lossless video file      PyAV (core)
+probe      per-block luminance to the virtual subject       —
+headless   paces frames on a software vsync (no output)     —
+=========  ===============================================  ==================
+
+A presenter that *paces* (``paces = True``: the window, the headless vsync)
+decides when a frame is really shown and returns that flip time; the others
+return the time they are given.  :class:`~commander.gui.runner.GuiRunner`
+calls the pacing presenter first and hands its flip time to the rest.
+"""
+
+from __future__ import annotations
+
+import abc
+import importlib
+import math
+import time
+from typing import Any, Callable, ClassVar
+
+import numpy as np
+
+#: name -> "module:Class"; modules are imported only when the presenter is used.
+PRESENTERS: dict[str, str] = {
+    "window": "commander.gui.window:WindowPresenter",
+    "recorder": "commander.gui.recorder:RecorderPresenter",
+    "probe": "commander.gui.probe:ProbePresenter",
+    "headless": "commander.gui.presenters:SoftwareVsyncPresenter",
+}
+
+
+class PresenterUnavailable(RuntimeError):
+    """A presenter whose optional package is not installed (the message names it)."""
+
+
+class Presenter(abc.ABC):
+    """Shows (or records, or measures) composited frames."""
+
+    #: Registry name.
+    name: ClassVar[str] = ""
+    #: True when :meth:`present` waits for the real flip and returns its time.
+    paces: ClassVar[bool] = False
+
+    @abc.abstractmethod
+    def present(self, frame: np.ndarray, t_flip: float, index: int) -> float:
+        """Present one frame.
+
+        Parameters
+        ----------
+        frame : np.ndarray
+            ``(H, W, 3)`` uint8 RGB, composited for ``t_flip``.
+        t_flip : float
+            The flip time the frame was composited for (the target for a pacing
+            presenter, the actual flip time for the others), s.
+        index : int
+            The display frame number (gaps are frames never presented).
+
+        Returns
+        -------
+        float
+            The time the frame is (or was) on the screen, s.
+        """
+
+    @property
+    def dropped_frames(self) -> int:
+        """Frames this presenter missed (pacing presenters); 0 otherwise."""
+        return 0
+
+    def close(self) -> None:  # noqa: B027 - optional hook
+        """Release windows, files, threads."""
+
+    def __enter__(self) -> Presenter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def presenter_class(name: str) -> type[Presenter]:
+    """The class registered as ``name``, imported now.
+
+    Raises
+    ------
+    KeyError
+        For an unknown name (listing the known ones).
+    PresenterUnavailable
+        When its optional package is missing.
+    """
+    try:
+        target = PRESENTERS[name]
+    except KeyError:
+        raise KeyError(f"unknown presenter {name!r}; known: {', '.join(sorted(PRESENTERS))}") \
+            from None
+    module, _, attr = target.partition(":")
+    try:
+        cls = getattr(importlib.import_module(module), attr)
+    except ImportError as exc:
+        raise PresenterUnavailable(
+            f"presenter {name!r} needs a package that is not installed ({exc.name}); "
+            "install the 'display' extra: pip install 'telegrasp[display]'"
+        ) from exc
+    assert issubclass(cls, Presenter)
+    return cls
+
+
+def create_presenter(name: str, *args: Any, **kwargs: Any) -> Presenter:
+    """Instantiate the presenter registered as ``name``."""
+    return presenter_class(name)(*args, **kwargs)
+
+
+class SoftwareVsyncPresenter(Presenter):
+    """Paces frames on a software vsync at ``refresh_hz`` without showing them.
+
+    Flip times are the multiples of the refresh period after the first frame's
+    target; a frame whose composition ended after its target is shown at the
+    next boundary (a missed deadline: a dropped frame), as a real display
+    would.  Used headless: real-time recording over a live stream and the GUI
+    benchmark.
+
+    Parameters
+    ----------
+    refresh_hz : float
+        The simulated display's refresh rate.
+    clock, sleep : callable
+        Monotonic clock and sleep (injected in tests).
+    """
+
+    name = "headless"
+    paces = True
+
+    def __init__(self, refresh_hz: float, clock: Callable[[], float] = time.perf_counter,
+                 sleep: Callable[[float], None] = time.sleep) -> None:
+        self.period = 1.0 / refresh_hz
+        self._clock, self._sleep = clock, sleep
+        self._missed = 0
+
+    @property
+    def dropped_frames(self) -> int:
+        return self._missed
+
+    def present(self, frame: np.ndarray, t_flip: float, index: int) -> float:
+        now = self._clock()
+        target = t_flip
+        if now > t_flip:
+            late = math.ceil((now - t_flip) / self.period)
+            self._missed += late
+            target = t_flip + late * self.period
+        wait = target - self._clock()
+        if wait > 0:
+            self._sleep(wait)
+        return target

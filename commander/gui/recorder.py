@@ -1,0 +1,122 @@
+"""The recorder presenter: every presented frame into a lossless video file.
+
+One video frame per display frame, at the display rate: a frame's timestamp is
+its display frame number (``pts = index − first index`` in units of one refresh
+period), so a dropped frame leaves a gap of one period in the file, as it did
+on the screen.  Encoding runs in a worker thread behind a bounded queue; the
+queue blocks when full rather than dropping (a recording must be complete).
+
+Codecs (both lossless in RGB, no colour conversion): ``libx264rgb`` with qp 0
+(default; about 10 ms per 1080p frame here) or ``ffv1`` (``bgr0``; slower).
+The container is Matroska (``.mkv``), whose timestamps have 1 ms resolution;
+the exact flip times are in the frame log beside it.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+from fractions import Fraction
+from pathlib import Path
+
+import av
+import numpy as np
+
+from commander.gui.config import GuiConfig, RecorderConfig
+from commander.gui.presenters import Presenter
+
+log = logging.getLogger(__name__)
+
+_CODEC = {
+    "libx264rgb": ("rgb24", {"qp": "0", "preset": "ultrafast"}),
+    "ffv1": ("bgr0", {}),
+}
+_STOP = object()
+
+
+class RecorderPresenter(Presenter):
+    """Writes presented frames to ``path``.
+
+    Parameters
+    ----------
+    config : GuiConfig
+        Canvas size and refresh rate.
+    path : Path
+        The video file (Matroska; ``.mkv`` recommended).
+    recorder : RecorderConfig, optional
+        Codec, threads, queue length.
+    """
+
+    name = "recorder"
+
+    def __init__(self, config: GuiConfig, path: Path,
+                 recorder: RecorderConfig | None = None) -> None:
+        rc = recorder or RecorderConfig()
+        self.path = Path(path)
+        self.rate = Fraction(config.refresh_hz).limit_denominator(1001)
+        pix_fmt, options = _CODEC[rc.codec]
+        self._container = av.open(str(self.path), "w", format="matroska")
+        self._stream = self._container.add_stream(
+            rc.codec, rate=self.rate, options={**options, "threads": str(rc.threads)}
+        )
+        self._stream.width, self._stream.height = config.width, config.height
+        self._stream.pix_fmt = pix_fmt
+        self._size = (config.height, config.width)
+        self._first: int | None = None
+        self._last_pts = -1
+        self.frames = 0
+        self._queue: queue.Queue[object] = queue.Queue(maxsize=rc.queue_frames)
+        self._error: BaseException | None = None
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name="gui-recorder", daemon=True)
+        self._thread.start()
+
+    def present(self, frame: np.ndarray, t_flip: float, index: int) -> float:
+        if self._error is not None:
+            raise RuntimeError(f"recording to {self.path} failed: {self._error}") from self._error
+        if frame.shape != (*self._size, 3) or frame.dtype != np.uint8:
+            raise ValueError(f"frame must be {self._size + (3,)} uint8, got {frame.shape} "
+                             f"{frame.dtype}")
+        if self._first is None:
+            self._first = index
+        pts = index - self._first
+        if pts <= self._last_pts:
+            raise ValueError(f"frame index {index} does not increase")
+        self._last_pts = pts
+        self._queue.put((frame, pts))
+        self.frames += 1
+        return t_flip
+
+    def _run(self) -> None:
+        tb = 1 / self.rate
+        try:
+            while True:
+                item = self._queue.get()
+                if item is _STOP:
+                    break
+                frame, pts = item  # type: ignore[misc]
+                vf = av.VideoFrame.from_ndarray(frame, format="rgb24")
+                vf.pts, vf.time_base = pts, tb
+                for packet in self._stream.encode(vf):
+                    self._container.mux(packet)
+            for packet in self._stream.encode():
+                self._container.mux(packet)
+        except BaseException as exc:  # reported by present()/close()
+            self._error = exc
+            log.error("recorder %s failed: %s", self.path, exc)
+            # Keep draining so a blocked present() can return.
+            while self._queue.get() is not _STOP:
+                pass
+        finally:
+            self._container.close()
+
+    def close(self) -> None:
+        """Flush the encoder, close the file and join the worker."""
+        if self._closed:
+            return
+        self._closed = True
+        self._queue.put(_STOP)
+        self._thread.join()
+        if self._error is not None:
+            raise RuntimeError(f"recording to {self.path} failed: {self._error}") from self._error

@@ -1,0 +1,222 @@
+"""The presentation shell: compose, present, measure, log — one display frame at a time.
+
+:class:`GuiRunner` is the thin adapter around the pure compositor.  For each
+display frame it takes the target flip time, asks the caller's scene for what
+to show then, composes the frame, hands it to the pacing presenter (window or
+software vsync, if any) which returns the real flip time, then to the other
+presenters (recorder, probe) with that time, and logs the flip time and the
+luminance measured from the frame's pixels.
+
+:class:`DemoScript` is a scripted operator for headless demos
+(``telegrasp gui-record``): it replays a fixed list of decisions through the
+real FSM, five-second trials as in the paper (0.5 s "on", gaze "ing" until 4 s,
+then the decided block for 1 s), and answers the grasp and release with a
+completion after one trial, so one cycle visits every substep.
+"""
+
+from __future__ import annotations
+
+import bisect
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+
+from commander import fsm
+from commander.fsm import BlockDecided, CommandDone, FsmState, NoControl, Substep
+from commander.gui.compositor import Compositor, TrialPhase, TrialView
+from commander.gui.framelog import FrameLogMeta, FrameLogWriter
+from commander.gui.layout import measure_luminance
+from commander.gui.presenters import Presenter
+from commander.gui.sources import FrameSource
+
+
+@dataclass(frozen=True, slots=True)
+class Scene:
+    """What the GUI shows at one moment (everything but the video)."""
+
+    state: FsmState
+    trial: TrialView
+    status: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class PresentedFrame:
+    """One presented display frame.
+
+    Attributes
+    ----------
+    index : int
+        Display frame number since the start (gaps: dropped frames).
+    t_flip : float
+        When it was on the screen, s.
+    luminance : np.ndarray
+        Measured block luminance ``(n_blocks,)``.
+    compose_s : float
+        Time spent compositing, s (wall clock; 0 when not measured).
+    """
+
+    index: int
+    t_flip: float
+    luminance: np.ndarray
+    compose_s: float = 0.0
+
+
+def framelog_meta(compositor: Compositor, presenter: str) -> FrameLogMeta:
+    """The frame-log header for frames of ``compositor``."""
+    cfg = compositor.config
+    return FrameLogMeta(
+        refresh_hz=cfg.refresh_hz,
+        width=cfg.width,
+        height=cfg.height,
+        freqs_hz=tuple(b.freq_hz for b in cfg.blocks.block),
+        phases_deg=tuple(b.phase_deg for b in cfg.blocks.block),
+        gamma=cfg.display_gamma,
+        presenter=presenter,
+    )
+
+
+class GuiRunner:
+    """Drives presenters frame by frame.
+
+    Parameters
+    ----------
+    compositor : Compositor
+    presenters : sequence of Presenter
+        At most one that paces; without one, frames are produced in simulated
+        time on the exact grid ``t0 + k / refresh_hz``.
+    framelog : FrameLogWriter, optional
+        Receives every presented frame.
+    t0 : float
+        Target flip time of the first frame, s.
+    timer : callable, optional
+        Wall clock used to measure compositing time (``time.perf_counter``).
+    """
+
+    def __init__(self, compositor: Compositor, presenters: Sequence[Presenter],
+                 framelog: FrameLogWriter | None = None, t0: float = 0.0,
+                 timer: Callable[[], float] | None = None) -> None:
+        pacing = [p for p in presenters if p.paces]
+        if len(pacing) > 1:
+            raise ValueError(f"at most one pacing presenter, got {[p.name for p in pacing]}")
+        self.compositor = compositor
+        self.pacing = pacing[0] if pacing else None
+        self.others = [p for p in presenters if not p.paces]
+        self.framelog = framelog
+        self.period = 1.0 / compositor.config.refresh_hz
+        self.t0 = t0
+        self._k = 0
+        self._next = t0
+        self._timer = timer
+        self.presented = 0
+
+    @property
+    def next_flip(self) -> float:
+        """Target flip time of the next frame, s."""
+        return self._next
+
+    def show(self, video: np.ndarray | None, scene: Scene) -> PresentedFrame:
+        """Compose and present the next frame."""
+        k, target = self._k, self._next
+        c0 = self._timer() if self._timer else 0.0
+        frame = self.compositor.compose(target, video, scene.state, scene.trial, scene.status)
+        compose_s = (self._timer() - c0) if self._timer else 0.0
+        t_flip = target
+        if self.pacing is not None:
+            t_flip = self.pacing.present(frame, target, k)
+            k += max(0, int(round((t_flip - target) / self.period)))
+        for p in self.others:
+            p.present(frame, t_flip, k)
+        lum = measure_luminance(frame, self.compositor.layout, self.compositor.config.display_gamma)
+        if self.framelog is not None:
+            self.framelog.append(k, t_flip, scene.trial.onset, scene.state.substep.value, lum)
+        self._k = k + 1
+        # With a pacing presenter follow the real display; without, stay on the grid.
+        self._next = t_flip + self.period if self.pacing is not None else \
+            self.t0 + self._k * self.period
+        self.presented += 1
+        return PresentedFrame(k, t_flip, lum, compose_s)
+
+    def run(self, scene_at: Callable[[float], Scene], source: FrameSource | None,
+            n_frames: int, progress: Callable[[int], None] | None = None) -> list[float]:
+        """Present until ``n_frames`` display frames have elapsed; returns compose times (s)."""
+        times = []
+        while self._k < n_frames:
+            t = self._next
+            video = source.latest() if source is not None else None
+            before = self._k
+            shown = self.show(video, scene_at(t))
+            times.append(shown.compose_s)
+            if progress is not None:
+                progress(self._k - before)
+        return times
+
+
+# --------------------------------------------------------------------------
+# A scripted operator for demos.
+
+#: One cycle through every substep: move +x, a "no control" trial, +y, next,
+#: envelope, next, descend twice, next, grasp at minimum force, (ascent), +x
+#: 10 cm, +y 10 cm, release, (release completes).
+DEMO_DECISIONS: tuple[int | None, ...] = (3, None, 1, 5, 4, 5, 5, 5, 3, 2, 3, 1, 5)
+
+
+class DemoScript:
+    """A deterministic timeline of FSM states and trials.
+
+    Parameters
+    ----------
+    decisions : sequence of int or None
+        Decided blocks (None: no control), one per trial.
+    trial_s : float
+        Trial length, s (paper: 4 s gaze + 1 s motion).
+    t_start : float
+        Onset of the first trial on the flip clock, s.
+    """
+
+    def __init__(self, decisions: Sequence[int | None] = DEMO_DECISIONS,
+                 trial_s: float = 5.0, t_start: float = 0.0) -> None:
+        if trial_s < 1.0:
+            raise ValueError(f"trial_s must be at least 1 s, got {trial_s}")
+        self.trial_s, self.t_start = trial_s, t_start
+        self.trials: list[tuple[FsmState, int | None, bool]] = []  # (state, decided, waits)
+        state = fsm.initial_state()
+        queue = list(decisions)
+        while queue or state.substep in (Substep.ASCENDING, Substep.RELEASING):
+            if state.substep in (Substep.ASCENDING, Substep.RELEASING):
+                # The robot works on its own for one trial, then reports success.
+                self.trials.append((state, None, True))
+                assert state.awaiting is not None
+                state = fsm.on_reply(state, CommandDone(state.awaiting, ok=True)).state
+                continue
+            block = queue.pop(0)
+            self.trials.append((state, block, False))
+            decision = NoControl() if block is None else BlockDecided(block)
+            state = fsm.decide(state, decision).state
+        self.cycle_s = len(self.trials) * trial_s
+        self._onsets = [k * trial_s for k in range(len(self.trials))]
+
+    @property
+    def substeps(self) -> list[Substep]:
+        """Substeps in the order the cycle shows them."""
+        return [s.substep for s, _, _ in self.trials]
+
+    def scene(self, t: float) -> Scene:
+        """What is shown at flip time ``t``."""
+        rel = t - self.t_start
+        n_cycle = np.floor(rel / self.cycle_s) if rel >= 0 else 0.0
+        within = rel - n_cycle * self.cycle_s if rel >= 0 else 0.0
+        k = max(0, bisect.bisect_right(self._onsets, within) - 1)
+        state, decided, waits = self.trials[k]
+        onset = self.t_start + n_cycle * self.cycle_s + self._onsets[k]
+        into = t - onset
+        if waits:
+            phase = TrialPhase.IDLE
+        elif into < 0.5:
+            phase = TrialPhase.ONSET
+        elif into < self.trial_s - 1.0:
+            phase = TrialPhase.GAZE
+        else:
+            phase = TrialPhase.RESULT
+        trial = TrialView(onset, phase, decided if phase is TrialPhase.RESULT else None)
+        return Scene(state, trial)

@@ -1,0 +1,360 @@
+"""Command symbols, drawn with OpenCV primitives from the FSM's block table.
+
+Every symbol is drawn twice: a black outline a little thicker than the shape,
+then the shape, so it reads over bright and dark video alike.  A
+:class:`Layer` keeps the drawn pixels' mask, so the compositor can lay the
+symbols over the video with one masked copy.
+
+Which symbol a block gets is decided by the type of its action in
+:data:`commander.fsm.BLOCK_TABLE` (table :data:`_DRAWERS`); nothing here knows
+the substeps' assignments.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Final
+
+import cv2
+import numpy as np
+
+from commander import fsm
+from commander.fsm import Substep
+from commander.gui.layout import BlockGeometry, CanvasLayout
+from protocol.commands import Axis, Posture, Translate
+
+RGB = tuple[int, int, int]
+
+WHITE: Final[RGB] = (255, 255, 255)
+BLACK: Final[RGB] = (0, 0, 0)
+GREEN: Final[RGB] = (40, 230, 60)
+GREY: Final[RGB] = (200, 200, 200)
+OBJECT: Final[RGB] = (170, 170, 170)
+RED: Final[RGB] = (255, 90, 80)
+FORCE: Final[RGB] = (120, 190, 255)
+BOX: Final[RGB] = (255, 225, 60)
+ORANGE: Final[RGB] = (255, 165, 30)
+FONT: Final[int] = cv2.FONT_HERSHEY_DUPLEX
+
+#: Indicator background colour, caption, and caption colour per substep
+#: (Kim et al. §2.2: white "2D movement", red "down", blue "grasp", yellow
+#: "go to box"; the paper gives no colour for the others).
+INDICATOR: Final[dict[Substep, tuple[RGB, str, RGB]]] = {
+    Substep.TRANSLATE: ((255, 255, 255), "move", BLACK),
+    Substep.POSTURE: ((255, 165, 30), "posture", BLACK),
+    Substep.DESCEND: ((215, 35, 35), "down", WHITE),
+    Substep.GRIP_FORCE: ((35, 75, 215), "grasp", WHITE),
+    Substep.ASCENDING: ((120, 120, 120), "ascend", WHITE),
+    Substep.TO_BOX: ((250, 220, 40), "go to box", BLACK),
+    Substep.RELEASING: ((250, 240, 170), "release", BLACK),
+}
+
+#: Screen direction of each translation (x right, y up = away from the camera).
+SCREEN_DIRECTION: Final[dict[tuple[Axis, int], tuple[float, float]]] = {
+    (Axis.X, 1): (1.0, 0.0),
+    (Axis.X, -1): (-1.0, 0.0),
+    (Axis.Y, 1): (0.0, -1.0),
+    (Axis.Y, -1): (0.0, 1.0),
+    (Axis.Z, -1): (0.0, 1.0),
+    (Axis.Z, 1): (0.0, -1.0),
+}
+
+POSTURE_LABEL: Final[dict[Posture, str]] = {
+    Posture.THREE_FINGER: "3-finger",
+    Posture.PARALLEL: "parallel",
+    Posture.PINCH: "pinch",
+    Posture.ENVELOPE: "envelope",
+}
+
+FORCE_LABEL: Final[dict[int, tuple[str, str]]] = {
+    1: ("min", "20%"),
+    2: ("mid", "50%"),
+    3: ("max", "100%"),
+}
+
+
+def _p(x: float, y: float) -> tuple[int, int]:
+    return int(round(x)), int(round(y))
+
+
+class Layer:
+    """An RGB drawing surface with a mask of the pixels drawn.
+
+    Parameters
+    ----------
+    height, width : int
+        Size in px.
+    scale : float
+        Canvas scale relative to 1920 x 1080; line widths scale with it.
+    """
+
+    def __init__(self, height: int, width: int, scale: float) -> None:
+        self.rgb = np.zeros((height, width, 3), np.uint8)
+        self.mask = np.zeros((height, width), np.uint8)
+        self.scale = scale
+        self.outline = max(1, int(round(3 * scale)))
+
+    def th(self, base: float) -> int:
+        """A line thickness of ``base`` px at 1080p, scaled, at least 1."""
+        return max(1, int(round(base * self.scale)))
+
+    def _both(self, draw: Callable[[np.ndarray, RGB, int], None], color: RGB, thickness: int,
+              outline: bool = True) -> None:
+        """Draw with ``draw(img, colour, thickness)`` into mask and image, outlined."""
+        layers: list[tuple[int, RGB]] = []  # (thickness, colour) for the image, in order
+        if outline:
+            if thickness < 0:  # filled: the black edge is a ring around the shape
+                layers += [(-1, BLACK), (2 * self.outline, BLACK)]
+            else:
+                layers.append((thickness + 2 * self.outline, BLACK))
+        layers.append((thickness, color))
+        for t, c in layers:
+            draw(self.rgb, c, t)
+            draw(self.mask, (255, 255, 255), t)
+
+    def line(self, p0: tuple[float, float], p1: tuple[float, float], color: RGB,
+             thickness: int) -> None:
+        a, b = _p(*p0), _p(*p1)
+        self._both(lambda img, c, t: cv2.line(img, a, b, c, t, cv2.LINE_AA), color, thickness)
+
+    def circle(self, centre: tuple[float, float], radius: float, color: RGB, thickness: int,
+               outline: bool = True) -> None:
+        c0, r = _p(*centre), max(1, int(round(radius)))
+        self._both(lambda img, c, t: cv2.circle(img, c0, r, c, t, cv2.LINE_AA), color, thickness,
+                   outline)
+
+    def arc(self, centre: tuple[float, float], radius: float, a0: float, a1: float, color: RGB,
+            thickness: int) -> None:
+        c0, r = _p(*centre), max(1, int(round(radius)))
+        self._both(
+            lambda img, c, t: cv2.ellipse(img, c0, (r, r), 0, a0, a1, c, t, cv2.LINE_AA),
+            color, thickness,
+        )
+
+    def polygon(self, pts: list[tuple[float, float]], color: RGB, filled: bool = True,
+                thickness: int = 1) -> None:
+        arr = np.array([_p(*q) for q in pts], np.int32).reshape(-1, 1, 2)
+        if filled:
+            def fill(img: np.ndarray, c: RGB, t: int) -> None:
+                if t < 0:
+                    cv2.fillPoly(img, [arr], c, cv2.LINE_AA)
+                else:
+                    cv2.polylines(img, [arr], True, c, t, cv2.LINE_AA)
+            self._both(fill, color, -1)
+        else:
+            self._both(lambda img, c, t: cv2.polylines(img, [arr], False, c, t, cv2.LINE_AA),
+                       color, thickness)
+
+    def rect(self, x0: float, y0: float, x1: float, y1: float, color: RGB, thickness: int) -> None:
+        a, b = _p(x0, y0), _p(x1, y1)
+        self._both(lambda img, c, t: cv2.rectangle(img, a, b, c, t, cv2.LINE_AA), color, thickness)
+
+    def text(self, s: str, centre: tuple[float, float], height: float, color: RGB,
+             outline: bool = True) -> None:
+        """Draw ``s`` centred on ``centre`` with a cap height of about ``height`` px."""
+        fs = max(0.25, height / 22.0)
+        t = max(1, int(round(fs * 1.6)))
+        (w, h), _ = cv2.getTextSize(s, FONT, fs, t)
+        org = _p(centre[0] - w / 2, centre[1] + h / 2)
+        self._both(lambda img, c, th: cv2.putText(img, s, org, FONT, fs, c, th, cv2.LINE_AA),
+                   color, t, outline)
+
+    def arrow(self, tail: tuple[float, float], head: tuple[float, float], color: RGB,
+              thickness: int) -> None:
+        """A straight arrow with a filled triangular head."""
+        (x0, y0), (x1, y1) = tail, head
+        d = np.hypot(x1 - x0, y1 - y0)
+        ux, uy = (x1 - x0) / d, (y1 - y0) / d
+        hl = min(d * 0.45, thickness * 3.2 + 6 * self.scale)
+        hw = hl * 0.75
+        bx, by = x1 - ux * hl, y1 - uy * hl
+        self.line(tail, (bx + ux, by + uy), color, thickness)
+        self.polygon([(x1, y1), (bx - uy * hw, by + ux * hw), (bx + uy * hw, by - ux * hw)], color)
+
+
+# --------------------------------------------------------------------------
+# One drawer per action type.
+
+
+def _slot(b: BlockGeometry, size: int) -> tuple[float, float, float]:
+    cx, cy = b.symbol_centre
+    return float(cx), float(cy), size / 2.0
+
+
+def _label_centre(b: BlockGeometry, size: int, dx: float, dy: float) -> tuple[float, float]:
+    """Where a caption goes for an arrow along (dx, dy): beside it, perpendicular."""
+    cx, cy, u = _slot(b, size)
+    if abs(dx) > 0:  # horizontal arrow: caption below it
+        return cx, cy + 0.75 * u
+    return cx + 1.15 * u, cy  # vertical arrow: caption to its right
+
+
+def draw_translate(layer: Layer, b: BlockGeometry, size: int, action: fsm.Send) -> None:
+    """An arrow in the move's screen direction, with the step in cm beside it."""
+    cmd = action.command
+    assert isinstance(cmd, Translate)
+    dx, dy = SCREEN_DIRECTION[(cmd.axis, 1 if cmd.mm > 0 else -1)]
+    cx, cy, u = _slot(b, size)
+    if cmd.axis is Axis.Z:
+        draw_descend(layer, b, size, cmd)
+        return
+    color = WHITE if abs(cmd.mm) <= fsm.APPROACH_STEP_MM else BOX
+    L = 0.8 * u
+    layer.arrow((cx - dx * L, cy - dy * L), (cx + dx * L, cy + dy * L), color, layer.th(9))
+    layer.text(f"{abs(cmd.mm) // 10} cm", _label_centre(b, size, dx, dy), 0.28 * u * 2, color)
+
+
+def draw_descend(layer: Layer, b: BlockGeometry, size: int, cmd: Translate) -> None:
+    """A downward arrow onto a ground line, captioned with the step."""
+    cx, cy, u = _slot(b, size)
+    top, bottom = cy - 0.9 * u, cy + 0.45 * u
+    layer.arrow((cx, top), (cx, bottom), RED, layer.th(12))
+    layer.line((cx - 0.6 * u, bottom + 0.14 * u), (cx + 0.6 * u, bottom + 0.14 * u), RED,
+               layer.th(6))
+    layer.text(f"down {abs(cmd.mm) // 10} cm", (cx, cy + 0.95 * u), 0.36 * u, RED)
+
+
+def draw_goto(layer: Layer, b: BlockGeometry, size: int, action: fsm.Goto) -> None:
+    """``>>`` "Next step" or ``<<`` "Previous step"."""
+    cx, cy, u = _slot(b, size)
+    nxt = action.label == "next"
+    w = 0.35 * u
+    for k in (-1, 1):  # a double chevron
+        x = cx + k * 0.3 * u
+        tip = x + (w if nxt else -w) / 2
+        tail = x - (w if nxt else -w) / 2
+        layer.polygon([(tail, cy - 0.75 * u), (tip, cy - 0.4 * u), (tail, cy - 0.05 * u)],
+                      WHITE, filled=False, thickness=layer.th(8))
+    layer.text("Next" if nxt else "Previous", (cx, cy + 0.3 * u), 0.42 * u, WHITE)
+    layer.text("step", (cx, cy + 0.8 * u), 0.42 * u, WHITE)
+
+
+def _finger(layer: Layer, p0: tuple[float, float], p1: tuple[float, float], u: float) -> None:
+    layer.line(p0, p1, WHITE, layer.th(11))
+
+
+def draw_posture(layer: Layer, b: BlockGeometry, size: int, action: fsm.PreShape) -> None:
+    """A pictogram of the posture (Kim et al. Fig. 6) over its name."""
+    cx, cy0, u = _slot(b, size)
+    cy = cy0 - 0.2 * u  # pictogram in the upper part, the name below
+    s = 0.75 * u
+    posture = action.posture
+    if posture is Posture.THREE_FINGER:
+        # Three fingers pointing at the centre of a small object.
+        layer.circle((cx, cy), 0.22 * s, OBJECT, -1)
+        for ang in (-90.0, 30.0, 150.0):
+            a = np.deg2rad(ang)
+            ca, sa = np.cos(a), np.sin(a)
+            _finger(layer, (cx + ca * 0.95 * s, cy + sa * 0.95 * s),
+                    (cx + ca * 0.4 * s, cy + sa * 0.4 * s), u)
+    elif posture is Posture.PARALLEL:
+        # Flat parallel pads on both sides of a cube.
+        layer.rect(cx - 0.3 * s, cy - 0.3 * s, cx + 0.3 * s, cy + 0.3 * s, OBJECT, -1)
+        for k in (-1, 1):
+            x = cx + k * 0.5 * s
+            layer.line((x, cy - 0.6 * s), (x, cy + 0.6 * s), WHITE, layer.th(11))
+            layer.line((x, cy - 0.6 * s), (x + k * 0.35 * s, cy - 0.9 * s), WHITE, layer.th(11))
+    elif posture is Posture.PINCH:
+        # Two fingertips meeting on a tiny object.
+        layer.circle((cx, cy + 0.45 * s), 0.12 * s, OBJECT, -1)
+        for k in (-1, 1):
+            _finger(layer, (cx + k * 0.75 * s, cy - 0.8 * s), (cx + k * 0.2 * s, cy + 0.35 * s), u)
+    else:
+        # Curled fingers wrapping a cylinder.
+        layer.circle((cx, cy + 0.05 * s), 0.42 * s, OBJECT, -1)
+        r = 0.62 * s
+        layer.arc((cx, cy + 0.05 * s), r, 110, 250, WHITE, layer.th(10))
+        layer.arc((cx, cy + 0.05 * s), r, -70, 70, WHITE, layer.th(10))
+        layer.line((cx - r, cy - 0.9 * s), (cx + r, cy - 0.9 * s), WHITE, layer.th(10))
+    layer.text(POSTURE_LABEL[posture], (cx, cy0 + 0.82 * u), 0.36 * u, WHITE)
+
+
+def draw_grasp_level(layer: Layer, b: BlockGeometry, size: int, action: fsm.GraspAt) -> None:
+    """The grip level as bars of rising height with its name and percentage."""
+    cx, cy, u = _slot(b, size)
+    name, pct = FORCE_LABEL[action.level]
+    bw = 0.22 * u
+    for k in range(3):
+        x0 = cx - 0.45 * u + k * 0.33 * u
+        h = (0.3 + 0.25 * k) * u
+        top = cy - 0.05 * u - h
+        if k < action.level:
+            layer.rect(x0, top, x0 + bw, cy - 0.05 * u, FORCE, -1)
+        else:
+            layer.rect(x0, top, x0 + bw, cy - 0.05 * u, FORCE, layer.th(2))
+    layer.text(f"{name} {pct}", (cx, cy + 0.45 * u), 0.36 * u, FORCE)
+
+
+def draw_release(layer: Layer, b: BlockGeometry, size: int, action: fsm.ReleaseHeld) -> None:
+    """Fingers opening above a box."""
+    cx, cy, u = _slot(b, size)
+    # The box: an open-topped outline.
+    layer.polygon([(cx - 0.6 * u, cy + 0.05 * u), (cx - 0.6 * u, cy + 0.5 * u),
+                   (cx + 0.6 * u, cy + 0.5 * u), (cx + 0.6 * u, cy + 0.05 * u)],
+                  BOX, filled=False, thickness=layer.th(6))
+    for k in (-1, 1):
+        layer.line((cx + k * 0.12 * u, cy - 0.95 * u), (cx + k * 0.5 * u, cy - 0.3 * u), BOX,
+                   layer.th(9))
+    layer.circle((cx, cy - 0.12 * u), 0.1 * u, OBJECT, -1)
+    layer.text("release", (cx, cy + 0.85 * u), 0.4 * u, BOX)
+
+
+def draw_unassigned(layer: Layer, b: BlockGeometry, size: int, action: fsm.Unassigned) -> None:
+    """A dotted ring around the disc: this block does nothing here."""
+    r = b.radius + 0.12 * size
+    n = 28
+    dot = max(1.5, 0.035 * size)
+    for k in range(n):
+        a = 2 * np.pi * k / n
+        layer.circle((b.cx + r * np.cos(a), b.cy + r * np.sin(a)), dot, GREY, -1)
+
+
+_DRAWERS: Final[dict[type, Callable[..., None]]] = {
+    fsm.Send: draw_translate,
+    fsm.Goto: draw_goto,
+    fsm.PreShape: draw_posture,
+    fsm.GraspAt: draw_grasp_level,
+    fsm.ReleaseHeld: draw_release,
+    fsm.Unassigned: draw_unassigned,
+}
+
+
+def draw_force_arrow(layer: Layer, layout: CanvasLayout) -> None:
+    """The clockwise arrow in the middle of the four grip-force blocks.
+
+    It starts at the tail (minimum force) and thickens toward the head
+    (maximum), passing the two moderate blocks, in the order of
+    :data:`commander.fsm.BLOCK_TABLE`'s grip levels.
+    """
+    ring = [b for b in layout.blocks[:4]]
+    cx = float(np.mean([b.cx for b in ring]))
+    cy = float(np.mean([b.cy for b in ring]))
+    dist = float(np.mean([np.hypot(b.cx - cx, b.cy - cy) for b in ring]))
+    radius = 0.5 * (dist - ring[0].radius) + 0.15 * dist
+    start, end = 180.0, 430.0  # screen angles, clockwise: left, top, right, to bottom
+    n = 10
+    for k in range(n):
+        a0 = start + (end - start) * k / n
+        a1 = start + (end - start) * (k + 1) / n + 1
+        layer.arc((cx, cy), radius, a0, a1, FORCE, layer.th(5 + 1.6 * k))
+    # Arrowhead at the end, pointing along the clockwise tangent.
+    a = np.deg2rad(end)
+    px, py = cx + radius * np.cos(a), cy + radius * np.sin(a)
+    tx, ty = -np.sin(a), np.cos(a)  # clockwise tangent in screen coordinates
+    hl, hw = 0.45 * radius, 0.3 * radius
+    nx, ny = np.cos(a), np.sin(a)
+    layer.polygon([(px + tx * hl, py + ty * hl), (px + nx * hw, py + ny * hw),
+                   (px - nx * hw, py - ny * hw)], FORCE)
+    layer.text("force", (cx, cy), 0.22 * radius, FORCE)
+
+
+def symbol_layer(substep: Substep, layout: CanvasLayout) -> Layer:
+    """Every static symbol of ``substep``: command symbols, block numbers, dotted rings."""
+    layer = Layer(layout.height, layout.width, layout.scale)
+    for b, action in zip(layout.blocks, fsm.assignments(substep), strict=True):
+        _DRAWERS[type(action)](layer, b, layout.symbol_size, action)
+        # The block's number, at its upper-left, so "3" on the indicator is findable.
+        off = b.radius * 0.92 + 0.1 * layout.symbol_size
+        layer.text(str(b.number), (b.cx - off, b.cy - off), 0.2 * layout.symbol_size, GREY)
+    if any(isinstance(a, fsm.GraspAt) for a in fsm.assignments(substep)):
+        draw_force_arrow(layer, layout)
+    return layer
