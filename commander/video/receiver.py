@@ -1,0 +1,511 @@
+"""The commander's video receiver: TCP bytes → own TS depacketiser → HEVC decoder → newest frame.
+
+One worker thread connects to the executor's MPEG-TS server, reassembles
+access units with :class:`~commander.video.ts.TsDemuxer`, lets
+:class:`~commander.video.gate.FrameGate` decide what may be decoded and shown,
+decodes with ``av.CodecContext('hevc')`` (low delay, one thread) and puts the
+frame into a slot of one: the GUI always gets the newest frame, and a frame
+replaced before anyone took it is counted as dropped.
+
+Capture time and latency: every frame's capture time comes from the stamp SEI
+the executor writes into each access unit (see ``commander.video.stamp``;
+ns since the Unix epoch on the executor's clock, plus a sequence number that
+exposes lost frames).  For a stream without the stamp (another encoder), the
+33-bit PES PTS is read as the capture time in 90 kHz ticks of the Unix epoch,
+unwrapped against the local clock.  Latency = local wall-clock time when the
+frame is decoded − capture time, so across hosts it is only as good as the two
+clocks' synchronisation (NTP/PTP); on one host it is exact.
+
+Faults: when the executor goes away or restarts the receiver reconnects every
+``reconnect_s`` (and logs that it keeps trying); when no frame came for
+``stale_after_s`` the video is :attr:`VideoReceiver.stale`; the last good frame
+stays available (frozen) through every fault.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import socket
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import AsyncIterator, Callable, Optional
+
+import av
+import numpy as np
+
+from commander.video.config import VideoReceiverConfig
+from commander.video.gate import FrameGate
+from commander.video.stamp import Stamp, find_stamp, is_irap
+from commander.video.ts import AccessUnit, Gap, TsDemuxer
+
+log = logging.getLogger(__name__)
+
+PTS_HZ = 90_000
+PTS_WRAP = 1 << 33
+
+
+def unwrap_pts(pts: int, now: float) -> float:
+    """Seconds since the Unix epoch of a 33-bit 90 kHz PTS, unwrapped near ``now``.
+
+    The wrap is every 26.5 h, so any clock within 13 h of the sender's recovers it.
+    """
+    ref = round(now * PTS_HZ)
+    k = round((ref - pts) / PTS_WRAP)
+    return (pts + k * PTS_WRAP) / PTS_HZ
+
+
+def is_stale(last_frame: Optional[float], now: float, stale_after_s: float) -> bool:
+    """True when no frame came within ``stale_after_s`` of ``now`` (monotonic s)."""
+    return last_frame is None or now - last_frame > stale_after_s
+
+
+@dataclass(frozen=True)
+class DecodedFrame:
+    """A decoded, trustworthy video frame.
+
+    Attributes
+    ----------
+    rgb : np.ndarray
+        (height, width, 3) uint8 RGB, read-only.
+    index : int
+        Receiver-local number, 1, 2, ... (keeps counting across reconnects).
+    seq : int or None
+        The executor's frame sequence number (None for unstamped streams).
+    stream_id : int or None
+        The executor's stream id (changes when the executor restarts).
+    capture_time : float
+        Capture time, s since the Unix epoch, executor clock.
+    receive_time : float
+        When decoding finished, s since the Unix epoch, local clock.
+    key : bool
+        True for a keyframe.
+    decode_s : float
+        Decoder and RGB conversion time, s.
+    """
+
+    rgb: np.ndarray = field(repr=False)
+    index: int
+    seq: Optional[int]
+    stream_id: Optional[int]
+    capture_time: float
+    receive_time: float
+    key: bool
+    decode_s: float
+
+    @property
+    def latency_s(self) -> float:
+        """Capture-to-decoded latency, s."""
+        return self.receive_time - self.capture_time
+
+
+@dataclass(frozen=True)
+class ReceiverStats:
+    """A snapshot of a :class:`VideoReceiver`'s state and counters."""
+
+    address: str
+    connected: bool
+    stale: bool
+    connects: int
+    connect_failures: int
+    last_error: Optional[str]
+    waiting_for: Optional[str]
+    bytes_received: int
+    frames_received: int
+    frames_decoded: int
+    dropped: int
+    skipped_waiting_key: int
+    lost: int
+    damaged: int
+    gaps: int
+    decode_errors: int
+    rejected_corrupt: int
+    streams: int
+    latency_ms: Optional[dict[str, float]]
+    decode_ms: Optional[dict[str, float]]
+    since_last_frame_s: Optional[float]
+
+    def as_dict(self) -> dict[str, object]:
+        """Plain dict (for JSON)."""
+        return dict(self.__dict__)
+
+
+def _percentiles(values: "deque[float]", qs: tuple[int, ...]) -> Optional[dict[str, float]]:
+    if not values:
+        return None
+    arr = np.fromiter(values, float)
+    return {f"p{q}": float(np.percentile(arr, q)) for q in qs}
+
+
+def _new_decoder() -> "av.CodecContext":
+    ctx = av.CodecContext.create("hevc", "r")
+    ctx.thread_count = 1  # frame threads would add a frame of delay each
+    ctx.flags |= av.codec.context.Flags.low_delay
+    return ctx
+
+
+class VideoReceiver:
+    """Receives the executor's stream and keeps the newest good frame.
+
+    Parameters
+    ----------
+    config : VideoReceiverConfig
+        Timing and address (``config.url``).
+    address : (str, int), optional
+        Where the stream is; overrides ``config.url`` (use
+        ``config.resolve(executor)`` to derive it from the command address).
+    clock, wall_clock : callable
+        Monotonic clock (staleness, retries) and wall clock (latency), s.
+    """
+
+    def __init__(
+        self,
+        config: VideoReceiverConfig,
+        address: Optional[tuple[str, int]] = None,
+        clock: Callable[[], float] = time.monotonic,
+        wall_clock: Callable[[], float] = time.time,
+    ) -> None:
+        if address is None:
+            if config.url is None:
+                raise ValueError("VideoReceiver needs an address: set video url or pass address")
+            address = config.resolve("0.0.0.0:0")
+        self.config = config
+        self.host, self.port = address
+        self._clock = clock
+        self._wall = wall_clock
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: Optional[threading.Thread] = None
+        self._sock: Optional[socket.socket] = None
+        self._gate = FrameGate()
+        self._latest: Optional[DecodedFrame] = None
+        self._latest_taken = True
+        self._last_frame_mono: Optional[float] = None
+        self._index = 0
+        # (loop, future, after): resolved by the first frame with index > after.
+        self._waiters: list[
+            tuple[asyncio.AbstractEventLoop, asyncio.Future[DecodedFrame], int]
+        ] = []
+        self._listeners: list[Callable[[DecodedFrame], None]] = []
+        self._latency: deque[float] = deque(maxlen=config.latency_window)
+        self._decode: deque[float] = deque(maxlen=config.latency_window)
+        self._connected = False
+        self._connects = 0
+        self._connect_failures = 0
+        self._last_error: Optional[str] = None
+        self._bytes = 0
+        self._dropped = 0
+
+    @property
+    def address(self) -> str:
+        """The stream's ``HOST:PORT``."""
+        return f"{self.host}:{self.port}"
+
+    # -- lifecycle -------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Start connecting and receiving (returns at once)."""
+        if self._thread is not None:
+            raise RuntimeError("receiver already started")
+        self._thread = threading.Thread(target=self._run, name="video-receiver", daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        """Stop the worker thread and close the connection."""
+        self._stop.set()
+        sock = self._sock
+        if sock is not None:
+            try:
+                sock.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+
+    def __enter__(self) -> "VideoReceiver":
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- consumers -------------------------------------------------------------------
+
+    def latest(self) -> Optional[DecodedFrame]:
+        """The newest good frame (None before the first); stays frozen during faults."""
+        with self._lock:
+            self._latest_taken = True
+            return self._latest
+
+    @property
+    def stale(self) -> bool:
+        """True when no new frame came for ``stale_after_s`` (or none yet)."""
+        return is_stale(self._last_frame_mono, self._clock(), self.config.stale_after_s)
+
+    @property
+    def connected(self) -> bool:
+        """True while a TCP connection to the executor is open."""
+        return self._connected
+
+    def add_listener(self, fn: Callable[[DecodedFrame], None]) -> None:
+        """Call ``fn(frame)`` on the receiver thread for every shown frame (keep it quick)."""
+        self._listeners.append(fn)
+
+    async def next_frame(
+        self, after: int = 0, timeout: Optional[float] = None
+    ) -> Optional[DecodedFrame]:
+        """Wait for a frame newer than index ``after``; None on timeout.
+
+        Returns the newest frame at once when it is newer than ``after``.
+        """
+        loop = asyncio.get_running_loop()
+        with self._lock:
+            if self._latest is not None and self._latest.index > after:
+                self._latest_taken = True
+                return self._latest
+            fut: asyncio.Future[DecodedFrame] = loop.create_future()
+            waiter = (loop, fut, after)
+            self._waiters.append(waiter)
+        try:
+            frame = await asyncio.wait_for(fut, timeout)
+        except asyncio.TimeoutError:
+            return None
+        finally:
+            with self._lock:
+                if waiter in self._waiters:
+                    self._waiters.remove(waiter)
+        with self._lock:
+            self._latest_taken = True
+            # A newer one may have come while the loop was busy: hand out the newest.
+            latest = self._latest
+            return latest if latest is not None and latest.index > frame.index else frame
+
+    async def frames(self) -> AsyncIterator[DecodedFrame]:
+        """Yield each newest frame as it comes (frames missed while busy are skipped)."""
+        last = 0
+        while not self._stop.is_set():
+            frame = await self.next_frame(last, timeout=0.5)
+            if frame is not None:
+                last = frame.index
+                yield frame
+
+    def stats(self) -> ReceiverStats:
+        """Counters, latency percentiles (ms) and state."""
+        now = self._clock()
+        with self._lock:
+            c = self._gate.counters
+            return ReceiverStats(
+                address=self.address,
+                connected=self._connected,
+                stale=is_stale(self._last_frame_mono, now, self.config.stale_after_s),
+                connects=self._connects,
+                connect_failures=self._connect_failures,
+                last_error=self._last_error,
+                waiting_for=self._gate.reason if self._gate.need_key else None,
+                bytes_received=self._bytes,
+                frames_received=c.units,
+                frames_decoded=c.shown,
+                dropped=self._dropped,
+                skipped_waiting_key=c.skipped_waiting_key,
+                lost=c.lost,
+                damaged=c.damaged,
+                gaps=c.gaps,
+                decode_errors=c.decode_errors,
+                rejected_corrupt=c.rejected_corrupt,
+                streams=c.streams,
+                latency_ms=_percentiles(self._latency, (50, 95, 99)),
+                decode_ms=_percentiles(self._decode, (50, 95)),
+                since_last_frame_s=None
+                if self._last_frame_mono is None
+                else now - self._last_frame_mono,
+            )
+
+    # -- worker thread ---------------------------------------------------------------
+
+    def _run(self) -> None:
+        attempts = 0
+        failing_since: Optional[float] = None
+        next_log = 0.0
+        while not self._stop.is_set():
+            try:
+                sock = socket.create_connection(
+                    (self.host, self.port), timeout=self.config.connect_timeout_s
+                )
+            except OSError as exc:
+                attempts += 1
+                now = self._clock()
+                reason = exc.strerror or str(exc) or type(exc).__name__
+                with self._lock:
+                    self._connect_failures += 1
+                    self._last_error = f"connect: {reason}"
+                if failing_since is None:
+                    failing_since = now
+                    next_log = now + self.config.retry_log_every_s
+                    log.warning(
+                        "video: no stream at %s (%s); retrying every %g s",
+                        self.address,
+                        reason,
+                        self.config.reconnect_s,
+                    )
+                elif now >= next_log:
+                    next_log = now + self.config.retry_log_every_s
+                    log.warning(
+                        "video: still no stream at %s after %d attempts in %.1f s (%s); "
+                        "still trying",
+                        self.address,
+                        attempts,
+                        now - failing_since,
+                        reason,
+                    )
+                self._stop.wait(self.config.reconnect_s)
+                continue
+            if failing_since is not None:
+                log.info("video: connected to %s after %d failed attempts", self.address, attempts)
+            else:
+                log.info("video: connected to %s", self.address)
+            attempts = 0
+            failing_since = None
+            why = self._serve(sock)
+            if not self._stop.is_set():
+                log.warning("video: stream from %s ended (%s); reconnecting", self.address, why)
+                with self._lock:
+                    self._last_error = why
+
+    def _serve(self, sock: socket.socket) -> str:
+        """Read one connection until it ends; returns why it ended."""
+        sock.settimeout(0.05)  # wake often enough to notice close() and silence
+        self._sock = sock
+        demux = TsDemuxer()
+        with self._lock:
+            self._connected = True
+            self._connects += 1
+            self._gate.restart()
+        decoder: Optional["av.CodecContext"] = None
+        last_bytes = self._clock()
+        why = "closed"
+        try:
+            while not self._stop.is_set():
+                try:
+                    data = sock.recv(self.config.recv_bytes)
+                except socket.timeout:
+                    if self._clock() - last_bytes > self.config.silence_reconnect_s:
+                        why = f"no data for {self.config.silence_reconnect_s:g} s"
+                        break
+                    continue
+                except OSError as exc:
+                    why = f"receive error: {exc.strerror or exc}"
+                    break
+                if not data:
+                    why = "executor closed the connection"
+                    break
+                last_bytes = self._clock()
+                with self._lock:
+                    self._bytes += len(data)
+                for event in demux.feed(data):
+                    decoder = self._handle(event, decoder)
+            for event in demux.flush():  # a unit cut mid-frame is damaged, never shown
+                decoder = self._handle(event, decoder)
+        finally:
+            self._sock = None
+            sock.close()
+            with self._lock:
+                self._connected = False
+        return why
+
+    def _handle(self, event: object, decoder: Optional["av.CodecContext"]) -> Optional["av.CodecContext"]:
+        if isinstance(event, Gap):
+            with self._lock:
+                self._gate.gap(event.reason)
+            return decoder
+        assert isinstance(event, AccessUnit)
+        irap = is_irap(event.data)
+        stamp = find_stamp(event.data)
+        with self._lock:
+            was_waiting = self._gate.need_key
+            ok = self._gate.admit(event.damaged, irap, stamp)
+        if event.damaged:
+            log.debug("video: damaged access unit skipped: %s", event.damaged)
+        if not ok:
+            return decoder
+        if decoder is None or was_waiting:
+            # Start clean at the keyframe: no references left over from damage.
+            decoder = _new_decoder()
+        t0 = time.perf_counter()
+        packet = av.Packet(event.data)
+        packet.pts = event.pts
+        try:
+            frames = decoder.decode(packet)
+        except av.error.FFmpegError as exc:
+            with self._lock:
+                self._gate.decode_error(str(exc))
+            log.warning("video: decode error (%s); freezing until the next keyframe", exc)
+            return None
+        for frame in frames:
+            with self._lock:
+                show = self._gate.decoded(bool(frame.is_corrupt))
+            if not show:
+                log.warning("video: decoder flagged a frame corrupt; freezing until the next keyframe")
+                return None
+            rgb = frame.to_ndarray(format="rgb24")
+            rgb.setflags(write=False)
+            receive = self._wall()
+            decode_s = time.perf_counter() - t0
+            if stamp is not None:
+                capture = stamp.capture_time
+            elif event.pts is not None:
+                capture = unwrap_pts(event.pts, receive)
+            else:
+                capture = float("nan")
+            self._publish(rgb, stamp, capture, receive, irap, decode_s)
+        return decoder
+
+    def _publish(
+        self,
+        rgb: np.ndarray,
+        stamp: Optional[Stamp],
+        capture: float,
+        receive: float,
+        key: bool,
+        decode_s: float,
+    ) -> None:
+        with self._lock:
+            self._index += 1
+            frame = DecodedFrame(
+                rgb=rgb,
+                index=self._index,
+                seq=None if stamp is None else stamp.seq,
+                stream_id=None if stamp is None else stamp.stream_id,
+                capture_time=capture,
+                receive_time=receive,
+                key=key,
+                decode_s=decode_s,
+            )
+            if not self._latest_taken:
+                self._dropped += 1
+            self._latest = frame
+            # A listener consumes every frame; otherwise latest()/next_frame() must take it.
+            self._latest_taken = bool(self._listeners)
+            self._last_frame_mono = self._clock()
+            if capture == capture:  # not NaN
+                self._latency.append((receive - capture) * 1e3)
+            self._decode.append(decode_s * 1e3)
+            waiters = [w for w in self._waiters if frame.index > w[2]]
+            self._waiters = [w for w in self._waiters if frame.index <= w[2]]
+        for loop, fut, _ in waiters:
+            try:
+                loop.call_soon_threadsafe(_resolve, fut, frame)
+            except RuntimeError:  # that loop is closed; its waiter is gone too
+                pass
+        for fn in self._listeners:
+            try:
+                fn(frame)
+            except Exception:
+                log.exception("video frame listener %r failed", fn)
+
+
+def _resolve(fut: "asyncio.Future[DecodedFrame]", frame: DecodedFrame) -> None:
+    if not fut.done():
+        fut.set_result(frame)

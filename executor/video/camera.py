@@ -1,0 +1,107 @@
+"""The executor's fixed camera: PyBullet renders, the stream gets (H, W, 3) uint8 RGB.
+
+Rendering uses PyBullet's EGL plugin (``ER_BULLET_HARDWARE_OPENGL``; Mesa's
+llvmpipe software rasteriser where there is no GPU).  The plugin must be
+loaded right after connecting and before any body is created, or the bodies
+created earlier are missing from the images: the simulation calls
+:func:`load_egl` first thing after ``connect``.
+
+Rendering runs on the physics thread (PyBullet clients are not thread-safe),
+so its cost comes out of the physics budget.  Measured on 2 cores (see
+``telegrasp bench video``, ``render_ms``): 640 x 480 costs about twice as much
+as 320 x 240, so the default renders 320 x 240 and scales up to the
+640 x 480 stream with ``cv2.resize`` (bilinear), which costs well under 1 ms.
+"""
+
+from __future__ import annotations
+
+import logging
+import pkgutil
+from typing import Optional
+
+import cv2
+import numpy as np
+import pybullet as p
+
+from executor.video.config import CameraConfig
+
+log = logging.getLogger(__name__)
+
+
+def load_egl(client_id: int) -> Optional[int]:
+    """Load the EGL renderer plugin into a PyBullet client; returns its id or None.
+
+    Call right after ``pybullet.connect`` and before creating any body.  When
+    the plugin cannot be loaded (no EGL), a warning says so and rendering falls
+    back to PyBullet's TinyRenderer.
+    """
+    loader = pkgutil.get_loader("eglRenderer")
+    plugin = -1
+    if loader is not None:
+        plugin = p.loadPlugin(
+            loader.get_filename(), "_eglRendererPlugin", physicsClientId=client_id
+        )
+    else:
+        plugin = p.loadPlugin("eglRendererPlugin", physicsClientId=client_id)
+    if plugin < 0:
+        log.warning("PyBullet EGL renderer plugin unavailable; the camera uses TinyRenderer")
+        return None
+    return plugin
+
+
+class Camera:
+    """A fixed camera on a PyBullet client.
+
+    Parameters
+    ----------
+    client_id : int
+        The PyBullet physics client to render (EGL plugin already loaded, see
+        :func:`load_egl`).
+    config : CameraConfig
+        Pose, field of view and render resolution.
+    out_size : (int, int)
+        (width, height) of the images :meth:`render` returns, pixels.
+    """
+
+    def __init__(
+        self, client_id: int, config: CameraConfig, out_size: tuple[int, int] = (640, 480)
+    ) -> None:
+        if not p.isConnected(physicsClientId=client_id):
+            raise ValueError(f"PyBullet client {client_id} is not connected")
+        self.client_id = client_id
+        self.config = config
+        self.out_size = out_size
+        w, h = config.render_width, config.render_height
+        # Fixed pose: the matrices are computed once, not per frame.
+        self._view = p.computeViewMatrix(
+            list(config.eye), list(config.target), list(config.up), physicsClientId=client_id
+        )
+        self._proj = p.computeProjectionMatrixFOV(
+            config.fov_deg, w / h, config.near_m, config.far_m, physicsClientId=client_id
+        )
+        self._renderer = p.ER_BULLET_HARDWARE_OPENGL if config.egl else p.ER_TINY_RENDERER
+
+    def render(self) -> np.ndarray:
+        """Render one image.
+
+        Returns
+        -------
+        np.ndarray
+            (out_height, out_width, 3) uint8 RGB.
+        """
+        w, h = self.config.render_width, self.config.render_height
+        _, _, rgba, _, _ = p.getCameraImage(
+            w,
+            h,
+            self._view,
+            self._proj,
+            shadow=int(self.config.shadows),
+            renderer=self._renderer,
+            flags=p.ER_NO_SEGMENTATION_MASK,
+            physicsClientId=self.client_id,
+        )
+        rgba = np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4)
+        rgb = cv2.cvtColor(rgba, cv2.COLOR_RGBA2RGB)
+        if (w, h) != self.out_size:
+            rgb = cv2.resize(rgb, self.out_size, interpolation=cv2.INTER_LINEAR)
+        return rgb

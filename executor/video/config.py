@@ -1,0 +1,184 @@
+"""Settings of the executor's camera and video stream (DESIGN.md §2).
+
+Two frozen pydantic models: :class:`CameraConfig` (where the camera looks and
+at what resolution PyBullet renders) and :class:`VideoConfig` (the HEVC
+encoder, the MPEG-TS/TCP server and the optional RTSP push).  The process
+configuration embeds them; constructors take them, never globals.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from shared.config import parse_host_port
+
+#: The x265 options that keep the encoder at one frame in, one frame out
+#: (DESIGN.md §2): no B-frames, no look-ahead, closed GOPs with headers repeated
+#: on every keyframe so a viewer can start at any of them.
+X265_LOW_LATENCY = (
+    "keyint={keyint}:min-keyint={keyint}:scenecut=0:bframes=0:rc-lookahead=0:"
+    "frame-threads=1:open-gop=0:repeat-headers=1"
+)
+
+
+class CameraConfig(BaseModel):
+    """A fixed PyBullet camera looking at the work table.
+
+    The frame is the robot scene's (origin at the table centre on its surface,
+    x away from the arm base, z up).  The default pose looks from in front of
+    and to the right of the arm, above the table, down at the workspace
+    centre, so the table, the objects, the boxes, the gripper (20 cm above the
+    table at the start, 42 cm at the top of the workspace) and its laser dot
+    are all in view.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    eye: tuple[float, float, float] = Field(
+        (0.85, -0.55, 0.70), description="Camera position in the world frame, m."
+    )
+    target: tuple[float, float, float] = Field(
+        (0.02, 0.0, 0.08), description="Point the camera looks at, world frame, m."
+    )
+    up: tuple[float, float, float] = Field(
+        (0.0, 0.0, 1.0), description="Up direction of the image, world frame (unitless)."
+    )
+    fov_deg: float = Field(
+        55.0, gt=5, lt=150, description="Vertical field of view, degrees."
+    )
+    near_m: float = Field(0.05, gt=0, description="Near clipping plane distance, m.")
+    far_m: float = Field(6.0, gt=0, description="Far clipping plane distance, m.")
+    render_width: int = Field(
+        320,
+        ge=16,
+        le=3840,
+        description="Width PyBullet renders at, pixels; the image is scaled to the stream size. "
+        "320 x 240 was chosen by measurement (telegrasp bench video): it keeps the physics "
+        "thread near real time on 2 cores, where 640 x 480 does not.",
+    )
+    render_height: int = Field(240, ge=16, le=2160, description="Height PyBullet renders at, pixels.")
+    shadows: bool = Field(False, description="Render shadows (costs render time), on/off.")
+    egl: bool = Field(
+        True,
+        description="Use the EGL hardware renderer plugin (Mesa llvmpipe without a GPU); "
+        "off selects PyBullet's TinyRenderer, which is slower but needs no EGL.",
+    )
+
+    @model_validator(mode="after")
+    def _check(self) -> "CameraConfig":
+        if self.far_m <= self.near_m:
+            raise ValueError(f"far_m ({self.far_m}) must exceed near_m ({self.near_m})")
+        if self.eye == self.target:
+            raise ValueError("eye and target must differ")
+        return self
+
+
+class VideoConfig(BaseModel):
+    """The executor's HEVC stream: encoder, MPEG-TS/TCP server, optional RTSP push."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    bind: Optional[str] = Field(
+        None,
+        description="TCP HOST:PORT the MPEG-TS server listens on; None means the command "
+        "port + 1 on the command server's host; an empty string disables the TCP server "
+        "(RTSP push only).",
+    )
+    width: int = Field(640, ge=16, le=3840, description="Stream width, pixels (even).")
+    height: int = Field(480, ge=16, le=2160, description="Stream height, pixels (even).")
+    fps: float = Field(30.0, gt=0, le=120, description="Frame rate the camera renders at, Hz.")
+    keyint: int = Field(
+        30, ge=1, le=600, description="Frames between regular keyframes (IDR), count."
+    )
+    crf: float = Field(
+        28.0, ge=0, le=51, description="x265 constant rate factor (quality; lower is better), unitless."
+    )
+    keyframe_min_interval_s: float = Field(
+        0.25,
+        ge=0,
+        le=10,
+        description="Fewest seconds between two keyframes forced by joining viewers, s.",
+    )
+    encode_when_idle: bool = Field(
+        False,
+        description="Encode even when no viewer and no RTSP push is connected (otherwise "
+        "frames are skipped to spare the CPU for physics), on/off.",
+    )
+    max_viewers: int = Field(
+        32, ge=1, le=1024, description="Most simultaneous TCP viewers; more are refused, count."
+    )
+    viewer_queue_bytes: int = Field(
+        1 << 20,
+        ge=4096,
+        description="A viewer whose unsent bytes exceed this is dropped, bytes.",
+    )
+    viewer_max_lag_s: float = Field(
+        1.0,
+        gt=0,
+        le=60,
+        description="A viewer whose oldest unsent frame is older than this is dropped, s.",
+    )
+    viewer_sndbuf_bytes: int = Field(
+        256 * 1024,
+        ge=4096,
+        description="Kernel send buffer asked for each viewer socket (SO_SNDBUF); small, so a "
+        "viewer that stops reading shows up in the queue limits quickly, bytes.",
+    )
+    rtsp_url: Optional[str] = Field(
+        None,
+        description="Also publish the stream to this RTSP server (e.g. "
+        "rtsp://mediamtx:8554/telegrasp), pushed over TCP; None disables it.",
+    )
+    rtsp_retry_s: float = Field(
+        2.0, gt=0, le=300, description="Wait before reconnecting a failed RTSP push, s."
+    )
+    rtsp_queue_frames: int = Field(
+        30,
+        ge=1,
+        le=1000,
+        description="Encoded frames the RTSP push may fall behind before it skips to the next "
+        "keyframe, count.",
+    )
+
+    @field_validator("bind")
+    @classmethod
+    def _check_bind(cls, value: Optional[str]) -> Optional[str]:
+        if value:
+            parse_host_port(value)
+        return value
+
+    @field_validator("width", "height")
+    @classmethod
+    def _even(cls, value: int) -> int:
+        if value % 2:
+            raise ValueError(f"{value} is odd; 4:2:0 video needs even width and height")
+        return value
+
+    @field_validator("rtsp_url")
+    @classmethod
+    def _check_rtsp(cls, value: Optional[str]) -> Optional[str]:
+        if value is not None and not value.startswith(("rtsp://", "rtsps://")):
+            raise ValueError(f"{value!r} is not an rtsp:// or rtsps:// URL")
+        return value
+
+    def x265_params(self) -> str:
+        """The ``x265-params`` string of DESIGN.md §2 with this config's keyint."""
+        return X265_LOW_LATENCY.format(keyint=self.keyint)
+
+    def resolve_bind(self, command_bind: str) -> Optional[tuple[str, int]]:
+        """Where the TCP server listens, given the command server's ``HOST:PORT``.
+
+        Returns ``None`` when the TCP server is disabled (``bind == ""``).
+        """
+        if self.bind == "":
+            return None
+        if self.bind is not None:
+            return parse_host_port(self.bind)
+        host, port = parse_host_port(command_bind)
+        if port == 0:  # an ephemeral command port has no "next" port
+            return host, 0
+        if port == 65535:
+            raise ValueError("command port 65535 has no next port for video; set video.bind")
+        return host, port + 1

@@ -1,0 +1,169 @@
+"""The executor's video path in one object: camera render → HEVC encoder → TCP server / RTSP push.
+
+Usage from the executor process::
+
+    pipeline = VideoPipeline(video_cfg, camera_cfg, bind=video_cfg.resolve_bind(cfg.bind))
+    pipeline.start()
+    pipeline.attach(simulation)     # renders on the physics thread at video_cfg.fps
+    ...
+    pipeline.close()
+
+Rendering is skipped while nobody watches (no viewer, no RTSP push, and
+``encode_when_idle`` off), so an unwatched executor spends nothing on video.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from typing import Any, Callable, Optional, Protocol
+
+import numpy as np
+
+from executor.video.camera import Camera
+from executor.video.config import CameraConfig, VideoConfig
+from executor.video.encoder import EncoderThread
+from executor.video.rtsp import RtspPusher
+from executor.video.server import TsServer
+
+log = logging.getLogger(__name__)
+
+
+class PeriodicHost(Protocol):
+    """What the pipeline needs from a simulation: a periodic hook on its physics thread."""
+
+    def add_periodic(self, hz: float, fn: Callable[[int, float], None]) -> Any:
+        """Call ``fn(client_id, sim_time)`` on the physics thread at ``hz``."""
+        ...
+
+
+def _pct(values: "deque[float]") -> Optional[dict[str, float]]:
+    if not values:
+        return None
+    arr = np.fromiter(values, float)
+    return {"p50": float(np.percentile(arr, 50)), "p95": float(np.percentile(arr, 95))}
+
+
+class VideoPipeline:
+    """Camera, encoder, TCP server and optional RTSP push of one executor.
+
+    Parameters
+    ----------
+    video : VideoConfig
+        Stream settings.
+    camera : CameraConfig
+        Camera pose and render size.
+    bind : (str, int) or None
+        Where the TCP server listens (``video.resolve_bind(command_bind)``);
+        None serves no TCP viewers (RTSP push only).
+    wall_clock : callable
+        Capture-time clock, s since the Unix epoch.
+    """
+
+    def __init__(
+        self,
+        video: VideoConfig,
+        camera: CameraConfig,
+        bind: Optional[tuple[str, int]],
+        wall_clock: Callable[[], float] = time.time,
+    ) -> None:
+        if bind is None and video.rtsp_url is None:
+            raise ValueError("video needs a TCP bind address or an rtsp_url (or both)")
+        self.video = video
+        self.camera_config = camera
+        self._wall = wall_clock
+        self.encoder = EncoderThread(video)
+        self.server: Optional[TsServer] = None
+        self.rtsp: Optional[RtspPusher] = None
+        if bind is not None:
+            self.server = TsServer(video, bind[0], bind[1], on_join=self.encoder.request_keyframe)
+            self.encoder.add_sink(self.server)
+        if video.rtsp_url is not None:
+            self.rtsp = RtspPusher(
+                video, template=self.encoder.template_stream, on_need_key=self.encoder.request_keyframe
+            )
+            self.encoder.add_sink(self.rtsp)
+        self._camera: Optional[Camera] = None
+        self._render_ms: deque[float] = deque(maxlen=1000)
+        self._rendered = 0
+        self._skipped = 0
+        self._render_errors = 0
+        self._lock = threading.Lock()
+
+    @property
+    def address(self) -> Optional[tuple[str, int]]:
+        """Where the TCP server listens (the real port when bound to port 0)."""
+        return None if self.server is None else self.server.address
+
+    def start(self) -> None:
+        """Start the encoder thread, the TCP server and the RTSP push."""
+        self.encoder.start()
+        if self.server is not None:
+            self.server.start()
+        if self.rtsp is not None:
+            self.rtsp.start()
+
+    def attach(self, sim: PeriodicHost) -> None:
+        """Render on ``sim``'s physics thread at ``video.fps``."""
+        sim.add_periodic(self.video.fps, self.on_tick)
+
+    def wants_frames(self) -> bool:
+        """True when a rendered frame would be encoded."""
+        return (
+            self.video.encode_when_idle
+            or (self.server is not None and self.server.wants_frames())
+            or self.rtsp is not None
+        )
+
+    def on_tick(self, client_id: int, sim_time: float) -> None:
+        """Render and submit one frame (the physics thread's periodic hook)."""
+        if not self.wants_frames():
+            self._skipped += 1
+            return
+        if self._camera is None or self._camera.client_id != client_id:
+            self._camera = Camera(
+                client_id, self.camera_config, (self.video.width, self.video.height)
+            )
+        capture = self._wall()  # the scene state being imaged is the one at this instant
+        t0 = time.perf_counter()
+        try:
+            rgb = self._camera.render()
+        except Exception:
+            self._render_errors += 1
+            log.exception("video: rendering failed")
+            return
+        with self._lock:
+            self._render_ms.append((time.perf_counter() - t0) * 1e3)
+            self._rendered += 1
+        self.encoder.submit(rgb, capture)
+
+    def submit(self, rgb: np.ndarray, capture_time: float) -> None:
+        """Stream a frame rendered elsewhere: (height, width, 3) uint8 RGB; never blocks."""
+        self.encoder.submit(rgb, capture_time)
+
+    def stats(self) -> dict[str, Any]:
+        """Render, encoder, server and RTSP counters as plain data."""
+        with self._lock:
+            render = {
+                "rendered": self._rendered,
+                "skipped_unwatched": self._skipped,
+                "errors": self._render_errors,
+                "render_ms": _pct(self._render_ms),
+            }
+        out: dict[str, Any] = {"render": render, "encoder": self.encoder.stats().__dict__}
+        if self.server is not None:
+            out["server"] = self.server.stats().__dict__
+        if self.rtsp is not None:
+            out["rtsp"] = self.rtsp.stats().__dict__
+        return out
+
+    def close(self) -> None:
+        """Stop everything (safe to call twice)."""
+        if self.rtsp is not None:
+            self.rtsp.close()
+        self.encoder.close()
+        if self.server is not None:
+            self.server.close()
+            self.server = None

@@ -1,0 +1,380 @@
+"""The MPEG-TS/TCP server: any number of viewers, none of them able to stall the encoder.
+
+:class:`Fanout` is the pure core: which viewer gets which bytes, when a viewer
+starts (at the next keyframe, whose TS chunk begins with PAT and PMT, so it is
+a clean start for any demuxer), and when one is dropped for falling behind
+(too many unsent bytes, or its oldest unsent frame too old).
+:class:`TsServer` is the socket shell: one I/O thread with a selector that
+accepts viewers, writes with non-blocking sockets, and reads (and discards)
+whatever viewers send, so garbage, silence and vanishing peers cost nothing.
+The encoder thread only appends to a queue and wakes the I/O thread.
+"""
+
+from __future__ import annotations
+
+import errno
+import logging
+import selectors
+import socket
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Callable, Optional
+
+from executor.video.config import VideoConfig
+from executor.video.encoder import EncodedFrame
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class _Viewer:
+    """Fan-out state of one viewer."""
+
+    name: str
+    joined_at: float
+    live: bool = False  # has received the start of a keyframe
+    queue: deque[tuple[memoryview, float]] = field(default_factory=deque)
+    queued_bytes: int = 0
+    sent_bytes: int = 0
+    frames: int = 0
+
+
+@dataclass(frozen=True)
+class Drop:
+    """A viewer the fan-out gave up on, and why."""
+
+    viewer: int
+    reason: str
+
+
+class Fanout:
+    """Who gets which TS bytes: pure bookkeeping, no sockets.
+
+    Parameters
+    ----------
+    max_queue_bytes : int
+        A viewer with more unsent bytes is dropped.
+    max_lag_s : float
+        A viewer whose oldest unsent chunk was published longer ago is dropped, s.
+    """
+
+    def __init__(self, max_queue_bytes: int, max_lag_s: float) -> None:
+        self.max_queue_bytes = max_queue_bytes
+        self.max_lag_s = max_lag_s
+        self._viewers: dict[int, _Viewer] = {}
+
+    def __len__(self) -> int:
+        return len(self._viewers)
+
+    def __contains__(self, viewer: int) -> bool:
+        return viewer in self._viewers
+
+    def add(self, viewer: int, name: str, now: float) -> None:
+        """A viewer connected; it waits for the next keyframe."""
+        self._viewers[viewer] = _Viewer(name, now)
+
+    def remove(self, viewer: int) -> Optional[_Viewer]:
+        """Forget a viewer (closed or dropped); returns its state."""
+        return self._viewers.pop(viewer, None)
+
+    def publish(self, chunk: bytes, key: bool, now: float) -> list[Drop]:
+        """Queue one frame's TS chunk for every live viewer.
+
+        A waiting viewer goes live at a keyframe.  Returns the viewers that
+        have fallen too far behind; the caller closes and removes them.
+        """
+        view = memoryview(chunk)
+        drops: list[Drop] = []
+        for vid, v in self._viewers.items():
+            if not v.live and not key:
+                continue
+            v.live = True
+            v.queue.append((view, now))
+            v.queued_bytes += len(chunk)
+            v.frames += 1
+            reason = self._behind(v, now)
+            if reason:
+                drops.append(Drop(vid, reason))
+        return drops
+
+    def _behind(self, v: _Viewer, now: float) -> Optional[str]:
+        if v.queued_bytes > self.max_queue_bytes:
+            return f"{v.queued_bytes} bytes unsent (limit {self.max_queue_bytes})"
+        if v.queue and now - v.queue[0][1] > self.max_lag_s:
+            return f"{now - v.queue[0][1]:.2f} s behind (limit {self.max_lag_s:g} s)"
+        return None
+
+    def pending(self, viewer: int) -> Optional[memoryview]:
+        """The next bytes to send to ``viewer``, or None when it is up to date."""
+        v = self._viewers[viewer]
+        return v.queue[0][0] if v.queue else None
+
+    def sent(self, viewer: int, n: int) -> None:
+        """``n`` bytes of :meth:`pending` went out."""
+        v = self._viewers[viewer]
+        v.sent_bytes += n
+        v.queued_bytes -= n
+        head, t = v.queue[0]
+        if n >= len(head):
+            v.queue.popleft()
+        else:
+            v.queue[0] = (head[n:], t)
+
+    def check(self, now: float) -> list[Drop]:
+        """Viewers that are behind at ``now`` even without new frames."""
+        return [Drop(vid, r) for vid, v in self._viewers.items() if (r := self._behind(v, now))]
+
+    def has_live(self) -> bool:
+        """True when at least one viewer is connected (live or waiting)."""
+        return bool(self._viewers)
+
+
+@dataclass(frozen=True)
+class ServerStats:
+    """Counters of a :class:`TsServer` since start."""
+
+    address: tuple[str, int]
+    viewers: int
+    accepted: int
+    refused: int
+    dropped_slow: int
+    closed_by_peer: int
+    garbage_bytes: int
+    bytes_sent: int
+
+
+class TsServer:
+    """Serves the MPEG-TS stream over TCP to any number of viewers.
+
+    Parameters
+    ----------
+    config : VideoConfig
+        Viewer limits (queue, lag, send buffer, count).
+    host, port : str, int
+        Where to listen (port 0: any free port; see :attr:`address`).
+    on_join : callable, optional
+        Called (on the I/O thread) when a viewer connects; the pipeline asks
+        the encoder for a keyframe here.
+    clock : callable
+        Monotonic clock, s.
+    """
+
+    def __init__(
+        self,
+        config: VideoConfig,
+        host: str,
+        port: int,
+        on_join: Optional[Callable[[], None]] = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.config = config
+        self._on_join = on_join
+        self._clock = clock
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        self._listener = socket.socket(family, socket.SOCK_STREAM)
+        # A restarted executor must get its port back at once, not after TIME_WAIT.
+        self._listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            self._listener.bind((host, port))
+        except OSError as exc:
+            self._listener.close()
+            raise OSError(exc.errno, f"video server cannot listen on {host}:{port}: {exc.strerror}") from None
+        self._listener.listen(16)
+        self._listener.setblocking(False)
+        self.address: tuple[str, int] = self._listener.getsockname()[:2]
+        self._fanout = Fanout(config.viewer_queue_bytes, config.viewer_max_lag_s)
+        self._socks: dict[int, socket.socket] = {}
+        self._inbox: deque[tuple[bytes, bool]] = deque()
+        self._lock = threading.Lock()
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
+        self._woken = False
+        self._stop = False
+        self._sel = selectors.DefaultSelector()
+        self._counts = dict.fromkeys(
+            ("accepted", "refused", "dropped_slow", "closed_by_peer", "garbage_bytes", "bytes_sent"), 0
+        )
+        self._n_viewers = 0
+        self._thread: Optional[threading.Thread] = None
+
+    # -- encoder side (any thread) -------------------------------------------------
+
+    def wants_frames(self) -> bool:
+        """True while any viewer is connected."""
+        return self._n_viewers > 0
+
+    def on_frame(self, frame: EncodedFrame) -> None:
+        """Queue an encoded frame for the viewers; never blocks."""
+        self.publish(frame.ts, frame.key)
+
+    def publish(self, chunk: bytes, key: bool) -> None:
+        """Queue one frame's TS packets; ``key`` marks a keyframe chunk."""
+        with self._lock:
+            self._inbox.append((chunk, key))
+            wake = not self._woken
+            self._woken = True
+        if wake:
+            try:
+                self._wake_w.send(b"\0")
+            except OSError:  # closed during shutdown, or already full: it will wake anyway
+                pass
+
+    # -- lifecycle -----------------------------------------------------------------
+
+    def start(self) -> None:
+        """Start the I/O thread."""
+        self._sel.register(self._listener, selectors.EVENT_READ, "listen")
+        self._sel.register(self._wake_r, selectors.EVENT_READ, "wake")
+        self._thread = threading.Thread(target=self._run, name="video-server", daemon=True)
+        self._thread.start()
+        log.info("video: serving MPEG-TS on tcp://%s:%d", *self.address)
+
+    def close(self) -> None:
+        """Stop serving and close every socket."""
+        self._stop = True
+        try:
+            self._wake_w.send(b"\0")
+        except OSError:
+            pass
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+        for fd in list(self._socks):
+            self._close_viewer(fd, None)
+        self._sel.close()
+        for s in (self._listener, self._wake_r, self._wake_w):
+            s.close()
+
+    def stats(self) -> ServerStats:
+        """A snapshot of the counters."""
+        return ServerStats(address=self.address, viewers=self._n_viewers, **self._counts)
+
+    # -- I/O thread ----------------------------------------------------------------
+
+    def _run(self) -> None:
+        while not self._stop:
+            for key, events in self._sel.select(timeout=0.1):
+                tag = key.data
+                if tag == "listen":
+                    self._accept()
+                elif tag == "wake":
+                    self._drain_wake()
+                else:
+                    fd = key.fd
+                    if events & selectors.EVENT_READ:
+                        self._read(fd)
+                    if fd in self._socks and events & selectors.EVENT_WRITE:
+                        self._flush(fd)
+            self._deliver()
+            for drop in self._fanout.check(self._clock()):
+                self._drop(drop)
+
+    def _drain_wake(self) -> None:
+        try:
+            while self._wake_r.recv(4096):
+                pass
+        except BlockingIOError:
+            pass
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                sock, addr = self._listener.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:  # e.g. EMFILE: keep serving those we have
+                log.warning("video: accept failed: %s", exc)
+                return
+            name = "%s:%d" % addr[:2]
+            if len(self._fanout) >= self.config.max_viewers:
+                log.warning("video: refusing viewer %s: %d viewers already", name, len(self._fanout))
+                self._counts["refused"] += 1
+                sock.close()
+                continue
+            sock.setblocking(False)
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.config.viewer_sndbuf_bytes)
+            fd = sock.fileno()
+            self._socks[fd] = sock
+            self._fanout.add(fd, name, self._clock())
+            self._n_viewers = len(self._fanout)
+            self._sel.register(sock, selectors.EVENT_READ, "viewer")
+            self._counts["accepted"] += 1
+            log.info("video: viewer %s connected (%d now)", name, self._n_viewers)
+            if self._on_join is not None:
+                self._on_join()
+
+    def _read(self, fd: int) -> None:
+        sock = self._socks[fd]
+        try:
+            data = sock.recv(65536)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError as exc:
+            self._close_viewer(fd, f"read error: {exc.strerror}")
+            self._counts["closed_by_peer"] += 1
+            return
+        if not data:
+            self._close_viewer(fd, "closed by viewer")
+            self._counts["closed_by_peer"] += 1
+            return
+        # Viewers have nothing to say on this stream; what they send is ignored.
+        self._counts["garbage_bytes"] += len(data)
+
+    def _deliver(self) -> None:
+        with self._lock:
+            items = list(self._inbox)
+            self._inbox.clear()
+            self._woken = False
+        now = self._clock()
+        for chunk, key in items:
+            for drop in self._fanout.publish(chunk, key, now):
+                self._drop(drop)
+        if items:
+            for fd in list(self._socks):
+                self._flush(fd)
+
+    def _flush(self, fd: int) -> None:
+        sock = self._socks[fd]
+        while (view := self._fanout.pending(fd)) is not None:
+            try:
+                n = sock.send(view)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as exc:
+                gone = exc.errno in (errno.EPIPE, errno.ECONNRESET)
+                self._close_viewer(fd, "closed by viewer" if gone else f"send error: {exc.strerror}")
+                self._counts["closed_by_peer"] += 1
+                return
+            self._fanout.sent(fd, n)
+            self._counts["bytes_sent"] += n
+        want = selectors.EVENT_READ | (selectors.EVENT_WRITE if view is not None else 0)
+        self._sel.modify(sock, want, "viewer")
+
+    def _drop(self, drop: Drop) -> None:
+        if drop.viewer in self._socks:
+            self._counts["dropped_slow"] += 1
+            self._close_viewer(drop.viewer, f"dropped, too slow: {drop.reason}")
+
+    def _close_viewer(self, fd: int, reason: Optional[str]) -> None:
+        sock = self._socks.pop(fd, None)
+        state = self._fanout.remove(fd)
+        self._n_viewers = len(self._fanout)
+        if sock is None:
+            return
+        try:
+            self._sel.unregister(sock)
+        except (KeyError, ValueError):
+            pass
+        sock.close()
+        if reason is not None and state is not None:
+            log.info(
+                "video: viewer %s %s after %d frames, %d bytes",
+                state.name,
+                reason,
+                state.frames,
+                state.sent_bytes,
+            )

@@ -1,0 +1,357 @@
+"""Executor encoder + TCP server and commander receiver over loopback, with faults."""
+
+from __future__ import annotations
+
+import logging
+import socket
+import threading
+import time
+from typing import Callable, Iterator, Optional
+
+import numpy as np
+import pytest
+
+from commander.video.config import VideoReceiverConfig
+from commander.video.receiver import DecodedFrame, VideoReceiver
+from executor.video.config import VideoConfig
+from executor.video.encoder import EncoderThread, HevcTsEncoder
+from executor.video.server import TsServer
+
+FPS = 30.0
+
+
+def pattern(i: int, w: int = 640, h: int = 480) -> np.ndarray:
+    """A moving bar over a gradient; every frame differs."""
+    img = np.empty((h, w, 3), np.uint8)
+    img[..., 0] = np.linspace(0, 255, w, dtype=np.uint8)[None, :]
+    img[..., 1] = np.linspace(0, 255, h, dtype=np.uint8)[:, None]
+    img[..., 2] = 80
+    x = (i * 12) % (w - 40)
+    img[:, x : x + 40] = 255
+    return img
+
+
+PATTERNS = [pattern(i) for i in range(50)]
+
+
+def wait_for(cond: Callable[[], object], timeout: float = 10.0, every: float = 0.01) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(every)
+    return bool(cond())
+
+
+@pytest.fixture(autouse=True)
+def _video_threads_end() -> Iterator[None]:
+    yield
+    assert wait_for(
+        lambda: not [t for t in threading.enumerate() if t.name.startswith("video-")], 3.0
+    ), [t.name for t in threading.enumerate()]
+
+
+class Executor:
+    """Encoder thread + TS server + a feeder thread submitting frames at 30 Hz."""
+
+    def __init__(self, config: VideoConfig, port: int = 0) -> None:
+        self.encoder = EncoderThread(config)
+        self.server = TsServer(config, "127.0.0.1", port, on_join=self.encoder.request_keyframe)
+        self.encoder.add_sink(self.server)
+        self.encoder.start()
+        self.server.start()
+        self.port = self.server.address[1]
+        self.submitted: dict[int, np.ndarray] = {}
+        self._stop = threading.Event()
+        self._feeder = threading.Thread(target=self._feed, name="video-test-feeder")
+        self._feeder.start()
+
+    def _feed(self) -> None:
+        i = 0
+        while not self._stop.wait(1 / FPS):
+            self.encoder.submit(PATTERNS[i % len(PATTERNS)], time.time())
+            i += 1
+
+    def close(self) -> None:
+        self._stop.set()
+        self._feeder.join()
+        self.encoder.close()
+        self.server.close()
+
+
+@pytest.fixture
+def executor() -> Iterator[Executor]:
+    ex = Executor(VideoConfig())
+    yield ex
+    ex.close()
+
+
+RX = VideoReceiverConfig(reconnect_s=0.05)
+
+
+def receiver(port: int, config: VideoReceiverConfig = RX) -> VideoReceiver:
+    rx = VideoReceiver(config, ("127.0.0.1", port))
+    rx.start()
+    return rx
+
+
+def best_match(rgb: np.ndarray) -> float:
+    """Mean absolute difference to the closest source pattern."""
+    return min(float(np.abs(rgb.astype(int) - p.astype(int)).mean()) for p in PATTERNS)
+
+
+def test_frames_arrive_in_order_with_latency_and_true_colours(executor: Executor) -> None:
+    rx = receiver(executor.port)
+    got: list[DecodedFrame] = []
+    rx.add_listener(got.append)
+    try:
+        assert wait_for(lambda: len(got) >= 20)
+    finally:
+        rx.close()
+    seqs = [f.seq for f in got]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # nothing lost on TCP
+    assert got[0].key
+    f = got[-1]
+    assert f.rgb.shape == (480, 640, 3) and f.rgb.dtype == np.uint8
+    assert not f.rgb.flags.writeable
+    assert best_match(f.rgb) < 8.0  # the image survived encode/decode
+    assert 0.0 < f.latency_s < 2.0
+    st = rx.stats()
+    assert st.frames_decoded >= 20 and st.lost == 0 and st.decode_errors == 0
+    assert st.latency_ms is not None and st.latency_ms["p50"] > 0
+    assert executor.encoder.stats().forced_keyframes >= 1
+
+
+async def test_event_loop_gets_the_newest_frame(executor: Executor) -> None:
+    rx = receiver(executor.port)
+    try:
+        first = await rx.next_frame(timeout=10)
+        assert first is not None
+        newer = await rx.next_frame(after=first.index, timeout=10)
+        assert newer is not None and newer.index > first.index
+        assert newer.capture_time > first.capture_time
+        assert await rx.next_frame(after=10**9, timeout=0.05) is None  # times out cleanly
+        n = 0
+        async for frame in rx.frames():
+            n += 1
+            if n == 3:
+                break
+        assert frame.index > newer.index
+    finally:
+        rx.close()
+
+
+def test_second_viewer_joins_mid_stream_quickly(executor: Executor) -> None:
+    rx1 = receiver(executor.port)
+    try:
+        assert wait_for(lambda: rx1.latest() is not None)
+        time.sleep(0.5)  # mid-GOP
+        t0 = time.monotonic()
+        rx2 = VideoReceiver(RX, ("127.0.0.1", executor.port))
+        got: list[DecodedFrame] = []
+        rx2.add_listener(got.append)
+        rx2.start()
+        try:
+            assert wait_for(lambda: got, 5.0)
+            join = time.monotonic() - t0
+            assert got[0].key  # it started at a (forced) keyframe
+            assert join < 2.0  # the benchmark measures it; this only catches a missing keyframe
+            assert rx2.stats().skipped_waiting_key <= 1
+        finally:
+            rx2.close()
+    finally:
+        rx1.close()
+
+
+def test_executor_restart_is_survived(caplog: pytest.LogCaptureFixture) -> None:
+    caplog.set_level(logging.INFO, logger="commander.video.receiver")
+    ex = Executor(VideoConfig())
+    port = ex.port
+    rx = receiver(port)
+    try:
+        assert wait_for(lambda: rx.latest() is not None)
+        ex.close()
+        assert wait_for(lambda: rx.stale, 3.0)
+        old = rx.latest()
+        time.sleep(0.3)
+        assert rx.latest() is old and rx.stale  # frozen on the last good frame
+        ex = Executor(VideoConfig(), port=port)
+        t0 = time.monotonic()
+        assert wait_for(lambda: rx.latest().stream_id != old.stream_id, 5.0)
+        assert time.monotonic() - t0 < 3.0
+        st = rx.stats()
+        assert st.connects == 2 and st.streams == 2 and not st.stale
+        assert "reconnecting" in caplog.text
+    finally:
+        rx.close()
+        ex.close()
+
+
+def free_port() -> int:
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def test_port_where_nothing_listens_keeps_trying(caplog: pytest.LogCaptureFixture) -> None:
+    caplog.set_level(logging.INFO, logger="commander.video.receiver")
+    port = free_port()
+    rx = receiver(port, VideoReceiverConfig(reconnect_s=0.05, retry_log_every_s=0.2))
+    try:
+        assert wait_for(lambda: rx.stats().connect_failures >= 5, 5.0)
+        st = rx.stats()
+        assert not st.connected and st.stale and "refused" in (st.last_error or "").lower()
+        assert wait_for(lambda: "still trying" in caplog.text, 3.0)
+        ex = Executor(VideoConfig(), port=port)
+        try:
+            assert wait_for(lambda: rx.latest() is not None, 5.0)
+            assert "connected to" in caplog.text
+        finally:
+            ex.close()
+    finally:
+        rx.close()
+
+
+def serve_once(data: bytes) -> tuple[int, threading.Thread]:
+    """A one-shot TCP server that sends ``data`` to its first client and closes."""
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(1)
+
+    def run() -> None:
+        conn, _ = srv.accept()
+        conn.sendall(data)
+        time.sleep(0.3)
+        conn.close()
+        srv.close()
+
+    t = threading.Thread(target=run, name="video-test-once")
+    t.start()
+    return srv.getsockname()[1], t
+
+
+def encode_stream(n: int, key_at: tuple[int, ...] = ()) -> list:
+    enc = HevcTsEncoder(VideoConfig(keyint=30), stream_id=5)
+    t0 = time.time()
+    try:
+        out = []
+        for i in range(n):
+            out += enc.encode(PATTERNS[i], t0 + i / FPS, force_key=i in key_at)
+        return out
+    finally:
+        enc.close()
+
+
+def test_stream_cut_mid_frame_never_shows_the_partial_frame() -> None:
+    frames = encode_stream(12, key_at=(10,))
+    cut = frames[10].ts[: len(frames[10].ts) // 2]
+    port, t = serve_once(b"".join(f.ts for f in frames[:10]) + cut)
+    rx = receiver(port, VideoReceiverConfig(reconnect_s=5.0))
+    shown: list[DecodedFrame] = []
+    rx.add_listener(shown.append)
+    try:
+        assert wait_for(lambda: rx.stats().damaged >= 1, 5.0)
+    finally:
+        rx.close()
+        t.join()
+    assert [f.seq for f in shown] == list(range(10))
+    assert rx.latest().seq == 9
+
+
+def test_damage_freezes_until_the_next_keyframe() -> None:
+    frames = encode_stream(20, key_at=(12,))
+    packets = frames[5].ts
+    broken = packets[:188] + packets[376:] if len(packets) > 376 else b""  # frame 5 loses data
+    stream = b"".join(f.ts for f in frames[:5]) + broken + b"".join(f.ts for f in frames[6:])
+    port, t = serve_once(stream)
+    rx = receiver(port, VideoReceiverConfig(reconnect_s=5.0))
+    shown: list[DecodedFrame] = []
+    rx.add_listener(shown.append)
+    try:
+        assert wait_for(lambda: len(shown) >= 13, 5.0)
+    finally:
+        rx.close()
+        t.join()
+    assert [f.seq for f in shown] == [0, 1, 2, 3, 4] + list(range(12, 20))
+    st = rx.stats()
+    assert st.skipped_waiting_key >= 6 and (st.damaged + st.gaps) >= 1
+
+
+def test_bad_viewers_do_not_disturb_a_good_one(caplog: pytest.LogCaptureFixture) -> None:
+    caplog.set_level(logging.INFO, logger="executor.video.server")
+    ex = Executor(VideoConfig(viewer_queue_bytes=64 * 1024, viewer_sndbuf_bytes=4096))
+    rx = receiver(ex.port)
+    hog: Optional[socket.socket] = None
+    try:
+        assert wait_for(lambda: rx.latest() is not None)
+        # Connects and vanishes.
+        for _ in range(3):
+            socket.create_connection(("127.0.0.1", ex.port)).close()
+        # Sends garbage (and keeps reading nothing).
+        junk = socket.create_connection(("127.0.0.1", ex.port))
+        junk.sendall(b"GET / HTTP/1.1\r\n\r\n" + bytes(range(256)) * 40)
+        # Never reads: tiny receive buffer so the server's queue fills.
+        hog = socket.socket()
+        hog.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        hog.connect(("127.0.0.1", ex.port))
+        n0 = rx.stats().frames_decoded
+        assert wait_for(lambda: ex.server.stats().dropped_slow >= 1, 15.0)
+        junk.close()
+        time.sleep(0.5)
+        n1 = rx.stats().frames_decoded
+        st = ex.server.stats()
+        assert st.garbage_bytes > 0 and st.closed_by_peer >= 3
+        assert "too slow" in caplog.text
+        # The good viewer kept receiving at the frame rate all along.
+        assert n1 - n0 >= 10 and rx.stats().lost == 0 and rx.stats().decode_errors == 0
+    finally:
+        if hog is not None:
+            hog.close()
+        rx.close()
+        ex.close()
+
+
+def test_bad_frames_are_refused_with_a_clear_error() -> None:
+    enc = EncoderThread(VideoConfig())
+    enc.start()
+    try:
+        with pytest.raises(ValueError, match=r"\(480, 640, 3\) uint8.*\(240, 320, 3\)"):
+            enc.submit(np.zeros((240, 320, 3), np.uint8), time.time())
+        with pytest.raises(ValueError, match="float32"):
+            enc.submit(np.zeros((480, 640, 3), np.float32), time.time())
+        with pytest.raises(TypeError):
+            enc.submit("frame", time.time())  # type: ignore[arg-type]
+        enc.submit(PATTERNS[0], time.time())
+        assert wait_for(lambda: enc.stats().skipped_idle == 1)  # nobody watches: not encoded
+        assert enc.stats().submitted == 1 and enc.stats().encoded == 0
+    finally:
+        enc.close()
+
+
+def test_encoder_keeps_the_newest_frame_when_busy() -> None:
+    gate = threading.Event()
+
+    class SlowSink:
+        def wants_frames(self) -> bool:
+            return True
+
+        def on_frame(self, frame: object) -> None:
+            gate.wait(5)
+
+    enc = EncoderThread(VideoConfig(), sinks=[SlowSink()])
+    enc.start()
+    try:
+        t0 = time.time()
+        for i in range(10):
+            enc.submit(PATTERNS[i], t0 + i / FPS)  # never blocks even though the sink does
+        assert time.time() - t0 < 1.0
+        gate.set()
+        assert wait_for(lambda: enc.stats().encoded + enc.stats().dropped_busy == 10)
+        st = enc.stats()
+        # At most the first frame and the newest one are encoded; the rest were stale.
+        assert st.dropped_busy >= 8 and st.submitted == 10 and 1 <= st.encoded <= 2
+    finally:
+        gate.set()
+        enc.close()
