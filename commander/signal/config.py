@@ -61,6 +61,3 @@ class QualityConfig(BaseModel):
     rate_tolerance: float = Field(
         0.05, gt=0, lt=1, description="Allowed relative deviation of the measured rate (0..1)."
     )
-    max_bad_channels: int = Field(
-        0, ge=0, description="Windows with more bad channels than this are rejected (count)."
-    )

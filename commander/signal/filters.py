@@ -56,6 +56,8 @@ class PolyphaseResampler:
             h *= self.up / h.sum()
             # H[p, j] = h[p + j L]
             self._h = h.reshape(k, self.up).T.copy()
+            # unit DC gain in every branch, so an electrode offset carries no ripple
+            self._h /= self._h.sum(axis=1, keepdims=True)
         self._k = k
         self._hist: np.ndarray | None = None  # (C, K - 1) last inputs
         self._n_in = 0  # inputs consumed so far

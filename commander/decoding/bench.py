@@ -1,0 +1,208 @@
+"""The decoding benchmark behind ``telegrasp bench decode``.
+
+For each subject file (SSVEP-Exo npz layout): the epochs are run through the
+same causal preprocessing as the live path, windows of each length are cut
+starting ``start_s`` after t = 0, every decoder scores them, and
+calibrated decoders are evaluated with leave-one-block-out cross-validation
+(the file's ``session`` index is the block).  Rest trials (label 0) are not
+scored as targets; calibrated decoders that can use them (DSF) get the
+training blocks' rest trials as "no block" examples, and the "no control"
+evaluation uses them.
+
+ITR is Wolpaw's bits per selection times selections per minute, with each
+selection taking the window plus ``gaze_shift_s`` (the time from the cue to a
+usable window: the eyes move and the response builds up).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from commander.decoding.base import margin
+from commander.decoding.registry import make_decoder
+from commander.decoding.stopping import DynamicStopper, StoppingRule, learn_margins
+from commander.eeg.base import SourceError
+from commander.eeg.replay import load_npz_epochs
+from commander.signal.config import FilterConfig
+from commander.signal.filters import filter_epochs
+
+DEFAULT_DECODERS = ("cca", "cca_weighted", "fbcca", "trca", "tdca", "dsf")
+DEFAULT_WINDOWS = (0.5, 1.0, 2.0, 4.0)
+DYNAMIC_DECODERS = ("cca", "fbcca")
+
+
+def itr_bpm(accuracy: float, n_classes: int, seconds_per_selection: float) -> float:
+    """Wolpaw information transfer rate in bits/min (0 at or below chance)."""
+    p, n = float(accuracy), int(n_classes)
+    if p <= 1.0 / n:
+        return 0.0
+    bits = np.log2(n) + p * np.log2(p)
+    if p < 1.0:
+        bits += (1 - p) * np.log2((1 - p) / (n - 1))
+    return float(bits * 60.0 / seconds_per_selection)
+
+
+def dataset_files(path: Path) -> list[Path]:
+    """The npz files at ``path`` (a file, or every ``*.npz`` in a folder, sorted)."""
+    path = Path(path)
+    if path.is_file():
+        return [path]
+    files = sorted(path.glob("*.npz"))
+    if not files:
+        raise SourceError(f"no .npz files at {path}")
+    return files
+
+
+def _decision_ms(dec: Any, X: np.ndarray, reps: int = 5) -> float:
+    """Median time of one decision on one window, milliseconds."""
+    times = []
+    for i in range(min(reps, len(X))):
+        t0 = time.perf_counter()
+        dec.score(X[i])
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times) * 1e3)
+
+
+def evaluate(data: dict[str, Any], decoders: Iterable[str] = DEFAULT_DECODERS,
+             windows: Iterable[float] = DEFAULT_WINDOWS, start_s: float | None = None,
+             gaze_shift_s: float = 1.0, filters: FilterConfig | None = None,
+             progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Benchmark one subject.
+
+    Parameters
+    ----------
+    data : the npz contents (``X, y, freqs, session, sfreq, tmin``, optional ``window_start``)
+    decoders : registry names
+    windows : window lengths, seconds
+    start_s : window start after t = 0 (default: the file's ``window_start``, else 1 s)
+    gaze_shift_s : added to each window for the ITR
+    filters : preprocessing (default: the paper's)
+
+    Returns
+    -------
+    dict with ``decoders`` ``{name: {"1.0": {accuracy, itr_bpm, decision_ms}}}``,
+    ``dynamic`` ``{name: {accuracy, mean_window_s, itr_bpm}}`` and ``no_control``.
+    """
+    filters = filters or FilterConfig()
+    if start_s is None:
+        start_s = float(data["window_start"]) if "window_start" in data else 1.0
+    X, rate = filter_epochs(np.asarray(data["X"], np.float64), filters, float(data["sfreq"]))
+    y_all = np.asarray(data["y"]).astype(np.int64) - 1  # -1 = rest
+    freqs = np.asarray(data["freqs"], np.float64)[1:]
+    sess = np.asarray(data["session"]) if "session" in data else np.zeros(len(y_all), int)
+    tmin = float(data["tmin"])
+    target = y_all >= 0
+    y = y_all[target]
+    blocks = np.unique(sess[target])
+    s0 = int(round((start_s - tmin) * rate))
+    out: dict[str, Any] = {"decoders": {}, "dynamic": {}, "no_control": {}}
+    n_cls = len(freqs)
+    for name in decoders:
+        res: dict[str, Any] = {}
+        for w in windows:
+            n = int(round(w * rate))
+            if s0 + n > X.shape[2]:
+                raise ValueError(f"window {w} s from {start_s} s does not fit epochs of "
+                                 f"{X.shape[2] / rate + tmin:.2f} s")
+            Xw = X[:, :, s0:s0 + n]
+            pred = np.empty(target.sum(), np.int64)
+            dec = make_decoder(name, freqs, rate)
+            if dec.calibrated:
+                if len(blocks) < 2:
+                    raise ValueError(f"{name} needs at least 2 blocks (sessions) for "
+                                     "leave-one-block-out validation")
+                for b in blocks:
+                    tr, te = target & (sess != b), target & (sess == b)
+                    rest = (~target) & (sess != b)
+                    d = make_decoder(name, freqs, rate)
+                    if name == "dsf":
+                        d.fit(Xw[tr], y_all[tr], Xw[rest])
+                    else:
+                        d.fit(Xw[tr], y_all[tr])
+                    pred[sess[target] == b] = d.predict(Xw[te])
+                    dec = d
+            else:
+                pred = dec.predict(Xw[target])
+            acc = float(np.mean(pred == y))
+            res[f"{w:.1f}"] = {"accuracy": acc, "itr_bpm": itr_bpm(acc, n_cls, w + gaze_shift_s),
+                               "decision_ms": _decision_ms(dec, Xw[target])}
+            if progress:
+                progress(f"{name} {w:.1f} s: {acc:.3f}")
+        out["decoders"][name] = res
+    # dynamic stopping: thresholds learned on the training blocks, applied to the held-out one
+    steps = tuple(np.round(np.arange(0.5, max(windows) + 1e-9, 0.25), 3))
+    Xmax = X[:, :, s0:s0 + int(round(max(windows) * rate))]
+    for name in DYNAMIC_DECODERS:
+        if name not in decoders:
+            continue
+        dec = make_decoder(name, freqs, rate)
+        scores = [dec.score(Xmax[target][:, :, :int(round(s * rate))]) for s in steps]
+        choice = np.empty(target.sum(), np.int64)
+        when = np.empty(target.sum())
+        bt = sess[target]
+        for b in blocks:
+            tr, te = bt != b, bt == b
+            rule = StoppingRule(steps, learn_margins([s[tr] for s in scores], y[tr], 0.9))
+            c, t = DynamicStopper(dec, rule).simulate(Xmax[target][te])
+            choice[te], when[te] = c, t
+        acc = float(np.mean(choice == y))
+        mean_w = float(np.mean(when))
+        out["dynamic"][name] = {"accuracy": acc, "mean_window_s": mean_w,
+                                "itr_bpm": itr_bpm(acc, n_cls, mean_w + gaze_shift_s),
+                                "target_accuracy": 0.9}
+    # no control: rest trials should be refused; threshold on CCA's top score from training blocks
+    if (~target).any() and "cca" in decoders:
+        dec = make_decoder("cca", freqs, rate)
+        res = {}
+        for w in windows:
+            n = int(round(w * rate))
+            s = dec.score(X[:, :, s0:s0 + n])
+            top = s.max(axis=1)
+            refused_rest, accepted_target = [], []
+            for b in np.unique(sess):
+                tr, te = sess != b, sess == b
+                rest_tr = top[tr & ~target]
+                if rest_tr.size == 0:
+                    continue
+                thr = float(np.quantile(rest_tr, 0.9))
+                refused_rest.append(np.mean(top[te & ~target] < thr) if (te & ~target).any()
+                                    else np.nan)
+                accepted_target.append(np.mean(top[te & target] >= thr))
+            res[f"{w:.1f}"] = {"rest_refused": float(np.nanmean(refused_rest)),
+                               "target_accepted": float(np.nanmean(accepted_target))}
+        out["no_control"]["cca"] = res
+    _ = margin  # dynamic stopping uses it through the stopper
+    return out
+
+
+def mean_over_subjects(per_subject: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """Means over subjects of every number in the ``decoders``/``dynamic``/``no_control`` trees."""
+    subjects = list(per_subject.values())
+
+    def avg(trees: list[Any]) -> Any:
+        if isinstance(trees[0], dict):
+            return {k: avg([t[k] for t in trees if k in t]) for k in trees[0]}
+        return float(np.nanmean([float(t) for t in trees]))
+
+    return {key: avg([s[key] for s in subjects]) for key in ("decoders", "dynamic", "no_control")}
+
+
+def spread_over_subjects(per_subject: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """Standard deviation, min and max over subjects of each decoder's accuracy."""
+    out: dict[str, Any] = {}
+    for s in per_subject.values():
+        for name, by_w in s["decoders"].items():
+            for w, v in by_w.items():
+                out.setdefault(name, {}).setdefault(w, []).append(v["accuracy"])
+    return {n: {w: {"sd": float(np.std(a)), "min": float(np.min(a)), "max": float(np.max(a))}
+                for w, a in d.items()} for n, d in out.items()}
+
+
+def load_subjects(path: Path) -> list[tuple[str, dict[str, Any]]]:
+    """``(file name, contents)`` for each npz at ``path``."""
+    return [(f.name, load_npz_epochs(f)) for f in dataset_files(path)]

@@ -1,0 +1,112 @@
+"""The live signal path between a source and a decoder.
+
+:class:`SignalBuffer` takes raw chunks, checks them, filters them causally and
+keeps the filtered samples with their timestamps.  :meth:`SignalBuffer.window`
+returns a window for the decoder, or a :class:`BadWindow` saying why there is
+none: a gap in the samples, a bad-quality stretch, or samples not there yet.
+It is pure (no threads, no clock): the caller feeds chunks and asks for windows.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from commander.eeg.base import Chunk, GapDetector, Marker, SourceInfo
+from commander.signal.config import FilterConfig, QualityConfig
+from commander.signal.filters import Preprocessor
+from commander.signal.quality import QualityReport, check_stream, check_window
+
+
+class StreamMismatch(ValueError):
+    """The source's montage or rate is not the one the decoder was calibrated for."""
+
+
+@dataclass(frozen=True)
+class BadWindow:
+    """No window: ``reason`` says why (a gap, bad signal, not enough samples)."""
+
+    reason: str
+
+
+class SignalBuffer:
+    """Quality check + causal filtering + a ring buffer of filtered samples.
+
+    Parameters
+    ----------
+    info : the source's description
+    filters, quality : settings
+    keep_s : how much filtered history to keep, seconds
+    expected_channels, expected_rate : refuse a source that does not match (StreamMismatch)
+    """
+
+    def __init__(self, info: SourceInfo, filters: FilterConfig, quality: QualityConfig,
+                 keep_s: float = 30.0, expected_channels: tuple[str, ...] | None = None,
+                 expected_rate: float | None = None) -> None:
+        report = check_stream(info.ch_names, info.rate, expected_channels, expected_rate)
+        if not report.ok:
+            raise StreamMismatch(str(report))
+        self.info = info
+        self.quality = quality
+        self.pre = Preprocessor(filters, info.rate)
+        self.rate = self.pre.rate_out
+        self.gaps = GapDetector(info.rate)
+        self._keep = int(keep_s * self.rate)
+        self._x = np.zeros((info.n_channels, 0), np.float32)
+        self._t = np.zeros(0)
+        self._bad: list[tuple[float, float, str]] = []  # spans (t0, t1, reason) to refuse
+        self.markers: list[Marker] = []
+        self.last_report = QualityReport(True)
+
+    def feed(self, chunk: Chunk) -> QualityReport:
+        """Add one raw chunk; returns its quality report."""
+        if chunk.data.shape[0] != self.info.n_channels:
+            rep = QualityReport(False, (f"chunk has {chunk.data.shape[0]} channels, stream "
+                                        f"has {self.info.n_channels}",))
+            self.last_report = rep
+            return rep
+        self.markers.extend(chunk.markers)
+        for _, gap in self.gaps.feed(chunk.timestamps):
+            self._bad.append((gap.after, gap.before, f"gap of {gap.missing} samples between "
+                              f"{gap.after:.3f} s and {gap.before:.3f} s"))
+            self.pre.reset()  # the filters' state belongs to the samples before the gap
+        rep = check_window(chunk.data, chunk.timestamps, self.info.ch_names, self.info.rate,
+                           self.quality) if chunk.n_samples else QualityReport(True)
+        self.last_report = rep
+        data = chunk.data
+        if not rep.ok:
+            self._bad.append((float(chunk.timestamps[0]), float(chunk.timestamps[-1]), str(rep)))
+            self.pre.reset()
+            data = np.nan_to_num(data, nan=0.0, posinf=0.0, neginf=0.0)
+        out = self.pre.process(data, chunk.timestamps)
+        self._x = np.concatenate([self._x, out.data], axis=1)[:, -self._keep:]
+        self._t = np.concatenate([self._t, out.timestamps])[-self._keep:]
+        if self._t.size:
+            horizon = self._t[0]
+            self._bad = [b for b in self._bad if b[1] >= horizon]
+        return rep
+
+    @property
+    def latest(self) -> float:
+        """Timestamp of the newest filtered sample (-inf when none)."""
+        return float(self._t[-1]) if self._t.size else -np.inf
+
+    def window(self, t_start: float, duration_s: float) -> np.ndarray | BadWindow:
+        """Filtered samples from ``t_start`` for ``duration_s`` seconds.
+
+        Returns
+        -------
+        (n_channels, round(duration_s * rate)) float32, or BadWindow
+        """
+        n = int(round(duration_s * self.rate))
+        i0 = int(np.searchsorted(self._t, t_start - 0.5 / self.rate))
+        if i0 + n > self._t.size:
+            if self._t.size and t_start < self._t[0]:
+                return BadWindow("window starts before the kept history")
+            return BadWindow("not enough samples yet")
+        t0, t1 = self._t[i0], self._t[i0 + n - 1]
+        for b0, b1, why in self._bad:
+            if b0 <= t1 and b1 >= t0:
+                return BadWindow(why)
+        return self._x[:, i0:i0 + n]

@@ -1,0 +1,224 @@
+"""CLI of the signal path: calibrate, simulate-eeg, simulate-dataset, bench decode."""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import typer
+
+log = logging.getLogger(__name__)
+
+
+def _emit(result: dict, json_path: Optional[Path]) -> None:
+    text = json.dumps(result)
+    if json_path is not None:
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        json_path.write_text(json.dumps(result, indent=2))
+    print(text)
+
+
+def register(app: typer.Typer, bench: typer.Typer) -> None:
+    """Add this part's subcommands to the ``telegrasp`` app."""
+
+    @bench.command("decode")
+    def bench_decode(
+        dataset: Optional[Path] = typer.Option(
+            None, "--dataset", help="An npz of the SSVEP-Exo layout, or a folder of them."),
+        json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the JSON here."),
+        simulated: int = typer.Option(
+            0, "--simulated", help="Instead, run on N virtual subjects of the paper preset."),
+        seed: int = typer.Option(0, "--seed", help="Population seed for --simulated."),
+        decoders: str = typer.Option("cca,cca_weighted,fbcca,trca,tdca,dsf", "--decoders",
+                                     help="Comma-separated decoder names."),
+        windows: str = typer.Option("0.5,1,2,4", "--windows", help="Window lengths, seconds."),
+        start: Optional[float] = typer.Option(
+            None, "--start", help="Window start after t=0, s (default: file's window_start, "
+            "else 1 s after the cue)."),
+        gaze_shift: float = typer.Option(
+            1.0, "--gaze-shift", help="Seconds added to each window in the ITR (gaze shift)."),
+    ) -> None:
+        """Accuracy, ITR and time per decision of every decoder, per subject and mean."""
+        from tqdm import tqdm
+
+        from commander.decoding.bench import (evaluate, load_subjects, mean_over_subjects,
+                                              spread_over_subjects)
+        from commander.virtual.config import PAPER, PopulationConfig
+        from commander.virtual.dataset import simulate_subject
+
+        names = [d.strip() for d in decoders.split(",") if d.strip()]
+        wins = [float(w) for w in windows.split(",")]
+        if simulated > 0:
+            subjects = [(f"sim-paper-{i:02d}", simulate_subject(PAPER, PopulationConfig(), seed, i))
+                        for i in tqdm(range(simulated), desc="simulating", file=sys.stderr)]
+            source = f"simulated paper preset, {simulated} subjects, seed {seed}"
+        elif dataset is not None:
+            subjects = load_subjects(dataset)
+            source = str(dataset)
+        else:
+            raise typer.BadParameter("give --dataset PATH or --simulated N")
+        per = {}
+        for name, data in tqdm(subjects, desc="subjects", file=sys.stderr):
+            per[name] = evaluate(data, names, wins, start, gaze_shift)
+            line = "  ".join(f"{d}@{w}s={per[name]['decoders'][d][f'{w:.1f}']['accuracy']:.2f}"
+                             for d in names[:3] for w in wins[-1:])
+            tqdm.write(f"{name}: {line}", file=sys.stderr)
+        mean = mean_over_subjects(per)
+        result = {
+            "dataset": source,
+            "windows_s": wins,
+            "start_s": start if start is not None else "file window_start, else 1.0",
+            "itr_gaze_shift_s": gaze_shift,
+            "cv": "leave-one-block-out over the file's session index (calibrated decoders)",
+            "decoders": mean["decoders"],
+            "dynamic": mean["dynamic"],
+            "no_control": mean["no_control"],
+            "spread": spread_over_subjects(per),
+            "per_subject": {k: v["decoders"] for k, v in per.items()},
+            "per_subject_dynamic": {k: v["dynamic"] for k, v in per.items()},
+        }
+        for d in names:
+            row = "  ".join(f"{w}: {100 * mean['decoders'][d][w]['accuracy']:5.1f}%"
+                            for w in mean["decoders"][d])
+            print(f"{d:13s} {row}")
+        _emit(result, json_out)
+
+    @app.command("simulate-dataset")
+    def simulate_dataset(
+        preset: str = typer.Option("paper", "--preset", help="paper or exo."),
+        subjects: int = typer.Option(6, "--subjects", min=1, help="Number of subjects."),
+        seed: int = typer.Option(0, "--seed", help="Population seed."),
+        out: Path = typer.Option(..., "--out", help="Folder for subjectNN.npz files."),
+    ) -> None:
+        """Write virtual-subject trials in the SSVEP-Exo npz layout (one file per subject)."""
+        from tqdm import tqdm
+
+        from commander.virtual.config import PRESETS, PopulationConfig
+        from commander.virtual.dataset import simulate_subject
+
+        if preset not in PRESETS:
+            raise typer.BadParameter(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
+        out.mkdir(parents=True, exist_ok=True)
+        for i in tqdm(range(subjects), desc="subjects", file=sys.stderr):
+            d = simulate_subject(PRESETS[preset], PopulationConfig(), seed, i)
+            np.savez_compressed(out / f"subject{i + 1:02d}.npz", **d)
+        print(f"wrote {subjects} files to {out}")
+
+    @app.command("simulate-eeg")
+    def simulate_eeg(
+        preset: str = typer.Option("paper", "--preset", help="paper or exo."),
+        subject: int = typer.Option(0, "--subject", help="Subject index in the population."),
+        seed: int = typer.Option(0, "--seed", help="Population seed."),
+        name: str = typer.Option("telegrasp-virtual", "--name", help="LSL stream name."),
+        target: Optional[int] = typer.Option(
+            None, "--target", help="Block the subject looks at (1-based; none = no block)."),
+        duration: float = typer.Option(0.0, "--duration", help="Stop after this many s (0 = "
+                                       "run until interrupted)."),
+    ) -> None:
+        """Publish a virtual subject's EEG as a real LSL outlet (stimulus generated here)."""
+        from commander.eeg.lsl import LSLOutlet, local_clock
+        from commander.eeg.virtual import VirtualSource
+        from commander.virtual.config import PRESETS
+        from commander.virtual.stimulus import StimulusGenerator
+        from commander.virtual.subject import make_subject
+
+        p = PRESETS[preset]
+        t0 = local_clock()
+        vs = make_subject(p, __import__("commander.virtual.config", fromlist=["x"])
+                          .PopulationConfig(), seed, subject, t0=t0)
+        stim = StimulusGenerator(p.freqs, p.refresh_hz, phase_locked=p.phase_locked, seed=seed)
+        if target is not None:
+            if not 1 <= target <= len(p.freqs):
+                raise typer.BadParameter(f"--target must be 1..{len(p.freqs)}")
+            vs.look_at(target - 1, t0)
+        src = VirtualSource(vs, stim, chunk_s=0.02, realtime=True, clock=local_clock, name=name)
+        outlet = LSLOutlet(src.info, source_id=f"{name}-{seed}-{subject}")
+        print(f"publishing LSL stream {name!r}: {len(p.ch_names)} channels at {p.rate} Hz "
+              f"({', '.join(p.ch_names)}); Ctrl-C to stop")
+        try:
+            while duration <= 0 or local_clock() - t0 < duration:
+                chunk = src.read(timeout=0.1)
+                if chunk is not None:
+                    outlet.push(chunk)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            outlet.close()
+
+    @app.command("calibrate")
+    def calibrate(
+        out: Path = typer.Option(Path("calibration.npz"), "--out", help="Per-user file to write."),
+        source: str = typer.Option("virtual", "--source", help="virtual or lsl."),
+        preset: str = typer.Option("paper", "--preset", help="Virtual subject preset."),
+        subject: int = typer.Option(0, "--subject", help="Virtual subject index."),
+        seed: int = typer.Option(0, "--seed", help="Population and target-order seed."),
+        trials: int = typer.Option(60, "--trials", help="Trials (multiple of the blocks)."),
+        lsl_name: Optional[str] = typer.Option(None, "--lsl-name", help="LSL stream name."),
+        freqs: str = typer.Option("5,6,7,8,9,11", "--freqs",
+                                  help="Block frequencies (Hz) for a real source."),
+        plot_path: Optional[Path] = typer.Option(None, "--plot", help="PNG report (default: "
+                                                 "beside --out)."),
+    ) -> None:
+        """The paper's calibration session: 1 s rest, 2 s cue, 4 s gaze, 1 s feedback."""
+        from tqdm import tqdm
+
+        from commander import calibration as cal
+        from commander.eeg.base import Marker
+
+        cfg = cal.CalibrationConfig(n_trials=trials, seed=seed)
+        bar = tqdm(total=trials, desc="calibration", file=sys.stderr)
+
+        def prog(done: int, total: int) -> None:
+            bar.update(done - bar.n)
+
+        if source == "virtual":
+            from commander.eeg.virtual import VirtualSource
+            from commander.virtual.config import PRESETS, PopulationConfig
+            from commander.virtual.stimulus import StimulusGenerator
+            from commander.virtual.subject import make_subject
+
+            p = PRESETS[preset]
+            vs = make_subject(p, PopulationConfig(), seed, subject)
+            stim = StimulusGenerator(p.freqs, p.refresh_hz, phase_locked=True, seed=seed)
+            src = VirtualSource(vs, stim, chunk_s=0.1)
+            fr = np.array(p.freqs)
+
+            def cue(target: int, t: float) -> None:
+                vs.look_at(target, t + 0.5)  # eyes reach the cued block during the cue
+
+            def onset(target: int, t: float) -> None:
+                stim.onset(t, target)
+
+            def end(target: int, t: float) -> None:
+                vs.look_at(None, t)
+                src.mark(Marker(t, "gaze_end", target))
+
+            t_start = time.perf_counter()
+            with src:
+                res = cal.run_session(src, fr, cfg, on_cue=cue, on_onset=onset,
+                                      on_gaze_end=end, progress=prog)
+            bar.close()
+            print(f"simulated {trials} trials in {time.perf_counter() - t_start:.1f} s")
+        elif source == "lsl":
+            from commander.eeg.lsl import LSLSource
+
+            fr = np.array([float(f) for f in freqs.split(",")])
+            src = LSLSource(name=lsl_name)
+
+            def cue(target: int, t: float) -> None:
+                tqdm.write(f"look at block {target + 1} ({fr[target]:g} Hz)", file=sys.stderr)
+
+            with src:
+                res = cal.run_session(src, fr, cfg, on_cue=cue, progress=prog)
+            bar.close()
+        else:
+            raise typer.BadParameter("--source must be virtual or lsl")
+        cal.save(res, out)
+        png = cal.plot(res, plot_path or out.with_suffix(".png"))
+        print(res.report())
+        print(f"saved {out} and {png}")

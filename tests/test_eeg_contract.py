@@ -1,0 +1,194 @@
+"""One contract suite for every EEG source that can run here (LSL on loopback included)."""
+
+from __future__ import annotations
+
+import time
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from commander.eeg.base import EEGSource, GapDetector, SourceError, find_gaps
+from commander.eeg.config import EEGConfig
+from commander.eeg.registry import SOURCES, open_source, source_class
+from commander.virtual.config import PAPER, EXO, PopulationConfig
+from commander.virtual.dataset import simulate_subject
+
+
+def _npz(tmp: Path) -> Path:
+    d = simulate_subject(EXO.model_copy(update={"trials_per_class": 1, "sessions": 1,
+                                                "gaze_s": 1.0}), PopulationConfig(), 0, 0)
+    path = tmp / "subject01.npz"
+    np.savez(path, **d)
+    return path
+
+
+@pytest.fixture(params=["virtual", "npz", "lsl", "brainflow"])
+def source(request, tmp_path) -> Iterator[tuple[EEGSource, object]]:
+    kind = request.param
+    feeder = None
+    if kind == "virtual":
+        src = open_source(EEGConfig(source="virtual"))
+    elif kind == "npz":
+        cfg = EEGConfig(source="npz", replay={"path": _npz(tmp_path), "realtime": False})
+        src = open_source(cfg)
+    elif kind == "brainflow":
+        pytest.importorskip("brainflow")
+        src = open_source(EEGConfig(source="brainflow"))
+    else:
+        pytest.importorskip("pylsl")
+        from commander.eeg.base import make_chunk
+        from commander.eeg.lsl import LSLOutlet, LSLSource, local_clock
+        from commander.eeg.virtual import VirtualSource
+
+        name = f"test-{uuid.uuid4().hex[:8]}"
+        virt = VirtualSource.from_config(EEGConfig().model_copy())
+        outlet = LSLOutlet(virt.info.__class__(name, virt.info.ch_names, virt.info.rate),
+                           source_id=name)
+        src = LSLSource(name=name, resolve_timeout_s=10.0)
+
+        offset = local_clock() - 0.5  # simulated time -> the LSL clock
+
+        def feeder() -> None:
+            for _ in range(5):
+                c = virt.read()
+                outlet.push(make_chunk(c.data, c.timestamps + offset))
+
+        feeder.outlet = outlet  # type: ignore[attr-defined]
+    src.open()
+    try:
+        yield src, feeder
+    finally:
+        src.close()
+
+
+def _collect(src: EEGSource, feeder, n_min: int = 20, deadline_s: float = 10.0):
+    chunks = []
+    end = time.monotonic() + deadline_s
+    while sum(c.n_samples for c in chunks) < n_min and time.monotonic() < end:
+        if feeder is not None:
+            feeder()
+        c = src.read(timeout=0.5)
+        if c is not None:
+            chunks.append(c)
+    return chunks
+
+
+def test_contract_chunks(source) -> None:
+    src, feeder = source
+    info = src.info
+    assert info.n_channels >= 1 and info.rate > 0
+    assert len(set(info.ch_names)) == info.n_channels
+    chunks = _collect(src, feeder)
+    assert chunks, f"{src.kind} delivered nothing"
+    for c in chunks:
+        assert c.data.dtype == np.float32 and c.data.shape[0] == info.n_channels
+        assert c.timestamps.dtype == np.float64 and c.timestamps.shape == (c.n_samples,)
+        assert np.all(np.isfinite(c.data))
+    ts = np.concatenate([c.timestamps for c in chunks])
+    assert np.all(np.diff(ts) > 0), "timestamps must increase on one clock"
+    assert not find_gaps(ts, info.rate, tolerance=3.0), "no gaps in a healthy stream"
+    # volts, not microvolts: EEG is well under 1 V
+    assert np.abs(np.concatenate([c.data for c in chunks], 1)).max() < 1.0
+
+
+def test_registry_lists_all_backends_and_names_unknown() -> None:
+    assert set(SOURCES) == {"virtual", "lsl", "brainflow", "npz", "xdf"}
+    with pytest.raises(SourceError, match="unknown EEG source 'nope'"):
+        source_class("nope")
+
+
+def test_gap_detector_finds_loss_across_chunks() -> None:
+    g = GapDetector(250.0)
+    assert g.feed(np.arange(10) / 250) == []
+    found = g.feed(np.arange(20, 30) / 250)
+    assert len(found) == 1 and found[0][0] == 0 and found[0][1].missing == 10
+    assert find_gaps(np.array([0, 0.004, 0.008, 0.1]), 250.0)[0][0] == 3
+
+
+def test_npz_replay_marks_cues_and_leaves_gaps_between_epochs(tmp_path) -> None:
+    from commander.eeg.replay import NpzReplay
+
+    src = NpzReplay(_npz(tmp_path), chunk_s=0.5, epoch_gap_s=1.0)
+    chunks = list(src.chunks())
+    ts = np.concatenate([c.timestamps for c in chunks])
+    markers = [m for c in chunks for m in c.markers]
+    n_ep = np.load(tmp_path / "subject01.npz")["X"].shape[0]
+    assert len(markers) == n_ep and {m.label for m in markers} == {"cue"}
+    assert len(find_gaps(ts, src.info.rate)) == n_ep - 1
+    assert src.exhausted
+
+
+def test_npz_replay_refuses_wrong_layout(tmp_path) -> None:
+    from commander.eeg.replay import NpzReplay
+
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, X=np.zeros((2, 3, 10)))
+    with pytest.raises(SourceError, match="lacks keys"):
+        NpzReplay(bad)
+
+
+def test_lsl_watchdog_reconnects_to_restarted_sender() -> None:
+    pytest.importorskip("pylsl")
+    from commander.eeg.base import SourceInfo, make_chunk
+    from commander.eeg.lsl import LSLOutlet, LSLSource, local_clock
+
+    name = f"test-{uuid.uuid4().hex[:8]}"
+    info = SourceInfo(name, ("Oz", "O1"), 100.0)
+
+    def push(outlet: LSLOutlet, n: int = 10) -> None:
+        t = local_clock()
+        outlet.push(make_chunk(np.ones((2, n)) * 1e-6, t - np.arange(n)[::-1] / 100.0))
+
+    first = LSLOutlet(info, source_id=name + "-a")
+    src = LSLSource(name=name, resolve_timeout_s=10.0, no_data_timeout_s=0.3)
+    src.open()
+    try:
+        got = None
+        for _ in range(20):
+            push(first)
+            got = src.read(timeout=0.2) or got
+            if got is not None:
+                break
+        assert got is not None
+        first.close()
+        del first
+        second = LSLOutlet(info, source_id=name + "-b")  # restarted with a new id
+        deadline = time.monotonic() + 15.0
+        while src.reconnects == 0 and time.monotonic() < deadline:
+            src.read(timeout=0.2)
+        assert src.reconnects >= 1 and src.info.source_id == name + "-b"
+        got = None
+        for _ in range(30):
+            push(second)
+            got = src.read(timeout=0.2)
+            if got is not None:
+                break
+        assert got is not None
+        second.close()
+    finally:
+        src.close()
+
+
+def test_brainflow_missing_package_message(monkeypatch) -> None:
+    import builtins
+    import sys
+
+    real_import = builtins.__import__
+
+    def fake(name, *a, **k):
+        if name.startswith("brainflow"):
+            raise ImportError("No module named 'brainflow'")
+        return real_import(name, *a, **k)
+
+    monkeypatch.delitem(sys.modules, "commander.eeg.brainflow_source", raising=False)
+    monkeypatch.setattr(builtins, "__import__", fake)
+    with pytest.raises(SourceError, match="brainflow.*pip install brainflow"):
+        source_class("brainflow")
+
+
+def test_virtual_source_paper_preset_is_default() -> None:
+    src = open_source(EEGConfig())
+    assert src.info.ch_names == PAPER.ch_names and src.info.rate == 250.0
