@@ -1,0 +1,76 @@
+"""``telegrasp bench robot``: the simulated robot's benchmark."""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+
+def register(app: typer.Typer, bench: typer.Typer) -> None:
+    """Add ``bench robot`` to the CLI."""
+
+    @bench.command("robot")
+    def bench_robot(
+        json_path: Optional[Path] = typer.Option(
+            None, "--json", help="Also write the JSON result to this file."
+        ),
+        quick: bool = typer.Option(
+            False, "--quick",
+            help="Two placements per grasp cell instead of seven (about 3x faster).",
+        ),
+        rtf_seconds: float = typer.Option(
+            5.0, "--rtf-seconds", min=1.0,
+            help="Wall-clock seconds of the real-time-factor run (camera at 30 fps).",
+        ),
+        scenario: Optional[Path] = typer.Option(
+            None, "--scenario", help="Scenario TOML (default: configs/scenarios/default.toml)."
+        ),
+        solver_iterations: Optional[int] = typer.Option(
+            None, "--solver-iterations", help="Override the solver iterations (default 150)."
+        ),
+    ) -> None:
+        """Grasp success matrix (posture x object x level over placements up to 1 cm
+        off), move accuracy and duration, the paper cup's crush levels, and the
+        real-time factor while a camera renders at 30 fps.
+
+        Progress goes to stderr; the JSON object is the last line of stdout.
+        """
+        from tqdm import tqdm
+
+        from executor.robot.bench import MATRIX_OBJECTS, OFFSETS_MM, run_bench, summarise
+        from executor.robot.config import RobotConfig
+
+        logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
+        updates: dict[str, object] = {}
+        if scenario is not None:
+            updates["scenario"] = scenario
+        if solver_iterations is not None:
+            updates["solver_iterations"] = solver_iterations
+        config = RobotConfig(**updates)
+        n_off = 2 if quick else len(OFFSETS_MM)
+        total = len(MATRIX_OBJECTS) * 4 * 3 * n_off + 2
+        bar = tqdm(total=total, file=sys.stderr, desc="bench robot", unit="trial")
+
+        def progress(msg: str) -> None:
+            bar.set_postfix_str(msg)
+            bar.update(1)
+
+        result = run_bench(config, quick=quick, rtf_seconds=rtf_seconds, progress=progress)
+        bar.close()
+        typer.echo(summarise(result["grasp"]), err=True)
+        m = result["move"]
+        typer.echo(
+            f"moves: max error {m['max_error_mm']:.3f} mm, max duration {m['max_duration_s']:.3f}"
+            f" s; real-time factor {result['realtime_factor']:.2f} "
+            f"({result['realtime']['camera']}); cup {result['cup']}",
+            err=True,
+        )
+        text = json.dumps(result)
+        if json_path is not None:
+            json_path.write_text(text + "\n")
+        typer.echo(text)

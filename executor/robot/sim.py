@@ -1,0 +1,1056 @@
+"""The simulation core: scene, arm and hand control, commands, in simulated time.
+
+:class:`Simulation` owns two PyBullet clients (the live scene and a kinematic
+twin of the arm used only for inverse kinematics) and advances only when told
+to (:meth:`Simulation.step`, :meth:`Simulation.run_for`).  It never looks at a
+wall clock and starts no thread, so tests drive it directly and the same code
+runs in real time inside :class:`executor.robot.pybullet_robot.PyBulletRobot`.
+Every PyBullet call of a simulation must come from one thread.
+
+A command runs as a *task*: a generator advanced once per physics step that
+returns an :class:`~executor.interface.Outcome`.  The arm and the hand each have
+a small controller that is applied before every step.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import pkgutil
+from dataclasses import dataclass, field
+from typing import Callable, Generator, Optional
+
+import numpy as np
+import pybullet as p
+import pybullet_data
+from numpy.typing import NDArray
+
+from executor.interface import DoneCallback, Outcome, RobotState
+from executor.robot import hand as hand_law
+from executor.robot.config import RobotConfig
+from executor.robot.hand import POSTURES, FingerAction, ForceWindow, PostureSpec
+from executor.robot.motion import line_point, min_jerk, outside_workspace
+from executor.robot.scenario import BoxSpec, ObjectSpec, Scenario, load_scenario
+from executor.robot.urdf import (
+    ARM_JOINTS,
+    FINGER_EFFORT,
+    FINGER_FRICTION,
+    FINGERS,
+    FLEX_LIMITS,
+    FLEX_NAMES,
+    GRASP_CENTRE_DEPTH,
+    PALM_SIZE,
+    SPREAD_EFFORT,
+    THUMB_EFFORT,
+    write_models,
+)
+from protocol.commands import Command, Grasp, Posture, Release, Stop, Translate
+
+log = logging.getLogger(__name__)
+
+Task = Generator[None, None, Outcome]
+PeriodicFn = Callable[[int, float], None]
+
+#: Reason codes this robot puts in refusals and outcomes (PROTOCOL.md's table).
+REASONS: dict[str, str] = {
+    "WORKSPACE": "translate target outside the configured workspace box; arm not moved",
+    "IK_MISS": "inverse kinematics cannot reach the target within tolerance; arm not moved",
+    "BUSY": "a motion is already running; send [S] first or wait for its completion",
+    "STOPPED": "the motion was halted by a stop command",
+    "WATCHDOG": "the motion was halted by the command-link watchdog (hold)",
+    "BLOCKED": "a translate ended more than the tolerance away from its target "
+    "(something stopped the arm)",
+    "GRASP_EMPTY": "the grasp ended (after the ascent) with nothing held",
+    "CRUSHED": "a fragile object was crushed by the grasp's force",
+    "CLOSED": "the robot has been shut down",
+}
+
+_AXIS = {"x": 0, "y": 1, "z": 2}
+_LASER_RGBA = (1.0, 0.05, 0.05, 1.0)
+
+
+@dataclass(slots=True)
+class _FingerContact:
+    """What the contact sensors of one finger report (world frame, SI)."""
+
+    point: NDArray[np.float64]  # (3,) force-weighted contact point, m
+    normal: NDArray[np.float64]  # (3,) unit inward normal (finger pushes along it)
+    force: float  # summed normal force, N
+    link: int  # link carrying the largest force
+    bodies: set[int] = field(default_factory=set)
+
+
+@dataclass(slots=True)
+class _Periodic:
+    period: float
+    next_time: float
+    fn: PeriodicFn
+
+
+@dataclass(slots=True)
+class _ObjectBody:
+    spec: ObjectSpec
+    body: int
+    crushed: bool = False
+
+
+@dataclass(slots=True)
+class GraspReport:
+    """What the last grasp measured (for logs, tests and the benchmark)."""
+
+    posture: Posture
+    level: int
+    target_force_n: float
+    contacts: int = 0
+    fingers_touching: tuple[str, ...] = ()
+    normal_force_n: float = 0.0
+    holding: bool = False
+    crushed: Optional[str] = None
+
+
+class Simulation:
+    """The robot and its scene, stepped in simulated time.
+
+    Parameters
+    ----------
+    config : RobotConfig
+        Physics, motion and grasp settings.
+    scenario : Scenario, optional
+        The scene; by default the file named by ``config.scenario``.
+    """
+
+    def __init__(self, config: RobotConfig, scenario: Optional[Scenario] = None) -> None:
+        self.config = config
+        self.scenario = scenario if scenario is not None else load_scenario(config.scenario)
+        self.time = 0.0
+        self.steps = 0
+        self._cid = -1
+        self._twin = -1
+        self._egl: Optional[int] = None
+        self._periodic: list[_Periodic] = []
+        self._task: Optional[Task] = None
+        self._task_done: Optional[DoneCallback] = None
+        self._posture = Posture.THREE_FINGER
+        self._grip = 0
+        self._crushed = False
+        self._holding = False
+        self.last_grasp: Optional[GraspReport] = None
+        self.crush_log: list[tuple[float, str, float]] = []  # (time s, object, force N)
+        self._state = RobotState()
+        self._force_windows: dict[str, ForceWindow] = {}
+        self._rest_target: Optional[NDArray[np.float64]] = None
+        self._last_grip_force = 0.0
+        self._state_every = max(1, round(config.physics_hz / config.state_hz))
+        self.laser_point: Optional[tuple[float, float, float]] = None  # m, world
+        try:
+            self._build()
+        except BaseException:
+            self.close()
+            raise
+
+    # ------------------------------------------------------------------ set-up
+
+    def _build(self) -> None:
+        cfg = self.config
+        self._cid = p.connect(p.DIRECT)
+        if cfg.render:
+            # The EGL plugin must be loaded before any body exists, or the
+            # bodies created earlier are not known to the hardware renderer.
+            loader = pkgutil.get_loader("eglRenderer")
+            if loader is None:
+                raise RuntimeError("PyBullet's eglRenderer plugin is not installed")
+            self._egl = p.loadPlugin(
+                loader.get_filename(), "_eglRendererPlugin", physicsClientId=self._cid
+            )
+        c = self._cid
+        p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=c)
+        p.setPhysicsEngineParameter(
+            fixedTimeStep=cfg.dt, numSolverIterations=cfg.solver_iterations,
+            numSubSteps=0, physicsClientId=c,
+        )
+        p.setGravity(0, 0, -9.81, physicsClientId=c)
+        models = write_models()
+        self._build_table(self.scenario)
+        base = np.asarray(cfg.base_mm) / 1000.0
+        self.robot = p.loadURDF(
+            str(models.robot), basePosition=base.tolist(), useFixedBase=True,
+            flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=c,
+        )
+        self._index_joints()
+        for link in range(-1, p.getNumJoints(self.robot, physicsClientId=c)):
+            # Robot links in collision group 2 so the laser ray can skip them.
+            p.setCollisionFilterGroupMask(self.robot, link, 2, 0xFFFF, physicsClientId=c)
+        for link in self._finger_links:
+            p.changeDynamics(self.robot, link, lateralFriction=FINGER_FRICTION,
+                             frictionAnchor=1, physicsClientId=c)
+        self._twin = p.connect(p.DIRECT)
+        self._twin_body = p.loadURDF(
+            str(models.kinematic), basePosition=base.tolist(), useFixedBase=True,
+            physicsClientId=self._twin,
+        )
+        self.objects: dict[str, _ObjectBody] = {}
+        self.boxes: dict[str, int] = {}
+        for box in self.scenario.boxes:
+            self.boxes[box.name] = self._make_box(box)
+        for obj in self.scenario.objects:
+            self.objects[obj.name] = _ObjectBody(obj, self._make_object(obj))
+        # Start pose: arm at the start position, hand open in the default posture.
+        start = np.asarray(cfg.start_mm) / 1000.0
+        q = self._solve_ik(start, self._seed_q(), iterations=30)
+        residual = self._twin_error(start)
+        if residual * 1000 > cfg.ik_tolerance_mm:
+            raise ValueError(f"start_mm {cfg.start_mm} is not reachable "
+                             f"(IK residual {residual * 1000:.1f} mm)")
+        self.teleport_joints(q)
+        self._arm_target = q.copy()
+        self._arm_velocity = np.zeros(6)
+        self._hand_mode = "shape"
+        self._hand_target = self._open_shape(self._posture)
+        self._set_hand_joints(self._hand_target)
+        self._grip_gain = 0.0
+        self._grip_target = 0.0
+        self._grip_measured = 0.0
+        self._grip_posture: Optional[PostureSpec] = None
+        self._hold_angles: dict[tuple[str, tuple[int, ...]], list[float]] = {}
+        self._laser_body = p.createMultiBody(
+            baseMass=0,
+            baseCollisionShapeIndex=-1,
+            baseVisualShapeIndex=p.createVisualShape(
+                p.GEOM_SPHERE, radius=0.004, rgbaColor=_LASER_RGBA, physicsClientId=c
+            ),
+            basePosition=[0, 0, -1],
+            physicsClientId=c,
+        )
+        self._update_state()
+
+    def _build_table(self, scenario: Scenario) -> None:
+        c, t = self._cid, scenario.table
+        half = [t.size_mm[0] / 2000, t.size_mm[1] / 2000, t.thickness_mm / 2000]
+        self.table = p.createMultiBody(
+            baseMass=0,
+            baseCollisionShapeIndex=p.createCollisionShape(
+                p.GEOM_BOX, halfExtents=half, physicsClientId=c),
+            baseVisualShapeIndex=p.createVisualShape(
+                p.GEOM_BOX, halfExtents=half, rgbaColor=t.rgba, physicsClientId=c),
+            basePosition=[0, 0, -half[2]],
+            physicsClientId=c,
+        )
+        p.changeDynamics(self.table, -1, lateralFriction=t.friction, frictionAnchor=1,
+                         physicsClientId=c)
+
+    def _make_box(self, box: BoxSpec) -> int:
+        """An open-topped box: a floor and four walls in one static body."""
+        c = self._cid
+        sx, sy, h = (v / 1000 for v in box.size_mm)
+        w = box.wall_mm / 1000
+        parts = [  # (half extents, centre)
+            ([sx / 2, sy / 2, w / 2], [0, 0, w / 2]),
+            ([w / 2, sy / 2, h / 2], [sx / 2 - w / 2, 0, h / 2]),
+            ([w / 2, sy / 2, h / 2], [-sx / 2 + w / 2, 0, h / 2]),
+            ([sx / 2, w / 2, h / 2], [0, sy / 2 - w / 2, h / 2]),
+            ([sx / 2, w / 2, h / 2], [0, -sy / 2 + w / 2, h / 2]),
+        ]
+        n = len(parts)
+        col = p.createCollisionShapeArray(
+            [p.GEOM_BOX] * n, halfExtents=[e for e, _ in parts],
+            collisionFramePositions=[o for _, o in parts], physicsClientId=c)
+        vis = p.createVisualShapeArray(
+            [p.GEOM_BOX] * n, halfExtents=[e for e, _ in parts],
+            visualFramePositions=[o for _, o in parts], rgbaColors=[box.rgba] * n,
+            physicsClientId=c)
+        x, y = (v / 1000 for v in box.position_mm)
+        body = p.createMultiBody(0, col, vis, basePosition=[x, y, 0.0], physicsClientId=c)
+        p.changeDynamics(body, -1, lateralFriction=0.6, physicsClientId=c)
+        return body
+
+    @staticmethod
+    def _cup_vertices(top_r: float, bottom_r: float, height: float,
+                      squash: Optional[NDArray[np.float64]] = None, factor: float = 1.0,
+                      n: int = 20) -> list[list[float]]:
+        """Vertices of a tapered cup (centred on its mid-height), optionally squashed.
+
+        ``squash`` is a horizontal unit direction in the cup's frame along
+        which the shape is scaled by ``factor`` (the crushed cup).
+        """
+        verts = []
+        for z, r in ((-height / 2, bottom_r), (height / 2, top_r)):
+            for k in range(n):
+                a = 2 * math.pi * k / n
+                v = np.array([r * math.cos(a), r * math.sin(a), z])
+                if squash is not None:
+                    v = v - (1 - factor) * np.dot(v, squash) * squash
+                verts.append(v.tolist())
+        return verts
+
+    def _object_shapes(self, obj: ObjectSpec, squash: Optional[NDArray[np.float64]] = None
+                       ) -> tuple[int, int]:
+        c = self._cid
+        s = [v / 1000 for v in obj.size_mm]
+        rgba = list(obj.rgba)
+        if obj.shape == "box":
+            half = [v / 2 for v in s]
+            return (p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=c),
+                    p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=rgba,
+                                        physicsClientId=c))
+        if obj.shape == "cylinder":
+            r, h = s
+            return (p.createCollisionShape(p.GEOM_CYLINDER, radius=r, height=h,
+                                           physicsClientId=c),
+                    p.createVisualShape(p.GEOM_CYLINDER, radius=r, length=h, rgbaColor=rgba,
+                                        physicsClientId=c))
+        if obj.shape == "sphere":
+            (r,) = s
+            return (p.createCollisionShape(p.GEOM_SPHERE, radius=r, physicsClientId=c),
+                    p.createVisualShape(p.GEOM_SPHERE, radius=r, rgbaColor=rgba,
+                                        physicsClientId=c))
+        if obj.shape == "mug":
+            r, h = s
+            handle_half = [0.006, 0.008, 0.3 * h]
+            handle_at = [r + 0.012, 0, 0]
+            col = p.createCollisionShapeArray(
+                [p.GEOM_CYLINDER, p.GEOM_BOX], radii=[r, 0], lengths=[h, 0],
+                halfExtents=[[0, 0, 0], handle_half],
+                collisionFramePositions=[[0, 0, 0], handle_at], physicsClientId=c)
+            vis = p.createVisualShapeArray(
+                [p.GEOM_CYLINDER, p.GEOM_BOX], radii=[r, 0], lengths=[h, 0],
+                halfExtents=[[0, 0, 0], handle_half],
+                visualFramePositions=[[0, 0, 0], handle_at], rgbaColors=[rgba, rgba],
+                physicsClientId=c)
+            return col, vis
+        if obj.shape == "cup":
+            top, bottom, h = s
+            factor = 0.45 if squash is not None else 1.0
+            height = h * (0.85 if squash is not None else 1.0)
+            verts = self._cup_vertices(top, bottom, height, squash, factor)
+            return (p.createCollisionShape(p.GEOM_MESH, vertices=verts, physicsClientId=c),
+                    p.createVisualShape(p.GEOM_MESH, vertices=verts,
+                                        indices=self._cup_indices(len(verts) // 2),
+                                        rgbaColor=rgba, physicsClientId=c))
+        raise ValueError(f"no primitive shape for {obj.shape!r}")
+
+    @staticmethod
+    def _cup_indices(n: int) -> list[int]:
+        """Triangles of the cup's side wall and bottom (open top), outward facing."""
+        idx: list[int] = []
+        for k in range(n):
+            a, b = k, (k + 1) % n
+            idx += [a, b, n + b, a, n + b, n + a]
+        for k in range(1, n - 1):
+            idx += [0, k + 1, k]
+        return idx
+
+    def _make_object(self, obj: ObjectSpec, position: Optional[NDArray[np.float64]] = None,
+                     orientation: Optional[tuple[float, ...]] = None,
+                     squash: Optional[NDArray[np.float64]] = None) -> int:
+        c = self._cid
+        orn = orientation if orientation is not None else p.getQuaternionFromEuler(
+            [math.radians(a) for a in obj.rpy_deg])
+        if obj.shape == "urdf":
+            assert obj.urdf is not None
+            body = p.loadURDF(obj.urdf, basePosition=[0, 0, 1], baseOrientation=orn,
+                              globalScaling=obj.scale, physicsClientId=c)
+            p.changeDynamics(body, -1, mass=obj.mass_kg, physicsClientId=c)
+            p.changeVisualShape(body, -1, rgbaColor=list(obj.rgba), physicsClientId=c)
+        else:
+            col, vis = self._object_shapes(obj, squash)
+            body = p.createMultiBody(obj.mass_kg, col, vis, basePosition=[0, 0, 1],
+                                     baseOrientation=orn, physicsClientId=c)
+        p.changeDynamics(body, -1, lateralFriction=obj.friction, rollingFriction=1e-4,
+                         spinningFriction=1e-3, frictionAnchor=1, physicsClientId=c)
+        if position is None:
+            pos = np.asarray(obj.position_mm, dtype=float) / 1000
+            if len(pos) == 2:
+                lo, _ = p.getAABB(body, -1, physicsClientId=c)
+                base, _ = p.getBasePositionAndOrientation(body, physicsClientId=c)
+                # Set down so the lowest point touches the table (0.5 mm gap).
+                pos = np.array([pos[0], pos[1], base[2] - lo[2] + 0.0005])
+            position = pos
+        p.resetBasePositionAndOrientation(body, position.tolist(), orn, physicsClientId=c)
+        return body
+
+    def _index_joints(self) -> None:
+        c, r = self._cid, self.robot
+        names: dict[str, int] = {}
+        links: dict[str, int] = {}
+        for i in range(p.getNumJoints(r, physicsClientId=c)):
+            info = p.getJointInfo(r, i, physicsClientId=c)
+            names[info[1].decode()] = i
+            links[info[12].decode()] = i
+        self._arm_joints = [names[j.name] for j in ARM_JOINTS]
+        self._arm_effort = [j.effort for j in ARM_JOINTS]
+        self._grasp_link = links["grasp_centre"]
+        self._palm_link = links["palm"]
+        self._spread = {"f1": names["f1_spread_joint"], "f2": names["f2_spread_joint"]}
+        self._flex = {f: [names[f"{f}_{k}_joint"] for k in FLEX_NAMES] for f in FINGERS}
+        self._link_finger = {
+            links[f"{f}_{k}"]: f for f in FINGERS for k in FLEX_NAMES
+        }
+        self._finger_links = list(self._link_finger)
+        self._effort = {"f1": FINGER_EFFORT, "f2": FINGER_EFFORT, "thumb": THUMB_EFFORT}
+        # Jacobian columns: PyBullet orders them by movable joint.
+        movable = [i for i in range(p.getNumJoints(r, physicsClientId=c))
+                   if p.getJointInfo(r, i, physicsClientId=c)[2] != p.JOINT_FIXED]
+        self._movable = movable
+        self._col = {j: k for k, j in enumerate(movable)}
+
+    # --------------------------------------------------------------- kinematics
+
+    def _seed_q(self) -> NDArray[np.float64]:
+        """A comfortable elbow-up configuration to start inverse kinematics from."""
+        return np.array([0.0, -0.3, 1.9, -0.05, math.pi / 2, 0.0])
+
+    def _solve_ik(self, target: NDArray[np.float64], seed: NDArray[np.float64],
+                  iterations: int = 3) -> NDArray[np.float64]:
+        """Joint angles (6,) putting the grasp centre at ``target`` (m), pointing down.
+
+        Solved on the kinematic twin, so the live arm is not disturbed.  Each
+        round re-seeds PyBullet's damped least squares from the previous
+        answer, which converges to far below a millimetre.
+        """
+        t, b = self._twin, self._twin_body
+        q = np.asarray(seed, dtype=float)
+        for _ in range(iterations):
+            for i, qi in enumerate(q):
+                p.resetJointState(b, i, float(qi), physicsClientId=t)
+            q = np.array(p.calculateInverseKinematics(
+                b, self._grasp_link_twin, target.tolist(), [0, 0, 0, 1],
+                maxNumIterations=100, residualThreshold=1e-7, physicsClientId=t))[:6]
+        for i, qi in enumerate(q):
+            p.resetJointState(b, i, float(qi), physicsClientId=t)
+        return q
+
+    @property
+    def _grasp_link_twin(self) -> int:
+        # Same link order as the live model up to the palm: joints 0-5 arm,
+        # 6 flange, 7 palm, 8 grasp centre.
+        return 8
+
+    def _twin_error(self, target: NDArray[np.float64]) -> float:
+        """Position error (m) of the twin's grasp centre; inf if it is tilted > 1 deg."""
+        ls = p.getLinkState(self._twin_body, self._grasp_link_twin,
+                            computeForwardKinematics=True, physicsClientId=self._twin)
+        tilt = 2 * math.acos(min(1.0, abs(ls[5][3])))
+        if tilt > math.radians(1.0):
+            return math.inf
+        return float(np.linalg.norm(np.asarray(ls[4]) - target))
+
+    # ------------------------------------------------------------- measurement
+
+    def arm_q(self) -> NDArray[np.float64]:
+        """Arm joint angles, shape (6,), rad."""
+        states = p.getJointStates(self.robot, self._arm_joints, physicsClientId=self._cid)
+        return np.array([s[0] for s in states])
+
+    def grasp_centre(self) -> NDArray[np.float64]:
+        """Grasp-centre position in the table frame, shape (3,), m."""
+        ls = p.getLinkState(self.robot, self._grasp_link, computeForwardKinematics=True,
+                            physicsClientId=self._cid)
+        return np.asarray(ls[4])
+
+    def grasp_centre_pose(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Grasp-centre position (3,) m and orientation quaternion (4,) xyzw."""
+        ls = p.getLinkState(self.robot, self._grasp_link, computeForwardKinematics=True,
+                            physicsClientId=self._cid)
+        return np.asarray(ls[4]), np.asarray(ls[5])
+
+    def object_pose(self, name: str) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Position (3,) m and orientation (4,) of object ``name`` (current body)."""
+        pos, orn = p.getBasePositionAndOrientation(self.objects[name].body,
+                                                   physicsClientId=self._cid)
+        return np.asarray(pos), np.asarray(orn)
+
+    def object_crushed(self, name: str) -> bool:
+        """Whether object ``name`` has been crushed."""
+        return self.objects[name].crushed
+
+    def _finger_contacts(self) -> dict[str, _FingerContact]:
+        """Contact sensor reading per touching finger (fingers without contact absent)."""
+        acc: dict[str, list[tuple[NDArray[np.float64], NDArray[np.float64], float, int, int]]]
+        acc = {}
+        for cp in p.getContactPoints(bodyA=self.robot, physicsClientId=self._cid):
+            finger = self._link_finger.get(cp[3])
+            if finger is None or cp[2] == self.robot:
+                continue
+            acc.setdefault(finger, []).append(
+                (np.asarray(cp[5]), -np.asarray(cp[7]), max(cp[9], 0.0), cp[3], cp[2]))
+        out = {}
+        for finger, items in acc.items():
+            forces = np.array([f for _, _, f, _, _ in items])
+            weights = forces if forces.sum() > 1e-9 else np.ones(len(items))
+            pts = np.array([pt for pt, _, _, _, _ in items])
+            nrm = (np.array([n for _, n, _, _, _ in items]) * weights[:, None]).sum(axis=0)
+            nrm /= max(np.linalg.norm(nrm), 1e-12)
+            best = items[int(np.argmax(forces))][3]
+            out[finger] = _FingerContact(
+                point=(pts * weights[:, None]).sum(axis=0) / weights.sum(),
+                normal=nrm, force=float(forces.sum()), link=best,
+                bodies={b for *_, b in items},
+            )
+        return out
+
+    def _held_body(self, contacts: dict[str, _FingerContact]) -> Optional[int]:
+        """A movable body touched by at least two fingers, else ``None``."""
+        counts: dict[int, int] = {}
+        for fc in contacts.values():
+            for b in fc.bodies:
+                counts[b] = counts.get(b, 0) + 1
+        for b, n in sorted(counts.items(), key=lambda kv: -kv[1]):
+            if n >= 2 and p.getDynamicsInfo(b, -1, physicsClientId=self._cid)[0] > 0:
+                return b
+        return None
+
+    # ------------------------------------------------------------------ control
+
+    def teleport_joints(self, q: NDArray[np.float64]) -> None:
+        """Put the arm at joint angles ``q`` (6,) at rest (scene set-up only)."""
+        for j, qi in zip(self._arm_joints, q):
+            p.resetJointState(self.robot, j, float(qi), 0.0, physicsClientId=self._cid)
+        self._arm_target = np.asarray(q, dtype=float).copy()
+        self._arm_velocity = np.zeros(6)
+        self._rest_target = None
+
+    def teleport(self, position_mm: tuple[float, float, float]) -> None:
+        """Put the grasp centre at ``position_mm`` at rest (test and benchmark set-up).
+
+        Raises
+        ------
+        ValueError
+            When the position cannot be reached.
+        """
+        target = np.asarray(position_mm, dtype=float) / 1000
+        q = self._solve_ik(target, self.arm_q(), iterations=20)
+        if self._twin_error(target) * 1000 > self.config.ik_tolerance_mm:
+            raise ValueError(f"{position_mm} mm is not reachable")
+        self.teleport_joints(q)
+        self._update_state()
+
+    def _open_shape(self, posture: Posture) -> dict[int, float]:
+        spec = POSTURES[posture]
+        shape = {self._spread["f1"]: spec.spread[0], self._spread["f2"]: spec.spread[1]}
+        for f in FINGERS:
+            for j, a in zip(self._flex[f], spec.open_shape[f]):
+                shape[j] = a
+        return shape
+
+    def _set_hand_joints(self, shape: dict[int, float]) -> None:
+        for j, a in shape.items():
+            p.resetJointState(self.robot, j, a, 0.0, physicsClientId=self._cid)
+
+    def _hand_joint_q(self, joints: list[int]) -> NDArray[np.float64]:
+        return np.array([s[0] for s in p.getJointStates(self.robot, joints,
+                                                         physicsClientId=self._cid)])
+
+    def _apply_arm(self) -> None:
+        p.setJointMotorControlArray(
+            self.robot, self._arm_joints, p.POSITION_CONTROL,
+            targetPositions=self._arm_target.tolist(),
+            targetVelocities=self._arm_velocity.tolist(),
+            forces=self._arm_effort, positionGains=[0.4] * 6, velocityGains=[1.0] * 6,
+            physicsClientId=self._cid,
+        )
+
+    def _apply_hand_shape(self, shape: dict[int, float]) -> None:
+        joints = list(shape)
+        forces = [SPREAD_EFFORT if j in self._spread.values() else
+                  self._effort[self._joint_finger(j)] for j in joints]
+        p.setJointMotorControlArray(
+            self.robot, joints, p.POSITION_CONTROL, targetPositions=[shape[j] for j in joints],
+            forces=forces, positionGains=[0.3] * len(joints), physicsClientId=self._cid)
+
+    def _joint_finger(self, joint: int) -> str:
+        for f, js in self._flex.items():
+            if joint in js:
+                return f
+        raise KeyError(joint)
+
+    def _press(self, finger: str, spec: PostureSpec, jac: NDArray[np.float64],
+               force: NDArray[np.float64]) -> None:
+        """Make ``finger`` apply ``force`` (3,) N at its contact, Jacobian ``jac`` (3, 3).
+
+        Each driven joint is position-controlled toward a point a little
+        ahead in its closing direction with its torque as the motor's maximum
+        force: the finger is blocked by the object, so the limit binds and the
+        joint presses with exactly that torque (this is why the solver needs
+        about 150 iterations).  With a synergy, only the proximal joint is
+        driven, by the generalised force ``(J s) . f`` along the synergy
+        ``s``; the other joints follow it stiffly, so the finger acts as one
+        lever and a flat pad stays flat.  Without one (envelope), every joint
+        gets its own ``J^T f``.
+        """
+        joints = self._flex[finger]
+        q = self._hand_joint_q(joints)
+        effort = self._effort[finger]
+        floor = 0.02 * effort
+        held = self._hold_angles.setdefault((finger, tuple(joints)), q.tolist())
+        if spec.grip_synergy is not None:
+            syn = np.asarray(spec.grip_synergy)
+            drive = float(np.clip(force @ (jac @ syn), floor, effort))
+            dq = q[0] - held[0]
+            targets = [float(np.clip(q[0] + 0.3, *FLEX_LIMITS[0]))] + [
+                float(np.clip(held[k] + syn[k] * dq, *FLEX_LIMITS[k])) for k in (1, 2)]
+            forces = [drive, effort, effort]
+        else:
+            tau = jac.T @ force
+            closing = np.sign(spec.close_velocity[finger])
+            sign = np.where(np.abs(tau) > 1e-4, np.sign(tau), closing)
+            targets = [float(np.clip(qk + 0.3 * sk, *lim))
+                       for qk, sk, lim in zip(q, sign, FLEX_LIMITS)]
+            forces = np.clip(np.abs(tau), floor, effort).tolist()
+        p.setJointMotorControlArray(
+            self.robot, joints, p.POSITION_CONTROL, targetPositions=targets, forces=forces,
+            physicsClientId=self._cid)
+
+    def _guard(self, spec: PostureSpec, finger: str) -> float:
+        """Guarded-close torque of ``finger``: the thumb opposing two fingers gets more."""
+        share = spec.torque_share.get(finger, 1.0)
+        return self.config.guard_torque_nm * share
+
+    def _hold_spread(self, spec: PostureSpec) -> None:
+        p.setJointMotorControlArray(
+            self.robot, [self._spread["f1"], self._spread["f2"]], p.POSITION_CONTROL,
+            targetPositions=list(spec.spread), forces=[SPREAD_EFFORT] * 2,
+            physicsClientId=self._cid)
+
+    def _apply_grip(self, contacts: dict[str, _FingerContact]) -> float:
+        """One update of the balancing law; returns the measured summed normal force (N)."""
+        spec = self._grip_posture
+        assert spec is not None
+        c = self._cid
+        self._hold_spread(spec)
+        touching = [f for f in spec.active if f in contacts]
+        measured = sum(contacts[f].force for f in touching)
+        if len(touching) < 2:
+            # Nothing to balance against: keep pressing gently along the closing motion.
+            for f in spec.active:
+                vel = spec.close_velocity[f]
+                p.setJointMotorControlArray(
+                    self.robot, self._flex[f], p.VELOCITY_CONTROL,
+                    targetVelocities=[0.5 * v for v in vel],
+                    forces=[self._guard(spec, f)] * 3, physicsClientId=c)
+            return measured
+        points = np.array([contacts[f].point for f in touching])
+        normals = np.array([contacts[f].normal for f in touching])
+        # Contact forces jump from step to step; regulate on a 20 ms mean.
+        self._grip_measured += (measured - self._grip_measured) * min(
+            1.0, self.config.dt / 0.02)
+        if self._grip_gain <= 0:
+            spread = np.linalg.norm(points - points.mean(axis=0), axis=1).sum()
+            self._grip_gain = self._grip_target / max(spread, 1e-3)
+            self._grip_measured = self._grip_target
+        else:
+            self._grip_gain = hand_law.regulate_gain(self._grip_gain, self._grip_target,
+                                                     self._grip_measured)
+        forces = hand_law.balance_forces(points, normals, self._grip_gain)
+        q_all = [s[0] for s in p.getJointStates(self.robot, self._movable, physicsClientId=c)]
+        zeros = [0.0] * len(q_all)
+        for f, force in zip(touching, forces):
+            fc = contacts[f]
+            ls = p.getLinkState(self.robot, fc.link, physicsClientId=c)
+            com, orn = np.asarray(ls[0]), ls[1]
+            rot = np.asarray(p.getMatrixFromQuaternion(orn)).reshape(3, 3)
+            local = rot.T @ (fc.point - com)
+            jac_t, _ = p.calculateJacobian(self.robot, fc.link, local.tolist(), q_all, zeros,
+                                           zeros, physicsClientId=c)
+            jac = np.asarray(jac_t)[:, [self._col[j] for j in self._flex[f]]]  # (3, 3)
+            self._press(f, spec, jac, force)
+        for f in spec.active:
+            if f not in contacts:
+                vel = spec.close_velocity[f]
+                p.setJointMotorControlArray(
+                    self.robot, self._flex[f], p.VELOCITY_CONTROL,
+                    targetVelocities=[0.5 * v for v in vel],
+                    forces=[self._guard(spec, f)] * 3, physicsClientId=c)
+        return measured
+
+    # ------------------------------------------------------------------ stepping
+
+    def add_periodic(self, hz: float, fn: PeriodicFn) -> PeriodicFn:
+        """Call ``fn(client_id, sim_time)`` every ``1/hz`` s of simulated time.
+
+        It runs on the thread that steps the simulation, after a physics step,
+        so it may call PyBullet on ``client_id`` (to render a camera image).
+        Returns ``fn`` as the handle for :meth:`remove_periodic`.
+        """
+        if hz <= 0:
+            raise ValueError(f"hz must be positive, got {hz}")
+        self._periodic.append(_Periodic(1.0 / hz, self.time, fn))
+        return fn
+
+    def remove_periodic(self, fn: PeriodicFn) -> None:
+        """Stop calling ``fn``."""
+        self._periodic = [h for h in self._periodic if h.fn is not fn]
+
+    @property
+    def client_id(self) -> int:
+        """The live PyBullet client (only for the stepping thread)."""
+        return self._cid
+
+    @property
+    def busy(self) -> bool:
+        """A command is running."""
+        return self._task is not None
+
+    def step(self, n: int = 1) -> None:
+        """Advance ``n`` physics steps (controllers, physics, task, hooks)."""
+        for _ in range(n):
+            self._apply_arm()
+            if self._task is not None:
+                try:
+                    next(self._task)
+                except StopIteration as stop:
+                    self._finish(stop.value)
+            p.stepSimulation(physicsClientId=self._cid)
+            self.steps += 1
+            self.time = self.steps * self.config.dt
+            self._check_crush()
+            if self.steps % self._state_every == 0:
+                self._update_state()
+            for h in self._periodic:
+                if self.time + 1e-9 >= h.next_time:
+                    h.next_time += h.period
+                    if h.next_time <= self.time:  # fell far behind: do not burst
+                        h.next_time = self.time + h.period
+                    h.fn(self._cid, self.time)
+
+    def run_for(self, seconds: float) -> None:
+        """Advance ``seconds`` of simulated time."""
+        self.step(max(0, round(seconds / self.config.dt)))
+
+    def run_until_idle(self, timeout_s: float = 10.0) -> bool:
+        """Step until no command runs (True) or ``timeout_s`` of sim time passed (False)."""
+        end = self.time + timeout_s
+        while self._task is not None and self.time < end:
+            self.step()
+        return self._task is None
+
+    # ------------------------------------------------------------------ commands
+
+    def start(self, command: Command, on_done: Optional[DoneCallback] = None) -> Optional[str]:
+        """Validate and start ``command``; ``None`` if accepted, else a reason code.
+
+        ``on_done`` is called exactly once, from :meth:`step` (or at once for
+        ``Stop``), when an accepted command ends.  A refused command changes
+        nothing.
+        """
+        done = on_done or (lambda _o: None)
+        if isinstance(command, Stop):
+            self.halt("STOPPED", "stop command")
+            done(Outcome(True, None, "stopped"))
+            return None
+        if self._task is not None:
+            return "BUSY"
+        task: Task
+        if isinstance(command, Translate):
+            refusal, planned = self._plan_translate(command)
+            if refusal is not None or planned is None:
+                return refusal
+            task = planned
+        elif isinstance(command, Grasp):
+            task = self._grasp_task(command)
+        elif isinstance(command, Release):
+            task = self._release_task(command.posture)
+        else:  # pragma: no cover - Command is a closed union
+            raise TypeError(f"not a command: {command!r}")
+        self._task, self._task_done = task, done
+        self._update_state()
+        return None
+
+    def halt(self, reason: str, detail: str) -> None:
+        """Stop motion at once and keep the grip; the running command ends with ``reason``."""
+        self._arm_target = self.arm_q()
+        self._arm_velocity = np.zeros(6)
+        if self._hand_mode == "close":
+            # Mid-close: freeze the fingers where they are.
+            joints = [self._spread["f1"], self._spread["f2"]] + [
+                j for f in FINGERS for j in self._flex[f]]
+            self._hand_target = dict(zip(joints, self._hand_joint_q(joints)))
+            self._hand_mode = "shape"
+            self._apply_hand_shape(self._hand_target)
+        elif self._hand_mode == "shape":
+            joints = list(self._hand_target)
+            self._hand_target = dict(zip(joints, self._hand_joint_q(joints)))
+            self._apply_hand_shape(self._hand_target)
+        # "grip" keeps balancing: the object stays held.
+        if self._task is not None:
+            self._task.close()
+            self._finish(Outcome(False, reason, detail))
+
+    def _finish(self, outcome: Outcome) -> None:
+        done = self._task_done
+        self._task, self._task_done = None, None
+        self._update_state()
+        if done is not None:
+            done(outcome)
+
+    def _plan_translate(self, cmd: Translate) -> tuple[Optional[str], Optional[Task]]:
+        cfg = self.config
+        start = self.grasp_centre()
+        # Measure from where the arm is meant to be (its last target) so that
+        # steps do not accumulate tracking error.
+        base = np.asarray(self._state_target_mm(), dtype=float)
+        target_mm = base.copy()
+        target_mm[_AXIS[cmd.axis.value]] += cmd.mm
+        where = outside_workspace(target_mm, cfg.workspace_min_mm, cfg.workspace_max_mm)
+        if where is not None:
+            log.info("refused %s: %s", cmd, where)
+            return "WORKSPACE", None
+        target = target_mm / 1000
+        q_goal = self._solve_ik(target, self._arm_target, iterations=6)
+        err = self._twin_error(target)
+        if err * 1000 > cfg.ik_tolerance_mm:
+            log.info("refused %s: IK residual %.1f mm", cmd, err * 1000)
+            return "IK_MISS", None
+        return None, self._translate_task(start, target, q_goal)
+
+    def _state_target_mm(self) -> NDArray[np.float64]:
+        """Where the grasp centre should be at rest (the last commanded point), mm."""
+        if self._rest_target is None:
+            self._rest_target = self.grasp_centre() * 1000
+        return self._rest_target
+
+    def _translate_task(self, start: NDArray[np.float64], target: NDArray[np.float64],
+                        q_goal: NDArray[np.float64]) -> Task:
+        cfg = self.config
+        yield from self._move_arm(start, target, cfg.move_duration_s)
+        # Settle until within tolerance, within the 1 s budget.
+        self._arm_target, self._arm_velocity = q_goal, np.zeros(6)
+        deadline = self.time + max(0.0, 1.0 - cfg.move_duration_s - 2 * cfg.dt)
+        while True:
+            err = float(np.linalg.norm(self.grasp_centre() - target)) * 1000
+            if err <= cfg.move_tolerance_mm * 0.5 or self.time >= deadline:
+                break
+            yield
+        self._rest_target = target * 1000
+        if err > cfg.move_tolerance_mm:
+            return Outcome(False, "BLOCKED", f"ended {err:.1f} mm from the target")
+        return Outcome(True, None, f"reached within {err:.2f} mm")
+
+    def _move_arm(self, start: NDArray[np.float64], target: NDArray[np.float64],
+                  duration: float) -> Generator[None, None, None]:
+        """Track the straight line with IK every ``ik_every_steps`` steps."""
+        cfg = self.config
+        t0 = self.time
+        every = cfg.ik_every_steps
+        h = every * cfg.dt
+        q_prev = self._arm_target.copy()
+        k = 0
+        while self.time - t0 < duration:
+            if k % every == 0:
+                ahead = self.time - t0 + h
+                goal = line_point(start, target, ahead, duration)
+                q_next = self._solve_ik(goal, q_prev, iterations=2)
+                self._arm_velocity = (q_next - q_prev) / h
+                self._arm_target = q_next
+                q_prev = q_next
+            k += 1
+            yield
+
+    def _grasp_task(self, cmd: Grasp) -> Task:
+        cfg = self.config
+        spec = POSTURES[cmd.posture]
+        self._crushed = False
+        report = GraspReport(cmd.posture, cmd.level, cfg.max_grip_force_n * cmd.force_fraction)
+        self.last_grasp = report
+        self._grip = cmd.level
+        # 1. Pre-shape if the hand is not open in this posture already.
+        if self._posture is not cmd.posture or self._hand_mode != "shape":
+            yield from self._shape_to(self._open_shape(cmd.posture), 0.4)
+        self._posture = cmd.posture
+        # 2. Guarded close.
+        self._hand_mode = "close"
+        held_at: dict[str, list[float]] = {}
+        t0 = self.time
+        still = {f: 0 for f in spec.active}
+        prev_q = {f: self._hand_joint_q(self._flex[f]) for f in spec.active}
+        while True:
+            contacts = self._finger_contacts()
+            at_limit = {}
+            for f in spec.active:
+                q = self._hand_joint_q(self._flex[f])
+                moving = np.abs(q - prev_q[f]).max() > 1e-4
+                still[f] = 0 if moving else still[f] + 1
+                prev_q[f] = q
+                closed = all(
+                    (v <= 0 or qi >= hi - 0.05) and (v >= 0 or qi <= lo + 0.05)
+                    for qi, v, (lo, hi) in zip(q, spec.close_velocity[f], FLEX_LIMITS))
+                at_limit[f] = closed or (self.time - t0 > 0.25 and still[f] > 24)
+            actions, done = hand_law.guarded_close_step(
+                spec.active, {f: f in contacts for f in spec.active}, at_limit)
+            self._hold_spread(spec)
+            for f, act in actions.items():
+                if act is FingerAction.CLOSE:
+                    p.setJointMotorControlArray(
+                        self.robot, self._flex[f], p.VELOCITY_CONTROL,
+                        targetVelocities=list(spec.close_velocity[f]),
+                        forces=[self._guard(spec, f)] * 3, physicsClientId=self._cid)
+                    held_at.pop(f, None)
+                else:
+                    q_hold = held_at.setdefault(f, self._hand_joint_q(self._flex[f]).tolist())
+                    p.setJointMotorControlArray(
+                        self.robot, self._flex[f], p.POSITION_CONTROL, targetPositions=q_hold,
+                        forces=[self._guard(spec, f)] * 3, physicsClientId=self._cid)
+            if done or self.time - t0 > cfg.close_timeout_s:
+                break
+            yield
+        # 3. Balance and ramp the force to the level's target.
+        self._hand_mode = "grip"
+        self._grip_posture = spec
+        self._grip_gain = 0.0
+        self._grip_measured = 0.0
+        self._hold_angles = {}
+        t1 = self.time
+        while self.time - t1 < cfg.squeeze_s:
+            ramp = min(1.0, (self.time - t1) / (0.6 * cfg.squeeze_s))
+            self._grip_target = report.target_force_n * (0.3 + 0.7 * ramp)
+            self._grip_tick()
+            yield
+        self._grip_target = report.target_force_n
+        # 4. Automatic ascent to the start height.
+        here = self.grasp_centre()
+        top = np.array([here[0], here[1], cfg.start_mm[2] / 1000])
+        dz = abs(top[2] - here[2]) * 1000
+        if dz > 1.0:
+            q_goal = self._solve_ik(top, self._arm_target, iterations=6)
+            mover = self._move_arm(here, top, max(0.5, dz / cfg.ascent_speed_mm_s))
+            for _ in mover:
+                self._grip_tick()
+                yield
+            self._arm_target, self._arm_velocity = q_goal, np.zeros(6)
+        for _ in range(round(0.25 / cfg.dt)):
+            self._grip_tick()
+            yield
+        self._rest_target = top * 1000
+        contacts = self._finger_contacts()
+        held = self._held_body(contacts)
+        report.contacts = len(contacts)
+        report.fingers_touching = tuple(f for f in FINGERS if f in contacts)
+        report.normal_force_n = sum(fc.force for fc in contacts.values())
+        report.holding = held is not None
+        self._holding = report.holding
+        crushed = report.crushed
+        if crushed:
+            return Outcome(False, "CRUSHED",
+                           f"{crushed} crushed; {'still' if report.holding else 'not'} held")
+        if not report.holding:
+            return Outcome(False, "GRASP_EMPTY", f"{len(contacts)} finger(s) touching")
+        return Outcome(True, None, f"holding with {report.normal_force_n:.1f} N")
+
+    def _grip_tick(self) -> None:
+        if self._hand_mode == "grip":
+            contacts = self._finger_contacts()
+            self._last_grip_force = self._apply_grip(contacts)
+
+    def _shape_to(self, shape: dict[int, float], duration: float) -> Generator[None, None, None]:
+        """Move the hand joints smoothly into ``shape`` over ``duration`` s."""
+        self._hand_mode = "shape"
+        joints = list(shape)
+        q0 = self._hand_joint_q(joints)
+        q1 = np.array([shape[j] for j in joints])
+        t0 = self.time
+        while True:
+            s = min(1.0, (self.time - t0) / duration)
+            q = q0 + (q1 - q0) * min_jerk(s)
+            self._hand_target = dict(zip(joints, q.tolist()))
+            self._apply_hand_shape(self._hand_target)
+            if s >= 1.0:
+                return
+            yield
+
+    def _release_task(self, posture: Posture) -> Task:
+        self._grip = 0
+        self._grip_posture = None
+        yield from self._shape_to(self._open_shape(posture), self.config.release_s)
+        self._posture = posture
+        for _ in range(round(0.1 / self.config.dt)):
+            yield
+        return Outcome(True, None, f"open in posture {posture.value}")
+
+    def _check_crush(self) -> None:
+        """Swap a fragile object for its crushed shape when squeezed beyond its strength."""
+        if self._hand_mode not in ("close", "grip"):
+            return
+        for name, ob in self.objects.items():
+            if ob.crushed or ob.spec.strength_n is None:
+                continue
+            pts = p.getContactPoints(bodyA=self.robot, bodyB=ob.body, physicsClientId=self._cid)
+            force = sum(max(cp[9], 0.0) for cp in pts if cp[3] in self._link_finger)
+            window = self._force_windows.setdefault(name, ForceWindow(max(1, round(
+                0.05 * self.config.physics_hz))))
+            mean = window.push(force)
+            if mean > ob.spec.strength_n:
+                self._crush(name, pts, mean)
+
+    def _crush(self, name: str, pts: list, force: float) -> None:
+        ob = self.objects[name]
+        c = self._cid
+        pos, orn = p.getBasePositionAndOrientation(ob.body, physicsClientId=c)
+        lin, ang = p.getBaseVelocity(ob.body, physicsClientId=c)
+        strongest = max(pts, key=lambda cp: cp[9])
+        rot = np.asarray(p.getMatrixFromQuaternion(orn)).reshape(3, 3)
+        d = rot.T @ np.asarray(strongest[7])
+        d[2] = 0.0
+        d /= max(np.linalg.norm(d), 1e-9)
+        p.removeBody(ob.body, physicsClientId=c)
+        ob.body = self._make_object(ob.spec, np.asarray(pos), tuple(orn), squash=d)
+        p.resetBaseVelocity(ob.body, lin, ang, physicsClientId=c)
+        ob.crushed = True
+        self._crushed = True
+        if self.last_grasp is not None:
+            self.last_grasp.crushed = name
+        self.crush_log.append((self.time, name, force))
+        log.warning("%s crushed at %.1f N (strength %.1f N)", name, force, ob.spec.strength_n)
+
+    # ------------------------------------------------------------------ state
+
+    def _update_state(self) -> None:
+        gc = self.grasp_centre()
+        if self._hand_mode == "grip" and self._task is None:
+            self._holding = self._held_body(self._finger_contacts()) is not None
+        elif self._hand_mode == "shape":
+            self._holding = False
+        self._state = RobotState(
+            x_mm=float(gc[0] * 1000), y_mm=float(gc[1] * 1000), z_mm=float(gc[2] * 1000),
+            posture=self._posture, grip=self._grip, holding=self._holding,
+            crushed=self._crushed, busy=self._task is not None,
+        )
+        self._update_laser(gc)
+
+    def _update_laser(self, gc: NDArray[np.float64]) -> None:
+        # The laser sits at the palm centre and points along the gripper axis.
+        palm_bottom = gc[2] + GRASP_CENTRE_DEPTH - PALM_SIZE[2] - 0.001
+        hit = p.rayTest([gc[0], gc[1], palm_bottom], [gc[0], gc[1], -0.5],
+                        collisionFilterMask=1, physicsClientId=self._cid)[0]
+        if hit[0] >= 0:
+            self.laser_point = tuple(float(v) for v in hit[3])  # type: ignore[assignment]
+            where = [hit[3][0], hit[3][1], hit[3][2] + 0.001]
+        else:
+            self.laser_point = None
+            where = [0, 0, -1]
+        p.resetBasePositionAndOrientation(self._laser_body, where, [0, 0, 0, 1],
+                                          physicsClientId=self._cid)
+
+    def state(self) -> RobotState:
+        """The state as of the last update (every ``1/state_hz`` s and at every command)."""
+        return self._state
+
+    # ------------------------------------------------------------------ end
+
+    def close(self) -> None:
+        """Cancel the running command and disconnect both clients (idempotent)."""
+        if self._task is not None:
+            self._task.close()
+            self._finish(Outcome(False, "CLOSED", "robot shut down"))
+        if self._egl is not None and self._cid >= 0 and p.isConnected(self._cid):
+            p.unloadPlugin(self._egl, physicsClientId=self._cid)
+            self._egl = None
+        for cid in (self._twin, self._cid):
+            if cid >= 0 and p.isConnected(cid):
+                p.disconnect(cid)
+        self._twin = self._cid = -1
+
+    def __enter__(self) -> "Simulation":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
