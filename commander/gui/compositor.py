@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -41,11 +42,12 @@ from commander.gui.config import GuiConfig
 from commander.gui.layout import CanvasLayout, luminance_to_value, resolve_layout
 from commander.gui.symbols import (
     BLACK,
+    FONT,
     GREEN,
     INDICATOR,
     ORANGE,
     RED,
-    WHITE,
+    RGB,
     Layer,
     symbol_layer,
 )
@@ -108,10 +110,19 @@ class Compositor:
         self._video_key: object = None
         self._video_ref: np.ndarray | None = None
         self._video_canvas: np.ndarray | None = None
+        self._static: dict[object, tuple[np.ndarray, np.ndarray]] = {}
+        self._bands: dict[int, tuple[slice, ...]] = {}
+        self._video_rect: tuple[int, int, int, int] | None = None
         self._bg_key: object = None
         self._bg: np.ndarray | None = None
 
     # -- cached layers -----------------------------------------------------
+
+    def prepare(self) -> None:
+        """Build every substep's symbol layer now (tens of ms each at 1080p), so
+        no display frame pays for it when the substep changes."""
+        for substep in Substep:
+            self.symbols(substep)
 
     def symbols(self, substep: Substep) -> Layer:
         """The static symbol layer of ``substep`` (built once)."""
@@ -121,16 +132,24 @@ class Compositor:
         return layer
 
     def _video(self, frame: np.ndarray | None) -> np.ndarray:
+        """The video layer: ``frame`` scaled into the canvas, times ``video_alpha``.
+
+        Written in place into one buffer (fresh 6 MB allocations cost page
+        faults every frame).
+        """
         # Identity of the frame object: receivers hand over a new array per
         # decoded frame; we hold a reference so the id cannot be reused.
         key = None if frame is None else (id(frame), frame.shape)
         if self._video_canvas is not None and key == self._video_key:
             return self._video_canvas
         cfg, h, w = self.config, self.layout.height, self.layout.width
-        canvas = np.zeros((h, w, 3), np.uint8)
+        if self._video_canvas is None:
+            self._video_canvas = np.zeros((h, w, 3), np.uint8)
+        canvas = self._video_canvas
         if frame is None:
             canvas[:] = 24
             put_text(canvas, "no video", (w / 2, h / 2), 0.05 * h, (150, 150, 150))
+            self._video_rect = None
         else:
             if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8:
                 raise ValueError(
@@ -146,28 +165,61 @@ class Compositor:
                 s = min(w / fw, h / fh)
                 tw, th = max(1, int(round(fw * s))), max(1, int(round(fh * s)))
             x0, y0 = (w - tw) // 2, (h - th) // 2
+            rect = (x0, y0, tw, th)
+            if rect != self._video_rect:  # new geometry: clear the bars once
+                canvas[:] = 0
+                self._video_rect = rect
             interp = cv2.INTER_AREA if tw < fw else cv2.INTER_LINEAR
             canvas[y0:y0 + th, x0:x0 + tw] = cv2.resize(src, (tw, th), interpolation=interp)
-        self._video_key, self._video_ref, self._video_canvas = key, frame, canvas
+        self._video_key, self._video_ref = key, frame
         return canvas
+
+    def static_layer(self, state: FsmState, trial: TrialView,
+                     status: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Symbols plus overlays (ring, indicator, notices) as ``(rgb, mask)``.
+
+        ``rgb`` is ``(H, W, 3)`` uint8, ``mask`` ``(H, W)`` uint8 (255 where
+        drawn).  Cached per scene: it changes only with the substep, the
+        trial phase, the decided block, the notice or the status.
+        """
+        key = (state.substep, state.posture, state.notice, trial.phase, trial.decided, status)
+        hit = self._static.get(key)
+        if hit is not None:
+            return hit
+        sym = self.symbols(state.substep)
+        rgb, mask = sym.rgb.copy(), sym.mask.copy()
+        self._draw_overlay(rgb, state, trial, status, lambda c: c)
+        self._draw_overlay(mask, state, trial, status, lambda c: (255, 255, 255))
+        # Row bands that hold drawn pixels: the masked copy skips empty rows.
+        rows = np.flatnonzero(np.diff(np.r_[0, mask.any(axis=1).astype(np.int8), 0]))
+        bands = tuple(slice(int(a), int(b)) for a, b in zip(rows[::2], rows[1::2], strict=True))
+        if len(self._static) >= 8:  # a few scenes alternate; bound the memory
+            self._static.pop(next(iter(self._static)))
+        self._static[key] = (rgb, mask)
+        self._bands[id(rgb)] = bands
+        return rgb, mask
 
     def background(self, video_frame: np.ndarray | None, state: FsmState, trial: TrialView,
                    status: str | None = None) -> np.ndarray:
         """Everything but the discs (cached; do not modify the returned array)."""
         video = self._video(video_frame)
-        key = (self._video_key, state.substep, state.posture, state.notice, trial.phase,
-               trial.decided, status)
+        rgb, mask = self.static_layer(state, trial, status)
+        key = (self._video_key, id(rgb))
         if self._bg is not None and key == self._bg_key:
             return self._bg
-        bg = video.copy()
-        layer = self.symbols(state.substep)
-        cv2.copyTo(layer.rgb, layer.mask, bg)
-        self._draw_overlay(bg, state, trial, status)
-        self._bg_key, self._bg = key, bg
+        if self._bg is None:
+            self._bg = np.empty_like(video)
+        bg = self._bg
+        np.copyto(bg, video)
+        for band in self._bands.get(id(rgb), (slice(None),)):
+            cv2.copyTo(rgb[band], mask[band], bg[band])  # in place: row bands are contiguous
+        self._bg_key = key
         return bg
 
     def _draw_overlay(self, img: np.ndarray, state: FsmState, trial: TrialView,
-                      status: str | None) -> None:
+                      status: str | None, ink: Callable[[RGB], RGB]) -> None:
+        # Drawn twice: into the layer's image with ``ink`` = identity, and into
+        # its mask with every colour mapped to 255.
         lay = self.layout
         u = lay.symbol_size
         # The chosen posture, marked while postures are on show.
@@ -175,28 +227,30 @@ class Compositor:
             if isinstance(action, PreShape) and action.posture is state.posture:
                 cx, cy = b.symbol_centre
                 cv2.rectangle(img, (int(cx - 0.62 * u), int(cy - 0.62 * u)),
-                              (int(cx + 0.62 * u), int(cy + 0.62 * u)), ORANGE,
+                              (int(cx + 0.62 * u), int(cy + 0.62 * u)), ink(ORANGE),
                               max(1, int(4 * lay.scale)), cv2.LINE_AA)
         # The decided block: a green ring (Fig. 4F).
         if trial.phase is TrialPhase.RESULT and trial.decided is not None:
             b = lay.blocks[trial.decided - 1]
             ring = int(round(b.radius + 0.2 * u))
-            cv2.circle(img, (b.cx, b.cy), ring, GREEN, max(2, int(round(10 * lay.scale))),
+            cv2.circle(img, (b.cx, b.cy), ring, ink(GREEN), max(2, int(round(10 * lay.scale))),
                        cv2.LINE_AA)
         # The indicator: substep colour and caption, trial phase.
-        colour, caption, ink = INDICATOR[state.substep]
+        colour, caption, text_ink = INDICATOR[state.substep]
         x, y, w, h = lay.indicator
-        cv2.rectangle(img, (x, y), (x + w, y + h), colour, -1)
-        cv2.rectangle(img, (x, y), (x + w, y + h), BLACK, max(1, int(3 * lay.scale)))
-        put_text(img, caption, (x + w / 2, y + 0.28 * h), 0.2 * h, ink, outline=False)
+        cv2.rectangle(img, (x, y), (x + w, y + h), ink(colour), -1)
+        cv2.rectangle(img, (x, y), (x + w, y + h), ink(BLACK), max(1, int(3 * lay.scale)))
+        put_text(img, caption, (x + w / 2, y + 0.28 * h), 0.2 * h, ink(text_ink), ink,
+                 outline=False)
         text = trial.caption()
         if text:
-            put_text(img, text, (x + w / 2, y + 0.68 * h), 0.32 * h, ink, outline=False)
+            put_text(img, text, (x + w / 2, y + 0.68 * h), 0.32 * h, ink(text_ink), ink,
+                     outline=False)
         # Notices (refusals, failures) and link status, lower left.
         lines = [s for s in (status, state.notice) if s]
         for k, s in enumerate(lines):
-            put_text(img, s, None, 0.028 * lay.height, RED,
-                       left=(int(0.02 * lay.width), int(lay.height * (0.96 - 0.045 * k))))
+            put_text(img, s, None, 0.028 * lay.height, ink(RED), ink,
+                     left=(int(0.02 * lay.width), int(lay.height * (0.96 - 0.045 * k))))
 
     # -- per frame ---------------------------------------------------------
 
@@ -231,16 +285,19 @@ class Compositor:
         values = luminance_to_value(self.luminance(t_flip, trial.onset),
                                     self.config.display_gamma)
         for b, v in zip(self.layout.blocks, values, strict=True):
-            out[b.rows, b.cols][b.disc] = v
+            # Opaque, no anti-aliasing: exactly the pixels of b.disc get value v.
+            g = int(v)
+            cv2.circle(out, (b.cx, b.cy), b.radius, (g, g, g), -1, cv2.LINE_8)
         return out
 
 
 def put_text(img: np.ndarray, s: str, centre: tuple[float, float] | None, height: float,
-               color: tuple[int, int, int], outline: bool = True,
-               left: tuple[int, int] | None = None) -> None:
-    """Put text of cap height ``height`` px centred on ``centre`` (or from ``left``)."""
-    from commander.gui.symbols import FONT
+             color: RGB, ink: Callable[[RGB], RGB] = lambda c: c, outline: bool = True,
+             left: tuple[int, int] | None = None) -> None:
+    """Put text of cap height ``height`` px centred on ``centre`` (or from ``left``).
 
+    ``ink`` maps the outline colour (the mask pass maps everything to 255).
+    """
     fs = max(0.25, height / 22.0)
     t = max(1, int(round(fs * 1.6)))
     (w, h), _ = cv2.getTextSize(s, FONT, fs, t)
@@ -250,5 +307,5 @@ def put_text(img: np.ndarray, s: str, centre: tuple[float, float] | None, height
         assert centre is not None
         org = (int(round(centre[0] - w / 2)), int(round(centre[1] + h / 2)))
     if outline:
-        cv2.putText(img, s, org, FONT, fs, BLACK, t + max(2, int(fs * 2)), cv2.LINE_AA)
-    cv2.putText(img, s, org, FONT, fs, WHITE if color is None else color, t, cv2.LINE_AA)
+        cv2.putText(img, s, org, FONT, fs, ink(BLACK), t + max(2, int(fs * 2)), cv2.LINE_AA)
+    cv2.putText(img, s, org, FONT, fs, color, t, cv2.LINE_AA)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from commander.gui.config import GuiConfig
@@ -85,9 +86,10 @@ def resolve_layout(config: GuiConfig) -> CanvasLayout:
         r = max(3, int(round(spec.radius * scale)))
         y0, y1 = max(0, cy - r), min(config.height, cy + r + 1)
         x0, x1 = max(0, cx - r), min(config.width, cx + r + 1)
-        yy, xx = np.mgrid[y0:y1, x0:x1]
-        # Pixel centres within the radius; the disc is drawn opaque over them.
-        disc = (yy - cy) ** 2 + (xx - cx) ** 2 <= r * r
+        # The pixels cv2.circle fills for this disc (the compositor draws it so).
+        disc_img = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        cv2.circle(disc_img, (cx - x0, cy - y0), r, 1, -1, cv2.LINE_8)
+        disc = disc_img.astype(bool)
         # Half-side of the probe square, kept inside the disc (corner at r).
         h = max(1, min(int(r * config.measure_fraction), int(r / np.sqrt(2)) - 1))
         dx, dy = _SIDE_VECTOR[spec.symbol_side]

@@ -26,7 +26,7 @@ class FrameSource(Protocol):
 
 
 class TestPattern:
-    """A moving test pattern: scrolling checkerboard, a sweeping disc, a clock.
+    """A moving test pattern: scrolling checkerboard, a sweeping square, a frame count.
 
     Parameters
     ----------
@@ -60,8 +60,11 @@ class TestPattern:
         """The pattern's frame for time ``t`` (a new array), ``(height, width, 3)``."""
         n = int(np.floor(t * self.fps))
         img = np.where(self._checkers[n % 16], self._dark, self._base)
+        # A square sweeping left and right (no discs: they would look like blocks).
         cx = int(self.width * (0.5 + 0.4 * np.sin(2 * np.pi * n / (self.fps * 4))))
-        cv2.circle(img, (cx, self.height // 2), self.height // 8, (240, 240, 240), -1)
+        r = self.height // 10
+        cv2.rectangle(img, (cx - r, self.height // 2 - r), (cx + r, self.height // 2 + r),
+                      (220, 60, 40), -1)
         cv2.putText(img, f"test pattern  frame {n}", (10, self.height - 14),
                     cv2.FONT_HERSHEY_SIMPLEX, 0.7, (255, 255, 255), 2, cv2.LINE_AA)
         return img

@@ -149,12 +149,14 @@ class Layer:
         self._both(lambda img, c, t: cv2.rectangle(img, a, b, c, t, cv2.LINE_AA), color, thickness)
 
     def text(self, s: str, centre: tuple[float, float], height: float, color: RGB,
-             outline: bool = True) -> None:
-        """Draw ``s`` centred on ``centre`` with a cap height of about ``height`` px."""
+             outline: bool = True, align: str = "centre") -> None:
+        """Draw ``s`` with a cap height of about ``height`` px, centred on ``centre``
+        (``align="left"``: starting at ``centre``'s x)."""
         fs = max(0.25, height / 22.0)
         t = max(1, int(round(fs * 1.6)))
         (w, h), _ = cv2.getTextSize(s, FONT, fs, t)
-        org = _p(centre[0] - w / 2, centre[1] + h / 2)
+        x0 = centre[0] if align == "left" else centre[0] - w / 2
+        org = _p(x0, centre[1] + h / 2)
         self._both(lambda img, c, th: cv2.putText(img, s, org, FONT, fs, c, th, cv2.LINE_AA),
                    color, t, outline)
 
@@ -180,12 +182,12 @@ def _slot(b: BlockGeometry, size: int) -> tuple[float, float, float]:
     return float(cx), float(cy), size / 2.0
 
 
-def _label_centre(b: BlockGeometry, size: int, dx: float, dy: float) -> tuple[float, float]:
-    """Where a caption goes for an arrow along (dx, dy): beside it, perpendicular."""
+def _label_at(b: BlockGeometry, size: int, dx: float) -> tuple[tuple[float, float], str]:
+    """Where a caption goes for an arrow along x (``dx != 0``) or y: beside it."""
     cx, cy, u = _slot(b, size)
-    if abs(dx) > 0:  # horizontal arrow: caption below it
-        return cx, cy + 0.75 * u
-    return cx + 1.15 * u, cy  # vertical arrow: caption to its right
+    if abs(dx) > 0:  # horizontal arrow: caption centred below it
+        return (cx, cy + 0.75 * u), "centre"
+    return (cx + 0.35 * u, cy), "left"  # vertical arrow: caption starts right of it
 
 
 def draw_translate(layer: Layer, b: BlockGeometry, size: int, action: fsm.Send) -> None:
@@ -200,7 +202,8 @@ def draw_translate(layer: Layer, b: BlockGeometry, size: int, action: fsm.Send) 
     color = WHITE if abs(cmd.mm) <= fsm.APPROACH_STEP_MM else BOX
     L = 0.8 * u
     layer.arrow((cx - dx * L, cy - dy * L), (cx + dx * L, cy + dy * L), color, layer.th(9))
-    layer.text(f"{abs(cmd.mm) // 10} cm", _label_centre(b, size, dx, dy), 0.28 * u * 2, color)
+    at, align = _label_at(b, size, dx)
+    layer.text(f"{abs(cmd.mm) // 10} cm", at, 0.5 * u, color, align=align)
 
 
 def draw_descend(layer: Layer, b: BlockGeometry, size: int, cmd: Translate) -> None:
@@ -285,17 +288,14 @@ def draw_grasp_level(layer: Layer, b: BlockGeometry, size: int, action: fsm.Gras
 
 
 def draw_release(layer: Layer, b: BlockGeometry, size: int, action: fsm.ReleaseHeld) -> None:
-    """Fingers opening above a box."""
+    """An object dropping into an open box."""
     cx, cy, u = _slot(b, size)
-    # The box: an open-topped outline.
-    layer.polygon([(cx - 0.6 * u, cy + 0.05 * u), (cx - 0.6 * u, cy + 0.5 * u),
-                   (cx + 0.6 * u, cy + 0.5 * u), (cx + 0.6 * u, cy + 0.05 * u)],
-                  BOX, filled=False, thickness=layer.th(6))
-    for k in (-1, 1):
-        layer.line((cx + k * 0.12 * u, cy - 0.95 * u), (cx + k * 0.5 * u, cy - 0.3 * u), BOX,
-                   layer.th(9))
-    layer.circle((cx, cy - 0.12 * u), 0.1 * u, OBJECT, -1)
-    layer.text("release", (cx, cy + 0.85 * u), 0.4 * u, BOX)
+    layer.polygon([(cx - 0.65 * u, cy - 0.1 * u), (cx - 0.65 * u, cy + 0.5 * u),
+                   (cx + 0.65 * u, cy + 0.5 * u), (cx + 0.65 * u, cy - 0.1 * u)],
+                  BOX, filled=False, thickness=layer.th(7))
+    layer.circle((cx, cy - 0.8 * u), 0.16 * u, OBJECT, -1)
+    layer.arrow((cx, cy - 0.6 * u), (cx, cy + 0.3 * u), BOX, layer.th(8))
+    layer.text("release", (cx, cy + 0.88 * u), 0.36 * u, BOX)
 
 
 def draw_unassigned(layer: Layer, b: BlockGeometry, size: int, action: fsm.Unassigned) -> None:

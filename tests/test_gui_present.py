@@ -1,0 +1,203 @@
+"""Presenters, the presentation shell, the demo script and the GUI commands."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import av
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from commander.fsm import FsmState, Substep
+from commander.gui.compositor import Compositor, TrialPhase, TrialView
+from commander.gui.config import GuiConfig, RecorderConfig
+from commander.gui.flicker import check_flicker
+from commander.gui.framelog import FrameLogWriter, read_framelog
+from commander.gui.presenters import (
+    PRESENTERS,
+    Presenter,
+    SoftwareVsyncPresenter,
+    create_presenter,
+    presenter_class,
+)
+from commander.gui.probe import ProbePresenter
+from commander.gui.recorder import RecorderPresenter
+from commander.gui.runner import DemoScript, GuiRunner, Scene, framelog_meta
+from commander.gui.sources import ReceiverSource, TestPattern
+
+CFG = GuiConfig(width=320, height=180)
+
+
+class RecordingSubject:
+    """A virtual-subject double: keeps what it was shown."""
+
+    def __init__(self) -> None:
+        self.frames: list[tuple[float, np.ndarray]] = []
+
+    def present(self, t_flip: float, luminance: np.ndarray) -> None:
+        self.frames.append((t_flip, np.array(luminance)))
+
+
+class DroppingDisplay(Presenter):
+    """A pacing double: frames listed in ``late`` miss their flip by one period."""
+
+    name = "dropping"
+    paces = True
+
+    def __init__(self, refresh: float, late: set[int]) -> None:
+        self.period, self.late, self.calls = 1 / refresh, late, 0
+
+    def present(self, frame: np.ndarray, t_flip: float, index: int) -> float:
+        self.calls += 1
+        return t_flip + (self.period if index in self.late else 0.0)
+
+
+def _scene(t: float) -> Scene:
+    return Scene(FsmState(), TrialView(0.0, TrialPhase.GAZE))
+
+
+def test_recorder_writes_lossless_frames_at_display_rate(tmp_path: Path) -> None:
+    comp = Compositor(CFG)
+    out = tmp_path / "rec.mkv"
+    frames = []
+    with RecorderPresenter(CFG, out, RecorderConfig(codec="libx264rgb")) as rec:
+        for k in [0, 1, 2, 4, 5, 6, 7, 9]:  # 3 and 8 were dropped
+            f = comp.compose(k / 64, None, FsmState(), TrialView(0.0, TrialPhase.GAZE))
+            frames.append(f)
+            rec.present(f, k / 64, k)
+    with av.open(str(out)) as c:
+        s = c.streams.video[0]
+        assert s.average_rate == 64
+        got = [(fr.to_ndarray(format="rgb24"), fr.time) for fr in c.decode(s)]
+    assert len(got) == len(frames)
+    for (img, _), want in zip(got, frames, strict=True):
+        np.testing.assert_array_equal(img, want)
+    times = np.array([t for _, t in got])
+    np.testing.assert_allclose(times * 64, [0, 1, 2, 4, 5, 6, 7, 9], atol=0.1)
+
+
+def test_ffv1_recorder_is_lossless_too(tmp_path: Path) -> None:
+    comp = Compositor(CFG)
+    f = comp.compose(0.1, TestPattern(lambda: 0).frame_at(0), FsmState(), TrialView())
+    out = tmp_path / "rec.mkv"
+    with RecorderPresenter(CFG, out, RecorderConfig(codec="ffv1")) as rec:
+        rec.present(f, 0.1, 0)
+    with av.open(str(out)) as c:
+        img = next(c.decode(video=0)).to_ndarray(format="rgb24")
+    np.testing.assert_array_equal(img, f)
+
+
+def test_recorder_refuses_bad_frames(tmp_path: Path) -> None:
+    with RecorderPresenter(CFG, tmp_path / "r.mkv") as rec:
+        with pytest.raises(ValueError, match="uint8"):
+            rec.present(np.zeros((10, 10, 3), np.uint8), 0.0, 0)
+        rec.present(np.zeros((180, 320, 3), np.uint8), 0.0, 0)
+        with pytest.raises(ValueError, match="does not increase"):
+            rec.present(np.zeros((180, 320, 3), np.uint8), 0.0, 0)
+
+
+def test_runner_logs_real_flip_times_and_feeds_the_probe(tmp_path: Path) -> None:
+    comp = Compositor(CFG)
+    subject = RecordingSubject()
+    late = {10, 40, 80}
+    display = DroppingDisplay(64.0, late)
+    log_path = tmp_path / "x.framelog.csv"
+    with FrameLogWriter(log_path, framelog_meta(comp, "test")) as w:
+        runner = GuiRunner(comp, [ProbePresenter(CFG, subject), display], w, t0=5.0)
+        runner.run(_scene, None, 64 * 4)
+    log = read_framelog(log_path)
+    report = check_flicker(log)
+    assert report.dropped_frames == len(late) and report.ok
+    # The probe saw every presented frame at its real flip time, measured from pixels.
+    assert len(subject.frames) == len(log) == display.calls
+    np.testing.assert_allclose([t for t, _ in subject.frames], log.t_flip)
+    np.testing.assert_allclose(np.array([lum for _, lum in subject.frames]), log.luminance,
+                               atol=1e-6)
+    # The frame numbers skip the missed flips.
+    assert np.count_nonzero(np.diff(log.frame) == 2) == len(late)
+
+
+def test_software_vsync_counts_missed_deadlines() -> None:
+    now = [0.0]
+    slept: list[float] = []
+
+    def sleep(dt: float) -> None:
+        slept.append(dt)
+        now[0] += dt
+
+    v = SoftwareVsyncPresenter(50.0, clock=lambda: now[0], sleep=sleep)
+    frame = np.zeros((2, 2, 3), np.uint8)
+    assert v.present(frame, 0.02, 0) == pytest.approx(0.02)  # on time: waits for the flip
+    now[0] = 0.065  # composing took too long: the 0.04 and 0.06 flips are missed
+    assert v.present(frame, 0.04, 1) == pytest.approx(0.08)
+    assert v.dropped_frames == 2
+
+
+def test_registry_imports_lazily_and_names_what_is_missing() -> None:
+    assert set(PRESENTERS) == {"window", "recorder", "probe", "headless"}
+    assert presenter_class("probe") is ProbePresenter
+    assert isinstance(create_presenter("headless", 60.0), SoftwareVsyncPresenter)
+    with pytest.raises(KeyError, match="known: headless, probe, recorder, window"):
+        presenter_class("hologram")
+
+
+def test_pipeline_with_a_receiver_shaped_source() -> None:
+    class Decoded:
+        def __init__(self, rgb: np.ndarray) -> None:
+            self.rgb = rgb
+
+    class FakeReceiver:
+        stale = True
+
+        def __init__(self) -> None:
+            self.frame = Decoded(np.full((480, 640, 3), 200, np.uint8))
+
+        def latest(self) -> Decoded:
+            return self.frame
+
+    src = ReceiverSource(FakeReceiver())
+    assert src.latest() is not None and src.status() == "video stale"
+    comp = Compositor(CFG)
+    f = comp.compose(0.0, src.latest(), FsmState(), TrialView(), src.status())
+    assert f.shape == (180, 320, 3)
+
+
+def test_demo_script_visits_every_substep_with_trial_phases() -> None:
+    d = DemoScript(trial_s=5.0, t_start=100.0)
+    assert set(d.substeps) == set(Substep)
+    s = d.scene(100.2)
+    assert s.trial.phase is TrialPhase.ONSET and s.trial.onset == 100.0
+    assert d.scene(102.0).trial.phase is TrialPhase.GAZE
+    res = d.scene(104.5).trial
+    assert res.phase is TrialPhase.RESULT and res.decided == 3
+    assert d.scene(105.1).trial.onset == pytest.approx(105.0)
+    # A "no control" trial shows "-" and no ring.
+    assert d.scene(109.5).trial.caption() == "-"
+    # The cycle repeats.
+    assert d.scene(100.2 + d.cycle_s).state == s.state
+
+
+def test_cli_fsm_diagram_check_flicker_and_gui_record(tmp_path: Path) -> None:
+    from shared.cli import app
+
+    cli = CliRunner()
+    r = cli.invoke(app, ["fsm-diagram", "--fenced"])
+    assert r.exit_code == 0 and r.stdout.startswith("```mermaid\nstateDiagram-v2")
+    out = tmp_path / "demo.mkv"
+    r = cli.invoke(app, ["gui-record", "--seconds", "2", "--refresh", "60", "--out", str(out),
+                         "--width", "320", "--height", "180", "--trial-s", "1", "--no-live"])
+    assert r.exit_code == 0, r.output
+    log_path = tmp_path / "demo.framelog.csv"
+    assert out.stat().st_size > 0 and log_path.exists()
+    with av.open(str(out)) as c:
+        assert sum(1 for _ in c.decode(video=0)) == 120
+    r = cli.invoke(app, ["check-flicker", str(log_path), "--json"])
+    assert r.exit_code == 0, r.output
+    report = json.loads(r.stdout.strip().splitlines()[-1])
+    assert report["n_frames"] == 120 and report["refresh_hz"] == pytest.approx(60.0)
+    bad = tmp_path / "bad.csv"
+    bad.write_text("nonsense\n")
+    r = cli.invoke(app, ["check-flicker", str(bad)])
+    assert r.exit_code == 2 and "not a telegrasp frame log" in r.output
