@@ -100,10 +100,10 @@ POSTURES: Final[Mapping[Posture, PostureSpec]] = {
     ),
     Posture.ENVELOPE: PostureSpec(
         spread=(0.0, 0.0),
-        open_shape={f: (-0.6, 0.1, 0.1) for f in FINGERS},
-        close_velocity={f: (1.2, 0.6, 0.4) for f in FINGERS},
+        open_shape={f: (-0.7, 0.2, 0.2) for f in FINGERS},
+        close_velocity={f: (1.2, 0.9, 0.7) for f in FINGERS},
         torque_share={"f1": 1.0, "f2": 1.0, "thumb": 2.0},
-        grip_synergy=None,
+        grip_synergy=(1.0, 0.75, 0.58),
     ),
 }
 

@@ -199,7 +199,9 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
                 else:
                     where.append(str(part))
             field = ".".join(where) or "(top level)"
-            lines.append(f"  {field}: {err['msg']} (got {err.get('input')!r})")
+            value = err.get("input")
+            shown = "" if isinstance(value, dict) else f" (got {value!r})"
+            lines.append(f"  {field}: {err['msg']}{shown}")
         raise ScenarioError(f"invalid scenario {source}:\n" + "\n".join(lines)) from None
 
 

@@ -66,6 +66,9 @@ REASONS: dict[str, str] = {
 }
 
 _AXIS = {"x": 0, "y": 1, "z": 2}
+#: Collision group bit of the robot's links (Bullet uses 1 for dynamic and 2 for
+#: static bodies by default).
+_ROBOT_GROUP = 0x40
 _LASER_RGBA = (1.0, 0.05, 0.05, 1.0)
 
 
@@ -178,8 +181,9 @@ class Simulation:
         )
         self._index_joints()
         for link in range(-1, p.getNumJoints(self.robot, physicsClientId=c)):
-            # Robot links in collision group 2 so the laser ray can skip them.
-            p.setCollisionFilterGroupMask(self.robot, link, 2, 0xFFFF, physicsClientId=c)
+            # Robot links in their own collision group so the laser ray can skip them.
+            p.setCollisionFilterGroupMask(self.robot, link, _ROBOT_GROUP, 0xFFFF,
+                                          physicsClientId=c)
         for link in self._finger_links:
             p.changeDynamics(self.robot, link, lateralFriction=FINGER_FRICTION,
                              frictionAnchor=1, physicsClientId=c)
@@ -600,6 +604,33 @@ class Simulation:
             self.robot, joints, p.POSITION_CONTROL, targetPositions=targets, forces=forces,
             physicsClientId=self._cid)
 
+    def _close_finger(self, finger: str, spec: PostureSpec, q0: NDArray[np.float64]) -> None:
+        """One step of the guarded close for ``finger`` (soft, toward first contact).
+
+        The proximal joint closes at the posture's velocity with the guard
+        torque; with a synergy the other joints follow it stiffly by the
+        posture's velocity ratios, so the finger's shape (a vertical pad in the
+        parallel posture) is exact when it touches and the contact is
+        face-on rather than on an edge.
+        """
+        joints = self._flex[finger]
+        vel = spec.close_velocity[finger]
+        guard = self._guard(spec, finger)
+        if spec.grip_synergy is None or abs(vel[0]) < 1e-9:
+            p.setJointMotorControlArray(
+                self.robot, joints, p.VELOCITY_CONTROL, targetVelocities=list(vel),
+                forces=[guard] * 3, physicsClientId=self._cid)
+            return
+        q_prox = self._hand_joint_q(joints[:1])[0]
+        moved = q_prox - q0[0]
+        targets = [float(np.clip(q0[k] + vel[k] / vel[0] * moved, *FLEX_LIMITS[k]))
+                   for k in (1, 2)]
+        p.setJointMotorControl2(self.robot, joints[0], p.VELOCITY_CONTROL,
+                                targetVelocity=vel[0], force=guard, physicsClientId=self._cid)
+        p.setJointMotorControlArray(
+            self.robot, joints[1:], p.POSITION_CONTROL, targetPositions=targets,
+            forces=[self._effort[finger]] * 2, physicsClientId=self._cid)
+
     def _guard(self, spec: PostureSpec, finger: str) -> float:
         """Guarded-close torque of ``finger``: the thumb opposing two fingers gets more."""
         share = spec.torque_share.get(finger, 1.0)
@@ -862,6 +893,7 @@ class Simulation:
         t0 = self.time
         still = {f: 0 for f in spec.active}
         prev_q = {f: self._hand_joint_q(self._flex[f]) for f in spec.active}
+        start_q = {f: q.copy() for f, q in prev_q.items()}
         while True:
             contacts = self._finger_contacts()
             at_limit = {}
@@ -879,10 +911,7 @@ class Simulation:
             self._hold_spread(spec)
             for f, act in actions.items():
                 if act is FingerAction.CLOSE:
-                    p.setJointMotorControlArray(
-                        self.robot, self._flex[f], p.VELOCITY_CONTROL,
-                        targetVelocities=list(spec.close_velocity[f]),
-                        forces=[self._guard(spec, f)] * 3, physicsClientId=self._cid)
+                    self._close_finger(f, spec, start_q[f])
                     held_at.pop(f, None)
                 else:
                     q_hold = held_at.setdefault(f, self._hand_joint_q(self._flex[f]).tolist())
@@ -1019,7 +1048,8 @@ class Simulation:
         # The laser sits at the palm centre and points along the gripper axis.
         palm_bottom = gc[2] + GRASP_CENTRE_DEPTH - PALM_SIZE[2] - 0.001
         hit = p.rayTest([gc[0], gc[1], palm_bottom], [gc[0], gc[1], -0.5],
-                        collisionFilterMask=1, physicsClientId=self._cid)[0]
+                        collisionFilterMask=0xFFFF & ~_ROBOT_GROUP,
+                        physicsClientId=self._cid)[0]
         if hit[0] >= 0:
             self.laser_point = tuple(float(v) for v in hit[3])  # type: ignore[assignment]
             where = [hit[3][0], hit[3][1], hit[3][2] + 0.001]

@@ -1,0 +1,143 @@
+"""Translate, refusals and stop, in simulated time."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from executor.interface import Outcome
+from executor.robot.config import RobotConfig
+from executor.robot.scenario import Scenario
+from executor.robot.sim import REASONS, Simulation
+from protocol.commands import Axis, Grasp, Posture, Release, Stop, Translate
+
+
+@pytest.fixture()
+def sim():
+    with Simulation(RobotConfig(), Scenario()) as s:
+        yield s
+
+
+def _pos(sim: Simulation) -> np.ndarray:
+    st = sim.state()
+    return np.array([st.x_mm, st.y_mm, st.z_mm])
+
+
+def test_start_pose_is_above_the_table_centre_pointing_down(sim):
+    assert _pos(sim) == pytest.approx([0, 0, 200], abs=0.5)
+    _, orn = sim.grasp_centre_pose()
+    assert abs(orn[3]) == pytest.approx(1.0, abs=1e-4)  # hand frame = table frame: down
+    assert sim.laser_point is not None and sim.laser_point[2] == pytest.approx(0.0, abs=1e-3)
+
+
+@pytest.mark.parametrize("axis", list(Axis))
+@pytest.mark.parametrize("mm", [50, 100, -50, -100])
+def test_moves_end_within_2mm_in_under_1s(sim, axis, mm):
+    start = _pos(sim)
+    target = start.copy()
+    target[list(Axis).index(axis)] += mm
+    got: list[Outcome] = []
+    assert sim.start(Translate(axis, mm), got.append) is None
+    assert sim.state().busy
+    t0 = sim.time
+    path = []
+    while not got and sim.time - t0 < 2.0:
+        sim.step()
+        path.append(sim.grasp_centre() * 1000)
+    assert got == [got[0]] and got[0].ok, got
+    assert sim.time - t0 < 1.0
+    assert np.linalg.norm(_pos(sim) - target) < 2.0
+    # Straight line: every sample lies within 2 mm of the segment start -> target.
+    d = (target - start) / np.linalg.norm(target - start)
+    for pt in path:
+        off = (pt - start) - np.dot(pt - start, d) * d
+        assert np.linalg.norm(off) < 2.0
+    _, orn = sim.grasp_centre_pose()
+    assert abs(orn[3]) == pytest.approx(1.0, abs=1e-3)  # orientation held downward
+
+
+def _assert_still(sim: Simulation, refusal: str, command) -> None:
+    before = _pos(sim)
+    called: list[Outcome] = []
+    assert sim.start(command, called.append) == refusal
+    assert refusal in REASONS
+    assert not sim.state().busy
+    sim.run_for(0.5)
+    assert np.linalg.norm(_pos(sim) - before) < 0.2
+    assert called == []
+
+
+def test_target_outside_the_workspace_is_refused_and_the_arm_stays(sim):
+    # 200 + 100 + 100 = 400 is inside (z max 420); one more 100 is not.
+    for _ in range(2):
+        sim.start(Translate(Axis.Z, 100))
+        sim.run_until_idle()
+    _assert_still(sim, "WORKSPACE", Translate(Axis.Z, 100))
+
+
+def test_unreachable_target_is_refused_with_ik_miss():
+    # A workspace that extends beyond the arm's reach: the box check passes,
+    # inverse kinematics does not.
+    cfg = RobotConfig(workspace_max_mm=(700, 250, 420), start_mm=(450, 0, 200))
+    with Simulation(cfg, Scenario()) as sim:
+        _assert_still(sim, "IK_MISS", Translate(Axis.X, 100))
+
+
+def test_busy_while_moving_and_stop_halts_at_once(sim):
+    got: list[Outcome] = []
+    assert sim.start(Translate(Axis.X, 100), got.append) is None
+    sim.run_for(0.3)
+    assert sim.start(Translate(Axis.Y, 50)) == "BUSY"
+    assert sim.start(Grasp(Posture.PINCH, 1)) == "BUSY"
+    stopped: list[Outcome] = []
+    assert sim.start(Stop(), stopped.append) is None
+    assert stopped == [Outcome(True, None, "stopped")]
+    assert got and got[0].reason == "STOPPED"
+    assert not sim.state().busy
+    at_stop = sim.grasp_centre() * 1000
+    sim.run_for(0.5)
+    # The arm was moving at about 0.2 m/s; it halts within a few mm and stays.
+    assert np.linalg.norm(sim.grasp_centre() * 1000 - at_stop) < 8.0
+    still = sim.grasp_centre() * 1000
+    sim.run_for(0.5)
+    assert np.linalg.norm(sim.grasp_centre() * 1000 - still) < 0.3
+    # After a stop, the next translate is measured from where the arm is.
+    assert sim.start(Translate(Axis.Y, 50)) is None
+    sim.run_until_idle()
+    assert sim.state().y_mm == pytest.approx(50, abs=2)
+
+
+def test_stop_when_idle_is_accepted(sim):
+    got: list[Outcome] = []
+    assert sim.start(Stop(), got.append) is None
+    assert got == [Outcome(True, None, "stopped")]
+
+
+def test_release_changes_the_posture(sim):
+    got: list[Outcome] = []
+    assert sim.start(Release(Posture.PARALLEL), got.append) is None
+    assert sim.run_until_idle(3.0)
+    assert got[0].ok and sim.state().posture is Posture.PARALLEL and sim.state().grip == 0
+
+
+def test_periodic_hook_runs_at_its_rate_in_sim_time(sim):
+    calls: list[float] = []
+    sim.add_periodic(30.0, lambda cid, t: calls.append(t))
+    sim.run_for(1.0)
+    assert 29 <= len(calls) <= 31
+    assert np.diff(calls) == pytest.approx(np.full(len(calls) - 1, 1 / 30), abs=1 / 240 + 1e-9)
+
+
+def test_laser_dot_follows_the_gripper_onto_an_object():
+    from executor.robot.config import SCENARIO_DIR
+    from executor.robot.scenario import load_scenario
+
+    scene = load_scenario(SCENARIO_DIR / "default.toml").only("cube", (0, 0))
+    with Simulation(RobotConfig(), scene) as sim:
+        sim.run_for(0.2)
+        assert sim.laser_point[2] == pytest.approx(0.050, abs=2e-3)  # cube top
+        sim.start(Translate(Axis.X, 100))
+        sim.run_until_idle()
+        sim.run_for(0.05)
+        assert sim.laser_point[:2] == pytest.approx((0.1, 0.0), abs=2e-3)
+        assert sim.laser_point[2] == pytest.approx(0.0, abs=2e-3)  # table
