@@ -140,6 +140,62 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         typer.echo(f"wrote {out} ({recorder.frames} frames) and {_framelog_path(out)}")
         typer.echo(format_report(report))
 
+    @app.command("gui-show")
+    def gui_show(
+        seconds: float = typer.Option(60.0, min=0.1, help="How long to show, s."),
+        refresh: float = typer.Option(64.0, min=30, max=360,
+                                      help="The display's refresh rate, Hz (set it to match)."),
+        width: int = typer.Option(1920, help="Canvas width, px."),
+        height: int = typer.Option(1080, help="Canvas height, px."),
+        fullscreen: bool = typer.Option(False, help="Cover the whole screen."),
+        trial_s: float = typer.Option(5.0, min=1.0, help="Length of one scripted trial, s."),
+        executor: str = typer.Option(
+            "127.0.0.1:47800", help="Executor command HOST:PORT (its video is on PORT+1)."
+        ),
+        video: str | None = typer.Option(None, help="Video stream tcp://HOST:PORT (overrides)."),
+        live: bool = typer.Option(True, help="Try the executor's live stream first."),
+        log_file: Path | None = typer.Option(None, "--log", help="Write the frame log here."),  # noqa: B008
+    ) -> None:
+        """Show the scripted substep cycle in a vsync-locked window (needs the 'display' extra).
+
+        Over the executor's live stream when reachable, else the test pattern.
+        Escape or closing the window stops it. Reports dropped frames.
+        """
+        from commander.gui.compositor import Compositor
+        from commander.gui.config import GuiConfig, load_block_layout
+        from commander.gui.flicker import check_flicker, format_report
+        from commander.gui.framelog import FrameLogWriter, read_framelog
+        from commander.gui.presenters import PresenterUnavailable, create_presenter
+        from commander.gui.runner import DemoScript, GuiRunner, framelog_meta
+        from commander.gui.sources import ReceiverSource, TestPattern
+
+        cfg = GuiConfig(width=width, height=height, refresh_hz=refresh, blocks=load_block_layout())
+        try:
+            window = create_presenter("window", cfg, fullscreen=fullscreen)
+        except PresenterUnavailable as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2) from None
+        comp = Compositor(cfg)
+        comp.prepare()
+        receiver = _open_live_source(executor, video, 1.0) if live else None
+        t0 = time.perf_counter() + 0.2
+        logw = FrameLogWriter(log_file, framelog_meta(comp, "window")) if log_file else None
+        runner = GuiRunner(comp, [window], logw, t0=t0)
+        source: Any = ReceiverSource(receiver) if receiver is not None else \
+            TestPattern(lambda: runner.next_flip)
+        try:
+            runner.run(DemoScript(trial_s=trial_s, t_start=t0).scene, source,
+                       int(round(seconds * refresh)))
+        finally:
+            window.close()
+            if logw is not None:
+                logw.close()
+            if receiver is not None:
+                receiver.close()
+        typer.echo(f"presented {runner.presented} frames, dropped {window.dropped_frames}")
+        if log_file is not None:
+            typer.echo(format_report(check_flicker(read_framelog(log_file))))
+
     @app.command("gui-snapshots")
     def gui_snapshots(
         out: Path = typer.Option(Path("docs/img"), help="Folder for substep_<name>.png."),  # noqa: B008

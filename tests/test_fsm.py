@@ -217,3 +217,17 @@ def test_diagram_is_generated_from_the_tables() -> None:
         if target is not substep:
             assert f"{substep.value} --> {target.value} :" in text
     assert "reply failed" in text
+
+
+def test_readme_diagram_is_the_generated_one() -> None:
+    """If the README shows the substep diagram, it is exactly `telegrasp fsm-diagram`'s."""
+    from pathlib import Path
+
+    readme = Path(__file__).resolve().parents[1] / "README.md"
+    text = readme.read_text(encoding="utf-8") if readme.exists() else ""
+    start = text.find("```mermaid\nstateDiagram-v2")
+    if start < 0:
+        pytest.skip("README.md has no substep state diagram yet")
+    body = text[start + len("```mermaid\n"):]
+    body = body[: body.index("```")]
+    assert body == fsm.mermaid_diagram(), "regenerate it: telegrasp fsm-diagram --fenced"

@@ -146,6 +146,7 @@ class SubjectLoad:
 
         self.subject = make_subject(PAPER, PopulationConfig(), seed=0, subject=0, t0=t0)
         self.subject.look_at(2, t0)
+        self.t0 = t0
         self.chunk_s = chunk_s
         self.samples = 0
         self._lock = threading.Lock()
@@ -183,8 +184,10 @@ def deadline_run(width: int, height: int, seconds: float, refresh_hz: float = 64
     comp = Compositor(cfg)
     comp.prepare()
     decoder = DecoderLoad(encode_test_clip()) if with_load else None
+    subject = SubjectLoad(time.perf_counter()) if with_load else None
+    # The first flip a little after everything is built (building the subject
+    # takes a while; that is start-up, not a missed frame).
     t0 = time.perf_counter() + 0.2
-    subject = SubjectLoad(t0) if with_load else None
     vsync = SoftwareVsyncPresenter(refresh_hz)
     presenters: list[Any] = [vsync]
     if subject is not None:

@@ -85,7 +85,7 @@ class TrialView:
         """The indicator's trial text: "on", "ing", "3", "-" or ""."""
         if self.phase is TrialPhase.RESULT:
             return "-" if self.decided is None else str(self.decided)
-        return self.phase.value
+        return str(self.phase.value)
 
 
 def block_luminance(layout: CanvasLayout, t_flip: float, onset: float) -> np.ndarray:

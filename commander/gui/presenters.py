@@ -72,6 +72,11 @@ class Presenter(abc.ABC):
         """Frames this presenter missed (pacing presenters); 0 otherwise."""
         return 0
 
+    @property
+    def closed(self) -> bool:
+        """True when the presenter can show no more (its window was closed)."""
+        return False
+
     def close(self) -> None:  # noqa: B027 - optional hook
         """Release windows, files, threads."""
 

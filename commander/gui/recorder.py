@@ -95,7 +95,8 @@ class RecorderPresenter(Presenter):
                 item = self._queue.get()
                 if item is _STOP:
                     break
-                frame, pts = item  # type: ignore[misc]
+                assert isinstance(item, tuple)
+                frame, pts = item
                 vf = av.VideoFrame.from_ndarray(frame, format="rgb24")
                 vf.pts, vf.time_base = pts, tb
                 for packet in self._stream.encode(vf):

@@ -139,9 +139,10 @@ class GuiRunner:
 
     def run(self, scene_at: Callable[[float], Scene], source: FrameSource | None,
             n_frames: int, progress: Callable[[int], None] | None = None) -> list[float]:
-        """Present until ``n_frames`` display frames have elapsed; returns compose times (s)."""
+        """Present until ``n_frames`` display frames have elapsed (or the pacing
+        presenter is closed, e.g. its window); returns compose times (s)."""
         times = []
-        while self._k < n_frames:
+        while self._k < n_frames and not (self.pacing is not None and self.pacing.closed):
             t = self._next
             video = source.latest() if source is not None else None
             before = self._k

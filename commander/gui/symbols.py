@@ -97,7 +97,7 @@ class Layer:
         """A line thickness of ``base`` px at 1080p, scaled, at least 1."""
         return max(1, int(round(base * self.scale)))
 
-    def _both(self, draw: Callable[[np.ndarray, RGB, int], None], color: RGB, thickness: int,
+    def _both(self, draw: Callable[[np.ndarray, RGB, int], object], color: RGB, thickness: int,
               outline: bool = True) -> None:
         """Draw with ``draw(img, colour, thickness)`` into mask and image, outlined."""
         layers: list[tuple[int, RGB]] = []  # (thickness, colour) for the image, in order

@@ -1,0 +1,120 @@
+"""The window presenter: composited frames on a screen for a person (pygame).
+
+Optional: needs the ``display`` extra (``pip install 'telegrasp[display]'``,
+i.e. pygame 2); the opencv-python-headless wheel has no windows.
+
+Timing: the window is created with ``vsync=1`` (SDL renderer, ``SCALED``), so
+``pygame.display.flip()`` returns when the frame has been swapped in at the
+display's refresh; the time read right after it is the frame's flip time.  A
+flip interval of about two or more refresh periods is a dropped frame and is
+counted.  Where the driver offers no vsync (SDL's ``dummy`` driver in tests and
+CI, some remote desktops) the presenter says so in the log and paces the
+frames itself by sleeping until each target time; flip times are then those
+targets, not the display's.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import time
+from typing import Callable
+
+import numpy as np
+
+from commander.gui.config import GuiConfig
+from commander.gui.presenters import Presenter
+
+try:
+    os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+    import pygame
+except ImportError as exc:  # raised as PresenterUnavailable by the registry
+    raise ImportError("the window presenter needs pygame (extra 'display')", name="pygame") \
+        from exc
+
+log = logging.getLogger(__name__)
+
+
+class WindowPresenter(Presenter):
+    """A (fullscreen) window showing each frame at the next vertical blank.
+
+    Parameters
+    ----------
+    config : GuiConfig
+        Canvas size and refresh rate (the window has the canvas's size).
+    fullscreen : bool
+        Cover the whole screen (set the desktop to ``refresh_hz`` first).
+    clock, sleep : callable
+        Monotonic clock and sleep.
+    """
+
+    name = "window"
+    paces = True
+
+    def __init__(self, config: GuiConfig, fullscreen: bool = False,
+                 clock: Callable[[], float] = time.perf_counter,
+                 sleep: Callable[[float], None] = time.sleep) -> None:
+        self.size = (config.width, config.height)
+        self.period = 1.0 / config.refresh_hz
+        self._clock, self._sleep = clock, sleep
+        pygame.display.init()
+        flags = pygame.SCALED | (pygame.FULLSCREEN if fullscreen else 0)
+        try:
+            self.screen = pygame.display.set_mode(self.size, flags, vsync=1)
+            self.vsync = pygame.display.get_driver() != "dummy"
+        except pygame.error as exc:
+            log.warning("no vsync on this display (%s): frames are paced in software", exc)
+            self.screen = pygame.display.set_mode(self.size, flags)
+            self.vsync = False
+        if not self.vsync:
+            log.warning("display driver %r has no vsync: flip times are software-paced targets",
+                        pygame.display.get_driver())
+        pygame.display.set_caption("telegrasp")
+        self._last: float | None = None
+        self._dropped = 0
+        self._closed = False
+
+    @property
+    def dropped_frames(self) -> int:
+        return self._dropped
+
+    @property
+    def closed(self) -> bool:
+        """True once the person closed the window or pressed Escape."""
+        return self._closed
+
+    def present(self, frame: np.ndarray, t_flip: float, index: int) -> float:
+        if frame.shape != (self.size[1], self.size[0], 3):
+            raise ValueError(f"frame must be {self.size[1]}x{self.size[0]}x3, got {frame.shape}")
+        surface = pygame.image.frombuffer(np.ascontiguousarray(frame).data, self.size, "RGB")
+        self.screen.blit(surface, (0, 0))
+        if not self.vsync:
+            wait = t_flip - self._clock()
+            if wait > 0:
+                self._sleep(wait)
+        pygame.display.flip()
+        now = self._clock()
+        if not self.vsync:
+            # Software pacing: on the target's grid, like SoftwareVsyncPresenter.
+            late = now - t_flip
+            now = t_flip if late < 0.5 * self.period else \
+                t_flip + math.ceil(late / self.period) * self.period
+        if self._last is not None:
+            gap = int(round((now - self._last) / self.period)) - 1
+            self._dropped += max(0, gap)
+        self._last = now
+        for event in pygame.event.get():
+            if event.type == pygame.QUIT or (
+                event.type == pygame.KEYDOWN and event.key == pygame.K_ESCAPE
+            ):
+                self._closed = True
+        return now
+
+    def screen_pixels(self) -> np.ndarray:
+        """What the window shows now, ``(H, W, 3)`` uint8 RGB (for tests)."""
+        return np.transpose(pygame.surfarray.array3d(self.screen), (1, 0, 2)).copy()
+
+    def close(self) -> None:
+        """Close the window."""
+        pygame.display.quit()
