@@ -201,3 +201,69 @@ def test_cli_fsm_diagram_check_flicker_and_gui_record(tmp_path: Path) -> None:
     bad.write_text("nonsense\n")
     r = cli.invoke(app, ["check-flicker", str(bad)])
     assert r.exit_code == 2 and "not a telegrasp frame log" in r.output
+
+
+def test_gui_record_over_the_live_stream(tmp_path: Path) -> None:
+    """With an executor's stream reachable, the recording shows its video, paced in real time."""
+    import threading
+    import time
+
+    pytest.importorskip("executor.video.server")
+    from executor.video.config import VideoConfig
+    from executor.video.encoder import EncoderThread
+    from executor.video.server import TsServer
+    from shared.cli import app
+
+    config = VideoConfig()
+    encoder = EncoderThread(config)
+    server = TsServer(config, "127.0.0.1", 0, on_join=encoder.request_keyframe)
+    encoder.add_sink(server)
+    encoder.start()
+    server.start()
+    green = np.zeros((480, 640, 3), np.uint8)
+    green[..., 1] = 220
+    stop = threading.Event()
+
+    def feed() -> None:
+        while not stop.wait(1 / 30):
+            encoder.submit(green, time.time())
+
+    feeder = threading.Thread(target=feed, name="video-test-feeder")
+    feeder.start()
+    out = tmp_path / "live.mkv"
+    try:
+        r = CliRunner().invoke(app, [
+            "gui-record", "--seconds", "1", "--refresh", "60", "--out", str(out),
+            "--width", "320", "--height", "180", "--video", f"127.0.0.1:{server.address[1]}",
+            "--wait-s", "5"])
+    finally:
+        stop.set()
+        feeder.join()
+        encoder.close()
+        server.close()
+    assert r.exit_code == 0, r.output
+    assert "live stream" in r.output
+    with av.open(str(out)) as c:
+        last = list(c.decode(video=0))[-1].to_ndarray(format="rgb24")
+    # Middle of the canvas, between the blocks: the (dimmed) green video.
+    r_, g_, b_ = last[90, 160].astype(int)
+    assert g_ > 120 and r_ < 60 and b_ < 60, last[90, 160]
+
+
+def test_probe_drives_the_virtual_subject_to_the_attended_frequency() -> None:
+    """Frames composited by the GUI, measured by the probe, evoke SSVEP at the attended block."""
+    pytest.importorskip("commander.virtual.subject")
+    from commander.virtual.config import PAPER, PopulationConfig
+    from commander.virtual.subject import make_subject
+
+    subject = make_subject(PAPER, PopulationConfig(), seed=3, subject=0, t0=0.0)
+    subject.look_at(2, 0.0)  # block 3 (index 2): 7 Hz
+    comp = Compositor(CFG)
+    runner = GuiRunner(comp, [ProbePresenter(CFG, subject)], t0=0.0)
+    runner.run(_scene, None, 64 * 8)
+    data, ts = subject.generate(7.9)
+    x = data[:, ts >= 1.0]  # after the response has built up
+    spec = np.abs(np.fft.rfft(x - x.mean(axis=1, keepdims=True), axis=1)).mean(axis=0)
+    freqs = np.fft.rfftfreq(x.shape[1], 1 / subject.rate)
+    amp = {f: spec[np.argmin(np.abs(freqs - f))] for f in (5.0, 6.0, 7.0, 8.0, 9.0, 11.0)}
+    assert max(amp, key=amp.get) == 7.0, amp
