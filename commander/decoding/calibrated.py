@@ -173,8 +173,8 @@ class TDCADecoder(_LengthFitted):
     name = "tdca"
     phase_locked = True
 
-    def __init__(self, freqs, rate: float, n_delays: int = 3, n_components: int = 4,
-                 n_harmonics: int = 5, n_bands: int = 3) -> None:
+    def __init__(self, freqs, rate: float, n_delays: int = 2, n_components: int = 3,
+                 n_harmonics: int = 5, n_bands: int = 5) -> None:
         super().__init__(freqs, rate)
         self.n_delays = int(n_delays)
         self.n_components = int(n_components)

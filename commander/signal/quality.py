@@ -79,8 +79,11 @@ def check_window(data: np.ndarray, timestamps: np.ndarray, ch_names: tuple[str, 
         flag(np.abs(clean).max(axis=1) >= config.saturation_v, "saturated channels")
         hi = clean.max(axis=1, keepdims=True)
         lo = clean.min(axis=1, keepdims=True)
-        stuck = np.maximum((clean == hi).mean(axis=1), (clean == lo).mean(axis=1))
-        flag((stuck >= config.clip_fraction) & (ptp >= config.flat_ptp_v), "clipped channels")
+        # clipping = many samples at exactly the extreme value; at least 4 of them, so two
+        # equal float32 samples in a short chunk are not taken for it
+        stuck = np.maximum((clean == hi).sum(axis=1), (clean == lo).sum(axis=1))
+        need = max(4.0, config.clip_fraction * data.shape[1])
+        flag((stuck >= need) & (ptp >= config.flat_ptp_v), "clipped channels")
         if timestamps.size >= 2 and timestamps[-1] > timestamps[0]:
             measured = (timestamps.size - 1) / (timestamps[-1] - timestamps[0])
             if abs(measured - rate) > config.rate_tolerance * rate:

@@ -21,7 +21,7 @@ class PopulationConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     ssvep_uv: float = Field(
-        4.5, gt=0, description="Median amplitude of the fundamental response at 15 Hz on the "
+        5.0, gt=0, description="Median amplitude of the fundamental response at 15 Hz on the "
         "best channel, microvolts (amplitude scales with f^-exponent/2, like the background)."
     )
     ssvep_sd_db: float = Field(
@@ -30,6 +30,10 @@ class PopulationConfig(BaseModel):
     trial_gain_sd_db: float = Field(
         5.0, ge=0, description="Attention fluctuation: response gain spread between gaze "
         "periods, dB (1 SD), drawn at each look_at."
+    )
+    buildup_s: float = Field(
+        0.25, ge=0, description="Time constant of the response build-up after the gaze lands "
+        "on a block, seconds (attention and the steady state take time to settle)."
     )
     freq_gain_sd_db: float = Field(
         2.0, ge=0, description="Per-subject, per-frequency gain spread, dB (1 SD)."
@@ -108,9 +112,9 @@ PAPER = PresetConfig(
     phase_locked=True,
     gaze_s=5.0,
     gaze_shift_s=0.0,  # the cue shows the target before the gaze onset
-    window_start_s=0.0,
+    window_start_s=0.15,  # onset + visual latency: the response to the restarted phase
     trials_per_class=2,
-    sessions=5,
+    sessions=6,  # 72 gaze trials: leave-one-block-out trains on 60, one calibration session
 )
 
 EXO = PresetConfig(

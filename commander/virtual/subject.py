@@ -132,7 +132,13 @@ class VirtualSubject:
         self.rate = float(preset.rate)
         self.n_blocks = len(preset.freqs)
         self.n_channels = len(preset.ch_names)
+        # one stream per process, each drawn sample-major, so the EEG is the same whatever
+        # the chunking
         self._rng = np.random.default_rng([seed, 1])
+        self._rng_ap = np.random.default_rng([seed, 2])
+        self._rng_al = np.random.default_rng([seed, 3])
+        self._rng_art = np.random.default_rng([seed, 4])
+        self._rng_att = np.random.default_rng([seed, 5])
         self._n_next = 0  # index of the next sample
         self.t0 = float(t0)
         nb = neighbours or {b: tuple(x for x in (b - 1, b + 1) if 0 <= x < self.n_blocks)
@@ -162,6 +168,8 @@ class VirtualSubject:
         self._line_phase = self._rng.uniform(0, 2 * np.pi)
         self._line_ch = 1 + 0.3 * self._rng.standard_normal(self.n_channels)
         self._carry = np.zeros((self.n_channels, 0))  # artefact tails for later samples
+        self._next_art = (int(self._rng_art.exponential(self.rate / pop.artefact_rate_hz))
+                          if pop.artefact_rate_hz > 0 else 0)
         # warm the FIR state so the first second is stationary
         self._warm()
 
@@ -190,7 +198,7 @@ class VirtualSubject:
             raise ValueError(f"block {block} is not 0..{self.n_blocks - 1}")
         self._gt.append(float(now))
         self._gb.append(-1 if block is None else int(block))
-        self._gg.append(10 ** (self._rng.normal(0.0, self.pop.trial_gain_sd_db) / 20))
+        self._gg.append(10 ** (self._rng_att.normal(0.0, self.pop.trial_gain_sd_db) / 20))
 
     # -- EEG ------------------------------------------------------------------------------
     @property
@@ -225,7 +233,11 @@ class VirtualSubject:
         u = 2.0 * lum - 1.0  # (n, B)
         gi = np.searchsorted(np.asarray(self._gt), tv, side="right") - 1
         att = np.asarray(self._gb)[gi] + 1  # (n,) row of the gain table
-        g = self._gain[att] * (seen * np.asarray(self._gg)[gi])[:, None]  # (n, B)
+        ramp = np.asarray(self._gg)[gi]
+        if self.pop.buildup_s > 0:
+            since = tv - np.asarray(self._gt)[gi]
+            ramp = ramp * -np.expm1(-np.maximum(since, 0.0) / self.pop.buildup_s)
+        g = self._gain[att] * (seen * ramp)[:, None]  # (n, B)
         # Chebyshev recurrence T_{h+1} = 2 u T_h - T_{h-1}
         H = self.pop.n_harmonics
         s = np.empty((H, len(ts)))
@@ -250,16 +262,16 @@ class VirtualSubject:
         return float(bg), float(alpha)
 
     def _warm(self) -> None:
-        w = self._rng.standard_normal((self.n_channels + 1, len(self._fir)))
+        w = self._rng.standard_normal((len(self._fir), self.n_channels + 1)).T
         _, self._fir_zi = signal.lfilter(self._fir, [1.0], w, axis=1, zi=self._fir_zi)
 
     def _background(self, ts: np.ndarray) -> np.ndarray:
         n = len(ts)
         C = self.n_channels
         rho = self.pop.spatial_correlation
-        w = self._rng.standard_normal((C + 1, n))
+        w = self._rng_ap.standard_normal((n, C + 1)).T
         ap, self._fir_zi = signal.lfilter(self._fir, [1.0], w, axis=1, zi=self._fir_zi)
-        wa = self._rng.standard_normal((C + 1, n))
+        wa = self._rng_al.standard_normal((n, C + 1)).T
         al, self._alpha_zi = signal.lfilter(*self._alpha, wa, axis=1, zi=self._alpha_zi)
         x = self._bg_scale * (np.sqrt(rho) * ap[:1] + np.sqrt(1 - rho) * ap[1:])
         # alpha is occipital and largely common
@@ -271,31 +283,37 @@ class VirtualSubject:
         return x + self.params.offsets_v[:, None]
 
     def _artefacts(self, n: int) -> np.ndarray:
+        """Artefacts as a Poisson process in sample time (events drawn in order, so the
+        result does not depend on the chunking)."""
         C = self.n_channels
         out = np.zeros((C, n))
         m = min(n, self._carry.shape[1])
         out[:, :m] += self._carry[:, :m]
         self._carry = self._carry[:, m:]
-        k = self._rng.poisson(self.pop.artefact_rate_hz * n / self.rate)
-        for _ in range(k):
-            start = int(self._rng.integers(0, n))
-            if self._rng.random() < 0.5:  # blink: slow, large frontally, small here
+        if self.pop.artefact_rate_hz <= 0:
+            return out
+        first = self._n_next - n  # absolute index of out[:, 0]
+        rng = self._rng_art
+        while self._next_art < first + n:
+            start = self._next_art - first
+            if rng.random() < 0.5:  # blink: slow, large frontally, small here
                 length = int(0.4 * self.rate)
-                shape = np.hanning(length) * self._rng.uniform(10, 30) * 1e-6
+                shape = np.hanning(length) * rng.uniform(10, 30) * 1e-6
                 art = shape[None, :] * np.linspace(1.0, 0.4, C)[:, None]
             else:  # muscle burst: broadband high-frequency noise
-                length = int(self._rng.uniform(0.2, 0.8) * self.rate)
-                burst = self._rng.standard_normal((C, length)) * self._rng.uniform(5, 20) * 1e-6
+                length = int(rng.uniform(0.2, 0.8) * self.rate)
+                burst = rng.standard_normal((length, C)).T * rng.uniform(5, 20) * 1e-6
                 art = burst * np.hanning(length)[None, :]
-            end = start + length
-            keep = min(end, n) - start
+            keep = min(start + length, n) - start
             out[:, start:start + keep] += art[:, :keep]
-            rest = art[:, keep:]
-            if rest.shape[1]:
-                if self._carry.shape[1] < rest.shape[1]:
-                    self._carry = np.pad(self._carry, ((0, 0), (0, rest.shape[1]
+            tail = art[:, keep:]
+            if tail.shape[1]:
+                if self._carry.shape[1] < tail.shape[1]:
+                    self._carry = np.pad(self._carry, ((0, 0), (0, tail.shape[1]
                                                                 - self._carry.shape[1])))
-                self._carry[:, :rest.shape[1]] += rest
+                self._carry[:, :tail.shape[1]] += tail
+            gap = rng.exponential(self.rate / self.pop.artefact_rate_hz)
+            self._next_art += max(1, int(gap))
         return out
 
     def _prune(self, t_last: float) -> None:

@@ -1,0 +1,100 @@
+"""The calibration session on the virtual subject (simulated time), the per-user file."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from commander import calibration as cal
+from commander.eeg.base import SourceError
+from commander.eeg.virtual import VirtualSource
+from commander.virtual.config import PAPER, PopulationConfig
+from commander.virtual.stimulus import StimulusGenerator
+from commander.virtual.subject import make_subject
+
+
+def test_schedule_is_balanced_and_shuffled() -> None:
+    s = cal.schedule(60, 6, seed=1)
+    assert np.all(np.bincount(s) == 10)
+    assert not np.array_equal(s, np.sort(s))
+    with pytest.raises(ValueError, match="multiple of the 6 blocks"):
+        cal.schedule(61, 6, 0)
+
+
+def _run(n_trials: int = 12, pop: PopulationConfig | None = None):
+    vs = make_subject(PAPER, pop or PopulationConfig(ssvep_uv=12.0, ssvep_sd_db=0.0), 0, 0)
+    stim = StimulusGenerator(PAPER.freqs, PAPER.refresh_hz)
+    src = VirtualSource(vs, stim, chunk_s=0.1)
+    events = []
+
+    def cue(k, t):
+        events.append(("cue", k, t))
+        vs.look_at(k, t + 0.5)
+
+    def onset(k, t):
+        events.append(("onset", k, t))
+        stim.onset(t, k)
+
+    def end(k, t):
+        vs.look_at(None, t)
+
+    cfg = cal.CalibrationConfig(n_trials=n_trials, windows_s=(1.0, 4.0))
+    res = cal.run_session(src, np.array(PAPER.freqs), cfg, on_cue=cue, on_onset=onset,
+                          on_gaze_end=end)
+    return res, events, stim
+
+
+def test_session_follows_the_protocol_and_learns_weights() -> None:
+    res, events, stim = _run()
+    cues = [e for e in events if e[0] == "cue"]
+    onsets = [e for e in events if e[0] == "onset"]
+    assert len(cues) == len(onsets) == 12
+    for c, o in zip(cues, onsets, strict=True):
+        assert o[2] - c[2] == pytest.approx(2.0)  # 2 s cue before the gaze
+    starts = np.array([o[2] for o in onsets])
+    assert np.allclose(np.diff(starts), 8.0, atol=0.15)  # 1 + 2 + 4 + 1 s per trial
+    assert [m.time for m in stim.markers] == pytest.approx(list(res.onsets))
+    assert res.X.shape == (12, 9, 1000) and res.rate == 250.0
+    assert res.counts_before.sum() == 12 and res.counts_after.sum() == 12
+    assert np.linalg.norm(res.weights) == pytest.approx(np.sqrt(6))
+    assert res.accuracy["cca"]["4.0"] > 0.8
+    assert "after weighting" in res.report()
+
+
+def test_file_round_trip_and_refusal(tmp_path: Path) -> None:
+    res, _, _ = _run()
+    path = cal.save(res, tmp_path / "user.npz")
+    back = cal.load(path, PAPER.ch_names, PAPER.freqs, 250.0)
+    np.testing.assert_allclose(back.weights, res.weights)
+    np.testing.assert_array_equal(back.y, res.y)
+    assert back.accuracy == res.accuracy
+    with pytest.raises(cal.CalibrationMismatch, match="channels"):
+        cal.load(path, PAPER.ch_names[:8], PAPER.freqs)
+    with pytest.raises(cal.CalibrationMismatch, match="frequencies"):
+        cal.load(path, PAPER.ch_names, (13.0, 17.0, 21.0))
+    png = cal.plot(res, tmp_path / "user.png")
+    assert png.stat().st_size > 10_000
+
+
+def test_stalled_source_aborts_with_a_reason() -> None:
+    class Dead(VirtualSource):
+        def read(self, timeout: float = 1.0):
+            return None
+
+    vs = make_subject(PAPER, PopulationConfig(), 0, 0)
+    with pytest.raises(SourceError, match="delivered nothing"):
+        cal.run_session(Dead(vs), np.array(PAPER.freqs), cal.CalibrationConfig(n_trials=6),
+                        max_stall_s=0.5)
+
+
+def test_cli_calibrate(tmp_path: Path) -> None:
+    from shared.cli import app
+
+    out = tmp_path / "u.npz"
+    res = CliRunner().invoke(app, ["calibrate", "--out", str(out), "--trials", "6"])
+    assert res.exit_code == 0, res.output
+    assert out.exists() and out.with_suffix(".png").exists()
+    assert "after weighting" in res.stdout
