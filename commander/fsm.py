@@ -481,3 +481,17 @@ def mermaid_diagram() -> str:
     for (src, dst), labels in edges.items():
         lines.append(f"    {src.value} --> {dst.value} : {'<br/>'.join(labels)}")
     return "\n".join(lines) + "\n"
+
+
+def assignment_table() -> str:
+    """The block assignment of every substep as a Markdown table, from :data:`BLOCK_TABLE`."""
+    shown = [s for s in Substep if any(not isinstance(action_for(s, b), Unassigned)
+                                       for b in BLOCKS)]
+    lines = ["| block | " + " | ".join(s.value.replace("_", " ") for s in shown) + " |",
+             "|---|" + "---|" * len(shown)]
+    for b in BLOCKS:
+        cells = [describe_action(action_for(s, b)) for s in shown]
+        cells = ["·" if c == "unassigned" else c.replace("[", "`[").replace("]", "]`")
+                 for c in cells]
+        lines.append(f"| {b} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"

@@ -215,13 +215,20 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     def fsm_diagram(
         out: Path | None = typer.Option(None, help="Write to this file instead of stdout."),  # noqa: B008
         fenced: bool = typer.Option(False, help="Wrap in a ```mermaid fence for Markdown."),
+        table: bool = typer.Option(False, help="Print the block assignment table (Markdown)."),
     ) -> None:
-        """Print the substep state diagram (Mermaid), generated from the FSM's tables."""
-        from commander.fsm import mermaid_diagram
+        """Print the substep state diagram (Mermaid), generated from the FSM's tables.
 
-        text = mermaid_diagram()
-        if fenced:
-            text = "```mermaid\n" + text + "```\n"
+        With --table, the block-to-command assignment of every substep instead.
+        """
+        from commander.fsm import assignment_table, mermaid_diagram
+
+        if table:
+            text = assignment_table()
+        else:
+            text = mermaid_diagram()
+            if fenced:
+                text = "```mermaid\n" + text + "```\n"
         if out is None:
             typer.echo(text, nl=False)
         else:

@@ -231,3 +231,12 @@ def test_readme_diagram_is_the_generated_one() -> None:
     body = text[start + len("```mermaid\n"):]
     body = body[: body.index("```")]
     assert body == fsm.mermaid_diagram(), "regenerate it: telegrasp fsm-diagram --fenced"
+
+
+def test_gui_doc_shows_the_generated_table_and_diagram() -> None:
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "gui.md").read_text(encoding="utf-8")
+    assert fsm.assignment_table() in doc, "regenerate: telegrasp fsm-diagram --table"
+    assert "```mermaid\n" + fsm.mermaid_diagram() + "```" in doc, \
+        "regenerate: telegrasp fsm-diagram --fenced"

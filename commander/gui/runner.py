@@ -100,6 +100,7 @@ class GuiRunner:
         if len(pacing) > 1:
             raise ValueError(f"at most one pacing presenter, got {[p.name for p in pacing]}")
         self.compositor = compositor
+        compositor.prepare()  # every substep's symbols now, not during a frame
         self.pacing = pacing[0] if pacing else None
         self.others = [p for p in presenters if not p.paces]
         self.framelog = framelog
