@@ -267,3 +267,18 @@ def test_probe_drives_the_virtual_subject_to_the_attended_frequency() -> None:
     freqs = np.fft.rfftfreq(x.shape[1], 1 / subject.rate)
     amp = {f: spec[np.argmin(np.abs(freqs - f))] for f in (5.0, 6.0, 7.0, 8.0, 9.0, 11.0)}
     assert max(amp, key=amp.get) == 7.0, amp
+
+
+def test_a_bad_video_frame_keeps_the_stimulus_running(caplog: pytest.LogCaptureFixture) -> None:
+    comp = Compositor(CFG)
+    runner = GuiRunner(comp, [], t0=0.0)
+    good = np.full((480, 640, 3), 90, np.uint8)
+    first = runner.show(good, _scene(0.0))
+    grey = runner.show(np.full((480, 640), 90, np.uint8), _scene(0.0))  # accepted: grey
+    bad = runner.show(np.zeros((480, 640, 3), np.float32), _scene(0.0))
+    assert runner.bad_video_frames == 1 and "video frame refused" in caplog.text
+    assert [f.index for f in (first, grey, bad)] == [0, 1, 2]
+    from commander.gui.compositor import VideoFrameError, as_rgb
+
+    with pytest.raises(VideoFrameError, match=r"got shape \(4, 4, 2\)"):
+        as_rgb(np.zeros((4, 4, 2), np.uint8))

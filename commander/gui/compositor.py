@@ -88,6 +88,29 @@ class TrialView:
         return str(self.phase.value)
 
 
+class VideoFrameError(ValueError):
+    """A video frame the compositor cannot show (shape or dtype named in the message)."""
+
+
+def as_rgb(frame: np.ndarray) -> np.ndarray:
+    """``frame`` as ``(h, w, 3)`` uint8 RGB: grey ``(h, w)`` is expanded, RGBA loses alpha.
+
+    Raises
+    ------
+    VideoFrameError
+        For any other shape or a dtype other than uint8.
+    """
+    if not isinstance(frame, np.ndarray) or frame.dtype != np.uint8:
+        raise VideoFrameError(f"video frame must be a uint8 array, got "
+                              f"{getattr(frame, 'dtype', type(frame).__name__)}")
+    if frame.ndim == 2 and min(frame.shape) > 0:
+        return cv2.cvtColor(frame, cv2.COLOR_GRAY2RGB)
+    if frame.ndim == 3 and frame.shape[2] in (3, 4) and min(frame.shape[:2]) > 0:
+        return frame if frame.shape[2] == 3 else np.ascontiguousarray(frame[..., :3])
+    raise VideoFrameError(f"video frame must be (H, W, 3) RGB, (H, W, 4) RGBA or (H, W) grey, "
+                          f"got shape {frame.shape}")
+
+
 def block_luminance(layout: CanvasLayout, t_flip: float, onset: float) -> np.ndarray:
     """``½(1 + sin(2π f (t_flip − onset) + φ))`` per block, shape ``(n_blocks,)``."""
     tau = t_flip - onset
@@ -151,10 +174,7 @@ class Compositor:
             put_text(canvas, "no video", (w / 2, h / 2), 0.05 * h, (150, 150, 150))
             self._video_rect = None
         else:
-            if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8:
-                raise ValueError(
-                    f"video frame must be (H, W, 3) uint8 RGB, got {frame.shape} {frame.dtype}"
-                )
+            frame = as_rgb(frame)
             # Scale the opacity at the source size: it is the cheaper one.
             src = cv2.convertScaleAbs(frame, alpha=cfg.video_alpha) if cfg.video_alpha < 1 \
                 else frame

@@ -69,6 +69,7 @@ class RecorderPresenter(Presenter):
         self._queue: queue.Queue[object] = queue.Queue(maxsize=rc.queue_frames)
         self._error: BaseException | None = None
         self._closed = False
+        self._warned = False
         self._thread = threading.Thread(target=self._run, name="gui-recorder", daemon=True)
         self._thread.start()
 
@@ -84,6 +85,11 @@ class RecorderPresenter(Presenter):
         if pts <= self._last_pts:
             raise ValueError(f"frame index {index} does not increase")
         self._last_pts = pts
+        if self._queue.full() and not self._warned:
+            # Blocking keeps the recording complete; the display pays with missed flips.
+            log.warning("recorder %s: the encoder falls behind the display rate; "
+                        "presentation will wait for it", self.path)
+            self._warned = True
         self._queue.put((frame, pts))
         self.frames += 1
         return t_flip

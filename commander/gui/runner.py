@@ -17,6 +17,7 @@ completion after one trial, so one cycle visits every substep.
 from __future__ import annotations
 
 import bisect
+import logging
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
@@ -24,11 +25,13 @@ import numpy as np
 
 from commander import fsm
 from commander.fsm import BlockDecided, CommandDone, FsmState, NoControl, Substep
-from commander.gui.compositor import Compositor, TrialPhase, TrialView
+from commander.gui.compositor import Compositor, TrialPhase, TrialView, VideoFrameError
 from commander.gui.framelog import FrameLogMeta, FrameLogWriter
 from commander.gui.layout import measure_luminance
 from commander.gui.presenters import Presenter
 from commander.gui.sources import FrameSource
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True, slots=True)
@@ -110,6 +113,9 @@ class GuiRunner:
         self._next = t0
         self._timer = timer
         self.presented = 0
+        self.bad_video_frames = 0
+        self._good_video: np.ndarray | None = None
+        self._warned = False
 
     @property
     def next_flip(self) -> float:
@@ -120,7 +126,17 @@ class GuiRunner:
         """Compose and present the next frame."""
         k, target = self._k, self._next
         c0 = self._timer() if self._timer else 0.0
-        frame = self.compositor.compose(target, video, scene.state, scene.trial, scene.status)
+        try:
+            frame = self.compositor.compose(target, video, scene.state, scene.trial, scene.status)
+            self._good_video = video
+        except VideoFrameError as exc:
+            # A bad frame must not stop the stimulus: keep the last good one.
+            if not self._warned:
+                log.warning("video frame refused (%s); showing the last good frame", exc)
+                self._warned = True
+            self.bad_video_frames += 1
+            frame = self.compositor.compose(target, self._good_video, scene.state, scene.trial,
+                                            scene.status or "bad video frame")
         compose_s = (self._timer() - c0) if self._timer else 0.0
         t_flip = target
         if self.pacing is not None:
