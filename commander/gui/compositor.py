@@ -174,11 +174,11 @@ class Compositor:
             put_text(canvas, "no video", (w / 2, h / 2), 0.05 * h, (150, 150, 150))
             self._video_rect = None
         else:
-            frame = as_rgb(frame)
+            rgb = as_rgb(frame)
             # Scale the opacity at the source size: it is the cheaper one.
-            src = cv2.convertScaleAbs(frame, alpha=cfg.video_alpha) if cfg.video_alpha < 1 \
-                else frame
-            fh, fw = frame.shape[:2]
+            src = cv2.convertScaleAbs(rgb, alpha=cfg.video_alpha) if cfg.video_alpha < 1 \
+                else rgb
+            fh, fw = rgb.shape[:2]
             if cfg.video_fit == "stretch":
                 tw, th = w, h
             else:
