@@ -14,38 +14,10 @@ import abc
 from dataclasses import dataclass
 from typing import Callable, Optional
 
-from protocol.commands import Command, Posture
+from protocol.commands import Command
+from protocol.state import RobotState
 
-
-@dataclass(frozen=True, slots=True)
-class RobotState:
-    """What the executor reports about its robot in every reply.
-
-    Attributes
-    ----------
-    x_mm, y_mm, z_mm : float
-        Grasp-centre position in the table frame, mm (origin: table centre on
-        its surface, z up).
-    posture : Posture
-        The hand's current posture (its open shape when not grasping).
-    grip : int
-        Grip level of the current grasp, 1..3, or 0 when not grasping.
-    holding : bool
-        An object is held (contacts on opposing fingers carry load).
-    crushed : bool
-        A fragile object was crushed by the last grasp.
-    busy : bool
-        A motion is in progress.
-    """
-
-    x_mm: float = 0.0
-    y_mm: float = 0.0
-    z_mm: float = 200.0
-    posture: Posture = Posture.THREE_FINGER
-    grip: int = 0
-    holding: bool = False
-    crushed: bool = False
-    busy: bool = False
+__all__ = ["DoneCallback", "Outcome", "Robot", "RobotState"]
 
 
 @dataclass(frozen=True, slots=True)

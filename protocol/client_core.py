@@ -1,0 +1,309 @@
+"""The commander side of the command link, pure: commands and ``now`` in, datagrams and events out.
+
+:class:`ClientCore` sends one command at a time (stop-and-wait): a command is
+retransmitted with back-off until the executor acknowledges or refuses it, or
+until its deadline passes; only then does the next queued command go out.
+This keeps the executor's "higher sequence number wins" rule exactly-once and
+in order under loss, duplication and reordering.  ``Stop`` is the exception:
+it jumps the queue at once and supersedes whatever was in flight or queued.
+
+Heartbeats go out every ``heartbeat_s`` and feed the executor's watchdog; their
+answers carry the robot state, and the last completed command, so a lost
+``DONE`` is recovered.  No valid reply for ``lost_after_s`` reports the
+executor lost; the next valid reply reports it back.
+
+The asyncio shell calls :meth:`ClientCore.poll` at :meth:`ClientCore.next_timer`
+and after every :meth:`receive` / :meth:`submit`.
+"""
+
+from __future__ import annotations
+
+import secrets
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Optional, Union
+
+from protocol.commands import Command, Stop
+from protocol.envelope import (
+    Counters,
+    Kind,
+    Reply,
+    Request,
+    WireError,
+    check_text,
+    encode,
+    parse_reply,
+    split_mac,
+    verify,
+)
+from protocol.state import RobotState
+
+
+@dataclass(frozen=True, slots=True)
+class Acked:
+    """The executor accepted command ``seq``; its motion has begun."""
+
+    seq: int
+    command: Command
+    state: RobotState
+    rtt_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class Refused:
+    """The executor refused command ``seq`` with ``reason``; the robot did not move for it."""
+
+    seq: int
+    command: Command
+    reason: str
+    state: RobotState
+
+
+@dataclass(frozen=True, slots=True)
+class Completed:
+    """The motion of command ``seq`` ended (``ok``, or failed with ``reason``)."""
+
+    seq: int
+    command: Command
+    ok: bool
+    reason: Optional[str]
+    state: RobotState
+
+
+@dataclass(frozen=True, slots=True)
+class Lost:
+    """No answer to command ``seq`` before its deadline (or superseded by a stop)."""
+
+    seq: int
+    command: Command
+    reason: str  # "DEADLINE" or "SUPERSEDED"
+
+
+@dataclass(frozen=True, slots=True)
+class ExecutorLost:
+    """No valid reply for ``lost_after_s``: say so, send no new commands meanwhile."""
+
+    silent_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class ExecutorBack:
+    """A valid reply arrived after :class:`ExecutorLost`; ``restarted`` if its epoch changed."""
+
+    restarted: bool
+
+
+@dataclass(frozen=True, slots=True)
+class StateUpdate:
+    """The robot state from a heartbeat answer."""
+
+    state: RobotState
+
+
+Event = Union[Acked, Refused, Completed, Lost, ExecutorLost, ExecutorBack, StateUpdate]
+
+
+@dataclass
+class _InFlight:
+    seq: int
+    command: Command
+    first_sent: float
+    next_send: float
+    rto: float
+    epoch_retries: int = 0
+
+
+@dataclass
+class ClientCore:
+    """Retransmission, heartbeat and liveness state of one commander session.
+
+    Parameters
+    ----------
+    now : float
+        The creation time (monotonic seconds); all other methods take ``now`` too.
+    key : bytes or None
+        Pre-shared HMAC key; replies that are not validly signed are dropped.
+    heartbeat_s, retransmit_initial_s, retransmit_max_s, command_deadline_s, lost_after_s : float
+        Timings in seconds, as in :class:`protocol.config.NetworkConfig`.
+    sid : str
+        This session's id (16 hex digits), random by default.
+    """
+
+    now: float
+    key: Optional[bytes] = None
+    heartbeat_s: float = 0.2
+    retransmit_initial_s: float = 0.05
+    retransmit_max_s: float = 0.2
+    command_deadline_s: float = 1.0
+    lost_after_s: float = 1.0
+    sid: str = field(default_factory=lambda: secrets.token_hex(8))
+    counters: Counters = field(default_factory=Counters)
+    epoch: str = "0"
+    state: Optional[RobotState] = None
+    lost: bool = False
+
+    def __post_init__(self) -> None:
+        self._seq = 0
+        self._hb_seq = 0
+        self._queue: deque[tuple[int, Command]] = deque()
+        self._in_flight: Optional[_InFlight] = None
+        self._awaiting_done: dict[int, Command] = {}
+        self._last_rx: Optional[float] = None
+        self._started = self.now
+        self._next_hb = self.now
+
+    # -- API ----------------------------------------------------------------------
+    def submit(self, command: Command, now: float) -> tuple[int, list[Event]]:
+        """Queue ``command``; returns its sequence number and any events.
+
+        ``Stop`` supersedes what is in flight or queued (each reported
+        :class:`Lost` with reason ``SUPERSEDED``) and goes out first.
+        """
+        self._seq += 1
+        events: list[Event] = []
+        if isinstance(command, Stop):
+            if self._in_flight is not None:
+                events.append(Lost(self._in_flight.seq, self._in_flight.command, "SUPERSEDED"))
+                self._in_flight = None
+            events.extend(Lost(s, c, "SUPERSEDED") for s, c in self._queue)
+            self._queue.clear()
+        self._queue.append((self._seq, command))
+        return self._seq, events
+
+    @property
+    def next_seq(self) -> int:
+        """The sequence number the next :meth:`submit` will assign."""
+        return self._seq + 1
+
+    @property
+    def idle(self) -> bool:
+        """Nothing queued or waiting for an acknowledgement."""
+        return self._in_flight is None and not self._queue
+
+    @property
+    def awaiting_completion(self) -> dict[int, Command]:
+        """Acknowledged commands whose motion has not been reported ended."""
+        return dict(self._awaiting_done)
+
+    def receive(self, data: bytes, now: float) -> list[Event]:
+        """Handle one datagram from the executor."""
+        self.counters.inc("received")
+        try:
+            text = check_text(data)
+            raw = text.encode("ascii")
+            if self.key is not None:
+                signed = verify(raw, self.key)
+                if signed is None:
+                    self.counters.inc("dropped_auth")
+                    return []
+                text = signed.decode("ascii")
+            elif split_mac(raw)[1] is not None:
+                self.counters.inc("dropped_signed_without_key")
+                return []
+            reply = parse_reply(text)
+        except WireError:
+            self.counters.inc("dropped_malformed")
+            return []
+        if reply.sid != self.sid:
+            self.counters.inc("dropped_foreign")
+            return []
+        events: list[Event] = []
+        restarted = self.epoch not in ("0", reply.epoch)
+        if reply.epoch != self.epoch:
+            if restarted:
+                # the executor restarted: motions it was running are gone
+                events.extend(
+                    Completed(s, c, False, "EXECUTOR_RESTARTED", reply.state)
+                    for s, c in sorted(self._awaiting_done.items())
+                )
+                self._awaiting_done.clear()
+            self.epoch = reply.epoch
+        self._last_rx = now
+        self.state = reply.state
+        if self.lost:
+            self.lost = False
+            events.append(ExecutorBack(restarted))
+        events.extend(self._handle(reply, now))
+        events.extend(self._recover_done(reply))
+        return events
+
+    def poll(self, now: float) -> tuple[list[bytes], list[Event]]:
+        """Datagrams to send now and events that time produced."""
+        out: list[bytes] = []
+        events: list[Event] = []
+        silent_since = self._last_rx if self._last_rx is not None else self._started
+        if not self.lost and now - silent_since >= self.lost_after_s:
+            self.lost = True
+            events.append(ExecutorLost(now - silent_since))
+        flight = self._in_flight
+        if flight is not None and now - flight.first_sent >= self.command_deadline_s:
+            events.append(Lost(flight.seq, flight.command, "DEADLINE"))
+            self.counters.inc("commands_lost")
+            self._in_flight = flight = None
+        if flight is None and self._queue:
+            seq, command = self._queue.popleft()
+            flight = self._in_flight = _InFlight(seq, command, now, now, self.retransmit_initial_s)
+        if flight is not None and now >= flight.next_send:
+            out.append(self._encode_command(flight))
+            if flight.next_send > flight.first_sent:
+                self.counters.inc("retransmits")
+            flight.next_send = now + flight.rto
+            flight.rto = min(flight.rto * 1.5, self.retransmit_max_s)
+        if now >= self._next_hb:
+            self._hb_seq += 1
+            out.append(encode(Request(Kind.HB, self.sid, self._hb_seq, self.epoch), self.key))
+            self._next_hb = now + self.heartbeat_s
+        self.counters.inc("sent", len(out))
+        return out, events
+
+    def next_timer(self) -> float:
+        """The latest time by which :meth:`poll` must be called again."""
+        times = [self._next_hb]
+        if not self.lost:
+            times.append((self._last_rx if self._last_rx is not None else self._started) + self.lost_after_s)
+        if self._in_flight is not None:
+            times.append(self._in_flight.next_send)
+            times.append(self._in_flight.first_sent + self.command_deadline_s)
+        elif self._queue:
+            return float("-inf")
+        return min(times)
+
+    # -- internals ----------------------------------------------------------------
+    def _encode_command(self, flight: _InFlight) -> bytes:
+        return encode(Request(Kind.CMD, self.sid, flight.seq, self.epoch, str(flight.command)), self.key)
+
+    def _handle(self, reply: Reply, now: float) -> list[Event]:
+        flight = self._in_flight
+        if reply.kind is Kind.HBA:
+            return [StateUpdate(reply.state)]
+        if reply.kind is Kind.DONE:
+            command = self._awaiting_done.pop(reply.seq, None) if reply.seq is not None else None
+            if command is None:
+                return []
+            ok = reply.result == "ok"
+            return [Completed(reply.seq, command, ok, None if ok else reply.result, reply.state)]
+        if flight is None or reply.seq != flight.seq:
+            self.counters.inc("late_replies")
+            return []
+        if reply.kind is Kind.NAK and reply.result == "EPOCH" and flight.epoch_retries < 3:
+            # learnt the executor's epoch from the refusal: send again at once
+            flight.epoch_retries += 1
+            flight.next_send = now
+            return []
+        self._in_flight = None
+        if reply.kind is Kind.ACK:
+            self._awaiting_done[flight.seq] = flight.command
+            return [Acked(flight.seq, flight.command, reply.state, now - flight.first_sent)]
+        assert reply.result is not None
+        return [Refused(flight.seq, flight.command, reply.result, reply.state)]
+
+    def _recover_done(self, reply: Reply) -> list[Event]:
+        events: list[Event] = []
+        for seq in sorted(s for s in self._awaiting_done if s <= reply.done_seq):
+            command = self._awaiting_done.pop(seq)
+            if seq == reply.done_seq:
+                ok = reply.done_result == "ok"
+                events.append(Completed(seq, command, ok, None if ok else reply.done_result, reply.state))
+            else:
+                events.append(Completed(seq, command, False, "UNREPORTED", reply.state))
+        return events

@@ -1,0 +1,70 @@
+"""Fixtures shared by the whole suite.
+
+- ``shared_data``: the ``../shared/data`` folder beside the checkout; tests that
+  need the real recordings skip with a clear reason when it is absent.
+- an autouse leak check: a test that leaves a non-daemon thread running or a
+  PyBullet client connected fails, so resource leaks show up where they start.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED_DATA = Path(os.environ.get("TELEGRASP_DATA_DIR", ROOT.parent / "shared" / "data"))
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    """Path of ``../shared/data``; skips the test when the folder is absent."""
+    if not SHARED_DATA.is_dir():
+        pytest.skip(f"real data folder {SHARED_DATA} is absent (set TELEGRASP_DATA_DIR)")
+    return SHARED_DATA
+
+
+@pytest.fixture(scope="session")
+def ssvep_exo(shared_data: Path) -> Path:
+    """Path of the SSVEP-Exo recordings; skips when none are there."""
+    folder = shared_data / "ssvep-exo"
+    if not any(folder.glob("*.npz")):
+        pytest.skip(f"no SSVEP-Exo recordings (*.npz) in {folder}")
+    return folder
+
+
+def _pybullet_clients() -> set[int]:
+    try:
+        import pybullet as p
+    except ImportError:
+        return set()
+    return {i for i in range(16) if p.isConnected(physicsClientId=i)}
+
+
+@pytest.fixture(autouse=True)
+def _no_leaks():
+    threads_before = set(threading.enumerate())
+    clients_before = _pybullet_clients()
+    yield
+    deadline = time.monotonic() + 2.0
+    leaked = []
+    while time.monotonic() < deadline:
+        leaked = [
+            t
+            for t in threading.enumerate()
+            if t not in threads_before and t.is_alive() and not t.daemon
+        ]
+        if not leaked:
+            break
+        time.sleep(0.02)
+    clients = _pybullet_clients() - clients_before
+    problems = []
+    if leaked:
+        problems.append("threads left running: " + ", ".join(t.name for t in leaked))
+    if clients:
+        problems.append(f"PyBullet clients left connected: {sorted(clients)}")
+    if problems:
+        pytest.fail("; ".join(problems))
