@@ -107,11 +107,19 @@ class ReplyKind(enum.Enum):
 # Actions: the values of BLOCK_TABLE.
 
 
+# Each action knows what it does to a state (``apply``), so performing a table
+# entry is one call, not a chain of type tests.  ``state`` has its notice
+# already cleared.
+
+
 @dataclass(frozen=True, slots=True)
 class Send:
     """Send a fixed command (a translation or the descent)."""
 
-    command: Command
+    command: Translate
+
+    def apply(self, state: FsmState) -> Step:
+        return Step(replace(state, awaiting=self.command), (self.command,))
 
 
 @dataclass(frozen=True, slots=True)
@@ -121,12 +129,19 @@ class Goto:
     target: Substep
     label: str
 
+    def apply(self, state: FsmState) -> Step:
+        return _goto(state, self.target)
+
 
 @dataclass(frozen=True, slots=True)
 class PreShape:
     """Choose a posture: the hand pre-shapes, ``[O,R,P,0]``."""
 
     posture: Posture
+
+    def apply(self, state: FsmState) -> Step:
+        shape = Release(self.posture)
+        return Step(replace(state, posture=self.posture, awaiting=shape), (shape,))
 
 
 @dataclass(frozen=True, slots=True)
@@ -135,15 +150,28 @@ class GraspAt:
 
     level: int
 
+    def apply(self, state: FsmState) -> Step:
+        grasp = Grasp(state.posture, self.level)
+        step = _goto(state, Substep.ASCENDING, replace(state, awaiting=grasp))
+        return Step(step.state, (grasp, *step.emissions))
+
 
 @dataclass(frozen=True, slots=True)
 class ReleaseHeld:
     """Open the hand into the chosen posture's open shape over the box."""
 
+    def apply(self, state: FsmState) -> Step:
+        release = Release(state.posture)
+        step = _goto(state, Substep.RELEASING, replace(state, awaiting=release))
+        return Step(step.state, (release, *step.emissions))
+
 
 @dataclass(frozen=True, slots=True)
 class Unassigned:
     """A block with no command in this substep (drawn dotted)."""
+
+    def apply(self, state: FsmState) -> Step:
+        return Step(state, ())
 
 
 Action = Union[Send, Goto, PreShape, GraspAt, ReleaseHeld, Unassigned]
@@ -351,31 +379,6 @@ def _goto(state: FsmState, target: Substep, new: FsmState | None = None) -> Step
     return Step(new, (SubstepChanged(state.substep, target),))
 
 
-def _perform(state: FsmState, action: Action) -> Step:
-    # One small handler per action type; dispatch is by the action's class.
-    base = replace(state, notice=None)
-    if isinstance(action, Unassigned):
-        return Step(base, ())
-    if isinstance(action, Goto):
-        return _goto(base, action.target)
-    if isinstance(action, Send):
-        cmd = action.command
-        assert isinstance(cmd, Translate), "only translations are fixed commands"
-        return Step(replace(base, awaiting=cmd), (cmd,))
-    if isinstance(action, PreShape):
-        shape = Release(action.posture)
-        return Step(replace(base, posture=action.posture, awaiting=shape), (shape,))
-    if isinstance(action, GraspAt):
-        grasp = Grasp(base.posture, action.level)
-        step = _goto(base, Substep.ASCENDING, replace(base, awaiting=grasp))
-        return Step(step.state, (grasp, *step.emissions))
-    if isinstance(action, ReleaseHeld):
-        release = Release(base.posture)
-        step = _goto(base, Substep.RELEASING, replace(base, awaiting=release))
-        return Step(step.state, (release, *step.emissions))
-    raise FsmTableError(f"unknown action {action!r}")  # pragma: no cover - exhaustive
-
-
 def initial_state() -> FsmState:
     """The state at start: translate, three-finger posture, nothing awaited."""
     return FsmState()
@@ -404,7 +407,7 @@ def decide(state: FsmState, decision: Decision) -> Step:
     """
     if isinstance(decision, NoControl):
         return Step(replace(state, notice=None), ())
-    return _perform(state, action_for(state.substep, decision.block))
+    return action_for(state.substep, decision.block).apply(replace(state, notice=None))
 
 
 def reply_kind(reply: Reply) -> ReplyKind:

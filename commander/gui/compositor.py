@@ -88,6 +88,26 @@ class TrialView:
         return str(self.phase.value)
 
 
+#: How long the indicator says "on" after a trial's onset, s.
+ONSET_CAPTION_S = 0.5
+
+
+def trial_phase(into_s: float, gaze_s: float, onset_caption_s: float = ONSET_CAPTION_S
+                ) -> TrialPhase:
+    """The indicator's phase ``into_s`` seconds after a trial's onset.
+
+    "on" for ``onset_caption_s``, "ing" until the gaze of ``gaze_s`` ends,
+    then the result (the decided block) — Kim et al. §2.2.
+    """
+    if into_s < 0:
+        return TrialPhase.IDLE
+    if into_s < min(onset_caption_s, gaze_s):
+        return TrialPhase.ONSET
+    if into_s < gaze_s:
+        return TrialPhase.GAZE
+    return TrialPhase.RESULT
+
+
 class VideoFrameError(ValueError):
     """A video frame the compositor cannot show (shape or dtype named in the message)."""
 

@@ -25,7 +25,13 @@ import numpy as np
 
 from commander import fsm
 from commander.fsm import BlockDecided, CommandDone, FsmState, NoControl, Substep
-from commander.gui.compositor import Compositor, TrialPhase, TrialView, VideoFrameError
+from commander.gui.compositor import (
+    Compositor,
+    TrialPhase,
+    TrialView,
+    VideoFrameError,
+    trial_phase,
+)
 from commander.gui.framelog import FrameLogMeta, FrameLogWriter
 from commander.gui.layout import measure_luminance
 from commander.gui.presenters import Presenter
@@ -228,13 +234,9 @@ class DemoScript:
         state, decided, waits = self.trials[k]
         onset = self.t_start + n_cycle * self.cycle_s + self._onsets[k]
         into = t - onset
-        if waits:
-            phase = TrialPhase.IDLE
-        elif into < 0.5:
-            phase = TrialPhase.ONSET
-        elif into < self.trial_s - 1.0:
-            phase = TrialPhase.GAZE
-        else:
-            phase = TrialPhase.RESULT
+        # The last second of a trial (a quarter of a short one) shows the result,
+        # while the robot moves.
+        gaze = self.trial_s - min(1.0, self.trial_s / 4)
+        phase = TrialPhase.IDLE if waits else trial_phase(into, gaze)
         trial = TrialView(onset, phase, decided if phase is TrialPhase.RESULT else None)
         return Scene(state, trial)
