@@ -131,6 +131,10 @@ class VideoConfig(BaseModel):
         description="Also publish the stream to this RTSP server (e.g. "
         "rtsp://mediamtx:8554/telegrasp), pushed over TCP; None disables it.",
     )
+    rtsp_ffmpeg: str = Field(
+        "ffmpeg",
+        description="The ffmpeg executable that performs the RTSP push (name on PATH or path).",
+    )
     rtsp_retry_s: float = Field(
         2.0, gt=0, le=300, description="Wait before reconnecting a failed RTSP push, s."
     )

@@ -81,9 +81,7 @@ class VideoPipeline:
             self.server = TsServer(video, bind[0], bind[1], on_join=self.encoder.request_keyframe)
             self.encoder.add_sink(self.server)
         if video.rtsp_url is not None:
-            self.rtsp = RtspPusher(
-                video, template=self.encoder.template_stream, on_need_key=self.encoder.request_keyframe
-            )
+            self.rtsp = RtspPusher(video, on_need_key=self.encoder.request_keyframe)
             self.encoder.add_sink(self.rtsp)
         self._camera: Optional[Camera] = None
         self._render_ms: deque[float] = deque(maxlen=1000)

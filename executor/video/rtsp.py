@@ -1,29 +1,48 @@
 """Publishing the encoded stream to an existing RTSP media server (MediaMTX, GStreamer, ...).
 
-For many viewers or a WAN, the executor pushes the same encoded frames (no
+For many viewers or a WAN, the executor pushes the same encoded stream (no
 second encode) to an RTSP server with ``ANNOUNCE``/``RECORD`` over TCP
-(``rtsp_transport=tcp``), which then serves them.  The push runs on its own
-thread with a bounded queue: a slow or absent server never stalls the encoder.
-When it falls behind, the queue is cleared and the push resumes at the next
-keyframe; when the server is unreachable or drops the connection, it retries
-every ``rtsp_retry_s`` and logs that it does.
+(``rtsp_transport=tcp``), which then serves it.
+
+Why a child ``ffmpeg`` process and not PyAV's ``rtsp`` muxer in this process:
+PyAV holds the GIL inside the muxer's network I/O (the RTSP handshake waits for
+server replies; a dead server blocks until a timeout), which would freeze the
+physics thread and the encoder with it.  The child gets exactly the MPEG-TS
+bytes a TCP viewer gets, starting at a keyframe, and remuxes them with
+``-c copy`` (stamp SEI included); FFmpeg's RTSP muxer does the protocol.
+
+The push has its own thread and a bounded queue: a slow or absent server never
+stalls the encoder.  When it falls behind, the queue is cleared and the push
+resumes at the next keyframe; when ffmpeg exits (server unreachable, server
+hung up), it is restarted every ``rtsp_retry_s``, and the log says so.
 """
 
 from __future__ import annotations
 
 import logging
+import shutil
+import subprocess
 import threading
 from collections import deque
 from dataclasses import dataclass
-from fractions import Fraction
 from typing import Callable, Optional
 
-import av
-
 from executor.video.config import VideoConfig
-from executor.video.encoder import PTS_HZ, EncodedFrame
+from executor.video.encoder import EncodedFrame
 
 log = logging.getLogger(__name__)
+
+
+def ffmpeg_command(ffmpeg: str, url: str) -> list[str]:
+    """The child's command line: MPEG-TS on stdin, RTSP push over TCP, no re-encode."""
+    return [
+        ffmpeg, "-hide_banner", "-nostdin", "-loglevel", "error",
+        # Start from the first bytes: no probing delay, no input buffering.
+        "-fflags", "nobuffer", "-flags", "low_delay", "-probesize", "32768",
+        "-analyzeduration", "0", "-f", "mpegts", "-i", "pipe:0",
+        "-map", "0:v:0", "-c", "copy",
+        "-f", "rtsp", "-rtsp_transport", "tcp", url,
+    ]  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -31,8 +50,8 @@ class RtspStats:
     """Counters of an :class:`RtspPusher`."""
 
     url: str
-    connected: bool
-    connects: int
+    running: bool
+    sessions: int
     failures: int
     frames_sent: int
     frames_skipped: int
@@ -40,44 +59,43 @@ class RtspStats:
 
 
 class RtspPusher:
-    """Pushes :class:`EncodedFrame` objects to ``config.rtsp_url``.
+    """Pushes the TS of :class:`EncodedFrame` objects to ``config.rtsp_url`` via ffmpeg.
 
     Parameters
     ----------
     config : VideoConfig
-        ``rtsp_url``, ``rtsp_retry_s``, ``rtsp_queue_frames``, size and rate.
-    template : callable
-        Returns the encoder's PyAV stream, whose codec parameters the RTSP
-        stream copies (called once the first keyframe exists, when the
-        encoder is open).
+        ``rtsp_url``, ``rtsp_retry_s``, ``rtsp_queue_frames``, ``rtsp_ffmpeg``.
     on_need_key : callable, optional
-        Asks the encoder for a keyframe (after connecting, or after skipping).
+        Asks the encoder for a keyframe (a new ffmpeg must start at one).
     """
 
     def __init__(
-        self,
-        config: VideoConfig,
-        template: Callable[[], "av.video.stream.VideoStream"],
-        on_need_key: Optional[Callable[[], None]] = None,
+        self, config: VideoConfig, on_need_key: Optional[Callable[[], None]] = None
     ) -> None:
         if config.rtsp_url is None:
             raise ValueError("RtspPusher needs video.rtsp_url")
+        ffmpeg = shutil.which(config.rtsp_ffmpeg)
+        if ffmpeg is None:
+            raise FileNotFoundError(
+                f"video.rtsp_url is set but video.rtsp_ffmpeg {config.rtsp_ffmpeg!r} is not an "
+                "executable on PATH (Debian: apt-get install ffmpeg)"
+            )
         self.url = config.rtsp_url
         self.config = config
-        self._template = template
+        self._cmd = ffmpeg_command(ffmpeg, config.rtsp_url)
         self._on_need_key = on_need_key
         self._queue: deque[EncodedFrame] = deque()
         self._cond = threading.Condition()
         self._stop = False
         self._thread: Optional[threading.Thread] = None
-        self._connected = False
-        self._counts = {"connects": 0, "failures": 0, "frames_sent": 0, "frames_skipped": 0}
+        self._proc: Optional[subprocess.Popen[bytes]] = None
+        self._counts = {"sessions": 0, "failures": 0, "frames_sent": 0, "frames_skipped": 0}
         self._last_error: Optional[str] = None
 
     # -- FrameSink -------------------------------------------------------------------
 
     def wants_frames(self) -> bool:
-        """Always: the push needs frames to (re)connect at all."""
+        """Always: the push needs frames to (re)start at all."""
         return True
 
     def on_frame(self, frame: EncodedFrame) -> None:
@@ -88,11 +106,14 @@ class RtspPusher:
                 # decoded, so restart at the next keyframe.
                 self._counts["frames_skipped"] += len(self._queue)
                 self._queue.clear()
-            if not self._queue and not frame.key:
+            if not self._queue and not frame.key and self._need_key:
                 self._counts["frames_skipped"] += 1
                 return
+            self._need_key = False
             self._queue.append(frame)
             self._cond.notify()
+
+    _need_key = True
 
     # -- lifecycle -------------------------------------------------------------------
 
@@ -102,10 +123,16 @@ class RtspPusher:
         self._thread.start()
 
     def close(self) -> None:
-        """Stop pushing and close the connection."""
+        """Stop pushing; ffmpeg gets end-of-input (and sends TEARDOWN) or is killed."""
         with self._cond:
             self._stop = True
             self._cond.notify()
+        proc = self._proc
+        if proc is not None and proc.stdin is not None:
+            try:
+                proc.stdin.close()
+            except OSError:
+                pass
         if self._thread is not None:
             self._thread.join()
             self._thread = None
@@ -113,7 +140,8 @@ class RtspPusher:
     def stats(self) -> RtspStats:
         """A snapshot of the counters."""
         with self._cond:
-            return RtspStats(self.url, self._connected, last_error=self._last_error, **self._counts)
+            running = self._proc is not None and self._proc.poll() is None
+            return RtspStats(self.url, running, last_error=self._last_error, **self._counts)
 
     # -- push thread -----------------------------------------------------------------
 
@@ -125,65 +153,83 @@ class RtspPusher:
 
     def _run(self) -> None:
         while True:
+            with self._cond:
+                self._need_key = True
+                self._queue.clear()
+            if self._on_need_key is not None:
+                self._on_need_key()
             frame = self._next()
             if frame is None:
                 return
-            try:
-                self._session(frame)
-            except Exception as exc:  # FFmpeg errors, refused connections, resets
-                with self._cond:
-                    self._connected = False
-                    self._counts["failures"] += 1
-                    self._last_error = str(exc)
-                    failures = self._counts["failures"]
-                    self._queue.clear()
-                log.warning(
-                    "video: RTSP push to %s failed (%s); retrying in %g s (failure %d)",
-                    self.url, exc, self.config.rtsp_retry_s, failures,
-                )
-                with self._cond:
-                    self._cond.wait_for(lambda: self._stop, self.config.rtsp_retry_s)
-                    if self._stop:
-                        return
-                    self._queue.clear()
-                if self._on_need_key is not None:
-                    self._on_need_key()
+            error = self._session(frame)
+            with self._cond:
+                if self._stop:
+                    return
+                self._counts["failures"] += 1
+                self._last_error = error
+                failures = self._counts["failures"]
+            log.warning(
+                "video: RTSP push to %s stopped (%s); retrying in %g s (failure %d)",
+                self.url, error, self.config.rtsp_retry_s, failures,
+            )
+            with self._cond:
+                self._cond.wait_for(lambda: self._stop, self.config.rtsp_retry_s)
+                if self._stop:
+                    return
 
-    def _session(self, first: EncodedFrame) -> None:
-        """One connection: open, push until an error or stop, close."""
-        out = av.open(
-            self.url,
-            mode="w",
-            format="rtsp",
-            options={"rtsp_transport": "tcp"},
-            timeout=5.0,
+    def _session(self, first: EncodedFrame) -> str:
+        """Run one ffmpeg child until it fails or we stop; returns why it ended."""
+        proc = subprocess.Popen(
+            self._cmd, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
         )
+        errors: list[str] = []
+        reader = threading.Thread(
+            target=_read_errors, args=(proc, errors), name="video-rtsp-log", daemon=True
+        )
+        reader.start()
+        with self._cond:
+            self._proc = proc
+            self._counts["sessions"] += 1
+        log.info("video: pushing to %s (ffmpeg pid %d)", self.url, proc.pid)
+        assert proc.stdin is not None
+        frame: Optional[EncodedFrame] = first
+        why = "stopped"
         try:
-            stream = out.add_stream_from_template(self._template())
-            stream.time_base = Fraction(1, PTS_HZ)
-            t0: Optional[int] = None
-            frame: Optional[EncodedFrame] = first
             while frame is not None:
-                packet = av.Packet(frame.data)
-                if t0 is None:
-                    t0 = frame.pts
-                # The push starts its own clock at 0: RTP timestamps only need to be relative.
-                packet.pts = packet.dts = frame.pts - t0
-                packet.time_base = Fraction(1, PTS_HZ)
-                packet.is_keyframe = frame.key
-                packet.stream = stream
-                out.mux(packet)  # the first mux performs ANNOUNCE, SETUP and RECORD
+                try:
+                    # A blocking write is fine here: only this thread waits, and the
+                    # encoder's on_frame() skips ahead if it waits too long.
+                    proc.stdin.write(frame.ts)
+                    proc.stdin.flush()
+                except (BrokenPipeError, ValueError, OSError):
+                    why = "ffmpeg exited"
+                    break
                 with self._cond:
-                    if not self._connected:
-                        self._connected = True
-                        self._counts["connects"] += 1
-                        log.info("video: pushing to %s", self.url)
                     self._counts["frames_sent"] += 1
                 frame = self._next()
         finally:
-            with self._cond:
-                self._connected = False
             try:
-                out.close()
-            except Exception:
-                log.debug("closing the RTSP output failed", exc_info=True)
+                proc.stdin.close()
+            except OSError:
+                pass
+            try:
+                code = proc.wait(timeout=3.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                code = proc.wait()
+            reader.join(timeout=1.0)
+            with self._cond:
+                self._proc = None
+        detail = "; ".join(errors[-3:]) if errors else ""
+        return f"{why}, exit code {code}" + (f": {detail}" if detail else "")
+
+
+def _read_errors(proc: "subprocess.Popen[bytes]", errors: list[str]) -> None:
+    """Log ffmpeg's error lines (and keep them for the failure message)."""
+    assert proc.stderr is not None
+    for raw in proc.stderr:
+        line = raw.decode(errors="replace").strip()
+        if line:
+            errors.append(line)
+            del errors[:-10]
+            log.warning("video: ffmpeg (RTSP push): %s", line)
