@@ -52,7 +52,7 @@ def test_decided_ring_indicator_and_dotted_blocks_are_drawn() -> None:
     plain = comp.compose(0.0, black, state, TrialView(0.0, TrialPhase.GAZE))
     ringed = comp.compose(0.0, black, state, TrialView(0.0, TrialPhase.RESULT, 5))
     b = comp.layout.blocks[4]
-    r = int(b.radius + 0.2 * comp.layout.symbol_size)
+    r = int(b.radius + 0.1 * comp.layout.symbol_size)
     y, x = b.cy, b.cx + r
     assert tuple(ringed[y, x]) != tuple(plain[y, x])
     assert ringed[y, x, 1] > 150 and ringed[y, x, 0] < 120  # green

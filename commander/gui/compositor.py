@@ -272,7 +272,7 @@ class Compositor:
         # The decided block: a green ring (Fig. 4F).
         if trial.phase is TrialPhase.RESULT and trial.decided is not None:
             b = lay.blocks[trial.decided - 1]
-            ring = int(round(b.radius + 0.2 * u))
+            ring = int(round(b.radius + 0.1 * u))
             cv2.circle(img, (b.cx, b.cy), ring, ink(GREEN), max(2, int(round(10 * lay.scale))),
                        cv2.LINE_AA)
         # The indicator: substep colour and caption, trial phase.

@@ -156,7 +156,8 @@ class RecorderConfig(BaseModel):
     )
     threads: int = Field(1, ge=1, le=16, description="Encoder threads.")
     queue_frames: int = Field(
-        128, ge=1, le=4096, description="Frames buffered between presentation and encoder."
+        32, ge=1, le=4096,
+        description="Frames buffered between presentation and encoder (6 MB each at 1080p)."
     )
 
 

@@ -93,7 +93,7 @@ def resolve_layout(config: GuiConfig) -> CanvasLayout:
         # Half-side of the probe square, kept inside the disc (corner at r).
         h = max(1, min(int(r * config.measure_fraction), int(r / np.sqrt(2)) - 1))
         dx, dy = _SIDE_VECTOR[spec.symbol_side]
-        reach = r + size * 0.12 + size / 2
+        reach = r + size * 0.22 + size / 2  # clear of the decided-block ring
         blocks.append(
             BlockGeometry(
                 number=n,
