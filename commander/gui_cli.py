@@ -269,7 +269,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         result["frame_budget_ms"] = round(1000.0 / refresh, 3)
         result["cpus"] = os.cpu_count()
         result["machine"] = platform.machine()
-        result["load"] = "HEVC decode 640x480@30 (own loop, PyAV) + commander.virtual subject"
+        result["load"] = (result["deadline"]["1920x1080"]["video_load"]
+                          + " + commander.virtual subject (probe, 250 Hz EEG)")
         line = json.dumps(result)
         if json_path is not None:
             json_path.write_text(line + "\n", encoding="utf-8")

@@ -282,3 +282,13 @@ def test_a_bad_video_frame_keeps_the_stimulus_running(caplog: pytest.LogCaptureF
 
     with pytest.raises(VideoFrameError, match=r"got shape \(4, 4, 2\)"):
         as_rgb(np.zeros((4, 4, 2), np.uint8))
+
+
+def test_bench_pieces_report_what_the_json_needs() -> None:
+    from commander.gui.bench import composite_times, deadline_run
+
+    t = composite_times(320, 180, n_frames=64)
+    assert {"p50", "p95", "p99"} <= set(t) and 0 < t["p50"] <= t["p99"]
+    r = deadline_run(320, 180, 0.5, with_load=False)
+    assert r["frames_presented"] + r["deadlines_missed"] >= 30
+    assert 0.0 <= r["missed_deadline_share"] <= 1.0

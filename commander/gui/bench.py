@@ -10,12 +10,13 @@ Two measurements:
 2. **Missed deadlines at the display rate** in real time: the GUI paced by a
    software vsync at ``refresh_hz`` (a frame that is not composited, measured
    and handed to the presenters before its flip time misses it), while in
-   other threads an HEVC decoder decodes a 640 x 480, 30 fps clip (libx265,
-   encoded beforehand with the stream's settings; decoded with one thread and
-   low delay as the commander's receiver does) and feeds the GUI's video,
-   and the virtual subject (``commander.virtual``) receives every frame's
-   luminance through the probe and synthesises 9-channel EEG at 250 Hz in
-   40 ms chunks.
+   other threads the commander's video receiver (``commander.video``) depacketises
+   and decodes the executor's 640 x 480, 30 fps HEVC MPEG-TS stream — encoded
+   beforehand by the executor's own encoder and replayed over loopback TCP, as
+   the executor runs on another host — and feeds the GUI's video (without
+   those modules: a PyAV decode loop of a libx265 clip), and the virtual
+   subject (``commander.virtual``) receives every frame's luminance through
+   the probe and synthesises 9-channel EEG at 250 Hz in 40 ms chunks.
 """
 
 from __future__ import annotations
@@ -137,6 +138,114 @@ class DecoderLoad:
             self._thread.join()
 
 
+class StreamReplay:
+    """The executor's MPEG-TS stream, pre-encoded, replayed over loopback TCP at ``fps``.
+
+    The clip is encoded beforehand with the executor's own encoder
+    (``executor.video.encoder.HevcTsEncoder``), so the commander's real
+    receiver (``commander.video.receiver.VideoReceiver``: TS depacketiser,
+    HEVC decoder, RGB conversion) does all of its work on this machine, while
+    the executor's encoding, which runs on the other host, costs nothing here.
+    """
+
+    def __init__(self, seconds: float, fps: float = 30.0) -> None:
+        import socket
+
+        from executor.video.config import VideoConfig
+        from executor.video.encoder import HevcTsEncoder
+
+        enc = HevcTsEncoder(VideoConfig(fps=fps))
+        pattern = TestPattern(lambda: 0.0)
+        t0 = time.time()
+        self.chunks: list[bytes] = []
+        try:
+            for i in range(int(seconds * fps) + 1):
+                for ef in enc.encode(pattern.frame_at(i / fps), t0 + i / fps):
+                    self.chunks.append(ef.ts)
+        finally:
+            enc.close()
+        self.fps = fps
+        self._listener = socket.create_server(("127.0.0.1", 0))
+        self.address = self._listener.getsockname()[:2]
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._serve, name="bench-stream", daemon=True)
+
+    def start(self) -> None:
+        """Serve one viewer from the clip's start."""
+        self._thread.start()
+
+    def _serve(self) -> None:
+        self._listener.settimeout(0.2)
+        conn = None
+        while conn is None and not self._stop.is_set():
+            try:
+                conn, _ = self._listener.accept()
+            except TimeoutError:
+                continue
+        if conn is None:
+            return
+        with conn:
+            next_t = time.perf_counter()
+            for chunk in self.chunks:
+                if self._stop.is_set():
+                    break
+                try:
+                    conn.sendall(chunk)
+                except OSError:
+                    break
+                next_t += 1.0 / self.fps
+                self._stop.wait(max(0.0, next_t - time.perf_counter()))
+
+    def close(self) -> None:
+        """Stop serving and join."""
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join()
+        self._listener.close()
+
+
+class ReceiverLoad:
+    """``commander.video``'s receiver on a :class:`StreamReplay`, as a frame source."""
+
+    def __init__(self, seconds: float) -> None:
+        from commander.video.config import VideoReceiverConfig
+        from commander.video.receiver import VideoReceiver
+
+        self.replay = StreamReplay(seconds + 2.0)
+        self.receiver = VideoReceiver(VideoReceiverConfig(), address=self.replay.address)
+
+    def start(self) -> None:
+        """Start the stream and the receiver; wait for the first frame."""
+        self.replay.start()
+        self.receiver.start()
+        deadline = time.monotonic() + 5.0
+        while self.receiver.latest() is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+
+    def latest(self) -> np.ndarray | None:
+        frame = self.receiver.latest()
+        return None if frame is None else frame.rgb
+
+    @property
+    def decoded(self) -> int:
+        """Frames decoded so far."""
+        return int(self.receiver.stats().frames_decoded)
+
+    def close(self) -> None:
+        """Stop the receiver and the replay."""
+        self.receiver.close()
+        self.replay.close()
+
+
+def video_load(seconds: float) -> tuple[Any, str]:
+    """The commander's receiver on a replayed stream, or our own decode loop if it is absent."""
+    try:
+        return ReceiverLoad(seconds), "commander.video VideoReceiver on a replayed executor stream"
+    except ImportError as exc:
+        log.info("video modules not available (%s): using a PyAV decode loop", exc)
+        return DecoderLoad(encode_test_clip()), "PyAV HEVC decode loop (own)"
+
+
 class SubjectLoad:
     """The virtual subject: frames in from the GUI thread, EEG out in its own thread."""
 
@@ -183,7 +292,7 @@ def deadline_run(width: int, height: int, seconds: float, refresh_hz: float = 64
     cfg = GuiConfig(width=width, height=height, refresh_hz=refresh_hz)
     comp = Compositor(cfg)
     comp.prepare()
-    decoder = DecoderLoad(encode_test_clip()) if with_load else None
+    decoder, video_kind = video_load(seconds) if with_load else (None, "none")
     subject = SubjectLoad(time.perf_counter()) if with_load else None
     # The first flip a little after everything is built (building the subject
     # takes a while; that is start-up, not a missed frame).
@@ -215,6 +324,7 @@ def deadline_run(width: int, height: int, seconds: float, refresh_hz: float = 64
         "deadlines_missed": vsync.dropped_frames,
         "missed_deadline_share": round(vsync.dropped_frames / max(1, total), 5),
         "composite_ms_live": _percentiles(np.asarray(times) * 1e3),
+        "video_load": video_kind,
         "video_frames_decoded": decoder.decoded if decoder else 0,
         "eeg_samples": subject.samples if subject else 0,
     }
