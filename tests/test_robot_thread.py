@@ -79,3 +79,27 @@ def test_threading_contract():
         robot.close()
     assert robot.execute(Translate(Axis.X, 50), _Done()) == "CLOSED"
     robot.close()  # idempotent
+
+
+def test_egl_rendering_from_the_periodic_hook():
+    import numpy as np
+    import pybullet as p
+
+    from executor.robot.sim import Simulation
+
+    frames: list[np.ndarray] = []
+    view = p.computeViewMatrix([0.5, -0.4, 0.5], [0, 0, 0.05], [0, 0, 1])
+    proj = p.computeProjectionMatrixFOV(60, 4 / 3, 0.02, 3.0)
+
+    def render(cid: int, _t: float) -> None:
+        _, _, rgba, _, _ = p.getCameraImage(
+            160, 120, view, proj, renderer=p.ER_BULLET_HARDWARE_OPENGL,
+            flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=cid)
+        frames.append(np.asarray(rgba, dtype=np.uint8).reshape(120, 160, 4))
+
+    with Simulation(RobotConfig(render=True), Scenario()) as sim:
+        sim.add_periodic(30.0, render)
+        sim.run_for(0.2)
+    assert 5 <= len(frames) <= 7
+    img = frames[-1][:, :, :3].astype(int)
+    assert img.std() > 10  # a scene (table, arm), not a blank buffer

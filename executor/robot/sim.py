@@ -63,6 +63,7 @@ REASONS: dict[str, str] = {
     "GRASP_EMPTY": "the grasp ended (after the ascent) with nothing held",
     "CRUSHED": "a fragile object was crushed by the grasp's force",
     "CLOSED": "the robot has been shut down",
+    "STALLED": "the physics thread did not answer in time (the command may still run)",
 }
 
 _AXIS = {"x": 0, "y": 1, "z": 2}
@@ -169,6 +170,7 @@ class Simulation:
         p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=c)
         p.setPhysicsEngineParameter(
             fixedTimeStep=cfg.dt, numSolverIterations=cfg.solver_iterations,
+            solverResidualThreshold=cfg.solver_residual_threshold,
             numSubSteps=0, physicsClientId=c,
         )
         p.setGravity(0, 0, -9.81, physicsClientId=c)
@@ -725,6 +727,10 @@ class Simulation:
         """Advance ``n`` physics steps (controllers, physics, task, hooks)."""
         for _ in range(n):
             self._apply_arm()
+            if self._hand_mode == "grip":
+                # The balancing law runs whenever the hand grips, with or
+                # without a command (carrying an object to the box, after a stop).
+                self._grip_tick()
             if self._task is not None:
                 try:
                     next(self._task)
@@ -931,7 +937,6 @@ class Simulation:
         while self.time - t1 < cfg.squeeze_s:
             ramp = min(1.0, (self.time - t1) / (0.6 * cfg.squeeze_s))
             self._grip_target = report.target_force_n * (0.3 + 0.7 * ramp)
-            self._grip_tick()
             yield
         self._grip_target = report.target_force_n
         # 4. Automatic ascent to the start height.
@@ -941,12 +946,9 @@ class Simulation:
         if dz > 1.0:
             q_goal = self._solve_ik(top, self._arm_target, iterations=6)
             mover = self._move_arm(here, top, max(0.5, dz / cfg.ascent_speed_mm_s))
-            for _ in mover:
-                self._grip_tick()
-                yield
+            yield from mover
             self._arm_target, self._arm_velocity = q_goal, np.zeros(6)
         for _ in range(round(0.25 / cfg.dt)):
-            self._grip_tick()
             yield
         self._rest_target = top * 1000
         contacts = self._finger_contacts()
@@ -965,9 +967,8 @@ class Simulation:
         return Outcome(True, None, f"holding with {report.normal_force_n:.1f} N")
 
     def _grip_tick(self) -> None:
-        if self._hand_mode == "grip":
-            contacts = self._finger_contacts()
-            self._last_grip_force = self._apply_grip(contacts)
+        contacts = self._finger_contacts()
+        self._last_grip_force = self._apply_grip(contacts)
 
     def _shape_to(self, shape: dict[int, float], duration: float) -> Generator[None, None, None]:
         """Move the hand joints smoothly into ``shape`` over ``duration`` s."""
