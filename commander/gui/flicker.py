@@ -7,8 +7,9 @@ For block k the log gives samples ``y_i`` (measured luminance) at
 
 fitted by least squares: for a fixed ``f`` the model is linear in
 ``(c, a cos φ, a sin φ)``, so the residual sum of squares RSS(f) is evaluated
-on a fine grid around the nominal frequency (step ``1 / (8 T)`` for a span
-``T`` of ``tau``) and refined with a bounded scalar minimiser.  Phase drift is
+on a grid around the nominal frequency (step ``1 / (4 T)`` for a span ``T``
+of ``tau``; coarse to fine for long logs) and refined with a bounded scalar
+minimiser.  Phase drift is
 measured on consecutive segments of the flip clock (1 s by default): each
 segment's phase is fitted at the nominal frequency, and the drift is the
 spread (max − min, unwrapped) of those phases.  A stimulus whose luminance
@@ -48,7 +49,8 @@ class SinusoidFit:
 def _linear_fit(tau: np.ndarray, y: np.ndarray, f: float) -> tuple[np.ndarray, float]:
     w = 2.0 * np.pi * f * tau
     X = np.column_stack([np.ones_like(tau), np.sin(w), np.cos(w)])
-    beta, *_ = np.linalg.lstsq(X, y, rcond=None)
+    # Normal equations: a 3 x 3 solve is much cheaper than an SVD of (n, 3).
+    beta = np.linalg.solve(X.T @ X, X.T @ y)
     r = y - X @ beta
     return beta, float(r @ r)
 
@@ -84,13 +86,29 @@ def fit_sinusoid(tau: np.ndarray, y: np.ndarray, nominal_hz: float,
     """
     if len(y) < 4:
         raise ValueError(f"need at least 4 samples to fit a sinusoid, got {len(y)}")
-    span = float(np.ptp(tau)) or 1.0
-    step = 1.0 / (8.0 * span)
-    lo = max(1e-3, nominal_hz - search_hz)
-    grid = np.arange(lo, nominal_hz + search_hz + step, step)
-    rss = np.array([_linear_fit(tau, y, f)[1] for f in grid])
-    k = int(np.argmin(rss))
-    a, b = grid[max(0, k - 1)], grid[min(len(grid) - 1, k + 1)]
+    t0 = float(tau.min())
+    total = float(tau.max()) - t0 or 1.0
+    # Coarse to fine: the RSS valley is ~1/T wide for a span T, so a grid fine
+    # enough for the whole span would be huge for long logs.  Fit the first
+    # 10 s on a grid over the search range, then widen the span 8x at a time,
+    # each time searching only a few of the previous valley widths.
+    span = min(total, 10.0)
+    lo, hi = max(1e-3, nominal_hz - search_hz), nominal_hz + search_hz
+    best = nominal_hz
+    while True:
+        sel = tau <= t0 + span
+        ts, ys = tau[sel], y[sel]
+        step = 1.0 / (4.0 * span)
+        grid = np.arange(lo, hi + step, step)
+        rss = np.array([_linear_fit(ts, ys, f)[1] for f in grid])
+        k = int(np.argmin(rss))
+        best = float(grid[k])
+        if span >= total:
+            break
+        width = 1.0 / span  # the estimate is well inside the valley's first zeros
+        span = min(total, span * 8.0)
+        lo, hi = max(1e-3, best - width), best + width
+    a, b = best - step, best + step
     res = minimize_scalar(lambda f: _linear_fit(tau, y, f)[1], bounds=(a, b), method="bounded",
                           options={"xatol": 1e-7})
     return fit_at(tau, y, float(res.x))
