@@ -48,7 +48,11 @@ class CalibrationConfig(BaseModel):
     windows_s: tuple[float, ...] = Field((0.5, 1.0, 2.0, 4.0),
                                          description="Window lengths for the report, seconds.")
     seed: int = Field(0, ge=0, description="Seed of the target order.")
-    n_harmonics: int = Field(5, ge=1, description="N_h of standard CCA.")
+    n_harmonics: int = Field(5, ge=1, description="N_h of standard CCA (count).")
+    latency_s: float = Field(
+        0.14, ge=0, le=0.5, description="Windows start this long after the gaze onset (visual "
+        "latency), seconds; the live decoder must use the same."
+    )
 
 
 def schedule(n_trials: int, n_blocks: int, seed: int) -> np.ndarray:
@@ -67,7 +71,7 @@ class CalibrationResult:
 
     Attributes
     ----------
-    X : (n_trials, C, N) filtered gaze windows from the onset, float32
+    X : (n_trials, C, N) filtered gaze windows from onset + latency, float32
     y : (n_trials,) targets
     freqs : (K,) Hz
     ch_names : channel labels
@@ -88,6 +92,7 @@ class CalibrationResult:
     counts_after: np.ndarray
     accuracy: dict[str, dict[str, float]] = field(default_factory=dict)
     onsets: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    latency_s: float = 0.14
 
     def report(self) -> str:
         """Short human-readable report."""
@@ -191,10 +196,12 @@ def run_session(source: EEGSource, freqs: np.ndarray, config: CalibrationConfig,
         advance_to(t_on - 0.1)
         if on_onset:
             on_onset(int(target), t_on)
-        advance_to(t_end + 0.1)
         if on_gaze_end:
+            advance_to(t_end - 0.1)
             on_gaze_end(int(target), t_end)
-        win = buf.window(t_on, config.gaze_s)
+        # the response lags the stimulus: the window is the gaze shifted by the latency
+        advance_to(t_end + config.latency_s + 0.1)
+        win = buf.window(t_on + config.latency_s, config.gaze_s)
         if isinstance(win, BadWindow):
             raise SourceError(f"trial {i + 1}: no usable gaze window ({win.reason})")
         windows.append(win)
@@ -208,7 +215,7 @@ def run_session(source: EEGSource, freqs: np.ndarray, config: CalibrationConfig,
                 config.n_harmonics)
     return CalibrationResult(X, targets, freqs, tuple(info.ch_names), buf.rate, a["weights"],
                              a["counts_before"], a["counts_after"], a["accuracy"],
-                             np.array(onsets))
+                             np.array(onsets), config.latency_s)
 
 
 class CalibrationMismatch(ValueError):
@@ -224,6 +231,7 @@ def save(result: CalibrationResult, path: Path) -> Path:
         ch_names=np.array(result.ch_names), rate=np.array(result.rate),
         weights=result.weights, counts_before=result.counts_before,
         counts_after=result.counts_after, onsets=result.onsets,
+        latency_s=np.array(result.latency_s),
         accuracy=np.array(json.dumps(result.accuracy)), format=np.array("telegrasp-calibration-1"),
     )
     return path
@@ -257,7 +265,8 @@ def load(path: Path, ch_names: tuple[str, ...] | None = None, freqs: Any = None,
         raise CalibrationMismatch(f"refusing calibration file {path}: " + "; ".join(problems))
     return CalibrationResult(d["X"], d["y"].astype(np.int64), f, names, r, d["weights"],
                              d["counts_before"], d["counts_after"],
-                             json.loads(str(d["accuracy"])), d["onsets"])
+                             json.loads(str(d["accuracy"])), d["onsets"],
+                             float(d["latency_s"]))
 
 
 def plot(result: CalibrationResult, path: Path) -> Path:

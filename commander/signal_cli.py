@@ -42,6 +42,11 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             "else 1 s after the cue)."),
         gaze_shift: float = typer.Option(
             1.0, "--gaze-shift", help="Seconds added to each window in the ITR (gaze shift)."),
+        dynamic: str = typer.Option(
+            "cca,fbcca,tdca", "--dynamic",
+            help="Decoders also run with dynamic stopping (comma-separated; '' for none)."),
+        target_accuracy: float = typer.Option(
+            0.9, "--target-accuracy", help="Accuracy dynamic stopping aims for (0..1)."),
     ) -> None:
         """Accuracy, ITR and time per decision of every decoder, per subject and mean."""
         from tqdm import tqdm
@@ -64,7 +69,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             raise typer.BadParameter("give --dataset PATH or --simulated N")
         per = {}
         for name, data in tqdm(subjects, desc="subjects", file=sys.stderr):
-            per[name] = evaluate(data, names, wins, start, gaze_shift)
+            per[name] = evaluate(data, names, wins, start, gaze_shift,
+                                 target_accuracy=target_accuracy,
+                                 dynamic=[d.strip() for d in dynamic.split(",") if d.strip()])
             line = "  ".join(f"{d}@{w}s={per[name]['decoders'][d][f'{w:.1f}']['accuracy']:.2f}"
                              for d in names[:3] for w in wins[-1:])
             tqdm.write(f"{name}: {line}", file=sys.stderr)
@@ -86,6 +93,10 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             row = "  ".join(f"{w}: {100 * mean['decoders'][d][w]['accuracy']:5.1f}%"
                             for w in mean["decoders"][d])
             print(f"{d:13s} {row}")
+        for d, v in mean["dynamic"].items():
+            if "accuracy" in v:
+                print(f"{d:13s} dynamic stopping: {100 * v['accuracy']:5.1f}% in "
+                      f"{v['mean_window_s']:.2f} s on average, {v['itr_bpm']:.1f} bits/min")
         _emit(result, json_out)
 
     @app.command("simulate-dataset")
@@ -123,14 +134,15 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         """Publish a virtual subject's EEG as a real LSL outlet (stimulus generated here)."""
         from commander.eeg.lsl import LSLOutlet, local_clock
         from commander.eeg.virtual import VirtualSource
-        from commander.virtual.config import PRESETS
+        from commander.virtual.config import PRESETS, PopulationConfig
         from commander.virtual.stimulus import StimulusGenerator
         from commander.virtual.subject import make_subject
 
+        if preset not in PRESETS:
+            raise typer.BadParameter(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
         p = PRESETS[preset]
         t0 = local_clock()
-        vs = make_subject(p, __import__("commander.virtual.config", fromlist=["x"])
-                          .PopulationConfig(), seed, subject, t0=t0)
+        vs = make_subject(p, PopulationConfig(), seed, subject, t0=t0)
         stim = StimulusGenerator(p.freqs, p.refresh_hz, phase_locked=p.phase_locked, seed=seed)
         if target is not None:
             if not 1 <= target <= len(p.freqs):

@@ -25,7 +25,7 @@ def _npz(tmp: Path) -> Path:
     return path
 
 
-@pytest.fixture(params=["virtual", "npz", "lsl", "brainflow"])
+@pytest.fixture(params=["virtual", "npz", "xdf", "lsl", "brainflow"])
 def source(request, tmp_path) -> Iterator[tuple[EEGSource, object]]:
     kind = request.param
     feeder = None
@@ -34,6 +34,16 @@ def source(request, tmp_path) -> Iterator[tuple[EEGSource, object]]:
     elif kind == "npz":
         cfg = EEGConfig(source="npz", replay={"path": _npz(tmp_path), "realtime": False})
         src = open_source(cfg)
+    elif kind == "xdf":
+        pytest.importorskip("pyxdf")
+        from test_eeg_xdf import write_xdf
+
+        ts = 10.0 + np.arange(400) / 100.0
+        rng = np.random.default_rng(0)
+        write_xdf(tmp_path / "r.xdf", rng.standard_normal((2, 400)).astype(np.float32), ts,
+                  [(11.0, "onset")])
+        src = open_source(EEGConfig(source="xdf", replay={"path": tmp_path / "r.xdf",
+                                                          "realtime": False}))
     elif kind == "brainflow":
         pytest.importorskip("brainflow")
         src = open_source(EEGConfig(source="brainflow"))

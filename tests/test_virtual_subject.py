@@ -75,7 +75,7 @@ def test_attended_block_drives_harmonic_peaks_on_occipital_channels() -> None:
 
 
 def test_same_eeg_whatever_the_chunking() -> None:
-    pop = PopulationConfig(artefact_rate_hz=0.5)
+    pop = PopulationConfig(artefact_rate_hz=0.5, fluctuation_db=3.0)
     a, _ = _eeg(2, seconds=4.0, pop=pop, chunk=0.04)
     b, _ = _eeg(2, seconds=4.0, pop=pop, chunk=0.37)
     np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)

@@ -23,7 +23,6 @@ from typing import Any
 
 import numpy as np
 
-from commander.decoding.base import margin
 from commander.decoding.registry import make_decoder
 from commander.decoding.stopping import DynamicStopper, StoppingRule, learn_margins
 from commander.eeg.base import SourceError
@@ -33,7 +32,9 @@ from commander.signal.filters import filter_epochs
 
 DEFAULT_DECODERS = ("cca", "cca_weighted", "fbcca", "trca", "tdca", "dsf")
 DEFAULT_WINDOWS = (0.5, 1.0, 2.0, 4.0)
-DYNAMIC_DECODERS = ("cca", "fbcca")
+DYNAMIC_DECODERS = ("cca", "fbcca", "tdca")
+UNCALIBRATED_STEPS = tuple(np.round(np.arange(0.5, 8.0 + 1e-9, 0.25), 3))
+CALIBRATED_STEPS = (0.5, 1.0, 2.0, 4.0)  # each step is a refit per inner fold
 
 
 def itr_bpm(accuracy: float, n_classes: int, seconds_per_selection: float) -> float:
@@ -58,7 +59,7 @@ def dataset_files(path: Path) -> list[Path]:
     return files
 
 
-def _decision_ms(dec: Any, X: np.ndarray, reps: int = 5) -> float:
+def _decision_ms(dec: Any, X: np.ndarray, reps: int = 20) -> float:
     """Median time of one decision on one window, milliseconds."""
     times = []
     for i in range(min(reps, len(X))):
@@ -71,6 +72,7 @@ def _decision_ms(dec: Any, X: np.ndarray, reps: int = 5) -> float:
 def evaluate(data: dict[str, Any], decoders: Iterable[str] = DEFAULT_DECODERS,
              windows: Iterable[float] = DEFAULT_WINDOWS, start_s: float | None = None,
              gaze_shift_s: float = 1.0, filters: FilterConfig | None = None,
+             target_accuracy: float = 0.9, dynamic: Iterable[str] = DYNAMIC_DECODERS,
              progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Benchmark one subject.
 
@@ -82,6 +84,9 @@ def evaluate(data: dict[str, Any], decoders: Iterable[str] = DEFAULT_DECODERS,
     start_s : window start after t = 0 (default: the file's ``window_start``, else 1 s)
     gaze_shift_s : added to each window for the ITR
     filters : preprocessing (default: the paper's)
+    target_accuracy : what dynamic stopping aims for when it stops early (0..1)
+    dynamic : decoders to also run with dynamic stopping (calibrated ones use nested
+        leave-one-block-out to learn thresholds, and need at least 3 blocks)
 
     Returns
     -------
@@ -134,27 +139,49 @@ def evaluate(data: dict[str, Any], decoders: Iterable[str] = DEFAULT_DECODERS,
             if progress:
                 progress(f"{name} {w:.1f} s: {acc:.3f}")
         out["decoders"][name] = res
-    # dynamic stopping: thresholds learned on the training blocks, applied to the held-out one
-    steps = tuple(np.round(np.arange(0.5, max(windows) + 1e-9, 0.25), 3))
-    Xmax = X[:, :, s0:s0 + int(round(max(windows) * rate))]
-    for name in DYNAMIC_DECODERS:
+    # dynamic stopping: thresholds learned on the training blocks only (for calibrated
+    # decoders from held-out scores of an inner leave-one-block-out), applied to the held-out
+    # block
+    Xmax = X[:, :, s0:s0 + int(round(max(windows) * rate))][target]
+    bt = sess[target]
+    for name in dynamic:
         if name not in decoders:
             continue
-        dec = make_decoder(name, freqs, rate)
-        scores = [dec.score(Xmax[target][:, :, :int(round(s * rate))]) for s in steps]
-        choice = np.empty(target.sum(), np.int64)
-        when = np.empty(target.sum())
-        bt = sess[target]
+        probe = make_decoder(name, freqs, rate)
+        if probe.calibrated and len(blocks) < 3:
+            out["dynamic"][name] = {"skipped": "needs at least 3 blocks for nested validation"}
+            continue
+        steps = CALIBRATED_STEPS if probe.calibrated else UNCALIBRATED_STEPS
+        steps = tuple(x for x in steps if x <= max(windows) + 1e-9)
+        choice = np.empty(len(y), np.int64)
+        when = np.empty(len(y))
         for b in blocks:
             tr, te = bt != b, bt == b
-            rule = StoppingRule(steps, learn_margins([s[tr] for s in scores], y[tr], 0.9))
-            c, t = DynamicStopper(dec, rule).simulate(Xmax[target][te])
+            if probe.calibrated:
+                held = [np.empty((tr.sum(), n_cls)) for _ in steps]
+                idx_tr = np.nonzero(tr)[0]
+                for b2 in np.unique(bt[tr]):
+                    inner_tr = idx_tr[bt[idx_tr] != b2]
+                    inner_te = np.nonzero(bt[idx_tr] == b2)[0]
+                    d2 = make_decoder(name, freqs, rate).fit(Xmax[inner_tr], y[inner_tr])
+                    for k, st in enumerate(steps):
+                        n = int(round(st * rate))
+                        held[k][inner_te] = d2.score(Xmax[idx_tr[inner_te], :, :n])
+                dec = make_decoder(name, freqs, rate).fit(Xmax[tr], y[tr])
+                scores_tr = held
+            else:
+                dec = probe
+                scores_tr = [dec.score(Xmax[tr][:, :, :int(round(st * rate))]) for st in steps]
+            rule = StoppingRule(steps, learn_margins(scores_tr, y[tr], target_accuracy))
+            c, t = DynamicStopper(dec, rule).simulate(Xmax[te])
             choice[te], when[te] = c, t
         acc = float(np.mean(choice == y))
         mean_w = float(np.mean(when))
         out["dynamic"][name] = {"accuracy": acc, "mean_window_s": mean_w,
                                 "itr_bpm": itr_bpm(acc, n_cls, mean_w + gaze_shift_s),
-                                "target_accuracy": 0.9}
+                                "target_accuracy": target_accuracy}
+        if progress:
+            progress(f"{name} dynamic: {acc:.3f} in {mean_w:.2f} s")
     # no control: rest trials should be refused; threshold on CCA's top score from training blocks
     if (~target).any() and "cca" in decoders:
         dec = make_decoder("cca", freqs, rate)
@@ -176,7 +203,6 @@ def evaluate(data: dict[str, Any], decoders: Iterable[str] = DEFAULT_DECODERS,
             res[f"{w:.1f}"] = {"rest_refused": float(np.nanmean(refused_rest)),
                                "target_accepted": float(np.nanmean(accepted_target))}
         out["no_control"]["cca"] = res
-    _ = margin  # dynamic stopping uses it through the stopper
     return out
 
 
@@ -187,6 +213,8 @@ def mean_over_subjects(per_subject: dict[str, dict[str, Any]]) -> dict[str, Any]
     def avg(trees: list[Any]) -> Any:
         if isinstance(trees[0], dict):
             return {k: avg([t[k] for t in trees if k in t]) for k in trees[0]}
+        if isinstance(trees[0], str):
+            return trees[0]
         return float(np.nanmean([float(t) for t in trees]))
 
     return {key: avg([s[key] for s in subjects]) for key in ("decoders", "dynamic", "no_control")}

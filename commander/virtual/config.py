@@ -35,6 +35,13 @@ class PopulationConfig(BaseModel):
         0.25, ge=0, description="Time constant of the response build-up after the gaze lands "
         "on a block, seconds (attention and the steady state take time to settle)."
     )
+    fluctuation_db: float = Field(
+        0.0, ge=0, description="Slow within-trial fluctuation of the response gain (attention, "
+        "alpha), dB (1 SD of an AR(1) process on the log gain)."
+    )
+    fluctuation_s: float = Field(
+        0.5, gt=0, description="Time constant of that fluctuation, seconds."
+    )
     freq_gain_sd_db: float = Field(
         2.0, ge=0, description="Per-subject, per-frequency gain spread, dB (1 SD)."
     )
@@ -89,6 +96,9 @@ class PresetConfig(BaseModel):
     gaze_shift_s: float = Field(
         ge=0, description="Delay from cue to the gaze actually on the target, seconds."
     )
+    gaze_shift_jitter_s: float = Field(
+        0.2, ge=0, description="Half-width of the uniform spread of that delay, seconds."
+    )
     window_start_s: float = Field(
         ge=0, description="Default decoding window start relative to t=0 of an epoch, seconds."
     )
@@ -125,7 +135,8 @@ EXO = PresetConfig(
     refresh_hz=1024.0,
     phase_locked=False,
     gaze_s=5.0,
-    gaze_shift_s=0.6,
+    gaze_shift_s=0.9,  # audio cue, then the eyes and attention move to one of three LEDs
+    gaze_shift_jitter_s=0.4,
     window_start_s=1.0,
     trials_per_class=8,
     sessions=2,

@@ -59,7 +59,8 @@ def simulate_subject(preset: PresetConfig, pop: PopulationConfig, seed: int,
             else:
                 t_zero = t + rest_s  # cue
                 vs.look_at(None, t)
-                vs.look_at(block, t_zero + preset.gaze_shift_s + rng.uniform(-0.2, 0.2))
+                vs.look_at(block, t_zero + preset.gaze_shift_s
+                          + rng.uniform(-preset.gaze_shift_jitter_s, preset.gaze_shift_jitter_s))
             t_end = t_zero + preset.gaze_s + 0.5
             stim.drive(vs, t_zero - 1e-9)
             stim.onset(t_zero, -1 if block is None else block)

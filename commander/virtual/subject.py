@@ -139,6 +139,10 @@ class VirtualSubject:
         self._rng_al = np.random.default_rng([seed, 3])
         self._rng_art = np.random.default_rng([seed, 4])
         self._rng_att = np.random.default_rng([seed, 5])
+        self._rng_fl = np.random.default_rng([seed, 6])
+        a = float(np.exp(-1.0 / (pop.fluctuation_s * self.rate)))
+        self._fl_ab = (np.array([np.sqrt(1 - a * a) * pop.fluctuation_db]), np.array([1.0, -a]))
+        self._fl_zi = np.array([self._rng_fl.normal(0.0, pop.fluctuation_db) * a])
         self._n_next = 0  # index of the next sample
         self.t0 = float(t0)
         nb = neighbours or {b: tuple(x for x in (b - 1, b + 1) if 0 <= x < self.n_blocks)
@@ -237,6 +241,10 @@ class VirtualSubject:
         if self.pop.buildup_s > 0:
             since = tv - np.asarray(self._gt)[gi]
             ramp = ramp * -np.expm1(-np.maximum(since, 0.0) / self.pop.buildup_s)
+        if self.pop.fluctuation_db > 0:
+            e = self._rng_fl.standard_normal(len(ts))
+            log_g, self._fl_zi = signal.lfilter(*self._fl_ab, e, zi=self._fl_zi)
+            ramp = ramp * 10 ** (log_g / 20)
         g = self._gain[att] * (seen * ramp)[:, None]  # (n, B)
         # Chebyshev recurrence T_{h+1} = 2 u T_h - T_{h-1}
         H = self.pop.n_harmonics

@@ -1,0 +1,109 @@
+"""Settings of the live decoder, and the factory that builds it from a calibration file."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from commander.decoding.registry import DECODERS
+
+
+class DecoderConfig(BaseModel):
+    """Which decoder turns gaze windows into blocks, and when it may decide."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    method: str = Field(
+        "cca_weighted", description="Decoder name: cca, cca_weighted, fbcca, trca, tdca or dsf "
+        "(all but cca and fbcca need a calibration file)."
+    )
+    n_harmonics: int = Field(5, ge=1, le=10, description="N_h of the CCA references (count).")
+    calibration: Path | None = Field(
+        None, description="Per-user file written by `telegrasp calibrate` (None = none)."
+    )
+    steps_s: tuple[float, ...] = Field(
+        (1.0, 1.5, 2.0, 3.0, 4.0), description="Window lengths at which dynamic stopping may "
+        "decide, seconds, increasing; the last is the maximum gaze."
+    )
+    dynamic: bool = Field(
+        True, description="Decide early when the margin suffices (else only at the last step)."
+    )
+    target_accuracy: float = Field(
+        0.9, gt=0, le=1, description="Accuracy early decisions must have had in calibration."
+    )
+    rest_pass: float | None = Field(
+        None, gt=0, lt=1, description="No control: fraction of rest windows allowed to pass as "
+        "a block (needs rest trials in calibration; None = always choose a block)."
+    )
+    latency_s: float = Field(
+        0.14, ge=0, description="Window start after the gaze onset (visual latency), seconds."
+    )
+
+    @field_validator("method")
+    @classmethod
+    def _known(cls, v: str) -> str:
+        if v not in DECODERS:
+            raise ValueError(f"unknown decoder {v!r}; known: {', '.join(sorted(DECODERS))}")
+        return v
+
+    @field_validator("steps_s")
+    @classmethod
+    def _increasing(cls, v: tuple[float, ...]) -> tuple[float, ...]:
+        if not v or any(b <= a for a, b in zip(v, v[1:], strict=False)) or v[0] <= 0:
+            raise ValueError(f"steps_s must be positive and increasing, got {v}")
+        return v
+
+
+def build_stopper(config: DecoderConfig, freqs: np.ndarray, rate: float,
+                  ch_names: tuple[str, ...]):
+    """Decoder + stopping rule for live use, from ``config`` and its calibration file.
+
+    Raises
+    ------
+    ValueError
+        When the method needs a calibration file and none is configured.
+    commander.calibration.CalibrationMismatch
+        When the file was made for another montage, frequency set or rate.
+    """
+    from commander import calibration as cal
+    from commander.decoding.registry import make_decoder
+    from commander.decoding.stopping import DynamicStopper, StoppingRule, learn_margins
+
+    kw = {"n_harmonics": config.n_harmonics} if config.method in ("cca", "cca_weighted",
+                                                                  "fbcca") else {}
+    dec = make_decoder(config.method, freqs, rate, **kw)
+    steps = config.steps_s
+    margins = tuple(np.inf for _ in steps)
+    if config.calibration is None:
+        if dec.calibrated:
+            raise ValueError(f"decoder {config.method!r} needs a calibration file "
+                             "(run `telegrasp calibrate`)")
+    else:
+        c = cal.load(config.calibration, ch_names, freqs, rate)
+        if c.X.shape[2] < int(round(steps[-1] * rate)):
+            raise ValueError(f"calibration windows ({c.X.shape[2] / rate:.1f} s) are shorter "
+                             f"than the longest step ({steps[-1]} s)")
+        if abs(c.latency_s - config.latency_s) > 1e-9:
+            raise ValueError(f"calibration windows start {c.latency_s} s after the onset, the "
+                             f"decoder's latency_s is {config.latency_s} s")
+        X = c.X.astype(np.float64)
+        if config.method == "cca_weighted":
+            dec.weights = np.asarray(c.weights, float)  # type: ignore[attr-defined]
+        elif dec.calibrated:
+            dec.fit(X, c.y)
+        if config.dynamic:
+            scores = [np.empty((len(c.y), len(freqs))) for _ in steps]
+            if dec.calibrated and config.method != "cca_weighted":
+                # held-out scores (5-fold), or the thresholds would trust in-sample margins
+                folds = np.arange(len(c.y)) % 5
+                for f in range(5):
+                    tr, te = folds != f, folds == f
+                    d = make_decoder(config.method, freqs, rate, **kw).fit(X[tr], c.y[tr])
+                    for k, s in enumerate(steps):
+                        scores[k][te] = d.score(X[te, :, :int(round(s * rate))])
+            else:
+                scores = [dec.score(X[:, :, :int(round(s * rate))]) for s in steps]
+            margins = learn_margins(scores, c.y, config.target_accuracy)
+    return DynamicStopper(dec, StoppingRule(steps, margins, None))

@@ -1,0 +1,69 @@
+"""XDF replay through pyxdf, on a file written here byte by byte (the XDF 1.0 layout)."""
+
+from __future__ import annotations
+
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from commander.eeg.base import SourceError, find_gaps
+
+pytest.importorskip("pyxdf")
+
+
+def _chunk(tag: int, content: bytes) -> bytes:
+    body = struct.pack("<H", tag) + content
+    return struct.pack("<BI", 4, len(body)) + body
+
+
+def _varlen(n: int) -> bytes:
+    return struct.pack("<BI", 4, n)
+
+
+def _header(sid: int, name: str, typ: str, chans: list[str], rate: float, fmt: str) -> bytes:
+    ch = "".join(f"<channel><label>{c}</label><unit>microvolts</unit></channel>" for c in chans)
+    xml = (f"<?xml version=\"1.0\"?><info><name>{name}</name><type>{typ}</type>"
+           f"<channel_count>{len(chans)}</channel_count><nominal_srate>{rate}</nominal_srate>"
+           f"<channel_format>{fmt}</channel_format><source_id>{name}-id</source_id>"
+           f"<desc><channels>{ch}</channels></desc></info>")
+    return _chunk(2, struct.pack("<I", sid) + xml.encode())
+
+
+def write_xdf(path: Path, data_uv: np.ndarray, ts: np.ndarray, markers: list[tuple[float, str]]):
+    out = b"XDF:" + _chunk(1, b"<?xml version=\"1.0\"?><info><version>1.0</version></info>")
+    out += _header(1, "amp", "EEG", ["Oz", "O1"], 100.0, "float32")
+    out += _header(2, "events", "Markers", ["m"], 0.0, "string")
+    samples = b"".join(struct.pack("<Bd", 8, t) + struct.pack("<2f", *col)
+                       for t, col in zip(ts, data_uv.T, strict=True))
+    out += _chunk(3, struct.pack("<I", 1) + _varlen(len(ts)) + samples)
+    msamples = b"".join(struct.pack("<Bd", 8, t) + _varlen(len(m)) + m.encode()
+                        for t, m in markers)
+    out += _chunk(3, struct.pack("<I", 2) + _varlen(len(markers)) + msamples)
+    for sid, first, last, n in ((1, ts[0], ts[-1], len(ts)),
+                                (2, markers[0][0], markers[-1][0], len(markers))):
+        xml = (f"<?xml version=\"1.0\"?><info><first_timestamp>{first}</first_timestamp>"
+               f"<last_timestamp>{last}</last_timestamp><sample_count>{n}</sample_count></info>")
+        out += _chunk(6, struct.pack("<I", sid) + xml.encode())
+    path.write_bytes(out)
+
+
+def test_xdf_replay_delivers_eeg_in_volts_with_markers(tmp_path: Path) -> None:
+    from commander.eeg.replay import XdfReplay
+
+    ts = 50.0 + np.arange(300) / 100.0
+    data = np.vstack([np.arange(300), -np.arange(300)]).astype(np.float32)  # sample counter
+    path = tmp_path / "rec.xdf"
+    write_xdf(path, data, ts, [(51.0, "onset"), (52.5, "end")])
+    src = XdfReplay(path, chunk_s=0.25)
+    assert src.info.ch_names == ("Oz", "O1") and src.info.rate == 100.0
+    chunks = list(src.chunks())
+    x = np.concatenate([c.data for c in chunks], axis=1)
+    t = np.concatenate([c.timestamps for c in chunks])
+    np.testing.assert_allclose(x[0], np.arange(300) * 1e-6, rtol=1e-6)  # µV -> V, no drops
+    assert not find_gaps(t, 100.0)
+    labels = [m.label for c in chunks for m in c.markers]
+    assert labels == ["onset", "end"]
+    with pytest.raises(SourceError, match="no stream 'nope'"):
+        XdfReplay(path, stream="nope")
