@@ -292,3 +292,40 @@ def test_bench_pieces_report_what_the_json_needs() -> None:
     r = deadline_run(320, 180, 0.5, with_load=False)
     assert r["frames_presented"] + r["deadlines_missed"] >= 30
     assert 0.0 <= r["missed_deadline_share"] <= 1.0
+
+
+def test_display_thread_takes_scenes_from_another_thread() -> None:
+    import time
+
+    from commander.gui.thread import GuiThread
+
+    comp = Compositor(CFG)
+    subject = RecordingSubject()
+    shown: list[tuple[float, str]] = []
+    runner = GuiRunner(comp, [SoftwareVsyncPresenter(64.0), ProbePresenter(CFG, subject)],
+                       t0=time.perf_counter() + 0.02)
+    scene = Scene(FsmState(), TrialView(0.0, TrialPhase.GAZE))
+    gui = GuiThread(runner, scene, on_frame=lambda f: shown.append((f.t_flip, "x")))
+    gui.start()
+    try:
+        time.sleep(0.15)
+        onsets: list[float] = []
+
+        def trial(t: float) -> Scene:
+            onsets.append(t)
+            return Scene(FsmState(substep=Substep.POSTURE), TrialView(t, TrialPhase.ONSET))
+
+        gui.set_scene(trial)
+        time.sleep(0.15)
+    finally:
+        gui.close()
+    assert not gui.running and len(shown) >= 10
+    ts = np.array([t for t, _ in shown])
+    assert np.all(np.diff(ts) > 0)
+    # At the onset frame every block's luminance is ½ (phase restarts there).
+    (onset,) = onsets
+    i = int(np.argmin(np.abs(ts - onset)))
+    assert abs(ts[i] - onset) < 1e-9
+    np.testing.assert_allclose(subject.frames[i][1], 0.5, atol=1 / 255)
+    with pytest.raises(ValueError, match="pacing"):
+        GuiThread(GuiRunner(comp, []), scene)
