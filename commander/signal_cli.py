@@ -7,7 +7,7 @@ import logging
 import sys
 import time
 from pathlib import Path
-from typing import Optional
+from typing import Annotated
 
 import numpy as np
 import typer
@@ -15,7 +15,7 @@ import typer
 log = logging.getLogger(__name__)
 
 
-def _emit(result: dict, json_path: Optional[Path]) -> None:
+def _emit(result: dict, json_path: Path | None) -> None:
     text = json.dumps(result)
     if json_path is not None:
         json_path.parent.mkdir(parents=True, exist_ok=True)
@@ -28,16 +28,17 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
     @bench.command("decode")
     def bench_decode(
-        dataset: Optional[Path] = typer.Option(
-            None, "--dataset", help="An npz of the SSVEP-Exo layout, or a folder of them."),
-        json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the JSON here."),
+        dataset: Annotated[Path | None, typer.Option(
+            "--dataset", help="An npz of the SSVEP-Exo layout, or a folder of them.")] = None,
+        json_out: Annotated[Path | None, typer.Option(
+            "--json", help="Also write the JSON here.")] = None,
         simulated: int = typer.Option(
             0, "--simulated", help="Instead, run on N virtual subjects of the paper preset."),
         seed: int = typer.Option(0, "--seed", help="Population seed for --simulated."),
         decoders: str = typer.Option("cca,cca_weighted,fbcca,trca,tdca,dsf", "--decoders",
                                      help="Comma-separated decoder names."),
         windows: str = typer.Option("0.5,1,2,4", "--windows", help="Window lengths, seconds."),
-        start: Optional[float] = typer.Option(
+        start: float | None = typer.Option(
             None, "--start", help="Window start after t=0, s (default: file's window_start, "
             "else 1 s after the cue)."),
         gaze_shift: float = typer.Option(
@@ -51,8 +52,12 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         """Accuracy, ITR and time per decision of every decoder, per subject and mean."""
         from tqdm import tqdm
 
-        from commander.decoding.bench import (evaluate, load_subjects, mean_over_subjects,
-                                              spread_over_subjects)
+        from commander.decoding.bench import (
+            evaluate,
+            load_subjects,
+            mean_over_subjects,
+            spread_over_subjects,
+        )
         from commander.virtual.config import PAPER, PopulationConfig
         from commander.virtual.dataset import simulate_subject
 
@@ -101,10 +106,10 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
     @app.command("simulate-dataset")
     def simulate_dataset(
+        out: Annotated[Path, typer.Option("--out", help="Folder for subjectNN.npz files.")],
         preset: str = typer.Option("paper", "--preset", help="paper or exo."),
         subjects: int = typer.Option(6, "--subjects", min=1, help="Number of subjects."),
         seed: int = typer.Option(0, "--seed", help="Population seed."),
-        out: Path = typer.Option(..., "--out", help="Folder for subjectNN.npz files."),
     ) -> None:
         """Write virtual-subject trials in the SSVEP-Exo npz layout (one file per subject)."""
         from tqdm import tqdm
@@ -126,7 +131,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         subject: int = typer.Option(0, "--subject", help="Subject index in the population."),
         seed: int = typer.Option(0, "--seed", help="Population seed."),
         name: str = typer.Option("telegrasp-virtual", "--name", help="LSL stream name."),
-        target: Optional[int] = typer.Option(
+        target: int | None = typer.Option(
             None, "--target", help="Block the subject looks at (1-based; none = no block)."),
         duration: float = typer.Option(0.0, "--duration", help="Stop after this many s (0 = "
                                        "run until interrupted)."),
@@ -164,17 +169,18 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
     @app.command("calibrate")
     def calibrate(
-        out: Path = typer.Option(Path("calibration.npz"), "--out", help="Per-user file to write."),
+        out: Annotated[Path, typer.Option("--out", help="Per-user file to write.")] = Path(
+            "calibration.npz"),
         source: str = typer.Option("virtual", "--source", help="virtual or lsl."),
         preset: str = typer.Option("paper", "--preset", help="Virtual subject preset."),
         subject: int = typer.Option(0, "--subject", help="Virtual subject index."),
         seed: int = typer.Option(0, "--seed", help="Population and target-order seed."),
         trials: int = typer.Option(60, "--trials", help="Trials (multiple of the blocks)."),
-        lsl_name: Optional[str] = typer.Option(None, "--lsl-name", help="LSL stream name."),
+        lsl_name: str | None = typer.Option(None, "--lsl-name", help="LSL stream name."),
         freqs: str = typer.Option("5,6,7,8,9,11", "--freqs",
                                   help="Block frequencies (Hz) for a real source."),
-        plot_path: Optional[Path] = typer.Option(None, "--plot", help="PNG report (default: "
-                                                 "beside --out)."),
+        plot_path: Annotated[Path | None, typer.Option(
+            "--plot", help="PNG report (default: beside --out).")] = None,
     ) -> None:
         """The paper's calibration session: 1 s rest, 2 s cue, 4 s gaze, 1 s feedback."""
         from tqdm import tqdm

@@ -7,11 +7,21 @@ import numpy as np
 import pytest
 
 from commander.decoding.base import NotFittedError, Outcome
-from commander.decoding.cca import (CCADecoder, FBCCADecoder, WeightedCCADecoder,
-                                    cca_correlations, correlation_weights, references)
+from commander.decoding.cca import (
+    CCADecoder,
+    FBCCADecoder,
+    WeightedCCADecoder,
+    cca_correlations,
+    correlation_weights,
+    references,
+)
 from commander.decoding.registry import DECODERS, make_decoder
-from commander.decoding.stopping import (DynamicStopper, StoppingRule, learn_margins,
-                                         learn_no_control)
+from commander.decoding.stopping import (
+    DynamicStopper,
+    StoppingRule,
+    learn_margins,
+    learn_no_control,
+)
 
 FREQS = np.array([5.0, 6.0, 7.0, 8.0, 9.0, 11.0])
 RATE = 250.0

@@ -13,7 +13,7 @@ import pytest
 from commander.eeg.base import EEGSource, GapDetector, SourceError, find_gaps
 from commander.eeg.config import EEGConfig
 from commander.eeg.registry import SOURCES, open_source, source_class
-from commander.virtual.config import PAPER, EXO, PopulationConfig
+from commander.virtual.config import EXO, PAPER, PopulationConfig
 from commander.virtual.dataset import simulate_subject
 
 

@@ -7,8 +7,6 @@ from __future__ import annotations
 import time
 from typing import Any
 
-import numpy as np
-
 from commander.eeg.base import Chunk, EEGSource, SourceError, SourceInfo, make_chunk
 
 try:

@@ -16,8 +16,6 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-
-
 from commander.eeg.base import Chunk, EEGSource, Marker, SourceInfo, make_chunk
 from commander.virtual.config import PRESETS, PresetConfig
 from commander.virtual.stimulus import StimulusGenerator
