@@ -19,17 +19,24 @@ Block assignment
 ----------------
 Blocks are numbered 1..6 as on the screen and keep their place and frequency
 in every substep (``configs/blocks.toml``): 1 top, 2 left, 3 right, 4 bottom of
-a diamond in the middle of the screen, 5 upper right, 6 upper left.  Screen
-directions map to the executor's table frame as seen by its camera: right is
-+x, up (away from the camera) is +y.
+a diamond in the middle of the screen, 5 upper right, 6 upper left.
+
+The four diamond blocks move the gripper in the direction of the screen they
+sit in (block 1 "up" on the screen, i.e. away from the camera; block 3 to the
+right of the picture), so the arrow an operator looks at is the motion the
+video will show.  Which table axis that is depends on where the executor's
+camera stands: :class:`ScreenAxes` holds the mapping (by default that of the
+executor's default camera, which looks at the table from its +x, -y corner:
+screen right is +y, screen up is -x) and :func:`block_table` builds the table
+for it; :data:`BLOCK_TABLE` is the one for the default camera.
 
 ==========  ===========  ===========  ===========  ==============  ===========
 block       translate    posture      descend      grip force      to box
 ==========  ===========  ===========  ===========  ==============  ===========
-1 top       +y 50 mm     three-finger ·            level 2 (mid)   +y 100 mm
-2 left      -x 50 mm     parallel     ·            level 1 (tail)  -x 100 mm
-3 right     +x 50 mm     pinch        next         level 2 (mid)   +x 100 mm
-4 bottom    -y 50 mm     envelope     ·            level 3 (head)  -y 100 mm
+1 top       up 50 mm     three-finger ·            level 2 (mid)   up 100 mm
+2 left      left 50 mm   parallel     ·            level 1 (tail)  left 100 mm
+3 right     right 50 mm  pinch        next         level 2 (mid)   right 100 mm
+4 bottom    down 50 mm   envelope     ·            level 3 (head)  down 100 mm
 5 up-right  next         next         z -50 mm     ·               release
 6 up-left   ·            previous     previous     previous        ·
 ==========  ===========  ===========  ===========  ==============  ===========
@@ -114,9 +121,14 @@ class ReplyKind(enum.Enum):
 
 @dataclass(frozen=True, slots=True)
 class Send:
-    """Send a fixed command (a translation or the descent)."""
+    """Send a fixed command (a translation or the descent).
+
+    ``direction`` is where the motion goes on the screen ("up", "down",
+    "left", "right"; "lower" for the descent); the GUI's arrow points there.
+    """
 
     command: Translate
+    direction: str
 
     def apply(self, state: FsmState) -> Step:
         return Step(replace(state, awaiting=self.command), (self.command,))
@@ -268,57 +280,121 @@ class Step:
 
 
 # --------------------------------------------------------------------------
+# Screen directions and table axes.
+
+#: Screen directions of the moves, as (dx, dy) with y pointing down the screen.
+SCREEN_VECTOR: Final[Mapping[str, tuple[int, int]]] = {
+    "right": (1, 0), "left": (-1, 0), "up": (0, -1), "down": (0, 1), "lower": (0, 1),
+}
+
+
+@dataclass(frozen=True, slots=True)
+class ScreenAxes:
+    """Which table axis, and which sign, a move to the screen's right and up is.
+
+    Attributes
+    ----------
+    right, up : tuple of (Axis, int)
+        The table axis (x or y) and sign (+1 or -1) of a move that the camera
+        shows going right, and going up (away from the camera).
+    """
+
+    right: tuple[Axis, int] = (Axis.Y, 1)
+    up: tuple[Axis, int] = (Axis.X, -1)
+
+    def __post_init__(self) -> None:
+        for name, (axis, sign) in (("right", self.right), ("up", self.up)):
+            if axis not in (Axis.X, Axis.Y) or sign not in (1, -1):
+                raise ValueError(f"screen {name} must be +x, -x, +y or -y, got {sign:+d}{axis}")
+        if self.right[0] is self.up[0]:
+            raise ValueError(f"screen right and up must be different axes, both are "
+                             f"{self.right[0].value}")
+
+    @classmethod
+    def parse(cls, right: str, up: str) -> ScreenAxes:
+        """From text such as ``("+y", "-x")``.
+
+        Raises
+        ------
+        ValueError
+            Naming the text that is not one of +x, -x, +y, -y.
+        """
+        def one(name: str, text: str) -> tuple[Axis, int]:
+            t = text.strip().lower()
+            if len(t) != 2 or t[0] not in "+-" or t[1] not in "xy":
+                raise ValueError(f"screen {name} {text!r} is not one of +x, -x, +y, -y")
+            return Axis(t[1]), 1 if t[0] == "+" else -1
+        return cls(one("right", right), one("up", up))
+
+    def move(self, direction: str, mm: int) -> Send:
+        """The translation of ``mm`` millimetres toward screen ``direction``."""
+        axis, sign = {"right": self.right, "up": self.up,
+                      "left": (self.right[0], -self.right[1]),
+                      "down": (self.up[0], -self.up[1])}[direction]
+        return Send(Translate(axis, sign * mm), direction)
+
+
+#: The mapping for the executor's default camera (executor/video/config.py).
+DEFAULT_AXES: Final[ScreenAxes] = ScreenAxes()
+
+
+# --------------------------------------------------------------------------
 # The tables.
 
 S = Substep
 _U = Unassigned()
 
-
-def _t(axis: Axis, mm: int) -> Send:
-    return Send(Translate(axis, mm))
+BlockTable = Mapping[tuple[Substep, int], Action]
 
 
-BLOCK_TABLE: Final[Mapping[tuple[Substep, int], Action]] = {
-    # 1. translate: four directions by 5 cm, "next" on the upper-right block.
-    (S.TRANSLATE, 1): _t(Axis.Y, APPROACH_STEP_MM),
-    (S.TRANSLATE, 2): _t(Axis.X, -APPROACH_STEP_MM),
-    (S.TRANSLATE, 3): _t(Axis.X, APPROACH_STEP_MM),
-    (S.TRANSLATE, 4): _t(Axis.Y, -APPROACH_STEP_MM),
-    (S.TRANSLATE, 5): Goto(S.POSTURE, "next"),
-    (S.TRANSLATE, 6): _U,
-    # 2. posture: the same four blocks pre-shape the hand.
-    (S.POSTURE, 1): PreShape(Posture.THREE_FINGER),
-    (S.POSTURE, 2): PreShape(Posture.PARALLEL),
-    (S.POSTURE, 3): PreShape(Posture.PINCH),
-    (S.POSTURE, 4): PreShape(Posture.ENVELOPE),
-    (S.POSTURE, 5): Goto(S.DESCEND, "next"),
-    (S.POSTURE, 6): Goto(S.TRANSLATE, "previous"),
-    # 3. descend: the upper-right block lowers the hand 5 cm.
-    (S.DESCEND, 1): _U,
-    (S.DESCEND, 2): _U,
-    (S.DESCEND, 3): Goto(S.GRIP_FORCE, "next"),
-    (S.DESCEND, 4): _U,
-    (S.DESCEND, 5): _t(Axis.Z, -DESCEND_STEP_MM),
-    (S.DESCEND, 6): Goto(S.POSTURE, "previous"),
-    # 4. grip force: clockwise arrow left (tail) -> top -> right -> bottom (head).
-    (S.GRIP_FORCE, 1): GraspAt(2),
-    (S.GRIP_FORCE, 2): GraspAt(1),
-    (S.GRIP_FORCE, 3): GraspAt(2),
-    (S.GRIP_FORCE, 4): GraspAt(3),
-    (S.GRIP_FORCE, 5): _U,
-    (S.GRIP_FORCE, 6): Goto(S.DESCEND, "previous"),
-    # 5. the robot grasps and ascends on its own: no block does anything.
-    **{(S.ASCENDING, b): _U for b in BLOCKS},
-    # 6. to box: four directions by 10 cm, release on the upper-right block.
-    (S.TO_BOX, 1): _t(Axis.Y, BOX_STEP_MM),
-    (S.TO_BOX, 2): _t(Axis.X, -BOX_STEP_MM),
-    (S.TO_BOX, 3): _t(Axis.X, BOX_STEP_MM),
-    (S.TO_BOX, 4): _t(Axis.Y, -BOX_STEP_MM),
-    (S.TO_BOX, 5): ReleaseHeld(),
-    (S.TO_BOX, 6): _U,
-    # 7. the hand opens over the box: no block does anything.
-    **{(S.RELEASING, b): _U for b in BLOCKS},
-}
+def block_table(axes: ScreenAxes = DEFAULT_AXES) -> BlockTable:
+    """The (substep, block) -> action table for a camera whose view ``axes`` describes."""
+    m = axes.move
+    return {
+        # 1. translate: four directions by 5 cm, "next" on the upper-right block.
+        (S.TRANSLATE, 1): m("up", APPROACH_STEP_MM),
+        (S.TRANSLATE, 2): m("left", APPROACH_STEP_MM),
+        (S.TRANSLATE, 3): m("right", APPROACH_STEP_MM),
+        (S.TRANSLATE, 4): m("down", APPROACH_STEP_MM),
+        (S.TRANSLATE, 5): Goto(S.POSTURE, "next"),
+        (S.TRANSLATE, 6): _U,
+        # 2. posture: the same four blocks pre-shape the hand.
+        (S.POSTURE, 1): PreShape(Posture.THREE_FINGER),
+        (S.POSTURE, 2): PreShape(Posture.PARALLEL),
+        (S.POSTURE, 3): PreShape(Posture.PINCH),
+        (S.POSTURE, 4): PreShape(Posture.ENVELOPE),
+        (S.POSTURE, 5): Goto(S.DESCEND, "next"),
+        (S.POSTURE, 6): Goto(S.TRANSLATE, "previous"),
+        # 3. descend: the upper-right block lowers the hand 5 cm.
+        (S.DESCEND, 1): _U,
+        (S.DESCEND, 2): _U,
+        (S.DESCEND, 3): Goto(S.GRIP_FORCE, "next"),
+        (S.DESCEND, 4): _U,
+        (S.DESCEND, 5): Send(Translate(Axis.Z, -DESCEND_STEP_MM), "lower"),
+        (S.DESCEND, 6): Goto(S.POSTURE, "previous"),
+        # 4. grip force: clockwise arrow left (tail) -> top -> right -> bottom (head).
+        (S.GRIP_FORCE, 1): GraspAt(2),
+        (S.GRIP_FORCE, 2): GraspAt(1),
+        (S.GRIP_FORCE, 3): GraspAt(2),
+        (S.GRIP_FORCE, 4): GraspAt(3),
+        (S.GRIP_FORCE, 5): _U,
+        (S.GRIP_FORCE, 6): Goto(S.DESCEND, "previous"),
+        # 5. the robot grasps and ascends on its own: no block does anything.
+        **{(S.ASCENDING, b): _U for b in BLOCKS},
+        # 6. to box: four directions by 10 cm, release on the upper-right block.
+        (S.TO_BOX, 1): m("up", BOX_STEP_MM),
+        (S.TO_BOX, 2): m("left", BOX_STEP_MM),
+        (S.TO_BOX, 3): m("right", BOX_STEP_MM),
+        (S.TO_BOX, 4): m("down", BOX_STEP_MM),
+        (S.TO_BOX, 5): ReleaseHeld(),
+        (S.TO_BOX, 6): _U,
+        # 7. the hand opens over the box: no block does anything.
+        **{(S.RELEASING, b): _U for b in BLOCKS},
+    }
+
+
+#: The table for the executor's default camera.
+BLOCK_TABLE: Final[BlockTable] = block_table()
 
 #: Substep after a reply to the awaited command, per (substep, kind).
 REPLY_TABLE: Final[Mapping[tuple[Substep, ReplyKind], Substep]] = {
@@ -336,8 +412,8 @@ REPLY_TABLE: Final[Mapping[tuple[Substep, ReplyKind], Substep]] = {
 }
 
 
-def action_for(substep: Substep, block: int) -> Action:
-    """The action of ``block`` in ``substep``.
+def action_for(substep: Substep, block: int, table: BlockTable = BLOCK_TABLE) -> Action:
+    """The action of ``block`` in ``substep`` (in ``table``).
 
     Raises
     ------
@@ -345,7 +421,7 @@ def action_for(substep: Substep, block: int) -> Action:
         When the table has no entry (an unknown block number, say).
     """
     try:
-        return BLOCK_TABLE[(substep, block)]
+        return table[(substep, block)]
     except KeyError:
         raise FsmTableError(
             f"no action for block {block!r} in substep {substep.value!r} "
@@ -353,9 +429,9 @@ def action_for(substep: Substep, block: int) -> Action:
         ) from None
 
 
-def assignments(substep: Substep) -> tuple[Action, ...]:
+def assignments(substep: Substep, table: BlockTable = BLOCK_TABLE) -> tuple[Action, ...]:
     """The actions of blocks 1..N_BLOCKS in ``substep`` (what the GUI draws)."""
-    return tuple(action_for(substep, b) for b in BLOCKS)
+    return tuple(action_for(substep, b, table) for b in BLOCKS)
 
 
 def _reply_target(substep: Substep, kind: ReplyKind) -> Substep:
@@ -384,7 +460,7 @@ def initial_state() -> FsmState:
     return FsmState()
 
 
-def decide(state: FsmState, decision: Decision) -> Step:
+def decide(state: FsmState, decision: Decision, table: BlockTable = BLOCK_TABLE) -> Step:
     """Apply one decoder outcome.
 
     Parameters
@@ -393,6 +469,8 @@ def decide(state: FsmState, decision: Decision) -> Step:
         The current state.
     decision : BlockDecided or NoControl
         The decided block (1..N_BLOCKS) or "no control".
+    table : mapping, optional
+        The block table (:func:`block_table` for the executor's camera).
 
     Returns
     -------
@@ -407,7 +485,7 @@ def decide(state: FsmState, decision: Decision) -> Step:
     """
     if isinstance(decision, NoControl):
         return Step(replace(state, notice=None), ())
-    return action_for(state.substep, decision.block).apply(replace(state, notice=None))
+    return action_for(state.substep, decision.block, table).apply(replace(state, notice=None))
 
 
 def reply_kind(reply: Reply) -> ReplyKind:
@@ -442,10 +520,9 @@ def on_reply(state: FsmState, reply: Reply) -> Step:
 
 def describe_action(action: Action) -> str:
     """A short human label of ``action`` (``"+x 5 cm"``, ``"grasp level 2"``...)."""
-    if isinstance(action, Send) and isinstance(action.command, Translate):
+    if isinstance(action, Send):
         cmd = action.command
-        sign = "+" if cmd.mm > 0 else "-"
-        return f"{sign}{cmd.axis.value} {abs(cmd.mm) / 10:g} cm {cmd}"
+        return f"{action.direction} {abs(cmd.mm) / 10:g} cm {cmd}"
     if isinstance(action, Goto):
         return f"{action.label} step"
     if isinstance(action, PreShape):
@@ -457,7 +534,7 @@ def describe_action(action: Action) -> str:
     return "unassigned"
 
 
-def mermaid_diagram() -> str:
+def mermaid_diagram(table: BlockTable = BLOCK_TABLE) -> str:
     """The substep state diagram as Mermaid text, generated from the tables.
 
     Substep changes become arrows labelled with the blocks that cause them;
@@ -465,7 +542,7 @@ def mermaid_diagram() -> str:
     labelled with the reply.
     """
     edges: dict[tuple[Substep, Substep], list[str]] = {}
-    for (substep, block), action in BLOCK_TABLE.items():
+    for (substep, block), action in table.items():
         if isinstance(action, Unassigned):
             continue
         if isinstance(action, Goto):
@@ -486,14 +563,14 @@ def mermaid_diagram() -> str:
     return "\n".join(lines) + "\n"
 
 
-def assignment_table() -> str:
-    """The block assignment of every substep as a Markdown table, from :data:`BLOCK_TABLE`."""
-    shown = [s for s in Substep if any(not isinstance(action_for(s, b), Unassigned)
+def assignment_table(table: BlockTable = BLOCK_TABLE) -> str:
+    """The block assignment of every substep as a Markdown table, from ``table``."""
+    shown = [s for s in Substep if any(not isinstance(action_for(s, b, table), Unassigned)
                                        for b in BLOCKS)]
     lines = ["| block | " + " | ".join(s.value.replace("_", " ") for s in shown) + " |",
              "|---|" + "---|" * len(shown)]
     for b in BLOCKS:
-        cells = [describe_action(action_for(s, b)) for s in shown]
+        cells = [describe_action(action_for(s, b, table)) for s in shown]
         cells = ["·" if c == "unassigned" else c.replace("[", "`[").replace("]", "]`")
                  for c in cells]
         lines.append(f"| {b} | " + " | ".join(cells) + " |")

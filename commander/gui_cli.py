@@ -122,7 +122,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             t0 = 0.0
         recorder = RecorderPresenter(cfg, out, rc)
         presenters.append(recorder)
-        script = DemoScript(trial_s=trial_s, t_start=t0)
+        script = DemoScript(trial_s=trial_s, t_start=t0, table=comp.table)
         logw = FrameLogWriter(_framelog_path(out), framelog_meta(comp, "recorder"))
         runner = GuiRunner(comp, presenters, logw, t0=t0)
         if receiver is None:
@@ -184,7 +184,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         source: Any = ReceiverSource(receiver) if receiver is not None else \
             TestPattern(lambda: runner.next_flip)
         try:
-            runner.run(DemoScript(trial_s=trial_s, t_start=t0).scene, source,
+            runner.run(DemoScript(trial_s=trial_s, t_start=t0, table=comp.table).scene, source,
                        int(round(seconds * refresh)))
         finally:
             window.close()

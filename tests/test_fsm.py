@@ -30,10 +30,12 @@ G, P, M, E = Posture.THREE_FINGER, Posture.PARALLEL, Posture.PINCH, Posture.ENVE
 # The specification, written out independently of fsm.BLOCK_TABLE: what a
 # decision on each block emits, given the posture chosen before.  None means
 # nothing is emitted; a Substep means only that substep change.
+# The default camera looks from the table's +x, -y corner: screen up is -x,
+# screen right is +y.
 def _spec(substep: Substep, block: int, posture: Posture):
     t = Translate
     table = {
-        S.TRANSLATE: {1: t(Axis.Y, 50), 2: t(Axis.X, -50), 3: t(Axis.X, 50), 4: t(Axis.Y, -50),
+        S.TRANSLATE: {1: t(Axis.X, -50), 2: t(Axis.Y, -50), 3: t(Axis.Y, 50), 4: t(Axis.X, 50),
                       5: S.POSTURE, 6: None},
         S.POSTURE: {1: Release(G), 2: Release(P), 3: Release(M), 4: Release(E),
                     5: S.DESCEND, 6: S.TRANSLATE},
@@ -42,7 +44,7 @@ def _spec(substep: Substep, block: int, posture: Posture):
         S.GRIP_FORCE: {1: Grasp(posture, 2), 2: Grasp(posture, 1), 3: Grasp(posture, 2),
                        4: Grasp(posture, 3), 5: None, 6: S.DESCEND},
         S.ASCENDING: dict.fromkeys(BLOCKS),
-        S.TO_BOX: {1: t(Axis.Y, 100), 2: t(Axis.X, -100), 3: t(Axis.X, 100), 4: t(Axis.Y, -100),
+        S.TO_BOX: {1: t(Axis.X, -100), 2: t(Axis.Y, -100), 3: t(Axis.Y, 100), 4: t(Axis.X, 100),
                    5: Release(posture), 6: None},
         S.RELEASING: dict.fromkeys(BLOCKS),
     }
@@ -154,7 +156,7 @@ def test_refused_move_keeps_the_operator_in_place() -> None:
     (cmd,) = step.emissions
     after = on_reply(step.state, CommandRefused(cmd, "WORKSPACE"))
     assert after.state.substep is S.TRANSLATE and after.emissions == ()
-    assert after.state.notice == "refused [O,T,x,50]: WORKSPACE"
+    assert after.state.notice == "refused [O,T,y,50]: WORKSPACE"
 
 
 def _drive(state: FsmState, *blocks: int) -> tuple[FsmState, list]:
@@ -170,7 +172,7 @@ def test_the_whole_task_of_figure_8() -> None:
     """Translate, pick a posture, descend three times, grasp, ascend, to box, release."""
     state, out = _drive(initial_state(), 2, 1, 5, 4, 5, 5, 5, 5, 3, 2)
     assert [str(e) for e in out if not isinstance(e, SubstepChanged)] == [
-        "[O,T,x,-50]", "[O,T,y,50]", "[O,R,e,0]", "[O,T,z,-50]", "[O,T,z,-50]", "[O,T,z,-50]",
+        "[O,T,y,-50]", "[O,T,x,-50]", "[O,R,e,0]", "[O,T,z,-50]", "[O,T,z,-50]", "[O,T,z,-50]",
         "[O,G,e,1]",
     ]
     assert state.substep is S.ASCENDING
@@ -183,7 +185,7 @@ def test_the_whole_task_of_figure_8() -> None:
     assert state.substep is S.TO_BOX
     state, out = _drive(state, 3, 3, 5)
     assert [str(e) for e in out if not isinstance(e, SubstepChanged)] == [
-        "[O,T,x,100]", "[O,T,x,100]", "[O,R,e,0]"]
+        "[O,T,y,100]", "[O,T,y,100]", "[O,R,e,0]"]
     assert state.substep is S.RELEASING
     step = on_reply(state, CommandDone(Release(E), ok=True))
     assert step.state.substep is S.TRANSLATE
@@ -198,6 +200,22 @@ def test_failed_grasp_returns_to_descend_and_previous_reaches_translate() -> Non
     state, out = _drive(state, 6, 6)
     assert state.substep is S.TRANSLATE
     assert out == [SubstepChanged(S.DESCEND, S.POSTURE), SubstepChanged(S.POSTURE, S.TRANSLATE)]
+
+
+def test_table_follows_the_camera_view() -> None:
+    """A camera at the table's -y edge (right = +x, up = +y) gets the same screen layout."""
+    axes = fsm.ScreenAxes.parse("+x", "+y")
+    table = fsm.block_table(axes)
+    moves = {b: decide(initial_state(), BlockDecided(b), table).emissions for b in (1, 2, 3, 4)}
+    assert moves == {1: (Translate(Axis.Y, 50),), 2: (Translate(Axis.X, -50),),
+                     3: (Translate(Axis.X, 50),), 4: (Translate(Axis.Y, -50),)}
+    for b in (1, 2, 3, 4):  # the arrow drawn is the block's place on the screen
+        assert fsm.action_for(S.TRANSLATE, b, table).direction == ["up", "left", "right",
+                                                                   "down"][b - 1]
+    for bad, match in ((("+z", "+y"), "screen right '\\+z'"), (("+x", "-x"), "different axes"),
+                       (("x", "+y"), "not one of")):
+        with pytest.raises(ValueError, match=match):
+            fsm.ScreenAxes.parse(*bad)
 
 
 def test_stale_reply_does_not_move_the_machine() -> None:

@@ -62,3 +62,17 @@ def test_layout_scales_with_the_canvas() -> None:
         # The probe square lies inside the disc.
         assert b.disc[b.probe_rows.start - b.rows.start, b.probe_cols.start - b.cols.start]
         assert b.disc[b.probe_rows.stop - 1 - b.rows.start, b.probe_cols.stop - 1 - b.cols.start]
+
+
+def test_screen_axes_are_validated_and_drive_the_table() -> None:
+    from commander.gui.compositor import Compositor
+    from protocol.commands import Axis, Translate
+
+    with pytest.raises(ValidationError, match="screen right '\\+z'"):
+        GuiConfig(screen_right="+z")
+    with pytest.raises(ValidationError, match="different axes"):
+        GuiConfig(screen_right="+x", screen_up="-x")
+    comp = Compositor(GuiConfig(width=320, height=180, screen_right="+x", screen_up="+y"))
+    from commander.fsm import Substep, action_for
+
+    assert action_for(Substep.TRANSLATE, 3, comp.table).command == Translate(Axis.X, 50)

@@ -37,7 +37,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from commander.fsm import FsmState, PreShape, Substep, assignments
+from commander.fsm import FsmState, PreShape, Substep, assignments, block_table
 from commander.gui.config import GuiConfig
 from commander.gui.layout import CanvasLayout, luminance_to_value, resolve_layout
 from commander.gui.symbols import (
@@ -149,6 +149,8 @@ class Compositor:
     def __init__(self, config: GuiConfig) -> None:
         self.config = config
         self.layout = resolve_layout(config)
+        #: The block table for the configured camera view (what the symbols show).
+        self.table = block_table(config.screen_axes())
         self._symbols: dict[Substep, Layer] = {}
         self._video_key: object = None
         self._video_ref: np.ndarray | None = None
@@ -171,7 +173,7 @@ class Compositor:
         """The static symbol layer of ``substep`` (built once)."""
         layer = self._symbols.get(substep)
         if layer is None:
-            layer = self._symbols[substep] = symbol_layer(substep, self.layout)
+            layer = self._symbols[substep] = symbol_layer(substep, self.layout, self.table)
         return layer
 
     def _video(self, frame: np.ndarray | None) -> np.ndarray:
@@ -263,7 +265,7 @@ class Compositor:
         lay = self.layout
         u = lay.symbol_size
         # The chosen posture, marked while postures are on show.
-        for b, action in zip(lay.blocks, assignments(state.substep), strict=True):
+        for b, action in zip(lay.blocks, assignments(state.substep, self.table), strict=True):
             if isinstance(action, PreShape) and action.posture is state.posture:
                 cx, cy = b.symbol_centre
                 cv2.rectangle(img, (int(cx - 0.62 * u), int(cy - 0.62 * u)),

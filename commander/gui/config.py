@@ -14,7 +14,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from commander.fsm import N_BLOCKS
+from commander.fsm import N_BLOCKS, ScreenAxes
 
 Side = Literal["up", "down", "left", "right"]
 
@@ -132,7 +132,21 @@ class GuiConfig(BaseModel):
         description="Half-side of the square at each block's centre whose mean pixel value "
         "is logged as its luminance, as a fraction of the radius.",
     )
+    screen_right: str = Field(
+        "+y",
+        description="Table axis and sign of a move the executor's camera shows going right "
+        "(+x, -x, +y or -y); the default matches the executor's default camera.",
+    )
+    screen_up: str = Field(
+        "-x",
+        description="Table axis and sign of a move the camera shows going up the screen, "
+        "i.e. away from the camera (+x, -x, +y or -y).",
+    )
     blocks: BlockLayout = Field(default_factory=BlockLayout, description="The block layout.")
+
+    def screen_axes(self) -> ScreenAxes:
+        """The screen-to-table mapping the block table is built for."""
+        return ScreenAxes.parse(self.screen_right, self.screen_up)
 
     @model_validator(mode="after")
     def _nyquist(self) -> GuiConfig:

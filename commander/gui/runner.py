@@ -196,10 +196,13 @@ class DemoScript:
         Trial length, s (paper: 4 s gaze + 1 s motion).
     t_start : float
         Onset of the first trial on the flip clock, s.
+    table : mapping, optional
+        The block table (the compositor's, ``Compositor.table``).
     """
 
     def __init__(self, decisions: Sequence[int | None] = DEMO_DECISIONS,
-                 trial_s: float = 5.0, t_start: float = 0.0) -> None:
+                 trial_s: float = 5.0, t_start: float = 0.0,
+                 table: fsm.BlockTable = fsm.BLOCK_TABLE) -> None:
         if trial_s < 1.0:
             raise ValueError(f"trial_s must be at least 1 s, got {trial_s}")
         self.trial_s, self.t_start = trial_s, t_start
@@ -216,7 +219,7 @@ class DemoScript:
             block = queue.pop(0)
             self.trials.append((state, block, False))
             decision = NoControl() if block is None else BlockDecided(block)
-            state = fsm.decide(state, decision).state
+            state = fsm.decide(state, decision, table).state
         self.cycle_s = len(self.trials) * trial_s
         self._onsets = [k * trial_s for k in range(len(self.trials))]
 

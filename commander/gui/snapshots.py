@@ -27,9 +27,10 @@ from commander.gui.sources import TestPattern
 SNAPSHOT_T_FLIP = 0.3
 
 
-def snapshot_scene(substep: Substep) -> tuple[FsmState, TrialView]:
+def snapshot_scene(substep: Substep, table: fsm.BlockTable = fsm.BLOCK_TABLE
+                   ) -> tuple[FsmState, TrialView]:
     """The FSM state and trial drawn for ``substep``'s snapshot."""
-    assigned = [b for b, a in zip(fsm.BLOCKS, fsm.assignments(substep), strict=True)
+    assigned = [b for b, a in zip(fsm.BLOCKS, fsm.assignments(substep, table), strict=True)
                 if not isinstance(a, fsm.Unassigned)]
     state = FsmState(substep=substep)
     if not assigned:
@@ -41,7 +42,7 @@ def render_snapshot(substep: Substep, width: int, height: int) -> np.ndarray:
     """The snapshot of ``substep``, ``(height, width, 3)`` uint8 RGB."""
     comp = Compositor(GuiConfig(width=width, height=height))
     video = TestPattern(lambda: 0.0).frame_at(1.0)
-    state, trial = snapshot_scene(substep)
+    state, trial = snapshot_scene(substep, comp.table)
     return comp.compose(SNAPSHOT_T_FLIP, video, state, trial)
 
 

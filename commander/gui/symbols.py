@@ -48,16 +48,6 @@ INDICATOR: Final[dict[Substep, tuple[RGB, str, RGB]]] = {
     Substep.RELEASING: ((250, 240, 170), "release", BLACK),
 }
 
-#: Screen direction of each translation (x right, y up = away from the camera).
-SCREEN_DIRECTION: Final[dict[tuple[Axis, int], tuple[float, float]]] = {
-    (Axis.X, 1): (1.0, 0.0),
-    (Axis.X, -1): (-1.0, 0.0),
-    (Axis.Y, 1): (0.0, -1.0),
-    (Axis.Y, -1): (0.0, 1.0),
-    (Axis.Z, -1): (0.0, 1.0),
-    (Axis.Z, 1): (0.0, -1.0),
-}
-
 POSTURE_LABEL: Final[dict[Posture, str]] = {
     Posture.THREE_FINGER: "3-finger",
     Posture.PARALLEL: "parallel",
@@ -193,12 +183,11 @@ def _label_at(b: BlockGeometry, size: int, dx: float) -> tuple[tuple[float, floa
 def draw_translate(layer: Layer, b: BlockGeometry, size: int, action: fsm.Send) -> None:
     """An arrow in the move's screen direction, with the step in cm beside it."""
     cmd = action.command
-    assert isinstance(cmd, Translate)
-    dx, dy = SCREEN_DIRECTION[(cmd.axis, 1 if cmd.mm > 0 else -1)]
-    cx, cy, u = _slot(b, size)
     if cmd.axis is Axis.Z:
         draw_descend(layer, b, size, cmd)
         return
+    dx, dy = fsm.SCREEN_VECTOR[action.direction]
+    cx, cy, u = _slot(b, size)
     color = WHITE if abs(cmd.mm) <= fsm.APPROACH_STEP_MM else BOX
     L = 0.8 * u
     layer.arrow((cx - dx * L, cy - dy * L), (cx + dx * L, cy + dy * L), color, layer.th(9))
@@ -347,14 +336,16 @@ def draw_force_arrow(layer: Layer, layout: CanvasLayout) -> None:
     layer.text("force", (cx, cy), 0.22 * radius, FORCE)
 
 
-def symbol_layer(substep: Substep, layout: CanvasLayout) -> Layer:
+def symbol_layer(substep: Substep, layout: CanvasLayout,
+                 table: fsm.BlockTable = fsm.BLOCK_TABLE) -> Layer:
     """Every static symbol of ``substep``: command symbols, block numbers, dotted rings."""
     layer = Layer(layout.height, layout.width, layout.scale)
-    for b, action in zip(layout.blocks, fsm.assignments(substep), strict=True):
+    actions = fsm.assignments(substep, table)
+    for b, action in zip(layout.blocks, actions, strict=True):
         _DRAWERS[type(action)](layer, b, layout.symbol_size, action)
         # The block's number, at its upper-left, so "3" on the indicator is findable.
         off = b.radius * 0.92 + 0.1 * layout.symbol_size
         layer.text(str(b.number), (b.cx - off, b.cy - off), 0.2 * layout.symbol_size, GREY)
-    if any(isinstance(a, fsm.GraspAt) for a in fsm.assignments(substep)):
+    if any(isinstance(a, fsm.GraspAt) for a in actions):
         draw_force_arrow(layer, layout)
     return layer
