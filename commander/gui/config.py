@@ -150,6 +150,7 @@ class GuiConfig(BaseModel):
 
     @model_validator(mode="after")
     def _nyquist(self) -> GuiConfig:
+        self.screen_axes()  # raises ValueError naming a bad or repeated direction
         for i, b in enumerate(self.blocks.block, 1):
             if b.freq_hz >= self.refresh_hz / 2:
                 raise ValueError(
