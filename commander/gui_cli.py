@@ -19,6 +19,16 @@ def _framelog_path(out: Path) -> Path:
     return out.with_suffix(".framelog.csv")
 
 
+def _with_status(scene_at: Any, source: Any) -> Any:
+    """``scene_at`` with the video source's status line ("video stale") added."""
+    from dataclasses import replace
+
+    status = getattr(source, "status", None)
+    if status is None:
+        return scene_at
+    return lambda t: replace(scene_at(t), status=status())
+
+
 def _open_live_source(executor: str, video: str | None, wait_s: float) -> Any:
     """A receiver of the executor's stream if a frame arrives within ``wait_s``, else None."""
     try:
@@ -130,7 +140,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         n = int(round(seconds * refresh))
         try:
             with tqdm(total=n, unit="frame", file=sys.stderr, desc="gui-record") as bar:
-                runner.run(script.scene, source, n, bar.update)
+                runner.run(_with_status(script.scene, source), source, n, bar.update)
         finally:
             recorder.close()
             logw.close()
@@ -184,8 +194,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         source: Any = ReceiverSource(receiver) if receiver is not None else \
             TestPattern(lambda: runner.next_flip)
         try:
-            runner.run(DemoScript(trial_s=trial_s, t_start=t0, table=comp.table).scene, source,
-                       int(round(seconds * refresh)))
+            script = DemoScript(trial_s=trial_s, t_start=t0, table=comp.table)
+            runner.run(_with_status(script.scene, source), source, int(round(seconds * refresh)))
         finally:
             window.close()
             if logw is not None:
