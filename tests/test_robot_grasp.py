@@ -12,7 +12,6 @@ measures them all over seven placements.
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 from executor.interface import Outcome

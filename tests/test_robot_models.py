@@ -48,8 +48,8 @@ def test_arm_joint_layout_matches_the_rb5_850_table():
 
 def test_arm_link_masses_match_the_table():
     root = ET.fromstring(urdf.arm_urdf())
-    masses = {l.get("name"): float(l.find("inertial/mass").get("value"))
-              for l in root.iter("link") if l.find("inertial") is not None}
+    masses = {lk.get("name"): float(lk.find("inertial/mass").get("value"))
+              for lk in root.iter("link") if lk.find("inertial") is not None}
     expected = {"link1": 4.147, "link2": 9.633, "link3": 3.915, "link4": 1.452,
                 "link5": 1.454, "link6": 0.243}
     for link, m in expected.items():

@@ -12,7 +12,7 @@ import importlib
 import importlib.util
 import threading
 import time
-from typing import Any, Callable, Iterable, Optional
+from typing import Any, Callable, Iterable
 
 import numpy as np
 
@@ -49,7 +49,7 @@ def grasp_matrix(
     postures: Iterable[Posture] = tuple(Posture),
     levels: Iterable[int] = (1, 2, 3),
     offsets: tuple[tuple[float, float], ...] = OFFSETS_MM,
-    progress: Optional[Progress] = None,
+    progress: Progress | None = None,
 ) -> list[dict[str, Any]]:
     """Success counts per (posture, object, level) over ``offsets``."""
     rows = []
@@ -175,7 +175,7 @@ def _camera_hook(robot: Any) -> tuple[str, Callable[[], int], Any]:
 
 
 def run_bench(config: RobotConfig, *, quick: bool = False, rtf_seconds: float = 5.0,
-              progress: Optional[Progress] = None) -> dict[str, Any]:
+              progress: Progress | None = None) -> dict[str, Any]:
     """The whole benchmark as one JSON-ready dict."""
     import os
     import platform

@@ -6,7 +6,7 @@ import json
 import logging
 import sys
 from pathlib import Path
-from typing import Optional
+from typing import Annotated
 
 import typer
 
@@ -16,23 +16,20 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
     @bench.command("robot")
     def bench_robot(
-        json_path: Optional[Path] = typer.Option(
-            None, "--json", help="Also write the JSON result to this file."
-        ),
-        quick: bool = typer.Option(
-            False, "--quick",
-            help="Two placements per grasp cell instead of seven (about 3x faster).",
-        ),
-        rtf_seconds: float = typer.Option(
-            5.0, "--rtf-seconds", min=1.0,
-            help="Wall-clock seconds of the real-time-factor run (camera at 30 fps).",
-        ),
-        scenario: Optional[Path] = typer.Option(
-            None, "--scenario", help="Scenario TOML (default: configs/scenarios/default.toml)."
-        ),
-        solver_iterations: Optional[int] = typer.Option(
-            None, "--solver-iterations", help="Override the solver iterations (default 150)."
-        ),
+        json_path: Annotated[Path | None, typer.Option(
+            "--json", help="Also write the JSON result to this file.")] = None,
+        quick: Annotated[bool, typer.Option(
+            "--quick",
+            help="Two placements per grasp cell instead of seven (about 3x faster).")] = False,
+        rtf_seconds: Annotated[float, typer.Option(
+            "--rtf-seconds", min=1.0,
+            help="Wall-clock seconds of the real-time-factor run (camera at 30 fps).")] = 5.0,
+        scenario: Annotated[Path | None, typer.Option(
+            "--scenario",
+            help="Scenario TOML (default: configs/scenarios/default.toml).")] = None,
+        solver_iterations: Annotated[int | None, typer.Option(
+            "--solver-iterations",
+            help="Override the solver iterations (default 150).")] = None,
     ) -> None:
         """Grasp success matrix (posture x object x level over placements up to 1 cm
         off), move accuracy and duration, the paper cup's crush levels, and the
@@ -51,7 +48,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             updates["scenario"] = scenario
         if solver_iterations is not None:
             updates["solver_iterations"] = solver_iterations
-        config = RobotConfig(**updates)
+        config = RobotConfig.model_validate(updates)
         n_off = 2 if quick else len(OFFSETS_MM)
         total = len(MATRIX_OBJECTS) * 4 * 3 * n_off + 2
         bar = tqdm(total=total, file=sys.stderr, desc="bench robot", unit="trial")

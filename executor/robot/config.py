@@ -128,12 +128,12 @@ class RobotConfig(BaseModel):
         return Path(value)
 
     @model_validator(mode="after")
-    def _check_box(self) -> "RobotConfig":
+    def _check_box(self) -> RobotConfig:
         lo, hi = self.workspace_min_mm, self.workspace_max_mm
-        if any(a >= b for a, b in zip(lo, hi)):
+        if any(a >= b for a, b in zip(lo, hi, strict=False)):
             raise ValueError(f"workspace_min_mm {lo} must be below workspace_max_mm {hi} "
                              "on every axis")
-        if any(not a <= s <= b for a, s, b in zip(lo, self.start_mm, hi)):
+        if any(not a <= s <= b for a, s, b in zip(lo, self.start_mm, hi, strict=False)):
             raise ValueError(f"start_mm {self.start_mm} lies outside the workspace")
         return self
 

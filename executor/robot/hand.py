@@ -108,7 +108,7 @@ POSTURES: Final[Mapping[Posture, PostureSpec]] = {
 }
 
 
-class FingerAction(str, enum.Enum):
+class FingerAction(enum.StrEnum):
     """What one finger does in a guarded-close step."""
 
     CLOSE = "close"  # keep closing at the posture's velocity, soft torque

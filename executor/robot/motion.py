@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Optional, Sequence
+from typing import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -39,7 +39,7 @@ def line_point(
 
 def outside_workspace(
     point_mm: Sequence[float], lo_mm: Sequence[float], hi_mm: Sequence[float]
-) -> Optional[str]:
+) -> str | None:
     """``None`` when ``point_mm`` lies in the box, else a sentence saying where not.
 
     Parameters
@@ -47,7 +47,7 @@ def outside_workspace(
     point_mm, lo_mm, hi_mm : sequence of 3 float
         Target and box corners, mm.
     """
-    for axis, v, lo, hi in zip("xyz", point_mm, lo_mm, hi_mm):
+    for axis, v, lo, hi in zip("xyz", point_mm, lo_mm, hi_mm, strict=False):
         if not lo - 1e-6 <= v <= hi + 1e-6:
             return f"{axis} = {v:.1f} mm is outside {lo:.0f}..{hi:.0f} mm"
     return None

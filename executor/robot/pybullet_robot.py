@@ -22,7 +22,7 @@ import time
 from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import dataclass
-from typing import Callable, Optional, Union
+from typing import Callable, Union
 
 from executor.interface import DoneCallback, Outcome, Robot, RobotState
 from executor.robot.config import RobotConfig
@@ -43,7 +43,7 @@ MAX_LAG_S = 0.1
 class _Execute:
     command: Command
     on_done: DoneCallback
-    answer: "Future[Optional[str]]"
+    answer: Future[str | None]
 
 
 @dataclass(frozen=True, slots=True)
@@ -55,13 +55,13 @@ class _Hold:
 class _Periodic:
     hz: float
     fn: PeriodicFn
-    answer: "Future[None]"
+    answer: Future[None]
 
 
 @dataclass(frozen=True, slots=True)
 class _Call:
     fn: Callable[[Simulation], object]
-    answer: "Future[object]"
+    answer: Future[object]
 
 
 _Request = Union[_Execute, _Hold, _Periodic, _Call]
@@ -81,14 +81,14 @@ class PyBulletRobot(Robot):
     runs; a scene that cannot be built raises here.
     """
 
-    def __init__(self, config: RobotConfig, scenario: Optional[Scenario] = None) -> None:
+    def __init__(self, config: RobotConfig, scenario: Scenario | None = None) -> None:
         self.config = config
-        self._requests: "queue.SimpleQueue[_Request]" = queue.SimpleQueue()
+        self._requests: queue.SimpleQueue[_Request] = queue.SimpleQueue()
         self._stop = threading.Event()
         self._state = RobotState()
         self._sim_time = 0.0
         self._wall_start = 0.0
-        ready: "Future[None]" = Future()
+        ready: Future[None] = Future()
         self._thread = threading.Thread(
             target=self._run, args=(scenario, ready), name="pybullet-physics", daemon=False
         )
@@ -110,11 +110,11 @@ class PyBulletRobot(Robot):
         """Simulated seconds since start (as of the last snapshot)."""
         return self._sim_time
 
-    def execute(self, command: Command, on_done: DoneCallback) -> Optional[str]:
+    def execute(self, command: Command, on_done: DoneCallback) -> str | None:
         """Start ``command``; ``None`` if accepted, else a reason code (see ``REASONS``)."""
         if not self._thread.is_alive():
             return "CLOSED"
-        answer: "Future[Optional[str]]" = Future()
+        answer: Future[str | None] = Future()
         self._requests.put(_Execute(command, on_done, answer))
         if isinstance(command, Stop):
             return None  # always accepted; takes effect at the next physics step
@@ -137,7 +137,7 @@ class PyBulletRobot(Robot):
         This is how a camera renders: PyBullet may only be called from the
         physics thread.  Blocks until registered.
         """
-        answer: "Future[None]" = Future()
+        answer: Future[None] = Future()
         self._requests.put(_Periodic(hz, fn, answer))
         answer.result(timeout=ANSWER_TIMEOUT_S)
 
@@ -148,7 +148,7 @@ class PyBulletRobot(Robot):
         For set-up and measurement (tests, benchmarks, a camera's first
         frame); not for anything the command protocol does.
         """
-        answer: "Future[object]" = Future()
+        answer: Future[object] = Future()
         self._requests.put(_Call(fn, answer))
         return answer.result(timeout=timeout_s)
 
@@ -165,7 +165,7 @@ class PyBulletRobot(Robot):
 
     # ------------------------------------------------------------ physics side
 
-    def _run(self, scenario: Optional[Scenario], ready: "Future[None]") -> None:
+    def _run(self, scenario: Scenario | None, ready: Future[None]) -> None:
         try:
             sim = Simulation(self.config, scenario)
         except BaseException as exc:

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import tomllib
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
@@ -86,7 +86,7 @@ class ObjectSpec(_Model):
         description="Geometry kind; see SHAPE_SIZES for what size_mm means."
     )
     size_mm: tuple[float, ...] = Field((), description="Shape dimensions, mm.")
-    urdf: Optional[str] = Field(
+    urdf: str | None = Field(
         None, description="URDF file for shape 'urdf': relative to pybullet_data or absolute."
     )
     scale: float = Field(1.0, gt=0, description="URDF global scaling factor.")
@@ -98,12 +98,12 @@ class ObjectSpec(_Model):
     )
     mass_kg: float = Field(gt=0, le=20, description="Mass, kg.")
     friction: float = Field(0.9, ge=0, le=5, description="Lateral friction coefficient.")
-    strength_n: Optional[float] = Field(
+    strength_n: float | None = Field(
         None, gt=0,
         description="Summed grip normal force the object withstands before it is "
         "crushed, N; absent = does not break.",
     )
-    box: Optional[str] = Field(None, description="Name of the box this object belongs in.")
+    box: str | None = Field(None, description="Name of the box this object belongs in.")
     grasp_height_mm: float = Field(
         50.0, gt=0,
         description="Grasp-centre height an operator descends to for this object, mm "
@@ -114,7 +114,7 @@ class ObjectSpec(_Model):
     )
 
     @model_validator(mode="after")
-    def _check_shape(self) -> "ObjectSpec":
+    def _check_shape(self) -> ObjectSpec:
         need, meaning = SHAPE_SIZES[self.shape]
         if len(self.size_mm) != need:
             raise ValueError(
@@ -142,7 +142,7 @@ class Scenario(_Model):
     objects: tuple[ObjectSpec, ...] = Field((), description="Objects on the table.")
 
     @model_validator(mode="after")
-    def _check_names(self) -> "Scenario":
+    def _check_names(self) -> Scenario:
         names = [o.name for o in self.objects]
         dup = {n for n in names if names.count(n) > 1}
         if dup:
@@ -164,7 +164,7 @@ class Scenario(_Model):
                 return o
         raise KeyError(f"no object {name!r}; known: {[o.name for o in self.objects]}")
 
-    def only(self, name: str, position_mm: tuple[float, ...] | None = None) -> "Scenario":
+    def only(self, name: str, position_mm: tuple[float, ...] | None = None) -> Scenario:
         """This scene with just object ``name`` (optionally moved) and no boxes."""
         obj = self.object(name)
         if position_mm is not None:
@@ -186,7 +186,7 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         lines = []
         for err in exc.errors():
             loc = list(err["loc"])
-            where = []
+            where: list[str] = []
             for i, part in enumerate(loc):
                 if isinstance(part, int) and i > 0:
                     entry = data.get(str(loc[i - 1]), [])

@@ -18,7 +18,7 @@ import logging
 import math
 import pkgutil
 from dataclasses import dataclass, field
-from typing import Callable, Generator, Optional
+from typing import Callable, Generator
 
 import numpy as np
 import pybullet as p
@@ -109,7 +109,7 @@ class GraspReport:
     fingers_touching: tuple[str, ...] = ()
     normal_force_n: float = 0.0
     holding: bool = False
-    crushed: Optional[str] = None
+    crushed: str | None = None
 
 
 class Simulation:
@@ -123,29 +123,29 @@ class Simulation:
         The scene; by default the file named by ``config.scenario``.
     """
 
-    def __init__(self, config: RobotConfig, scenario: Optional[Scenario] = None) -> None:
+    def __init__(self, config: RobotConfig, scenario: Scenario | None = None) -> None:
         self.config = config
         self.scenario = scenario if scenario is not None else load_scenario(config.scenario)
         self.time = 0.0
         self.steps = 0
         self._cid = -1
         self._twin = -1
-        self._egl: Optional[int] = None
+        self._egl: int | None = None
         self._periodic: list[_Periodic] = []
-        self._task: Optional[Task] = None
-        self._task_done: Optional[DoneCallback] = None
+        self._task: Task | None = None
+        self._task_done: DoneCallback | None = None
         self._posture = Posture.THREE_FINGER
         self._grip = 0
         self._crushed = False
         self._holding = False
-        self.last_grasp: Optional[GraspReport] = None
+        self.last_grasp: GraspReport | None = None
         self.crush_log: list[tuple[float, str, float]] = []  # (time s, object, force N)
         self._state = RobotState()
         self._force_windows: dict[str, ForceWindow] = {}
-        self._rest_target: Optional[NDArray[np.float64]] = None
+        self._rest_target: NDArray[np.float64] | None = None
         self._last_grip_force = 0.0
         self._state_every = max(1, round(config.physics_hz / config.state_hz))
-        self.laser_point: Optional[tuple[float, float, float]] = None  # m, world
+        self.laser_point: tuple[float, float, float] | None = None  # m, world
         try:
             self._build()
         except BaseException:
@@ -216,7 +216,7 @@ class Simulation:
         self._grip_gain = 0.0
         self._grip_target = 0.0
         self._grip_measured = 0.0
-        self._grip_posture: Optional[PostureSpec] = None
+        self._grip_posture: PostureSpec | None = None
         self._hold_angles: dict[tuple[str, tuple[int, ...]], list[float]] = {}
         self._laser_body = p.createMultiBody(
             baseMass=0,
@@ -271,7 +271,7 @@ class Simulation:
 
     @staticmethod
     def _cup_vertices(top_r: float, bottom_r: float, height: float,
-                      squash: Optional[NDArray[np.float64]] = None, factor: float = 1.0,
+                      squash: NDArray[np.float64] | None = None, factor: float = 1.0,
                       n: int = 20) -> list[list[float]]:
         """Vertices of a tapered cup (centred on its mid-height), optionally squashed.
 
@@ -288,7 +288,7 @@ class Simulation:
                 verts.append(v.tolist())
         return verts
 
-    def _object_shapes(self, obj: ObjectSpec, squash: Optional[NDArray[np.float64]] = None
+    def _object_shapes(self, obj: ObjectSpec, squash: NDArray[np.float64] | None = None
                        ) -> tuple[int, int]:
         c = self._cid
         s = [v / 1000 for v in obj.size_mm]
@@ -345,9 +345,9 @@ class Simulation:
             idx += [0, k + 1, k]
         return idx
 
-    def _make_object(self, obj: ObjectSpec, position: Optional[NDArray[np.float64]] = None,
-                     orientation: Optional[tuple[float, ...]] = None,
-                     squash: Optional[NDArray[np.float64]] = None) -> int:
+    def _make_object(self, obj: ObjectSpec, position: NDArray[np.float64] | None = None,
+                     orientation: tuple[float, ...] | None = None,
+                     squash: NDArray[np.float64] | None = None) -> int:
         c = self._cid
         orn = orientation if orientation is not None else p.getQuaternionFromEuler(
             [math.radians(a) for a in obj.rpy_deg])
@@ -494,7 +494,7 @@ class Simulation:
             )
         return out
 
-    def _held_body(self, contacts: dict[str, _FingerContact]) -> Optional[int]:
+    def _held_body(self, contacts: dict[str, _FingerContact]) -> int | None:
         """A movable body touched by at least two fingers, else ``None``."""
         counts: dict[int, int] = {}
         for fc in contacts.values():
@@ -509,7 +509,7 @@ class Simulation:
 
     def teleport_joints(self, q: NDArray[np.float64]) -> None:
         """Put the arm at joint angles ``q`` (6,) at rest (scene set-up only)."""
-        for j, qi in zip(self._arm_joints, q):
+        for j, qi in zip(self._arm_joints, q, strict=False):
             p.resetJointState(self.robot, j, float(qi), 0.0, physicsClientId=self._cid)
         self._arm_target = np.asarray(q, dtype=float).copy()
         self._arm_velocity = np.zeros(6)
@@ -534,7 +534,7 @@ class Simulation:
         spec = POSTURES[posture]
         shape = {self._spread["f1"]: spec.spread[0], self._spread["f2"]: spec.spread[1]}
         for f in FINGERS:
-            for j, a in zip(self._flex[f], spec.open_shape[f]):
+            for j, a in zip(self._flex[f], spec.open_shape[f], strict=False):
                 shape[j] = a
         return shape
 
@@ -600,7 +600,7 @@ class Simulation:
             closing = np.sign(spec.close_velocity[finger])
             sign = np.where(np.abs(tau) > 1e-4, np.sign(tau), closing)
             targets = [float(np.clip(qk + 0.3 * sk, *lim))
-                       for qk, sk, lim in zip(q, sign, FLEX_LIMITS)]
+                       for qk, sk, lim in zip(q, sign, FLEX_LIMITS, strict=False)]
             forces = np.clip(np.abs(tau), floor, effort).tolist()
         p.setJointMotorControlArray(
             self.robot, joints, p.POSITION_CONTROL, targetPositions=targets, forces=forces,
@@ -676,7 +676,7 @@ class Simulation:
         forces = hand_law.balance_forces(points, normals, self._grip_gain)
         q_all = [s[0] for s in p.getJointStates(self.robot, self._movable, physicsClientId=c)]
         zeros = [0.0] * len(q_all)
-        for f, force in zip(touching, forces):
+        for f, force in zip(touching, forces, strict=False):
             fc = contacts[f]
             ls = p.getLinkState(self.robot, fc.link, physicsClientId=c)
             com, orn = np.asarray(ls[0]), ls[1]
@@ -762,7 +762,7 @@ class Simulation:
 
     # ------------------------------------------------------------------ commands
 
-    def start(self, command: Command, on_done: Optional[DoneCallback] = None) -> Optional[str]:
+    def start(self, command: Command, on_done: DoneCallback | None = None) -> str | None:
         """Validate and start ``command``; ``None`` if accepted, else a reason code.
 
         ``on_done`` is called exactly once, from :meth:`step` (or at once for
@@ -800,12 +800,12 @@ class Simulation:
             # Mid-close: freeze the fingers where they are.
             joints = [self._spread["f1"], self._spread["f2"]] + [
                 j for f in FINGERS for j in self._flex[f]]
-            self._hand_target = dict(zip(joints, self._hand_joint_q(joints)))
+            self._hand_target = dict(zip(joints, self._hand_joint_q(joints), strict=False))
             self._hand_mode = "shape"
             self._apply_hand_shape(self._hand_target)
         elif self._hand_mode == "shape":
             joints = list(self._hand_target)
-            self._hand_target = dict(zip(joints, self._hand_joint_q(joints)))
+            self._hand_target = dict(zip(joints, self._hand_joint_q(joints), strict=False))
             self._apply_hand_shape(self._hand_target)
         # "grip" keeps balancing: the object stays held.
         if self._task is not None:
@@ -819,7 +819,7 @@ class Simulation:
         if done is not None:
             done(outcome)
 
-    def _plan_translate(self, cmd: Translate) -> tuple[Optional[str], Optional[Task]]:
+    def _plan_translate(self, cmd: Translate) -> tuple[str | None, Task | None]:
         cfg = self.config
         start = self.grasp_centre()
         # Measure from where the arm is meant to be (its last target) so that
@@ -827,7 +827,7 @@ class Simulation:
         base = np.asarray(self._state_target_mm(), dtype=float)
         target_mm = base.copy()
         target_mm[_AXIS[cmd.axis.value]] += cmd.mm
-        where = outside_workspace(target_mm, cfg.workspace_min_mm, cfg.workspace_max_mm)
+        where = outside_workspace(target_mm.tolist(), cfg.workspace_min_mm, cfg.workspace_max_mm)
         if where is not None:
             log.info("refused %s: %s", cmd, where)
             return "WORKSPACE", None
@@ -910,7 +910,8 @@ class Simulation:
                 prev_q[f] = q
                 closed = all(
                     (v <= 0 or qi >= hi - 0.05) and (v >= 0 or qi <= lo + 0.05)
-                    for qi, v, (lo, hi) in zip(q, spec.close_velocity[f], FLEX_LIMITS))
+                    for qi, v, (lo, hi) in zip(q, spec.close_velocity[f], FLEX_LIMITS,
+                                               strict=True))
                 at_limit[f] = closed or (self.time - t0 > 0.25 and still[f] > 24)
             actions, done = hand_law.guarded_close_step(
                 spec.active, {f: f in contacts for f in spec.active}, at_limit)
@@ -980,7 +981,7 @@ class Simulation:
         while True:
             s = min(1.0, (self.time - t0) / duration)
             q = q0 + (q1 - q0) * min_jerk(s)
-            self._hand_target = dict(zip(joints, q.tolist()))
+            self._hand_target = dict(zip(joints, q.tolist(), strict=False))
             self._apply_hand_shape(self._hand_target)
             if s >= 1.0:
                 return
@@ -1079,7 +1080,7 @@ class Simulation:
                 p.disconnect(cid)
         self._twin = self._cid = -1
 
-    def __enter__(self) -> "Simulation":
+    def __enter__(self) -> Simulation:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -10,8 +10,8 @@ the hand during the ascent.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Optional
 
 import numpy as np
 
@@ -19,7 +19,7 @@ from executor.interface import Outcome
 from executor.robot.config import RobotConfig
 from executor.robot.scenario import Scenario
 from executor.robot.sim import Simulation
-from protocol.commands import Axis, Grasp, Posture, Release, Translate
+from protocol.commands import Axis, Command, Grasp, Posture, Release, Translate
 
 #: Lift (mm) and in-hand slip (mm) that make a grasp a success (issue text).
 MIN_LIFT_MM = 100.0
@@ -84,7 +84,8 @@ def run_grasp_trial(
         def watch() -> None:
             # Sample the object relative to the hand once the ascent begins.
             rel = sim.object_pose(obj)[0] - sim.grasp_centre()
-            if "before" not in marks and sim.grasp_centre()[2] > spec.grasp_height_mm / 1000 + 0.003:
+            rising = sim.grasp_centre()[2] > spec.grasp_height_mm / 1000 + 0.003
+            if "before" not in marks and rising:
                 marks["before"] = rel
             marks["after"] = rel
 
@@ -102,7 +103,9 @@ def run_grasp_trial(
         )
 
 
-def _run(sim: Simulation, command, each_step=None, timeout_s: float = 10.0) -> Outcome:
+def _run(sim: Simulation, command: Command, each_step: Callable[[], None] | None = None,
+         timeout_s: float = 10.0) -> Outcome:
+    """Start ``command`` and step until its outcome (refusals come back as outcomes)."""
     got: list[Outcome] = []
     refusal = sim.start(command, got.append)
     if refusal is not None:
@@ -127,10 +130,10 @@ class MoveResult:
     duration_s: float
 
 
-def run_moves(config: RobotConfig, scenario: Optional[Scenario] = None,
+def run_moves(config: RobotConfig, scenario: Scenario | None = None,
               distances_mm: tuple[int, ...] = (50, 100)) -> list[MoveResult]:
     """Move +-d along each axis from the start pose and back; measure each move."""
-    scene = scenario if scenario is not None else Scenario()
+    scene = scenario if scenario is not None else Scenario.model_validate({})
     results = []
     with Simulation(config, scene) as sim:
         for axis in Axis:

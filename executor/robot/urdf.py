@@ -221,7 +221,7 @@ def _phalanges(prefix: str, parent: str, origin: Vec3, rpy: Vec3, effort: float,
     """Three flexion joints and links of one finger, starting at ``origin``."""
     out = ""
     for k, (name, length, mass, (lo, hi)) in enumerate(
-        zip(FLEX_NAMES, PHALANX_LENGTH, PHALANX_MASS, FLEX_LIMITS)
+        zip(FLEX_NAMES, PHALANX_LENGTH, PHALANX_MASS, FLEX_LIMITS, strict=False)
     ):
         child = f"{prefix}_{name}"
         size = (PAD_THICKNESS, PAD_WIDTH, length)
