@@ -37,10 +37,10 @@ class CameraConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     eye: tuple[float, float, float] = Field(
-        (0.85, -0.55, 0.70), description="Camera position in the world frame, m."
+        (0.68, -0.42, 0.60), description="Camera position in the world frame, m."
     )
     target: tuple[float, float, float] = Field(
-        (0.02, 0.0, 0.08), description="Point the camera looks at, world frame, m."
+        (-0.03, 0.0, 0.13), description="Point the camera looks at, world frame, m."
     )
     up: tuple[float, float, float] = Field(
         (0.0, 0.0, 1.0), description="Up direction of the image, world frame (unitless)."
@@ -100,6 +100,11 @@ class VideoConfig(BaseModel):
         ge=0,
         le=10,
         description="Fewest seconds between two keyframes forced by joining viewers, s.",
+    )
+    encoder_process: bool = Field(
+        True,
+        description="Encode and serve in a child process (on/off); PyBullet holds the GIL "
+        "through every render and physics step, which starves an encoder thread.",
     )
     encode_when_idle: bool = Field(
         False,

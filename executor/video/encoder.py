@@ -223,6 +223,15 @@ class KeyframeLimiter:
         """A viewer joined and needs a keyframe."""
         self._requested = True
 
+    @property
+    def pending(self) -> bool:
+        """True while a request waits to be honoured."""
+        return self._requested
+
+    def due_in(self, now: float) -> float:
+        """Seconds until a pending request may be honoured (0 when it may be now)."""
+        return max(0.0, self._last_key + self.min_interval_s - now)
+
     def should_force(self, now: float) -> bool:
         """True when the next frame must be forced to be a keyframe."""
         return self._requested and now - self._last_key >= self.min_interval_s
@@ -256,6 +265,7 @@ class EncoderStats:
     skipped_idle: int
     keyframes: int
     forced_keyframes: int
+    repeated_for_join: int
     errors: int
     bytes_out: int
     encode_ms_p50: Optional[float]
@@ -309,6 +319,7 @@ class EncoderThread:
                 "skipped_idle",
                 "keyframes",
                 "forced_keyframes",
+                "repeated_for_join",
                 "errors",
                 "bytes_out",
             ),
@@ -370,9 +381,20 @@ class EncoderThread:
         return self._encoder.stream
 
     def request_keyframe(self) -> None:
-        """Ask for a keyframe soon (a viewer joined); thread-safe, rate-limited."""
+        """Ask for a keyframe soon (a viewer joined); thread-safe, rate-limited.
+
+        When no new frame is waiting, the last frame is encoded again as the
+        keyframe at once (its capture time stays the original one), so a
+        joining viewer does not wait for the next render.
+        """
         with self._cond:
             self._limiter.request()
+            self._cond.notify()
+
+    def encode_samples_ms(self) -> list[float]:
+        """The last (up to 1000) per-frame encode times (convert, encode, mux), ms."""
+        with self._cond:
+            return list(self._encode_ms)
 
     def stats(self) -> EncoderStats:
         """A snapshot of the counters and encode-time percentiles."""
@@ -398,22 +420,37 @@ class EncoderThread:
         self.stream_id = encoder.stream_id
         self._encoder = encoder
         ready.set()
+        last: Optional[tuple[np.ndarray, float]] = None
         try:
             while True:
                 with self._cond:
-                    while self._slot is None and not self._stop:
-                        self._cond.wait()
+                    while not self._stop:
+                        if self._slot is not None:
+                            break
+                        # A viewer joined and no new frame is waiting: re-encode the last
+                        # one as a keyframe now instead of waiting up to a frame period
+                        # plus a render for the next one.
+                        if last is not None and self._limiter.should_force(self._clock()):
+                            break
+                        self._cond.wait(self._wait_timeout())
                     if self._stop:
                         return
-                    assert self._slot is not None
-                    rgb, capture_time = self._slot
-                    self._slot = None
+                    repeat = self._slot is None
+                    if repeat:
+                        assert last is not None
+                        rgb, capture_time = last
+                        self._counts["repeated_for_join"] += 1
+                    else:
+                        assert self._slot is not None
+                        rgb, capture_time = self._slot
+                        self._slot = None
                     now = self._clock()
                     force = self._limiter.should_force(now)
                 if not self._wants():
                     with self._cond:
                         self._counts["skipped_idle"] += 1
                     continue
+                last = (rgb, capture_time)
                 try:
                     frames = encoder.encode(rgb, capture_time, force_key=force)
                 except Exception:
@@ -428,6 +465,10 @@ class EncoderThread:
                         self._counts["bytes_out"] += len(ef.ts)
                         self._encode_ms.append(ef.encode_s * 1e3)
                         if ef.key:
+                            if force:
+                                log.info("video: keyframe forced (seq %d, %s, %.1f ms)", ef.seq,
+                                         "last frame again" if repeat else "new frame",
+                                         ef.encode_s * 1e3)
                             self._counts["keyframes"] += 1
                             self._counts["forced_keyframes"] += int(force)
                             self._limiter.keyframe_sent(now, forced=force)
@@ -438,6 +479,12 @@ class EncoderThread:
                             log.exception("video output %r failed", sink)
         finally:
             encoder.close()
+
+    def _wait_timeout(self) -> Optional[float]:
+        """How long to sleep when idle: until a rate-limited keyframe request is due."""
+        if not self._limiter.pending:
+            return None
+        return max(0.001, self._limiter.due_in(self._clock()))
 
     def close(self) -> None:
         """Stop the thread and close the encoder; frames still queued are discarded."""

@@ -8,8 +8,13 @@ Usage from the executor process::
     ...
     pipeline.close()
 
-Rendering is skipped while nobody watches (no viewer, no RTSP push, and
-``encode_when_idle`` off), so an unwatched executor spends nothing on video.
+The camera renders on the physics thread (PyBullet is single-threaded); by
+default the encoder, TCP server and RTSP push run in a child process
+(:mod:`executor.video.worker`), because PyBullet keeps the GIL through every
+render and step and would starve an encoder thread.  ``encoder_process=False``
+keeps them in threads of this process (tests, or a process that does not step
+PyBullet).  Rendering is skipped while nobody watches (no viewer, no RTSP
+push, ``encode_when_idle`` off), so an unwatched executor spends nothing on video.
 """
 
 from __future__ import annotations
@@ -24,9 +29,10 @@ import numpy as np
 
 from executor.video.camera import Camera
 from executor.video.config import CameraConfig, VideoConfig
-from executor.video.encoder import EncoderThread
+from executor.video.encoder import EncoderThread, HevcTsEncoder
 from executor.video.rtsp import RtspPusher
 from executor.video.server import TsServer
+from executor.video.worker import EncoderProcess
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +52,64 @@ def _pct(values: "deque[float]") -> Optional[dict[str, float]]:
     return {"p50": float(np.percentile(arr, 50)), "p95": float(np.percentile(arr, 95))}
 
 
+class _InProcess:
+    """Encoder thread, TCP server and RTSP push in this process."""
+
+    def __init__(
+        self,
+        video: VideoConfig,
+        bind: Optional[tuple[str, int]],
+        encoder_factory: Callable[[VideoConfig], HevcTsEncoder],
+    ) -> None:
+        self.encoder = EncoderThread(video, encoder_factory=encoder_factory)
+        self.server: Optional[TsServer] = None
+        self.rtsp: Optional[RtspPusher] = None
+        self.video = video
+        if bind is not None:
+            self.server = TsServer(video, bind[0], bind[1], on_join=self.encoder.request_keyframe)
+            self.encoder.add_sink(self.server)
+        if video.rtsp_url is not None:
+            self.rtsp = RtspPusher(video, on_need_key=self.encoder.request_keyframe)
+            self.encoder.add_sink(self.rtsp)
+        self.address = None if self.server is None else self.server.address
+
+    def start(self) -> None:
+        self.encoder.start()
+        if self.server is not None:
+            self.server.start()
+        if self.rtsp is not None:
+            self.rtsp.start()
+
+    def wants_frames(self) -> bool:
+        return (
+            self.video.encode_when_idle
+            or self.rtsp is not None
+            or (self.server is not None and self.server.wants_frames())
+        )
+
+    def submit(self, rgb: np.ndarray, capture_time: float) -> None:
+        self.encoder.submit(rgb, capture_time)
+
+    def stats(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "encoder": self.encoder.stats().__dict__,
+            "encode_samples_ms": self.encoder.encode_samples_ms(),
+        }
+        if self.server is not None:
+            out["server"] = self.server.stats().__dict__
+        if self.rtsp is not None:
+            out["rtsp"] = self.rtsp.stats().__dict__
+        return out
+
+    def close(self) -> None:
+        if self.rtsp is not None:
+            self.rtsp.close()
+        self.encoder.close()
+        if self.server is not None:
+            self.server.close()
+            self.server = None
+
+
 class VideoPipeline:
     """Camera, encoder, TCP server and optional RTSP push of one executor.
 
@@ -60,6 +124,9 @@ class VideoPipeline:
         None serves no TCP viewers (RTSP push only).
     wall_clock : callable
         Capture-time clock, s since the Unix epoch.
+    encoder_factory : callable
+        Builds the encoder (the benchmark wraps it to record what it encodes);
+        picklable when ``video.encoder_process`` is on.
     """
 
     def __init__(
@@ -68,21 +135,18 @@ class VideoPipeline:
         camera: CameraConfig,
         bind: Optional[tuple[str, int]],
         wall_clock: Callable[[], float] = time.time,
+        encoder_factory: Callable[[VideoConfig], HevcTsEncoder] = HevcTsEncoder,
     ) -> None:
         if bind is None and video.rtsp_url is None:
             raise ValueError("video needs a TCP bind address or an rtsp_url (or both)")
         self.video = video
         self.camera_config = camera
         self._wall = wall_clock
-        self.encoder = EncoderThread(video)
-        self.server: Optional[TsServer] = None
-        self.rtsp: Optional[RtspPusher] = None
-        if bind is not None:
-            self.server = TsServer(video, bind[0], bind[1], on_join=self.encoder.request_keyframe)
-            self.encoder.add_sink(self.server)
-        if video.rtsp_url is not None:
-            self.rtsp = RtspPusher(video, on_need_key=self.encoder.request_keyframe)
-            self.encoder.add_sink(self.rtsp)
+        self._backend: Any = (
+            EncoderProcess(video, bind, encoder_factory)
+            if video.encoder_process
+            else _InProcess(video, bind, encoder_factory)
+        )
         self._camera: Optional[Camera] = None
         self._render_ms: deque[float] = deque(maxlen=1000)
         self._rendered = 0
@@ -92,16 +156,12 @@ class VideoPipeline:
 
     @property
     def address(self) -> Optional[tuple[str, int]]:
-        """Where the TCP server listens (the real port when bound to port 0)."""
-        return None if self.server is None else self.server.address
+        """Where the TCP server listens (the real port when bound to port 0), after start."""
+        return self._backend.address
 
     def start(self) -> None:
-        """Start the encoder thread, the TCP server and the RTSP push."""
-        self.encoder.start()
-        if self.server is not None:
-            self.server.start()
-        if self.rtsp is not None:
-            self.rtsp.start()
+        """Start the encoder, the TCP server and the RTSP push (a child process by default)."""
+        self._backend.start()
 
     def attach(self, sim: PeriodicHost) -> None:
         """Render on ``sim``'s physics thread at ``video.fps``."""
@@ -109,11 +169,7 @@ class VideoPipeline:
 
     def wants_frames(self) -> bool:
         """True when a rendered frame would be encoded."""
-        return (
-            self.video.encode_when_idle
-            or (self.server is not None and self.server.wants_frames())
-            or self.rtsp is not None
-        )
+        return bool(self._backend.wants_frames())
 
     def on_tick(self, client_id: int, sim_time: float) -> None:
         """Render and submit one frame (the physics thread's periodic hook)."""
@@ -135,11 +191,16 @@ class VideoPipeline:
         with self._lock:
             self._render_ms.append((time.perf_counter() - t0) * 1e3)
             self._rendered += 1
-        self.encoder.submit(rgb, capture)
+        self._backend.submit(rgb, capture)
 
     def submit(self, rgb: np.ndarray, capture_time: float) -> None:
         """Stream a frame rendered elsewhere: (height, width, 3) uint8 RGB; never blocks."""
-        self.encoder.submit(rgb, capture_time)
+        self._backend.submit(rgb, capture_time)
+
+    def render_samples_ms(self) -> list[float]:
+        """The last (up to 1000) render times, ms."""
+        with self._lock:
+            return list(self._render_ms)
 
     def stats(self) -> dict[str, Any]:
         """Render, encoder, server and RTSP counters as plain data."""
@@ -150,18 +211,15 @@ class VideoPipeline:
                 "errors": self._render_errors,
                 "render_ms": _pct(self._render_ms),
             }
-        out: dict[str, Any] = {"render": render, "encoder": self.encoder.stats().__dict__}
-        if self.server is not None:
-            out["server"] = self.server.stats().__dict__
-        if self.rtsp is not None:
-            out["rtsp"] = self.rtsp.stats().__dict__
+        out = dict(self._backend.stats())
+        out.pop("encode_samples_ms", None)
+        out["render"] = render
         return out
+
+    def encode_samples_ms(self) -> list[float]:
+        """The encoder's last (up to 1000) per-frame times, ms."""
+        return list(self._backend.stats().get("encode_samples_ms", []))
 
     def close(self) -> None:
         """Stop everything (safe to call twice)."""
-        if self.rtsp is not None:
-            self.rtsp.close()
-        self.encoder.close()
-        if self.server is not None:
-            self.server.close()
-            self.server = None
+        self._backend.close()

@@ -27,6 +27,9 @@ from executor.video.encoder import EncodedFrame
 
 log = logging.getLogger(__name__)
 
+#: How long to keep trying a port that is still in use (a previous executor exiting), s.
+BIND_RETRY_S = 3.0
+
 
 @dataclass
 class _Viewer:
@@ -176,11 +179,20 @@ class TsServer:
         self._listener = socket.socket(family, socket.SOCK_STREAM)
         # A restarted executor must get its port back at once, not after TIME_WAIT.
         self._listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            self._listener.bind((host, port))
-        except OSError as exc:
-            self._listener.close()
-            raise OSError(exc.errno, f"video server cannot listen on {host}:{port}: {exc.strerror}") from None
+        deadline = time.monotonic() + BIND_RETRY_S
+        while True:
+            try:
+                self._listener.bind((host, port))
+                break
+            except OSError as exc:
+                # A crashed executor's encoder process may hold the port for a moment more.
+                if exc.errno == errno.EADDRINUSE and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                    continue
+                self._listener.close()
+                raise OSError(
+                    exc.errno, f"video server cannot listen on {host}:{port}: {exc.strerror}"
+                ) from None
         self._listener.listen(16)
         self._listener.setblocking(False)
         self.address: tuple[str, int] = self._listener.getsockname()[:2]

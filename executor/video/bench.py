@@ -1,0 +1,452 @@
+"""``telegrasp bench video``: executor and commander as two processes on loopback.
+
+The executor process renders a PyBullet scene (the robot scene of
+``executor.robot`` when it is importable, else :mod:`executor.video.devscene`)
+on a real-time physics thread, encodes and serves it; the commander process
+runs a :class:`~commander.video.receiver.VideoReceiver` (see
+:mod:`commander.video.probe`).  The benchmark then
+
+1. measures ``frames`` frames of steady streaming (latency, render, encode and
+   decode times, CPU share of each process, physics real-time factor);
+2. has a second viewer join mid-stream several times (time to first frame);
+3. kills the executor (SIGKILL, so the stream is cut wherever it is) and
+   starts a new one on the same port, and measures how long until the
+   receiver shows frames again;
+4. checks every frame the receiver showed against a thumbnail of the frame the
+   executor encoded under the same (stream id, sequence number): a shown frame
+   whose thumbnail differs by more than ``CORRUPT_MAD`` grey levels (mean
+   absolute difference) counts as a corrupt frame shown.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import multiprocessing as mp
+import os
+import queue
+import threading
+import time
+from typing import Any, Callable, Optional
+
+import numpy as np
+
+from commander.video.probe import thumbnail
+from executor.video.config import VideoConfig
+from executor.video.encoder import HevcTsEncoder
+
+log = logging.getLogger(__name__)
+
+#: Mean absolute grey-level difference of 32x24 thumbnails above which a shown
+#: frame is not the frame that was encoded (HEVC at crf 28 stays near 1-3).
+CORRUPT_MAD = 12.0
+WARMUP_FRAMES = 10
+
+
+def _pct(values: list[float], qs: tuple[int, ...] = (50, 95)) -> Optional[dict[str, float]]:
+    if not values:
+        return None
+    arr = np.asarray(values, float)
+    return {f"p{q}": round(float(np.percentile(arr, q)), 3) for q in qs}
+
+
+# --------------------------------------------------------------------------- executor side
+
+
+class RecordingEncoder(HevcTsEncoder):
+    """An encoder that also reports a thumbnail of every frame it encodes, keyed by its stamp."""
+
+    def __init__(self, config: VideoConfig, thumbs: Any) -> None:
+        super().__init__(config)
+        self._thumbs = thumbs
+
+    def encode(self, rgb: np.ndarray, capture_time: float, force_key: bool = False) -> list[Any]:
+        frames = super().encode(rgb, capture_time, force_key)
+        thumb = thumbnail(rgb)
+        for ef in frames:
+            self._thumbs.put((self.stream_id, ef.seq, thumb, ef.capture_time))
+        return frames
+
+
+class _SceneRunner:
+    """Builds a scene on its own physics thread and steps it in real time.
+
+    The scene is built on the thread that renders because PyBullet's EGL
+    context belongs to the thread that loaded the plugin.
+    """
+
+    def __init__(self, scene: str, render_sizes: list[tuple[int, int]]) -> None:
+        self.scene = scene
+        self._render_sizes = render_sizes
+        self.render_compare_ms: dict[str, float] = {}
+        self._hooks: list[tuple[float, Callable[[int, float], None]]] = []
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._ready = threading.Event()
+        self._error: Optional[BaseException] = None
+        self.sim_time = 0.0
+        self.wall = 0.0
+        self.max_lag = 0.0
+        self._thread = threading.Thread(target=self._run, name="bench-physics", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+        self._ready.wait()
+        if self._error is not None:
+            raise RuntimeError(f"scene {self.scene!r} failed: {self._error}") from self._error
+
+    def add_periodic(self, hz: float, fn: Callable[[int, float], None]) -> None:
+        with self._lock:
+            self._hooks.append((hz, fn))
+
+    def _build(self) -> tuple[Any, Callable[[], None], float]:
+        if self.scene == "robot":
+            from executor.robot.config import RobotConfig
+            from executor.robot.sim import Simulation
+
+            sim = Simulation(RobotConfig(render=True))
+            return sim, lambda: sim.step(1), sim.config.dt
+        from executor.video.devscene import DevSimulation
+
+        dev = DevSimulation()
+        dev.build()
+        return dev, dev.step, dev.dt
+
+    def _compare_renders(self, client_id: int) -> None:
+        from executor.video.camera import Camera
+        from executor.video.config import CameraConfig
+
+        for w, h in self._render_sizes:
+            cam = Camera(client_id, CameraConfig(render_width=w, render_height=h))
+            times = []
+            for _ in range(25):
+                t0 = time.perf_counter()
+                cam.render()
+                times.append((time.perf_counter() - t0) * 1e3)
+            self.render_compare_ms[f"{w}x{h}"] = round(float(np.median(times[5:])), 2)
+
+    def _run(self) -> None:
+        try:
+            sim, step, dt = self._build()
+            self._compare_renders(sim.client_id)
+        except BaseException as exc:
+            self._error = exc
+            self._ready.set()
+            return
+        self._ready.set()
+        try:
+            t0 = time.monotonic()
+            n = 0
+            while not self._stop.is_set():
+                with self._lock:
+                    hooks, self._hooks = self._hooks, []
+                for hz, fn in hooks:
+                    sim.add_periodic(hz, fn)
+                step()
+                n += 1
+                self.sim_time = n * dt
+                self.wall = time.monotonic() - t0
+                ahead = self.sim_time - self.wall
+                if ahead > 0:
+                    self._stop.wait(ahead)
+                else:
+                    self.max_lag = max(self.max_lag, -ahead)
+        finally:
+            sim.close()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+def executor_main(
+    conn: Any, thumbs: Any, port: int, scene: str, render: tuple[int, int], log_level: int
+) -> None:
+    """Executor process: scene + camera + encoder + server (multiprocessing, spawn)."""
+    logging.basicConfig(
+        level=log_level, format="%(created).3f executor %(levelname)s %(name)s: %(message)s"
+    )
+    from executor.video.config import CameraConfig, VideoConfig
+    from executor.video.pipeline import VideoPipeline
+
+    sizes = sorted({(640, 480), (320, 240), render}, reverse=True)
+    runner = _SceneRunner(scene, sizes)
+    runner.start()
+    pipe = VideoPipeline(
+        VideoConfig(),
+        CameraConfig(render_width=render[0], render_height=render[1]),
+        ("127.0.0.1", port),
+        encoder_factory=functools.partial(RecordingEncoder, thumbs=thumbs),
+    )
+    pipe.start()  # returns once the encoder process listens
+    t_listen = time.time()
+    pipe.attach(runner)
+    conn.send(("ready", pipe.address[1], t_listen, runner.render_compare_ms))
+    try:
+        while True:
+            cmd = conn.recv()
+            if cmd == "report":
+                stats = pipe.stats()
+                stats["physics"] = {
+                    "sim_time_s": round(runner.sim_time, 3),
+                    "wall_s": round(runner.wall, 3),
+                    "realtime_factor": round(runner.sim_time / runner.wall, 4)
+                    if runner.wall else None,
+                    "max_lag_s": round(runner.max_lag, 4),
+                }
+                stats["render_samples_ms"] = pipe.render_samples_ms()
+                stats["encode_samples_ms"] = pipe.encode_samples_ms()
+                conn.send(("report", stats))
+            elif cmd == "stop":
+                break
+    finally:
+        pipe.close()
+        runner.close()
+        conn.send(("done",))
+
+
+# --------------------------------------------------------------------------- orchestration
+
+
+class _Proc:
+    """A spawned child with a duplex pipe."""
+
+    def __init__(self, ctx: Any, target: Callable[..., None], *args: Any) -> None:
+        self.conn, child = ctx.Pipe()
+        # Not a daemon: the executor process starts its own encoder process.
+        self.proc = ctx.Process(target=target, args=(child, *args), daemon=False)
+        self.proc.start()
+        child.close()
+
+    def ask(self, msg: Any, timeout: float = 30.0) -> Any:
+        self.conn.send(msg)
+        return self.expect(timeout)
+
+    def expect(self, timeout: float = 60.0) -> Any:
+        if not self.conn.poll(timeout):
+            raise TimeoutError(f"no answer from process {self.proc.pid} in {timeout:g} s")
+        return self.conn.recv()
+
+    def stop(self, timeout: float = 20.0) -> Any:
+        try:
+            reply = self.ask("stop", timeout)
+        finally:
+            self.proc.join(timeout)
+            if self.proc.is_alive():
+                self.proc.kill()
+                self.proc.join()
+        return reply
+
+
+class _Cpu:
+    """CPU time of a process and its children (the encoder process) over an interval."""
+
+    def __init__(self, pid: int) -> None:
+        import psutil
+
+        root = psutil.Process(pid)
+        self._procs = [root, *root.children(recursive=True)]
+        self._t0 = time.monotonic()
+        self._c0 = self._cpu()
+
+    def _cpu(self) -> float:
+        total = 0.0
+        for p in self._procs:
+            try:
+                t = p.cpu_times()
+                total += t.user + t.system
+            except Exception:  # exited
+                pass
+        return total
+
+    def percent(self) -> float:
+        """Percent of one core used since construction."""
+        return 100.0 * (self._cpu() - self._c0) / (time.monotonic() - self._t0)
+
+
+def default_scene() -> str:
+    """``robot`` when the robot simulation is importable, else ``dev``."""
+    try:
+        import executor.robot.sim  # noqa: F401
+    except Exception:
+        return "dev"
+    return "robot"
+
+
+def run_bench(
+    frames: int = 300,
+    scene: Optional[str] = None,
+    render: tuple[int, int] = (320, 240),
+    joins: int = 5,
+    progress: Callable[[str], None] = lambda msg: None,
+    log_level: int = logging.WARNING,
+) -> dict[str, Any]:
+    """Run the two-process benchmark; returns the result dict (see module docstring)."""
+    from commander.video import probe
+
+    scene = scene or default_scene()
+    ctx = mp.get_context("spawn")
+    thumbs_q = ctx.Queue()
+    source: dict[tuple[int, int], bytes] = {}
+
+    def drain() -> None:
+        while True:
+            try:
+                sid, seq, thumb, _ = thumbs_q.get_nowait()
+            except queue.Empty:
+                return
+            source[(sid, seq)] = thumb
+
+    progress(f"starting executor ({scene} scene, rendering {render[0]}x{render[1]})")
+    ex = _Proc(ctx, executor_main, thumbs_q, 0, scene, render, log_level)
+    _, port, _, render_compare = ex.expect(120)
+    progress(f"executor serving on 127.0.0.1:{port}; starting commander")
+    cm = _Proc(ctx, probe.run, "127.0.0.1", port, log_level)
+    cm.expect(60)
+    ex_cpu, cm_cpu = _Cpu(ex.proc.pid), _Cpu(cm.proc.pid)
+    t_start = time.monotonic()
+    n = 0
+    while n < frames + WARMUP_FRAMES:
+        time.sleep(0.25)
+        _, n, _, _ = cm.ask(("status",))
+        drain()
+        progress(f"steady streaming: {n}/{frames + WARMUP_FRAMES} frames")
+        if time.monotonic() - t_start > 30 + frames / 10:
+            raise RuntimeError(f"only {n} frames arrived in {time.monotonic() - t_start:.0f} s")
+    steady_s = time.monotonic() - t_start
+    cpu = {
+        "executor_pct_of_one_core": round(ex_cpu.percent(), 1),
+        "commander_pct_of_one_core": round(cm_cpu.percent(), 1),
+        "executor_includes": "physics/render process and its encoder/server process",
+        "cores": os.cpu_count(),
+    }
+    _, n_steady, _, _ = cm.ask(("status",))
+    _, ex_report = ex.ask("report")
+
+    join_results = []
+    for k in range(joins):
+        time.sleep(0.45)  # beyond the 250 ms keyframe rate limit, and mid-GOP
+        _, res = cm.ask(("join", 3.0))
+        join_results.append(res)
+        progress(f"join {k + 1}/{joins}: {res['join_ms']} ms")
+
+    progress("killing the executor (SIGKILL) and starting a new one on the same port")
+    drain()
+    _, n_at_kill, _, _ = cm.ask(("status",))
+    t_kill = time.time()
+    ex.proc.kill()
+    ex.proc.join()
+    ex2 = _Proc(ctx, executor_main, thumbs_q, port, scene, render, log_level)
+    _, port2, t_listen, _ = ex2.expect(120)
+    if port2 != port:
+        raise RuntimeError(f"the restarted executor got port {port2}, not {port}")
+    end = time.monotonic() + 30
+    while time.monotonic() < end:
+        time.sleep(0.1)
+        _, n_now, _, st = cm.ask(("status",))
+        if st["streams"] >= 2 and n_now >= n_at_kill + 60:
+            break
+        drain()
+    progress("restart measured; stopping")
+    drain()
+    _, ex2_report = ex2.ask("report")
+    ex2.stop()
+    drain()
+    _, records, rx_stats = cm.stop()
+    drain()
+    thumbs_q.close()
+
+    return _summarise(
+        records, rx_stats, source, ex_report, ex2_report, render_compare, cpu,
+        join_results, t_kill, t_listen, frames, steady_s, scene, render,
+    )
+
+
+def _summarise(
+    records: list[tuple[Any, ...]],
+    rx_stats: dict[str, Any],
+    source: dict[tuple[int, int], bytes],
+    ex_report: dict[str, Any],
+    ex2_report: dict[str, Any],
+    render_compare: dict[str, float],
+    cpu: dict[str, Any],
+    joins: list[dict[str, Any]],
+    t_kill: float,
+    t_listen: float,
+    frames: int,
+    steady_s: float,
+    scene: str,
+    render: tuple[int, int],
+) -> dict[str, Any]:
+    streams = []
+    for r in records:
+        if not streams or streams[-1] != r[0]:
+            streams.append(r[0])
+    first_sid = streams[0] if streams else None
+    steady = [r for r in records if r[0] == first_sid][WARMUP_FRAMES : WARMUP_FRAMES + frames]
+    latency = [(r[3] - r[2]) * 1e3 for r in steady]
+    decode = [r[4] * 1e3 for r in steady]
+    after = [r for r in records if r[0] != first_sid]
+    recovery_ms = (after[0][3] - t_listen) * 1e3 if after else None
+    outage_ms = (after[0][3] - t_kill) * 1e3 if after else None
+
+    corrupt = 0
+    unmatched = 0
+    mads = []
+    for sid, seq, *_, thumb in records:
+        src = source.get((sid, seq))
+        if src is None:
+            unmatched += 1
+            continue
+        mad = float(np.abs(np.frombuffer(thumb, np.uint8).astype(int)
+                           - np.frombuffer(src, np.uint8).astype(int)).mean())
+        mads.append(mad)
+        corrupt += mad > CORRUPT_MAD
+    # Frames lost in transit: sequence gaps within each stream among shown frames,
+    # except the tail of the killed executor (those died with it).
+    lost = 0
+    for sid in streams:
+        seqs = sorted(r[1] for r in records if r[0] == sid)
+        lost += sum(b - a - 1 for a, b in zip(seqs, seqs[1:]) if b - a > 1)
+    encoded_first = sorted(s for (sid, s) in source if sid == first_sid)
+    shown_first = {r[1] for r in records if r[0] == first_sid}
+    lost_at_restart = sum(1 for s in encoded_first if s > max(shown_first, default=-1))
+
+    join_ms = [j["join_ms"] for j in joins if j["join_ms"] is not None]
+    enc = ex_report["encoder"]
+    return {
+        "scene": scene,
+        "render_size": f"{render[0]}x{render[1]}",
+        "stream": "HEVC 640x480 30 fps, MPEG-TS over TCP loopback",
+        "frames_measured": len(steady),
+        "warmup_frames_excluded": WARMUP_FRAMES,
+        "steady_duration_s": round(steady_s, 2),
+        "latency_ms": _pct(latency, (50, 95, 99)),
+        "latency_ms_max": round(max(latency), 2) if latency else None,
+        "render_ms": _pct(ex_report["render_samples_ms"]),
+        "render_compare_ms": render_compare,
+        "encode_ms": _pct(ex_report["encode_samples_ms"]),
+        "decode_ms": _pct(decode),
+        "join_ms": round(float(np.median(join_ms)), 2) if join_ms else None,
+        "join_ms_all": [round(j, 2) for j in join_ms],
+        "joins_started_at_keyframe": sum(bool(j["key"]) for j in joins),
+        "recovery_ms": round(recovery_ms, 2) if recovery_ms is not None else None,
+        "restart_outage_ms": round(outage_ms, 2) if outage_ms is not None else None,
+        "frames_lost": lost,
+        "frames_lost_at_restart": lost_at_restart,
+        "frames_dropped_encoder_busy": enc["dropped_busy"],
+        "frames_encoded": enc["encoded"],
+        "corrupt_frames_shown": int(corrupt),
+        "frames_shown": len(records),
+        "frames_unmatched": unmatched,
+        "thumbnail_mad_max": round(max(mads), 2) if mads else None,
+        "cpu": cpu,
+        "physics": ex_report["physics"],
+        "physics_after_restart": ex2_report["physics"],
+        "receiver": {k: rx_stats[k] for k in (
+            "connects", "connect_failures", "frames_received", "frames_decoded",
+            "skipped_waiting_key", "damaged", "gaps", "decode_errors", "rejected_corrupt",
+            "streams", "lost")},
+        "targets": {"latency_p95_ms": 60, "join_ms": 100, "recovery_ms": 1000,
+                    "corrupt_frames_shown": 0},
+    }

@@ -1,0 +1,129 @@
+"""The encoder process: frames through shared memory, death of the parent, join keyframes."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import signal
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from commander.video.config import VideoReceiverConfig
+from commander.video.receiver import DecodedFrame, VideoReceiver
+from executor.video.config import VideoConfig
+from executor.video.encoder import EncodedFrame, EncoderThread
+from executor.video.worker import EncoderProcess
+
+
+def frame(i: int) -> np.ndarray:
+    img = np.zeros((480, 640, 3), np.uint8)
+    img[:, (i * 16) % 600 : (i * 16) % 600 + 40] = (255, 128, 0)
+    return img
+
+
+def wait_for(cond, timeout: float = 10.0) -> bool:  # type: ignore[no-untyped-def]
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return bool(cond())
+
+
+def test_frames_go_through_the_encoder_process() -> None:
+    proc = EncoderProcess(VideoConfig(), ("127.0.0.1", 0))
+    proc.start()
+    rx = VideoReceiver(VideoReceiverConfig(), proc.address)
+    shown: list[DecodedFrame] = []
+    rx.add_listener(shown.append)
+    try:
+        assert not proc.wants_frames()
+        rx.start()
+        assert wait_for(proc.wants_frames, 5.0)  # the child says someone watches
+        with pytest.raises(ValueError, match="uint8"):
+            proc.submit(np.zeros((480, 640, 3), np.int16), time.time())
+        t0 = time.time()
+        for i in range(20):
+            proc.submit(frame(i), t0 + i / 30)
+            time.sleep(1 / 30)
+        assert wait_for(lambda: len(shown) >= 15, 10.0)
+        st = proc.stats()
+        assert st["encoder"]["encoded"] >= 15 and st["torn_frames"] == 0
+        assert st["server"]["accepted"] == 1
+        last = shown[-1]
+        assert abs(last.capture_time - (t0 + (last.seq or 0) / 30)) < 0.5
+        assert np.abs(last.rgb.astype(int) - frame(19).astype(int)).mean() < 10
+    finally:
+        rx.close()
+        proc.close()
+
+
+def _hold_encoder_process(port_conn) -> None:  # type: ignore[no-untyped-def]
+    proc = EncoderProcess(VideoConfig(), ("127.0.0.1", 0))
+    proc.start()
+    port_conn.send(proc.address[1])
+    time.sleep(60)  # killed long before
+
+
+def refused(port: int) -> bool:
+    try:
+        socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+    except ConnectionRefusedError:
+        return True
+    return False
+
+
+def test_encoder_process_exits_when_its_parent_is_killed() -> None:
+    """A crashed executor must not leave its video port held by an orphan."""
+    ctx = mp.get_context("spawn")
+    here, there = ctx.Pipe()
+    parent = ctx.Process(target=_hold_encoder_process, args=(there,))
+    parent.start()
+    try:
+        assert here.poll(60), "the encoder process did not start"
+        port = here.recv()
+        assert not refused(port)
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.join()
+        assert wait_for(lambda: refused(port), 10.0)
+    finally:
+        if parent.is_alive():
+            parent.kill()
+        parent.join()
+
+
+def test_join_reencodes_the_last_frame_as_a_keyframe_at_once() -> None:
+    got: list[EncodedFrame] = []
+    event = threading.Event()
+
+    class Sink:
+        def wants_frames(self) -> bool:
+            return True
+
+        def on_frame(self, ef: EncodedFrame) -> None:
+            got.append(ef)
+            event.set()
+
+    enc = EncoderThread(VideoConfig(keyframe_min_interval_s=0.2), sinks=[Sink()])
+    enc.start()
+    try:
+        enc.submit(frame(0), 100.0)
+        assert wait_for(lambda: len(got) == 1)
+        enc.request_keyframe()  # no new frame is coming: the last one is encoded again
+        assert wait_for(lambda: len(got) == 2, 5.0)
+        t_forced = time.monotonic()
+        assert got[1].key and got[1].seq == 1
+        assert got[1].capture_time == pytest.approx(100.0, abs=1e-4)  # the same image, same time
+        assert enc.stats().repeated_for_join == 1
+        enc.request_keyframe()  # too soon: honoured only after the 0.2 s rate limit
+        assert wait_for(lambda: len(got) == 3, 5.0)
+        assert time.monotonic() - t_forced > 0.15
+        assert got[2].key and enc.stats().forced_keyframes == 2
+        time.sleep(0.3)
+        assert len(got) == 3  # nothing more without a request or a frame
+    finally:
+        enc.close()
