@@ -75,3 +75,21 @@ def test_snapshot_command_writes_every_substep(tmp_path: Path) -> None:
     paths = write_snapshots(tmp_path, 320, 180)
     assert sorted(p.name for p in paths) == sorted(f"substep_{s.value}.png" for s in Substep)
     assert all(cv2.imread(str(p)).shape == (180, 320, 3) for p in paths)
+
+
+def test_caches_never_change_what_is_composed() -> None:
+    """Many scenes over a changing video, compared with a fresh compositor each time."""
+    cfg = GuiConfig(width=W, height=H)
+    cached = Compositor(cfg)
+    rng = np.random.default_rng(4)
+    clip = [rng.integers(0, 256, (48, 64, 3), dtype=np.uint8) for _ in range(3)]
+    scenes = [(fsm.FsmState(substep=s, notice=n), TrialView(0.0, p, d))
+              for s in (Substep.TRANSLATE, Substep.POSTURE, Substep.TO_BOX)
+              for n in (None, "refused")
+              for p, d in ((TrialPhase.GAZE, None), (TrialPhase.RESULT, 2))]
+    for k in range(40):
+        state, trial = scenes[(k * 7) % len(scenes)]
+        video = clip[(k // 3) % 3]
+        got = cached.compose(k / 64, video, state, trial)
+        want = Compositor(cfg).compose(k / 64, video, state, trial)
+        np.testing.assert_array_equal(got, want)

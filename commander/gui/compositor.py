@@ -23,9 +23,9 @@ Because the discs are painted last and opaque, the video under them cannot
 change their luminance: every pixel of a disc has exactly the value the
 formula gives (the bound the tests check is zero code values).  Only the discs
 change from one display frame to the next, so a frame costs one copy of the
-cached background plus six small masked fills; the background is rebuilt only
-when the video frame, the substep, the trial phase or the decided block
-changes.
+cached background plus six filled circles; the background is rebuilt only
+when the video frame, the substep, the trial phase, the decided block, the
+notice or the status changes.
 """
 
 from __future__ import annotations
@@ -155,8 +155,10 @@ class Compositor:
         self._video_key: object = None
         self._video_ref: np.ndarray | None = None
         self._video_canvas: np.ndarray | None = None
-        self._static: dict[object, tuple[np.ndarray, np.ndarray]] = {}
-        self._bands: dict[int, tuple[slice, ...]] = {}
+        # scene key -> (rgb, mask, row bands, serial); the serial (never an
+        # id(), which a freed array's successor may reuse) keys the background.
+        self._static: dict[object, tuple[np.ndarray, np.ndarray, tuple[slice, ...], int]] = {}
+        self._serial = 0
         self._video_rect: tuple[int, int, int, int] | None = None
         self._bg_key: object = None
         self._bg: np.ndarray | None = None
@@ -224,6 +226,11 @@ class Compositor:
         drawn).  Cached per scene: it changes only with the substep, the
         trial phase, the decided block, the notice or the status.
         """
+        rgb, mask, _, _ = self._static_entry(state, trial, status)
+        return rgb, mask
+
+    def _static_entry(self, state: FsmState, trial: TrialView, status: str | None
+                      ) -> tuple[np.ndarray, np.ndarray, tuple[slice, ...], int]:
         key = (state.substep, state.posture, state.notice, trial.phase, trial.decided, status)
         hit = self._static.get(key)
         if hit is not None:
@@ -237,23 +244,23 @@ class Compositor:
         bands = tuple(slice(int(a), int(b)) for a, b in zip(rows[::2], rows[1::2], strict=True))
         if len(self._static) >= 8:  # a few scenes alternate; bound the memory
             self._static.pop(next(iter(self._static)))
-        self._static[key] = (rgb, mask)
-        self._bands[id(rgb)] = bands
-        return rgb, mask
+        self._serial += 1
+        entry = self._static[key] = (rgb, mask, bands, self._serial)
+        return entry
 
     def background(self, video_frame: np.ndarray | None, state: FsmState, trial: TrialView,
                    status: str | None = None) -> np.ndarray:
         """Everything but the discs (cached; do not modify the returned array)."""
         video = self._video(video_frame)
-        rgb, mask = self.static_layer(state, trial, status)
-        key = (self._video_key, id(rgb))
+        rgb, mask, bands, serial = self._static_entry(state, trial, status)
+        key = (self._video_key, serial)
         if self._bg is not None and key == self._bg_key:
             return self._bg
         if self._bg is None:
             self._bg = np.empty_like(video)
         bg = self._bg
         np.copyto(bg, video)
-        for band in self._bands.get(id(rgb), (slice(None),)):
+        for band in bands:
             cv2.copyTo(rgb[band], mask[band], bg[band])  # in place: row bands are contiguous
         self._bg_key = key
         return bg
