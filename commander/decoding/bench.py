@@ -4,7 +4,9 @@ For each subject file (SSVEP-Exo npz layout): the epochs are run through the
 same causal preprocessing as the live path, windows of each length are cut
 starting ``start_s`` after t = 0, every decoder scores them, and
 calibrated decoders are evaluated with leave-one-block-out cross-validation
-(the file's ``session`` index is the block).  Rest trials (label 0) are not
+(the file's ``session`` index is the block): fitted on the training blocks'
+longest windows, as a calibration session records them, and asked about every
+window length of the held-out block.  Rest trials (label 0) are not
 scored as targets; calibrated decoders that can use them (DSF) get the
 training blocks' rest trials as "no block" examples, and the "no control"
 evaluation uses them.
@@ -107,30 +109,38 @@ def evaluate(data: dict[str, Any], decoders: Iterable[str] = DEFAULT_DECODERS,
     s0 = int(round((start_s - tmin) * rate))
     out: dict[str, Any] = {"decoders": {}, "dynamic": {}, "no_control": {}}
     n_cls = len(freqs)
+    n_max = int(round(max(windows) * rate))
+    if s0 + n_max > X.shape[2]:
+        raise ValueError(f"window {max(windows)} s from {start_s} s does not fit epochs of "
+                         f"{X.shape[2] / rate + tmin:.2f} s")
+    Xlong = X[:, :, s0:s0 + n_max]
     for name in decoders:
         res: dict[str, Any] = {}
+        dec = make_decoder(name, freqs, rate)
+        models: dict[int, Any] = {}
+        if dec.calibrated:
+            if len(blocks) < 2:
+                raise ValueError(f"{name} needs at least 2 blocks (sessions) for "
+                                 "leave-one-block-out validation")
+            # fitted on the training blocks' longest windows (as a calibration session
+            # records them), then asked about every window length
+            for b in blocks:
+                tr, rest = target & (sess != b), (~target) & (sess != b)
+                d = make_decoder(name, freqs, rate)
+                if getattr(d, "uses_rest", False):
+                    d.fit(Xlong[tr], y_all[tr], Xlong[rest])
+                else:
+                    d.fit(Xlong[tr], y_all[tr])
+                models[int(b)] = d
         for w in windows:
             n = int(round(w * rate))
-            if s0 + n > X.shape[2]:
-                raise ValueError(f"window {w} s from {start_s} s does not fit epochs of "
-                                 f"{X.shape[2] / rate + tmin:.2f} s")
-            Xw = X[:, :, s0:s0 + n]
-            pred = np.empty(target.sum(), np.int64)
-            dec = make_decoder(name, freqs, rate)
+            Xw = Xlong[:, :, :n]
             if dec.calibrated:
-                if len(blocks) < 2:
-                    raise ValueError(f"{name} needs at least 2 blocks (sessions) for "
-                                     "leave-one-block-out validation")
-                for b in blocks:
-                    tr, te = target & (sess != b), target & (sess == b)
-                    rest = (~target) & (sess != b)
-                    d = make_decoder(name, freqs, rate)
-                    if name == "dsf":
-                        d.fit(Xw[tr], y_all[tr], Xw[rest])
-                    else:
-                        d.fit(Xw[tr], y_all[tr])
+                pred = np.empty(target.sum(), np.int64)
+                for b, d in models.items():
+                    te = target & (sess == b)
                     pred[sess[target] == b] = d.predict(Xw[te])
-                    dec = d
+                dec = models[int(blocks[-1])]
             else:
                 pred = dec.predict(Xw[target])
             acc = float(np.mean(pred == y))
@@ -142,7 +152,7 @@ def evaluate(data: dict[str, Any], decoders: Iterable[str] = DEFAULT_DECODERS,
     # dynamic stopping: thresholds learned on the training blocks only (for calibrated
     # decoders from held-out scores of an inner leave-one-block-out), applied to the held-out
     # block
-    Xmax = X[:, :, s0:s0 + int(round(max(windows) * rate))][target]
+    Xmax = Xlong[target]
     bt = sess[target]
     for name in dynamic:
         if name not in decoders:

@@ -26,6 +26,8 @@ uses power.
 from __future__ import annotations
 
 from abc import abstractmethod
+from fractions import Fraction
+from math import gcd
 from typing import Any
 
 import numpy as np
@@ -33,6 +35,24 @@ from scipy import linalg, signal
 
 from commander.decoding.base import Decoder, NotFittedError, as_batch, check_labels
 from commander.decoding.cca import FBCCADecoder, _reference_basis
+
+
+def common_period(freqs: np.ndarray, max_period_s: float = 2.0) -> float | None:
+    """Smallest ``P`` (s) with ``f P`` an integer for every ``f``, or None above the limit.
+
+    E.g. 1.0 for 5, 6, 7, 8, 9, 11 Hz; 2.0 for 8.5 and 10 Hz; None for 8.37 Hz.
+    """
+    fr = [Fraction(float(f)).limit_denominator(100) for f in freqs]
+    if any(abs(float(q) - float(f)) > 1e-6 for q, f in zip(fr, freqs, strict=True)):
+        return None
+    num = 0
+    den = 1
+    for q in fr:
+        den = den * q.denominator // gcd(den, q.denominator)
+    for q in fr:
+        num = gcd(num, q.numerator * (den // q.denominator))
+    period = den / num  # 1 / gcd of the frequencies
+    return period if period <= max_period_s else None
 
 
 def _center(X: np.ndarray) -> np.ndarray:
@@ -64,9 +84,12 @@ class _LengthFitted(Decoder):
     """Stores training trials; fits one model per window length lazily."""
 
     calibrated = True
+    #: use aligned segments of longer training trials (see :meth:`segment_offsets`)
+    augment = True
 
     def __init__(self, freqs, rate: float) -> None:
         super().__init__(freqs, rate)
+        self.common_period = common_period(self.freqs)
         self._X: np.ndarray | None = None
         self._y: np.ndarray | None = None
         self._rest: np.ndarray | None = None
@@ -88,6 +111,25 @@ class _LengthFitted(Decoder):
             raise NotFittedError(f"{self.name} has not been fitted")
         return self._X, self._y
 
+    def segment_offsets(self, n: int) -> list[int]:
+        """Sample offsets of the training segments used for windows of ``n`` samples.
+
+        When every stimulus frequency is a multiple of ``1/P`` Hz, the stimulus phase at
+        ``k P`` seconds into a phase-locked trial equals its phase at the onset, so each
+        training trial longer than the window yields several aligned segments (offsets
+        ``0, P, 2P, ...``).  Windows at test time still start at the onset; this only
+        multiplies the training data (e.g. 4 s trials give four 1 s segments at 1 s period).
+        """
+        assert self._X is not None
+        N = self._X.shape[2]
+        if not self.augment or self.common_period is None:
+            return [0]
+        step = self.common_period * self.rate
+        if abs(step - round(step)) > 0.01 or round(step) < 1:
+            return [0]
+        step_i = int(round(step))
+        return list(range(0, N - n + 1, step_i))
+
     def _model(self, n: int) -> Any:
         if self._X is None or self._y is None:
             raise NotFittedError(f"{self.name} must be fitted on calibration trials first")
@@ -95,8 +137,12 @@ class _LengthFitted(Decoder):
             raise ValueError(f"window of {n} samples is longer than the training trials "
                              f"({self._X.shape[2]} samples)")
         if n not in self._models:
-            rest = None if self._rest is None else self._rest[:, :, :n]
-            self._models[n] = self._fit_length(self._X[:, :, :n], self._y, rest)
+            offs = self.segment_offsets(n)
+            X = np.concatenate([self._X[:, :, o:o + n] for o in offs])
+            y = np.tile(self._y, len(offs))
+            rest = None if self._rest is None else np.concatenate(
+                [self._rest[:, :, o:o + n] for o in offs])
+            self._models[n] = self._fit_length(X, y, rest)
         return self._models[n]
 
     @abstractmethod
@@ -260,6 +306,7 @@ class DSFDecoder(_LengthFitted):
 
     name = "dsf"
     phase_locked = False
+    uses_rest = True
 
     def __init__(self, freqs, rate: float, n_harmonics: int = 2, n_filters: int = 2,
                  shrink: float = 0.8, reg: float = 0.01) -> None:
