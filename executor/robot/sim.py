@@ -465,6 +465,12 @@ class Simulation:
                                                    physicsClientId=self._cid)
         return np.asarray(pos), np.asarray(orn)
 
+    def fingertips(self, fingers: tuple[str, ...] = FINGERS) -> NDArray[np.float64]:
+        """Positions of the distal links of ``fingers``, shape (n, 3), m (world)."""
+        states = p.getLinkStates(self.robot, [self._flex[f][2] for f in fingers],
+                                 computeForwardKinematics=True, physicsClientId=self._cid)
+        return np.array([s[4] for s in states])
+
     def object_crushed(self, name: str) -> bool:
         """Whether object ``name`` has been crushed."""
         return self.objects[name].crushed
@@ -960,12 +966,16 @@ class Simulation:
         report.holding = held is not None
         self._holding = report.holding
         crushed = report.crushed
+        touch = (f"{len(contacts)} finger(s) touching ({', '.join(report.fingers_touching)}), "
+                 f"summed normal force {report.normal_force_n:.1f} N of "
+                 f"{report.target_force_n:.1f} N asked")
         if crushed:
             return Outcome(False, "CRUSHED",
-                           f"{crushed} crushed; {'still' if report.holding else 'not'} held")
+                           f"{crushed} crushed; {'still' if report.holding else 'not'} held; "
+                           + touch)
         if not report.holding:
-            return Outcome(False, "GRASP_EMPTY", f"{len(contacts)} finger(s) touching")
-        return Outcome(True, None, f"holding with {report.normal_force_n:.1f} N")
+            return Outcome(False, "GRASP_EMPTY", touch)
+        return Outcome(True, None, "holding; " + touch)
 
     def _grip_tick(self) -> None:
         contacts = self._finger_contacts()

@@ -17,6 +17,7 @@ import numpy as np
 
 from executor.interface import Outcome
 from executor.robot.config import RobotConfig
+from executor.robot.hand import POSTURES
 from executor.robot.scenario import Scenario
 from executor.robot.sim import Simulation
 from protocol.commands import Axis, Command, Grasp, Posture, Release, Translate
@@ -37,8 +38,12 @@ class GraspResult:
     lift_mm : float
         How far the object's centre rose, mm.
     slip_mm : float
-        How far the object moved relative to the grasp centre between the end
-        of the squeeze and the end of the ascent, mm.
+        How far the object moved relative to the fingers (the mean position
+        of the distal links of the posture's fingers) between the start and
+        the end of the ascent, mm: sliding through the fingers.
+    shift_mm : float
+        How far it moved relative to the grasp centre over the same time, mm
+        (includes the fingers re-centring the object as the forces balance).
     crushed : bool
         The object was crushed.
     normal_force_n : float
@@ -50,6 +55,7 @@ class GraspResult:
     slip_mm: float
     crushed: bool
     normal_force_n: float
+    shift_mm: float = 0.0
 
     @property
     def success(self) -> bool:
@@ -80,10 +86,14 @@ def run_grasp_trial(
         _run(sim, Release(posture))
         start, _ = sim.object_pose(obj)
         marks: dict[str, np.ndarray] = {}
+        fingers = POSTURES[posture].active
 
         def watch() -> None:
-            # Sample the object relative to the hand once the ascent begins.
-            rel = sim.object_pose(obj)[0] - sim.grasp_centre()
+            # Sample the object relative to the fingers and to the hand once
+            # the ascent begins.
+            here = sim.object_pose(obj)[0]
+            rel = np.concatenate([here - sim.fingertips(fingers).mean(axis=0),
+                                  here - sim.grasp_centre()])
             rising = sim.grasp_centre()[2] > spec.grasp_height_mm / 1000 + 0.003
             if "before" not in marks and rising:
                 marks["before"] = rel
@@ -91,8 +101,9 @@ def run_grasp_trial(
 
         outcome = _run(sim, Grasp(posture, level), each_step=watch)
         end, _ = sim.object_pose(obj)
-        before = marks.get("before", marks.get("after", np.zeros(3)))
-        slip = float(np.linalg.norm(marks.get("after", before) - before)) * 1000
+        before = marks.get("before", marks.get("after", np.zeros(6)))
+        moved = (marks.get("after", before) - before) * 1000
+        slip, shift = float(np.linalg.norm(moved[:3])), float(np.linalg.norm(moved[3:]))
         report = sim.last_grasp
         return GraspResult(
             outcome=outcome,
@@ -100,6 +111,7 @@ def run_grasp_trial(
             slip_mm=slip,
             crushed=sim.object_crushed(obj),
             normal_force_n=report.normal_force_n if report else 0.0,
+            shift_mm=shift,
         )
 
 
