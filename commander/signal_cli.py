@@ -171,7 +171,10 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     def calibrate(
         out: Annotated[Path, typer.Option("--out", help="Per-user file to write.")] = Path(
             "calibration.npz"),
-        source: str = typer.Option("virtual", "--source", help="virtual or lsl."),
+        source: str = typer.Option(
+            "virtual", "--source", help="virtual (simulated time), lsl or brainflow (real "
+            "time; the flicker must be shown by the GUI)."),
+        board_id: int = typer.Option(-1, "--board-id", help="BrainFlow board id."),
         preset: str = typer.Option("paper", "--preset", help="Virtual subject preset."),
         subject: int = typer.Option(0, "--subject", help="Virtual subject index."),
         seed: int = typer.Option(0, "--seed", help="Population and target-order seed."),
@@ -222,20 +225,26 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                                       on_gaze_end=end, progress=prog)
             bar.close()
             print(f"simulated {trials} trials in {time.perf_counter() - t_start:.1f} s")
-        elif source == "lsl":
-            from commander.eeg.lsl import LSLSource
+        elif source in ("lsl", "brainflow"):
+            from commander.eeg.config import EEGConfig
+            from commander.eeg.registry import open_source
 
             fr = np.array([float(f) for f in freqs.split(",")])
-            src = LSLSource(name=lsl_name)
+            cfg_src = EEGConfig(source=source, lsl={"name": lsl_name},
+                                brainflow={"board_id": board_id})
+            src = open_source(cfg_src)
 
             def cue(target: int, t: float) -> None:
                 tqdm.write(f"look at block {target + 1} ({fr[target]:g} Hz)", file=sys.stderr)
 
+            def onset(target: int, t: float) -> None:
+                tqdm.write(f"gaze onset at {t:.3f} s on the EEG clock", file=sys.stderr)
+
             with src:
-                res = cal.run_session(src, fr, cfg, on_cue=cue, progress=prog)
+                res = cal.run_session(src, fr, cfg, on_cue=cue, on_onset=onset, progress=prog)
             bar.close()
         else:
-            raise typer.BadParameter("--source must be virtual or lsl")
+            raise typer.BadParameter("--source must be virtual, lsl or brainflow")
         cal.save(res, out)
         png = cal.plot(res, plot_path or out.with_suffix(".png"))
         print(res.report())

@@ -98,8 +98,12 @@ def test_contract_chunks(source) -> None:
         assert c.timestamps.dtype == np.float64 and c.timestamps.shape == (c.n_samples,)
         assert np.all(np.isfinite(c.data))
     ts = np.concatenate([c.timestamps for c in chunks])
-    assert np.all(np.diff(ts) > 0), "timestamps must increase on one clock"
-    assert not find_gaps(ts, info.rate, tolerance=3.0), "no gaps in a healthy stream"
+    assert np.all(np.diff(ts) > 0), f"{src.kind}: timestamps must increase on one clock"
+    # LSL's dejitter needs a few seconds to settle on a loaded machine; the others are
+    # exact (BrainFlow's timestamps are rebuilt from its package counter)
+    tol = 25.0 if src.kind == "lsl" else 1.5
+    gaps = find_gaps(ts, info.rate, tolerance=tol)
+    assert not gaps, f"{src.kind}: gaps in a healthy stream: {gaps[:3]}"
     # volts, not microvolts: EEG is well under 1 V
     assert np.abs(np.concatenate([c.data for c in chunks], 1)).max() < 1.0
 
@@ -202,3 +206,25 @@ def test_brainflow_missing_package_message(monkeypatch) -> None:
 def test_virtual_source_paper_preset_is_default() -> None:
     src = open_source(EEGConfig())
     assert src.info.ch_names == PAPER.ch_names and src.info.rate == 250.0
+
+
+def test_brainflow_counter_turns_drops_into_gaps_and_bursts_into_regular_stamps() -> None:
+    pytest.importorskip("brainflow")
+    from commander.eeg.brainflow_source import BrainFlowSource
+
+    src = BrainFlowSource()  # synthetic board; not started, only the timestamp logic
+    rows = max(src.pkg_row, src.ts_row, *src.rows) + 1
+
+    def block(pkgs, t_burst):
+        d = np.zeros((rows, len(pkgs)))
+        d[src.pkg_row] = np.asarray(pkgs) % 256
+        d[src.ts_row] = t_burst  # the whole burst stamped at one instant
+        return d
+
+    t1 = src._timestamps(block(np.arange(250, 260), 100.0))
+    t2 = src._timestamps(block(np.arange(260, 270), 100.04))  # wraps at 256
+    t3 = src._timestamps(block(np.arange(275, 280), 100.1))  # 5 packages lost
+    ts = np.concatenate([t1, t2, t3])
+    assert np.allclose(np.diff(ts)[:19], 1 / 250.0)
+    gaps = find_gaps(ts, 250.0)
+    assert len(gaps) == 1 and gaps[0][0] == 20 and gaps[0][1].missing == 5

@@ -95,7 +95,7 @@ def test_quality_flags_bad_channels(damage, words) -> None:
 
 def test_quality_flags_wrong_rate_and_montage() -> None:
     x = _window(np.random.default_rng(0))
-    rep = check_window(x, np.arange(250) / 200, NAMES, 250.0, QualityConfig())
+    rep = check_window(x, np.arange(250) / 200, NAMES, 250.0, QualityConfig(rate_span_s=1.0))
     assert not rep.ok and "rate" in str(rep)
     assert "channel count" in str(check_stream(NAMES[:3], 250.0, NAMES, None))
     assert "wrong rate" in str(check_stream(NAMES, 500.0, NAMES, 250.0))

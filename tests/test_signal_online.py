@@ -51,3 +51,17 @@ def test_wrong_montage_refused() -> None:
     buf = SignalBuffer(INFO, FilterConfig(), QualityConfig())
     rep = buf.feed(make_chunk(np.zeros((2, 10)), np.arange(10) / 250.0))
     assert not rep.ok and "channels" in str(rep)
+
+
+def test_wrong_rate_is_caught_over_a_span_not_per_chunk() -> None:
+    rng = np.random.default_rng(0)
+    buf = SignalBuffer(INFO, FilterConfig(), QualityConfig())
+    jitter = 0
+    for c in _chunks(0.0, 1000, rng):  # 250 Hz with per-chunk timestamp jitter
+        ts = c.timestamps + rng.normal(0, 0.002)
+        jitter += not buf.feed(make_chunk(c.data, np.sort(ts))).ok
+    assert jitter == 0
+    slow = SignalBuffer(INFO, FilterConfig(), QualityConfig())
+    reps = [slow.feed(make_chunk(c.data, c.timestamps * 250 / 200))  # really 200 Hz
+            for c in _chunks(0.0, 1000, rng)]
+    assert not reps[-1].ok and "measured rate" in str(reps[-1])

@@ -61,3 +61,7 @@ class QualityConfig(BaseModel):
     rate_tolerance: float = Field(
         0.05, gt=0, lt=1, description="Allowed relative deviation of the measured rate (0..1)."
     )
+    rate_span_s: float = Field(
+        2.0, gt=0, description="The rate is measured over at least this much of the stream, "
+        "seconds (chunk timestamps jitter; a short span would raise false alarms)."
+    )

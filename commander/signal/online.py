@@ -58,6 +58,7 @@ class SignalBuffer:
         self._bad: list[tuple[float, float, str]] = []  # spans (t0, t1, reason) to refuse
         self.markers: list[Marker] = []
         self.last_report = QualityReport(True)
+        self._rate_ts = np.zeros(0)  # raw timestamps since the last gap, for the rate check
 
     def feed(self, chunk: Chunk) -> QualityReport:
         """Add one raw chunk; returns its quality report."""
@@ -71,8 +72,10 @@ class SignalBuffer:
             self._bad.append((gap.after, gap.before, f"gap of {gap.missing} samples between "
                               f"{gap.after:.3f} s and {gap.before:.3f} s"))
             self.pre.reset()  # the filters' state belongs to the samples before the gap
+            self._rate_ts = np.zeros(0)
         rep = check_window(chunk.data, chunk.timestamps, self.info.ch_names, self.info.rate,
                            self.quality) if chunk.n_samples else QualityReport(True)
+        rep = self._check_rate(chunk.timestamps, rep)
         self.last_report = rep
         data = chunk.data
         if not rep.ok:
@@ -86,6 +89,21 @@ class SignalBuffer:
             horizon = self._t[0]
             self._bad = [b for b in self._bad if b[1] >= horizon]
         return rep
+
+    def _check_rate(self, ts: np.ndarray, rep: QualityReport) -> QualityReport:
+        """The measured rate over the last ``rate_span_s`` or more of the stream."""
+        self._rate_ts = np.concatenate([self._rate_ts, ts])
+        keep = self._rate_ts >= self._rate_ts[-1] - 2 * self.quality.rate_span_s
+        self._rate_ts = self._rate_ts[keep] if self._rate_ts.size else self._rate_ts
+        t = self._rate_ts
+        if t.size < 2 or t[-1] - t[0] < self.quality.rate_span_s:
+            return rep
+        measured = (t.size - 1) / (t[-1] - t[0])
+        if abs(measured - self.info.rate) <= self.quality.rate_tolerance * self.info.rate:
+            return rep
+        why = (f"measured rate {measured:.1f} Hz over the last {t[-1] - t[0]:.1f} s differs "
+               f"from nominal {self.info.rate} Hz")
+        return QualityReport(False, (*rep.problems, why), rep.bad_channels)
 
     @property
     def latest(self) -> float:

@@ -84,7 +84,8 @@ def check_window(data: np.ndarray, timestamps: np.ndarray, ch_names: tuple[str, 
         stuck = np.maximum((clean == hi).sum(axis=1), (clean == lo).sum(axis=1))
         need = max(4.0, config.clip_fraction * data.shape[1])
         flag((stuck >= need) & (ptp >= config.flat_ptp_v), "clipped channels")
-        if timestamps.size >= 2 and timestamps[-1] > timestamps[0]:
+        span = timestamps[-1] - timestamps[0] if timestamps.size >= 2 else 0.0
+        if span >= config.rate_span_s:
             measured = (timestamps.size - 1) / (timestamps[-1] - timestamps[0])
             if abs(measured - rate) > config.rate_tolerance * rate:
                 problems.append(f"measured rate {measured:.1f} Hz differs from nominal {rate} Hz")
