@@ -228,3 +228,20 @@ def test_brainflow_counter_turns_drops_into_gaps_and_bursts_into_regular_stamps(
     assert np.allclose(np.diff(ts)[:19], 1 / 250.0)
     gaps = find_gaps(ts, 250.0)
     assert len(gaps) == 1 and gaps[0][0] == 20 and gaps[0][1].missing == 5
+
+
+def test_npz_replay_in_real_time_is_paced(tmp_path) -> None:
+    from commander.eeg.replay import NpzReplay
+
+    path = tmp_path / "tiny.npz"
+    np.savez(path, X=np.zeros((1, 2, 64), np.float32), y=np.array([1], np.int8),
+             freqs=np.array([np.nan, 10.0], np.float32), ch_names=np.array(["Oz", "O1"]),
+             sfreq=np.array(128), tmin=np.array(0.0), session=np.array([0], np.int8))
+    t0 = time.monotonic()
+    n = sum(c.n_samples for c in NpzReplay(path, chunk_s=0.1, realtime=True).chunks())
+    elapsed = time.monotonic() - t0
+    assert n == 64
+    assert elapsed >= 0.35  # 0.5 s of samples, the first chunk is due at once
+    t0 = time.monotonic()
+    list(NpzReplay(path, chunk_s=0.1, realtime=False).chunks())
+    assert time.monotonic() - t0 < 0.3

@@ -1,11 +1,18 @@
 """Settings of the virtual subject population and of the two presets.
 
-The defaults were calibrated against the SSVEP-Exo recordings present in
-``data/ssvep-exo`` (subjects 01–06): under that data set's conditions (3
-classes at 13/17/21 Hz, 8 channels, 256 Hz, free-running phase) standard CCA on
-simulated trials scores within a few points of what it scores on the real
-trials at 0.5, 1, 2 and 4 s, with a similar spread across subjects.  See
-``commander/virtual/population.py`` for how to re-run that comparison.
+The population defaults were calibrated against the SSVEP-Exo recordings
+present in ``data/ssvep-exo`` (subjects 01–06 only): under that data set's
+conditions (3 classes at 13/17/21 Hz, 8 channels, 256 Hz, free-running
+phase, windows from 1 s after the cue) standard CCA on simulated trials scores
+within a few points of what it scores on the real trials at 0.5, 1, 2 and 4 s,
+with a similar spread across subjects.  Re-run the comparison with::
+
+    telegrasp simulate-dataset --preset exo --subjects 24 --seed 0 --out sim-exo
+    telegrasp bench decode --dataset sim-exo --json sim.json --decoders cca
+    telegrasp bench decode --dataset ../shared/data/ssvep-exo --json real.json --decoders cca
+
+(24 simulated subjects: with the between-subject spread of real people, the mean
+of 6 subjects moves by several points from one draw to the next.)
 """
 
 from __future__ import annotations
