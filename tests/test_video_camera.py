@@ -42,8 +42,9 @@ def test_camera_sees_the_laser_dot(sim: DevSimulation) -> None:
     for _ in range(240):  # the dot leaves the cube at the centre and lands on the table
         sim.step()
     with_dot = cam.render()
-    p.resetBasePositionAndOrientation(sim.scene.dot, (0, 0, -5), (0, 0, 0, 1),
-                                      physicsClientId=sim.client_id)
+    p.resetBasePositionAndOrientation(
+        sim.scene.dot, (0, 0, -5), (0, 0, 0, 1), physicsClientId=sim.client_id
+    )
     without = cam.render()
     diff = np.abs(with_dot.astype(int) - without.astype(int)).max(axis=2) > 40
     ys, xs = np.nonzero(diff)

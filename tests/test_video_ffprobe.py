@@ -56,7 +56,9 @@ def test_ffprobe_and_ffmpeg_read_the_stream(stream_port: int, tmp_path: Path) ->
     url = f"tcp://127.0.0.1:{stream_port}"
     probe = subprocess.run(
         ["ffprobe", "-v", "error", "-show_streams", "-show_format", "-of", "json", url],
-        capture_output=True, text=True, timeout=60,
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
     assert probe.returncode == 0, probe.stderr
     info = json.loads(probe.stdout)
@@ -69,12 +71,16 @@ def test_ffprobe_and_ffmpeg_read_the_stream(stream_port: int, tmp_path: Path) ->
     out = tmp_path / "out.mp4"
     rec = subprocess.run(
         ["ffmpeg", "-y", "-v", "error", "-i", url, "-frames:v", "30", str(out)],
-        capture_output=True, text=True, timeout=120,
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert rec.returncode == 0, rec.stderr
     check = subprocess.run(
         ["ffprobe", "-v", "error", "-count_frames", "-show_streams", "-of", "json", str(out)],
-        capture_output=True, text=True, timeout=60,
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
     (saved,) = json.loads(check.stdout)["streams"]
     assert int(saved["nb_read_frames"]) == 30

@@ -8,7 +8,7 @@ from commander.video.gate import FrameGate
 from commander.video.receiver import is_stale, unwrap_pts
 from commander.video.stamp import Stamp
 from executor.video.encoder import KeyframeLimiter
-from executor.video.server import Fanout
+from executor.video.server import Drop, Fanout
 
 
 def s(seq: int, stream: int = 1) -> Stamp:
@@ -97,8 +97,29 @@ def test_keyframe_limiter() -> None:
     assert not lim.should_force(1.0)
 
 
+def test_fanout_replays_the_current_gop_to_a_joining_viewer() -> None:
+    fan = Fanout(max_queue_bytes=1000, max_lag_s=0.5)
+    fan.publish(b"p", key=False, now=0.0)  # before any keyframe: nothing to replay
+    fan.add(1, "early", 0.0)
+    assert fan.pending(1) is None
+    fan.publish(b"K", key=True, now=1.0)
+    fan.publish(b"q", key=False, now=1.1)
+    fan.add(2, "late", 2.0)
+    got = b""
+    while (v := fan.pending(2)) is not None:
+        got += bytes(v)
+        fan.sent(2, len(v))
+    assert got == b"Kq"
+    assert fan.check(2.1) == [Drop(1, fan.check(2.1)[0].reason)]  # only the stalled one
+    # A GOP too large for half the queue is not replayed: the viewer waits for a keyframe.
+    big = Fanout(max_queue_bytes=100, max_lag_s=1.0)
+    big.publish(b"K" * 80, key=True, now=0.0)
+    big.add(1, "v", 0.0)
+    assert big.pending(1) is None
+
+
 def test_fanout_starts_viewers_at_keyframes() -> None:
-    fan = Fanout(max_queue_bytes=1000, max_lag_s=1.0)
+    fan = Fanout(max_queue_bytes=1000, max_lag_s=1.0, gop_cache=False)
     fan.add(1, "a", 0.0)
     assert fan.publish(b"P" * 10, key=False, now=0.0) == []
     assert fan.pending(1) is None

@@ -13,7 +13,7 @@ import shutil
 import socket
 import threading
 import time
-from typing import Iterator, Optional
+from typing import Iterator
 
 import numpy as np
 import pytest
@@ -42,7 +42,7 @@ class FakeRtspServer:
         self.sdp = ""
         self.rtp: list[bytes] = []
         self.sessions = 0
-        self.hang_up_after: Optional[int] = None  # close a session after this many RTP packets
+        self.hang_up_after: int | None = None  # close a session after this many RTP packets
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="video-test-rtsp")
         self._thread.start()
@@ -51,7 +51,7 @@ class FakeRtspServer:
         while not self._stop.is_set():
             try:
                 conn, _ = self.sock.accept()
-            except socket.timeout:
+            except TimeoutError:
                 continue
             self.sessions += 1
             try:
@@ -68,7 +68,7 @@ class FakeRtspServer:
         while not self._stop.is_set():
             try:
                 data = conn.recv(65536)
-            except socket.timeout:
+            except TimeoutError:
                 continue
             if not data:
                 return
@@ -92,7 +92,11 @@ class FakeRtspServer:
                 if end < 0:
                     break
                 head = buf[:end].decode()
-                length = int(m.group(1)) if (m := re.search(r"Content-Length: *(\d+)", head, re.I)) else 0
+                length = (
+                    int(m.group(1))
+                    if (m := re.search(r"Content-Length: *(\d+)", head, re.I))
+                    else 0
+                )
                 if len(buf) < end + 4 + length:
                     break
                 body = buf[end + 4 : end + 4 + length].decode()

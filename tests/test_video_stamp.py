@@ -21,11 +21,20 @@ from executor.video.stamp import build_sei, escape_rbsp, insert_stamp
 # size 38 (0x26), UUID, version 1, reserved, stream id, seq 256, time 0, with
 # emulation-prevention bytes after every two zeros, then the stop bit 0x80.
 GOLDEN = bytes.fromhex(
-    "000000014e0105" "26" "27285a15ac1f4275b1cbe3566df90de6" "01" "00" "01020304"
+    "000000014e0105"
+    "26"
+    "27285a15ac1f4275b1cbe3566df90de6"
+    "01"
+    "00"
+    "01020304"
     "000003000003000003010000030000030000030000030080"
 )
 
-VPS, SPS, PPS = b"\x00\x00\x00\x01\x40\x01\xaa", b"\x00\x00\x01\x42\x01\xbb", b"\x00\x00\x01\x44\x01\xcc"
+VPS, SPS, PPS = (
+    b"\x00\x00\x00\x01\x40\x01\xaa",
+    b"\x00\x00\x01\x42\x01\xbb",
+    b"\x00\x00\x01\x44\x01\xcc",
+)
 IDR = b"\x00\x00\x01\x28\x01\xaf\x00\x10"  # type 20 IDR_N_LP
 TRAIL = b"\x00\x00\x00\x01\x02\x01\xd0"  # type 1 TRAIL_R
 

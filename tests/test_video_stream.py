@@ -6,7 +6,7 @@ import logging
 import socket
 import threading
 import time
-from typing import Callable, Iterator, Optional
+from typing import Callable, Iterator
 
 import numpy as np
 import pytest
@@ -131,36 +131,48 @@ async def test_event_loop_gets_the_newest_frame(executor: Executor) -> None:
         assert newer is not None and newer.index > first.index
         assert newer.capture_time > first.capture_time
         assert await rx.next_frame(after=10**9, timeout=0.05) is None  # times out cleanly
-        n = 0
+        seen = []
         async for frame in rx.frames():
-            n += 1
-            if n == 3:
+            seen.append(frame.index)
+            if len(seen) == 3:
                 break
-        assert frame.index > newer.index
+        assert seen == sorted(seen) and seen[0] > newer.index
     finally:
         rx.close()
 
 
-def test_second_viewer_joins_mid_stream_quickly(executor: Executor) -> None:
-    rx1 = receiver(executor.port)
+@pytest.mark.parametrize("gop_cache", [True, False])
+def test_second_viewer_joins_mid_stream_quickly(gop_cache: bool) -> None:
+    ex = Executor(VideoConfig(gop_cache=gop_cache))
+    rx1 = receiver(ex.port)
     try:
         assert wait_for(lambda: rx1.latest() is not None)
         time.sleep(0.5)  # mid-GOP
         t0 = time.monotonic()
-        rx2 = VideoReceiver(RX, ("127.0.0.1", executor.port))
+        rx2 = VideoReceiver(RX, ("127.0.0.1", ex.port))
         got: list[DecodedFrame] = []
         rx2.add_listener(got.append)
         rx2.start()
         try:
             assert wait_for(lambda: got, 5.0)
             join = time.monotonic() - t0
-            assert got[0].key  # it started at a (forced) keyframe
             assert join < 2.0  # the benchmark measures it; this only catches a missing keyframe
-            assert rx2.stats().skipped_waiting_key <= 1
+            st = rx2.stats()
+            assert st.skipped_waiting_key <= 1 and st.decode_errors == 0
+            if gop_cache:
+                # It decoded the replayed GOP and showed only its newest frame, not the
+                # half-second-old keyframe it started from.
+                assert not got[0].key and got[0].latency_s < 0.3
+                assert st.frames_received > 5 and st.dropped >= 5
+            else:
+                assert got[0].key  # it started at the forced keyframe
+            # One forced keyframe per join either way, as DESIGN §2 asks.
+            assert wait_for(lambda: ex.encoder.stats().forced_keyframes >= 2, 3.0)
         finally:
             rx2.close()
     finally:
         rx1.close()
+        ex.close()
 
 
 def test_executor_restart_is_survived(caplog: pytest.LogCaptureFixture) -> None:
@@ -214,15 +226,17 @@ def test_port_where_nothing_listens_keeps_trying(caplog: pytest.LogCaptureFixtur
         rx.close()
 
 
-def serve_once(data: bytes) -> tuple[int, threading.Thread]:
-    """A one-shot TCP server that sends ``data`` to its first client and closes."""
+def serve_once(chunks: list[bytes]) -> tuple[int, threading.Thread]:
+    """A one-shot TCP server that sends ``chunks`` (one per frame, paced) and closes."""
     srv = socket.socket()
     srv.bind(("127.0.0.1", 0))
     srv.listen(1)
 
     def run() -> None:
         conn, _ = srv.accept()
-        conn.sendall(data)
+        for chunk in chunks:
+            conn.sendall(chunk)
+            time.sleep(0.02)  # paced like a live stream, so every frame is shown
         time.sleep(0.3)
         conn.close()
         srv.close()
@@ -247,7 +261,7 @@ def encode_stream(n: int, key_at: tuple[int, ...] = ()) -> list:
 def test_stream_cut_mid_frame_never_shows_the_partial_frame() -> None:
     frames = encode_stream(12, key_at=(10,))
     cut = frames[10].ts[: len(frames[10].ts) // 2]
-    port, t = serve_once(b"".join(f.ts for f in frames[:10]) + cut)
+    port, t = serve_once([f.ts for f in frames[:10]] + [cut])
     rx = receiver(port, VideoReceiverConfig(reconnect_s=5.0))
     shown: list[DecodedFrame] = []
     rx.add_listener(shown.append)
@@ -264,8 +278,7 @@ def test_damage_freezes_until_the_next_keyframe() -> None:
     frames = encode_stream(20, key_at=(12,))
     packets = frames[5].ts
     broken = packets[:188] + packets[376:] if len(packets) > 376 else b""  # frame 5 loses data
-    stream = b"".join(f.ts for f in frames[:5]) + broken + b"".join(f.ts for f in frames[6:])
-    port, t = serve_once(stream)
+    port, t = serve_once([f.ts for f in frames[:5]] + [broken] + [f.ts for f in frames[6:]])
     rx = receiver(port, VideoReceiverConfig(reconnect_s=5.0))
     shown: list[DecodedFrame] = []
     rx.add_listener(shown.append)
@@ -283,7 +296,7 @@ def test_bad_viewers_do_not_disturb_a_good_one(caplog: pytest.LogCaptureFixture)
     caplog.set_level(logging.INFO, logger="executor.video.server")
     ex = Executor(VideoConfig(viewer_queue_bytes=64 * 1024, viewer_sndbuf_bytes=4096))
     rx = receiver(ex.port)
-    hog: Optional[socket.socket] = None
+    hog: socket.socket | None = None
     try:
         assert wait_for(lambda: rx.latest() is not None)
         # Connects and vanishes.

@@ -67,7 +67,7 @@ def test_every_frame_comes_out_whole_in_any_split(encoded: list[EncodedFrame]) -
     aus = units(events)
     assert [e for e in events if isinstance(e, Gap)] == []
     assert len(aus) == len(encoded)
-    for au, ef in zip(aus, encoded):
+    for au, ef in zip(aus, encoded, strict=True):
         # The muxer puts an access unit delimiter in front; the rest is ours.
         assert au.data.endswith(ef.data)
         assert au.pts == ef.pts % (1 << 33)

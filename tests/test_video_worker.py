@@ -6,7 +6,6 @@ import multiprocessing as mp
 import os
 import signal
 import socket
-import threading
 import time
 
 import numpy as np
@@ -98,7 +97,7 @@ def test_encoder_process_exits_when_its_parent_is_killed() -> None:
 
 def test_join_reencodes_the_last_frame_as_a_keyframe_at_once() -> None:
     got: list[EncodedFrame] = []
-    event = threading.Event()
+    now = [0.0]  # the keyframe rate limit runs on this clock
 
     class Sink:
         def wants_frames(self) -> bool:
@@ -106,22 +105,26 @@ def test_join_reencodes_the_last_frame_as_a_keyframe_at_once() -> None:
 
         def on_frame(self, ef: EncodedFrame) -> None:
             got.append(ef)
-            event.set()
 
-    enc = EncoderThread(VideoConfig(keyframe_min_interval_s=0.2), sinks=[Sink()])
+    enc = EncoderThread(
+        VideoConfig(keyframe_min_interval_s=0.25), sinks=[Sink()], clock=lambda: now[0]
+    )
     enc.start()
     try:
         enc.submit(frame(0), 100.0)
         assert wait_for(lambda: len(got) == 1)
         enc.request_keyframe()  # no new frame is coming: the last one is encoded again
         assert wait_for(lambda: len(got) == 2, 5.0)
-        t_forced = time.monotonic()
         assert got[1].key and got[1].seq == 1
         assert got[1].capture_time == pytest.approx(100.0, abs=1e-4)  # the same image, same time
         assert enc.stats().repeated_for_join == 1
-        enc.request_keyframe()  # too soon: honoured only after the 0.2 s rate limit
+        now[0] = 0.1
+        enc.request_keyframe()  # too soon after the last forced one: it waits
+        time.sleep(0.4)
+        assert len(got) == 2
+        now[0] = 0.3
+        enc.request_keyframe()  # (wakes the encoder; the waiting request is due now)
         assert wait_for(lambda: len(got) == 3, 5.0)
-        assert time.monotonic() - t_forced > 0.15
         assert got[2].key and enc.stats().forced_keyframes == 2
         time.sleep(0.3)
         assert len(got) == 3  # nothing more without a request or a frame

@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-from typing import Optional
-
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from shared.config import parse_host_port
 
 
 def _strip_tcp(url: str) -> str:
-    return url[len("tcp://"):] if url.startswith("tcp://") else url
+    return url[len("tcp://") :] if url.startswith("tcp://") else url
 
 
 class VideoReceiverConfig(BaseModel):
@@ -18,17 +16,18 @@ class VideoReceiverConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    url: Optional[str] = Field(
+    url: str | None = Field(
         None,
         description="The executor's stream as tcp://HOST:PORT or HOST:PORT; None means the "
         "executor's command HOST with the command port + 1.",
     )
     stale_after_s: float = Field(
-        0.2, gt=0, le=60, description="Mark the video stale when no new frame came for this long, s."
+        0.2,
+        gt=0,
+        le=60,
+        description="Mark the video stale when no new frame came for this long, s.",
     )
-    reconnect_s: float = Field(
-        0.1, gt=0, le=60, description="Wait between connection attempts, s."
-    )
+    reconnect_s: float = Field(0.1, gt=0, le=60, description="Wait between connection attempts, s.")
     connect_timeout_s: float = Field(
         1.0, gt=0, le=60, description="Give up one connection attempt after this long, s."
     )
@@ -40,7 +39,10 @@ class VideoReceiverConfig(BaseModel):
         "half-open connections to a vanished host), s.",
     )
     retry_log_every_s: float = Field(
-        5.0, gt=0, le=3600, description="While reconnecting, log that it keeps trying this often, s."
+        5.0,
+        gt=0,
+        le=3600,
+        description="While reconnecting, log that it keeps trying this often, s.",
     )
     latency_window: int = Field(
         1000, ge=10, le=1_000_000, description="Frames kept for the latency percentiles, count."
@@ -51,7 +53,7 @@ class VideoReceiverConfig(BaseModel):
 
     @field_validator("url")
     @classmethod
-    def _check_url(cls, value: Optional[str]) -> Optional[str]:
+    def _check_url(cls, value: str | None) -> str | None:
         if value is not None:
             if "://" in value and not value.startswith("tcp://"):
                 raise ValueError(f"{value!r}: only tcp://HOST:PORT streams are read")
@@ -59,7 +61,7 @@ class VideoReceiverConfig(BaseModel):
         return value
 
     @model_validator(mode="after")
-    def _check(self) -> "VideoReceiverConfig":
+    def _check(self) -> VideoReceiverConfig:
         if self.silence_reconnect_s <= self.stale_after_s:
             raise ValueError("silence_reconnect_s must exceed stale_after_s")
         return self

@@ -11,7 +11,6 @@ stays on screen (frozen) and goes stale.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
 
 from commander.video.stamp import Stamp
 
@@ -42,9 +41,9 @@ class FrameGate:
     def __init__(self) -> None:
         self.counters = GateCounters()
         self.need_key = True
-        self.reason: Optional[str] = "waiting for the first keyframe"
-        self._stream: Optional[int] = None
-        self._last_seq: Optional[int] = None
+        self.reason: str | None = "waiting for the first keyframe"
+        self._stream: int | None = None
+        self._last_seq: int | None = None
 
     def restart(self) -> None:
         """A new connection: wait for a keyframe again (the stream may be another one)."""
@@ -60,7 +59,7 @@ class FrameGate:
         self.counters.gaps += 1
         self._damage(reason)
 
-    def admit(self, damaged: Optional[str], irap: bool, stamp: Optional[Stamp]) -> bool:
+    def admit(self, damaged: str | None, irap: bool, stamp: Stamp | None) -> bool:
         """Should this access unit be decoded?
 
         Parameters

@@ -30,12 +30,12 @@ def thumbnail(rgb: np.ndarray) -> bytes:
 
 
 def _join_once(host: str, port: int, timeout: float) -> dict[str, Any]:
-    first: list[tuple[float, bool]] = []
+    first: list[tuple[float, bool, float]] = []
     done = threading.Event()
 
     def on_frame(frame: DecodedFrame) -> None:
         if not first:
-            first.append((time.monotonic(), frame.key))
+            first.append((time.monotonic(), frame.key, frame.latency_s))
             done.set()
 
     rx = VideoReceiver(VideoReceiverConfig(), (host, port))
@@ -44,14 +44,22 @@ def _join_once(host: str, port: int, timeout: float) -> dict[str, Any]:
     rx.start()
     done.wait(timeout)
     rx.close()
+    stats = rx.stats()
     if not first:
-        return {"join_ms": None, "key": None}
-    return {"join_ms": (first[0][0] - t0) * 1e3, "key": first[0][1]}
+        return {"join_ms": None, "key": None, "age_ms": None, "frames_decoded_to_catch_up": None}
+    return {
+        "join_ms": (first[0][0] - t0) * 1e3,
+        "key": first[0][1],
+        "age_ms": first[0][2] * 1e3,  # capture-to-shown latency of that first frame
+        "frames_decoded_to_catch_up": stats.dropped + 1,
+    }
 
 
 def run(conn: Any, host: str, port: int, log_level: int = logging.WARNING) -> None:
     """Process entry point (multiprocessing, spawn)."""
-    logging.basicConfig(level=log_level, format="%(created).3f commander %(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=log_level, format="%(created).3f commander %(levelname)s %(name)s: %(message)s"
+    )
     records: list[tuple[Any, ...]] = []
     lock = threading.Lock()
 
@@ -59,8 +67,15 @@ def run(conn: Any, host: str, port: int, log_level: int = logging.WARNING) -> No
         thumb = thumbnail(frame.rgb)
         with lock:
             records.append(
-                (frame.stream_id, frame.seq, frame.capture_time, frame.receive_time,
-                 frame.decode_s, frame.key, thumb)
+                (
+                    frame.stream_id,
+                    frame.seq,
+                    frame.capture_time,
+                    frame.receive_time,
+                    frame.decode_s,
+                    frame.key,
+                    thumb,
+                )
             )
 
     rx = VideoReceiver(VideoReceiverConfig(), (host, port))

@@ -5,7 +5,10 @@ access units with :class:`~commander.video.ts.TsDemuxer`, lets
 :class:`~commander.video.gate.FrameGate` decide what may be decoded and shown,
 decodes with ``av.CodecContext('hevc')`` (low delay, one thread) and puts the
 frame into a slot of one: the GUI always gets the newest frame, and a frame
-replaced before anyone took it is counted as dropped.
+replaced before anyone took it is counted as dropped.  When it is behind (the
+GOP a server replays to a joining viewer, a burst after a network stall) it
+decodes every frame but converts and shows only the newest, once no more
+bytes are waiting; the skipped ones count as dropped too.
 
 Capture time and latency: every frame's capture time comes from the stamp SEI
 the executor writes into each access unit (see ``commander.video.stamp``;
@@ -26,12 +29,13 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import select
 import socket
 import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import AsyncIterator, Callable, Optional
+from typing import Any, AsyncIterator, Callable
 
 import av
 import numpy as np
@@ -57,7 +61,17 @@ def unwrap_pts(pts: int, now: float) -> float:
     return (pts + k * PTS_WRAP) / PTS_HZ
 
 
-def is_stale(last_frame: Optional[float], now: float, stale_after_s: float) -> bool:
+#: While catching up, a decoded frame waits at most this long for a newer one, s.
+CATCH_UP_MAX_S = 0.05
+
+
+def _readable(sock: socket.socket) -> bool:
+    """True when more bytes are already waiting on ``sock``."""
+    ready, _, _ = select.select([sock], [], [], 0)
+    return bool(ready)
+
+
+def is_stale(last_frame: float | None, now: float, stale_after_s: float) -> bool:
     """True when no frame came within ``stale_after_s`` of ``now`` (monotonic s)."""
     return last_frame is None or now - last_frame > stale_after_s
 
@@ -83,13 +97,13 @@ class DecodedFrame:
     key : bool
         True for a keyframe.
     decode_s : float
-        Decoder and RGB conversion time, s.
+        Decoder and RGB conversion time of this frame, s.
     """
 
     rgb: np.ndarray = field(repr=False)
     index: int
-    seq: Optional[int]
-    stream_id: Optional[int]
+    seq: int | None
+    stream_id: int | None
     capture_time: float
     receive_time: float
     key: bool
@@ -110,8 +124,8 @@ class ReceiverStats:
     stale: bool
     connects: int
     connect_failures: int
-    last_error: Optional[str]
-    waiting_for: Optional[str]
+    last_error: str | None
+    waiting_for: str | None
     bytes_received: int
     frames_received: int
     frames_decoded: int
@@ -123,23 +137,23 @@ class ReceiverStats:
     decode_errors: int
     rejected_corrupt: int
     streams: int
-    latency_ms: Optional[dict[str, float]]
-    decode_ms: Optional[dict[str, float]]
-    since_last_frame_s: Optional[float]
+    latency_ms: dict[str, float] | None
+    decode_ms: dict[str, float] | None
+    since_last_frame_s: float | None
 
     def as_dict(self) -> dict[str, object]:
         """Plain dict (for JSON)."""
         return dict(self.__dict__)
 
 
-def _percentiles(values: "deque[float]", qs: tuple[int, ...]) -> Optional[dict[str, float]]:
+def _percentiles(values: deque[float], qs: tuple[int, ...]) -> dict[str, float] | None:
     if not values:
         return None
     arr = np.fromiter(values, float)
     return {f"p{q}": float(np.percentile(arr, q)) for q in qs}
 
 
-def _new_decoder() -> "av.CodecContext":
+def _new_decoder() -> av.CodecContext:
     ctx = av.CodecContext.create("hevc", "r")
     ctx.thread_count = 1  # frame threads would add a frame of delay each
     ctx.flags |= av.codec.context.Flags.low_delay
@@ -163,7 +177,7 @@ class VideoReceiver:
     def __init__(
         self,
         config: VideoReceiverConfig,
-        address: Optional[tuple[str, int]] = None,
+        address: tuple[str, int] | None = None,
         clock: Callable[[], float] = time.monotonic,
         wall_clock: Callable[[], float] = time.time,
     ) -> None:
@@ -177,12 +191,12 @@ class VideoReceiver:
         self._wall = wall_clock
         self._lock = threading.Lock()
         self._stop = threading.Event()
-        self._thread: Optional[threading.Thread] = None
-        self._sock: Optional[socket.socket] = None
+        self._thread: threading.Thread | None = None
+        self._sock: socket.socket | None = None
         self._gate = FrameGate()
-        self._latest: Optional[DecodedFrame] = None
+        self._latest: DecodedFrame | None = None
         self._latest_taken = True
-        self._last_frame_mono: Optional[float] = None
+        self._last_frame_mono: float | None = None
         self._index = 0
         # (loop, future, after): resolved by the first frame with index > after.
         self._waiters: list[
@@ -194,9 +208,12 @@ class VideoReceiver:
         self._connected = False
         self._connects = 0
         self._connect_failures = 0
-        self._last_error: Optional[str] = None
+        self._last_error: str | None = None
         self._bytes = 0
         self._dropped = 0
+        # The newest decoded frame not yet shown: (monotonic time, av frame, stamp, pts,
+        # keyframe, decode s).  Only the receiver thread touches it.
+        self._pending: tuple[float, Any, Stamp | None, int | None, bool, float] | None = None
 
     @property
     def address(self) -> str:
@@ -225,7 +242,7 @@ class VideoReceiver:
             self._thread.join()
             self._thread = None
 
-    def __enter__(self) -> "VideoReceiver":
+    def __enter__(self) -> VideoReceiver:
         self.start()
         return self
 
@@ -234,7 +251,7 @@ class VideoReceiver:
 
     # -- consumers -------------------------------------------------------------------
 
-    def latest(self) -> Optional[DecodedFrame]:
+    def latest(self) -> DecodedFrame | None:
         """The newest good frame (None before the first); stays frozen during faults."""
         with self._lock:
             self._latest_taken = True
@@ -254,9 +271,7 @@ class VideoReceiver:
         """Call ``fn(frame)`` on the receiver thread for every shown frame (keep it quick)."""
         self._listeners.append(fn)
 
-    async def next_frame(
-        self, after: int = 0, timeout: Optional[float] = None
-    ) -> Optional[DecodedFrame]:
+    async def next_frame(self, after: int = 0, timeout: float | None = None) -> DecodedFrame | None:
         """Wait for a frame newer than index ``after``; None on timeout.
 
         Returns the newest frame at once when it is newer than ``after``.
@@ -271,7 +286,7 @@ class VideoReceiver:
             self._waiters.append(waiter)
         try:
             frame = await asyncio.wait_for(fut, timeout)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             return None
         finally:
             with self._lock:
@@ -327,7 +342,7 @@ class VideoReceiver:
 
     def _run(self) -> None:
         attempts = 0
-        failing_since: Optional[float] = None
+        failing_since: float | None = None
         next_log = 0.0
         while not self._stop.is_set():
             try:
@@ -383,14 +398,14 @@ class VideoReceiver:
             self._connected = True
             self._connects += 1
             self._gate.restart()
-        decoder: Optional["av.CodecContext"] = None
+        decoder: av.CodecContext | None = None
         last_bytes = self._clock()
         why = "closed"
         try:
             while not self._stop.is_set():
                 try:
                     data = sock.recv(self.config.recv_bytes)
-                except socket.timeout:
+                except TimeoutError:
                     if self._clock() - last_bytes > self.config.silence_reconnect_s:
                         why = f"no data for {self.config.silence_reconnect_s:g} s"
                         break
@@ -406,8 +421,15 @@ class VideoReceiver:
                     self._bytes += len(data)
                 for event in demux.feed(data):
                     decoder = self._handle(event, decoder)
+                # Behind (a GOP replayed on joining, a burst after a stall): decode
+                # everything, but show only the newest frame once caught up.
+                if self._pending is not None and (
+                    not _readable(sock) or self._clock() - self._pending[0] > CATCH_UP_MAX_S
+                ):
+                    self._show_pending()
             for event in demux.flush():  # a unit cut mid-frame is damaged, never shown
                 decoder = self._handle(event, decoder)
+            self._show_pending()
         finally:
             self._sock = None
             sock.close()
@@ -415,7 +437,7 @@ class VideoReceiver:
                 self._connected = False
         return why
 
-    def _handle(self, event: object, decoder: Optional["av.CodecContext"]) -> Optional["av.CodecContext"]:
+    def _handle(self, event: object, decoder: av.CodecContext | None) -> av.CodecContext | None:
         if isinstance(event, Gap):
             with self._lock:
                 self._gate.gap(event.reason)
@@ -447,25 +469,40 @@ class VideoReceiver:
             with self._lock:
                 show = self._gate.decoded(bool(frame.is_corrupt))
             if not show:
-                log.warning("video: decoder flagged a frame corrupt; freezing until the next keyframe")
+                self._pending = None
+                log.warning(
+                    "video: decoder flagged a frame corrupt; freezing until the next keyframe"
+                )
                 return None
-            rgb = frame.to_ndarray(format="rgb24")
-            rgb.setflags(write=False)
-            receive = self._wall()
-            decode_s = time.perf_counter() - t0
-            if stamp is not None:
-                capture = stamp.capture_time
-            elif event.pts is not None:
-                capture = unwrap_pts(event.pts, receive)
-            else:
-                capture = float("nan")
-            self._publish(rgb, stamp, capture, receive, irap, decode_s)
+            if self._pending is not None:
+                with self._lock:
+                    self._dropped += 1  # superseded before it was shown (catching up)
+            self._pending = (self._clock(), frame, stamp, event.pts, irap, time.perf_counter() - t0)
         return decoder
+
+    def _show_pending(self) -> None:
+        """Convert the newest decoded frame to RGB and hand it out."""
+        if self._pending is None:
+            return
+        _, frame, stamp, pts, key, decode_s = self._pending
+        self._pending = None
+        t0 = time.perf_counter()
+        rgb = frame.to_ndarray(format="rgb24")
+        rgb.setflags(write=False)
+        receive = self._wall()
+        decode_s += time.perf_counter() - t0
+        if stamp is not None:
+            capture = stamp.capture_time
+        elif pts is not None:
+            capture = unwrap_pts(pts, receive)
+        else:
+            capture = float("nan")
+        self._publish(rgb, stamp, capture, receive, key, decode_s)
 
     def _publish(
         self,
         rgb: np.ndarray,
-        stamp: Optional[Stamp],
+        stamp: Stamp | None,
         capture: float,
         receive: float,
         key: bool,
@@ -506,6 +543,6 @@ class VideoReceiver:
                 log.exception("video frame listener %r failed", fn)
 
 
-def _resolve(fut: "asyncio.Future[DecodedFrame]", frame: DecodedFrame) -> None:
+def _resolve(fut: asyncio.Future[DecodedFrame], frame: DecodedFrame) -> None:
     if not fut.done():
         fut.set_result(frame)

@@ -14,7 +14,7 @@ from __future__ import annotations
 import struct
 import uuid
 from dataclasses import dataclass
-from typing import Iterator, Optional
+from typing import Iterator
 
 STAMP_UUID = uuid.UUID("27285a15-ac1f-4275-b1cb-e3566df90de6")
 _PAYLOAD = struct.Struct(">BxIQq")
@@ -104,7 +104,7 @@ def _sei_messages(rbsp: bytes) -> Iterator[tuple[int, bytes]]:
         i += size
 
 
-def find_stamp(access_unit: bytes) -> Optional[Stamp]:
+def find_stamp(access_unit: bytes) -> Stamp | None:
     """The telegrasp stamp of an access unit, or None when it has none."""
     for ntype, body in iter_nals(access_unit):
         if ntype != _NAL_PREFIX_SEI:

@@ -22,7 +22,7 @@ Damage inside an access unit marks that unit ``damaged``; damage between units
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional, Union
+from typing import Union
 
 PACKET = 188
 SYNC = 0x47
@@ -67,9 +67,9 @@ class AccessUnit:
         The adaptation field's random_access_indicator (set on keyframes).
     """
 
-    pts: Optional[int]
+    pts: int | None
     data: bytes
-    damaged: Optional[str] = None
+    damaged: str | None = None
     random_access: bool = False
 
 
@@ -90,7 +90,7 @@ class _Pes:
 
     def __init__(self, random_access: bool) -> None:
         self.raw = bytearray()
-        self.damaged: Optional[str] = None
+        self.damaged: str | None = None
         self.random_access = random_access
 
 
@@ -105,9 +105,9 @@ class TsDemuxer:
         self._buf = bytearray()
         self._cc: dict[int, int] = {}
         self._sections: dict[int, bytearray] = {}
-        self.pmt_pid: Optional[int] = None
-        self.video_pid: Optional[int] = None
-        self._pes: Optional[_Pes] = None
+        self.pmt_pid: int | None = None
+        self.video_pid: int | None = None
+        self._pes: _Pes | None = None
         self.packets = 0
         self.resyncs = 0
         self.cc_errors = 0
@@ -287,14 +287,14 @@ class TsDemuxer:
                 out.append(unit)
 
     @staticmethod
-    def _expected_total(raw: bytearray) -> Optional[int]:
+    def _expected_total(raw: bytearray) -> int | None:
         """PES bytes in total when the header gives a length, else None."""
         if len(raw) < 6:
             return None
         length = (raw[4] << 8) | raw[5]
         return 6 + length if length else None
 
-    def _finish(self, pes: _Pes, cut: bool) -> Optional[Event]:
+    def _finish(self, pes: _Pes, cut: bool) -> Event | None:
         raw = bytes(pes.raw)
         if len(raw) < 9 or raw[:3] != b"\x00\x00\x01":
             return Gap("PES without a valid start code")
@@ -315,11 +315,7 @@ class TsDemuxer:
         if flags & 0x80 and header_len >= 5:
             p = raw[9:14]
             pts = (
-                ((p[0] >> 1) & 0x07) << 30
-                | p[1] << 22
-                | (p[2] >> 1) << 15
-                | p[3] << 7
-                | p[4] >> 1
+                ((p[0] >> 1) & 0x07) << 30 | p[1] << 22 | (p[2] >> 1) << 15 | p[3] << 7 | p[4] >> 1
             )
         return AccessUnit(
             pts=pts,

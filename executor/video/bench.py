@@ -8,7 +8,8 @@ runs a :class:`~commander.video.receiver.VideoReceiver` (see
 
 1. measures ``frames`` frames of steady streaming (latency, render, encode and
    decode times, CPU share of each process, physics real-time factor);
-2. has a second viewer join mid-stream several times (time to first frame);
+2. has a second viewer join mid-stream several times (time from starting it to
+   its first shown frame, and that frame's age);
 3. kills the executor (SIGKILL, so the stream is cut wherever it is) and
    starts a new one on the same port, and measures how long until the
    receiver shows frames again;
@@ -27,7 +28,7 @@ import os
 import queue
 import threading
 import time
-from typing import Any, Callable, Optional
+from typing import Any, Callable
 
 import numpy as np
 
@@ -43,7 +44,7 @@ CORRUPT_MAD = 12.0
 WARMUP_FRAMES = 10
 
 
-def _pct(values: list[float], qs: tuple[int, ...] = (50, 95)) -> Optional[dict[str, float]]:
+def _pct(values: list[float], qs: tuple[int, ...] = (50, 95)) -> dict[str, float] | None:
     if not values:
         return None
     arr = np.asarray(values, float)
@@ -61,10 +62,11 @@ class RecordingEncoder(HevcTsEncoder):
         self._thumbs = thumbs
 
     def encode(self, rgb: np.ndarray, capture_time: float, force_key: bool = False) -> list[Any]:
+        started = time.time()
         frames = super().encode(rgb, capture_time, force_key)
         thumb = thumbnail(rgb)
         for ef in frames:
-            self._thumbs.put((self.stream_id, ef.seq, thumb, ef.capture_time))
+            self._thumbs.put((self.stream_id, ef.seq, thumb, started))
         return frames
 
 
@@ -83,7 +85,7 @@ class _SceneRunner:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._ready = threading.Event()
-        self._error: Optional[BaseException] = None
+        self._error: BaseException | None = None
         self.sim_time = 0.0
         self.wall = 0.0
         self.max_lag = 0.0
@@ -191,7 +193,8 @@ def executor_main(
                     "sim_time_s": round(runner.sim_time, 3),
                     "wall_s": round(runner.wall, 3),
                     "realtime_factor": round(runner.sim_time / runner.wall, 4)
-                    if runner.wall else None,
+                    if runner.wall
+                    else None,
                     "max_lag_s": round(runner.max_lag, 4),
                 }
                 stats["render_samples_ms"] = pipe.render_samples_ms()
@@ -275,7 +278,7 @@ def default_scene() -> str:
 
 def run_bench(
     frames: int = 300,
-    scene: Optional[str] = None,
+    scene: str | None = None,
     render: tuple[int, int] = (320, 240),
     joins: int = 5,
     progress: Callable[[str], None] = lambda msg: None,
@@ -288,14 +291,16 @@ def run_bench(
     ctx = mp.get_context("spawn")
     thumbs_q = ctx.Queue()
     source: dict[tuple[int, int], bytes] = {}
+    encode_started: dict[tuple[int, int], float] = {}
 
     def drain() -> None:
         while True:
             try:
-                sid, seq, thumb, _ = thumbs_q.get_nowait()
+                sid, seq, thumb, started = thumbs_q.get_nowait()
             except queue.Empty:
                 return
             source[(sid, seq)] = thumb
+            encode_started[(sid, seq)] = started
 
     progress(f"starting executor ({scene} scene, rendering {render[0]}x{render[1]})")
     ex = _Proc(ctx, executor_main, thumbs_q, 0, scene, render, log_level)
@@ -328,7 +333,11 @@ def run_bench(
         time.sleep(0.45)  # beyond the 250 ms keyframe rate limit, and mid-GOP
         _, res = cm.ask(("join", 3.0))
         join_results.append(res)
-        progress(f"join {k + 1}/{joins}: {res['join_ms']} ms")
+        progress(
+            f"join {k + 1}/{joins}: {res['join_ms']:.0f} ms"
+            if res["join_ms"]
+            else f"join {k + 1}/{joins}: no frame"
+        )
 
     progress("killing the executor (SIGKILL) and starting a new one on the same port")
     drain()
@@ -357,8 +366,21 @@ def run_bench(
     thumbs_q.close()
 
     return _summarise(
-        records, rx_stats, source, ex_report, ex2_report, render_compare, cpu,
-        join_results, t_kill, t_listen, frames, steady_s, scene, render,
+        records,
+        rx_stats,
+        source,
+        encode_started,
+        ex_report,
+        ex2_report,
+        render_compare,
+        cpu,
+        join_results,
+        t_kill,
+        t_listen,
+        frames,
+        steady_s,
+        scene,
+        render,
     )
 
 
@@ -366,6 +388,7 @@ def _summarise(
     records: list[tuple[Any, ...]],
     rx_stats: dict[str, Any],
     source: dict[tuple[int, int], bytes],
+    encode_started: dict[tuple[int, int], float],
     ex_report: dict[str, Any],
     ex2_report: dict[str, Any],
     render_compare: dict[str, float],
@@ -385,6 +408,12 @@ def _summarise(
     first_sid = streams[0] if streams else None
     steady = [r for r in records if r[0] == first_sid][WARMUP_FRAMES : WARMUP_FRAMES + frames]
     latency = [(r[3] - r[2]) * 1e3 for r in steady]
+    # From the encoder taking the frame (after render and hand-over) to shown.
+    from_encoder = [
+        (r[3] - encode_started[(r[0], r[1])]) * 1e3
+        for r in steady
+        if (r[0], r[1]) in encode_started
+    ]
     decode = [r[4] * 1e3 for r in steady]
     after = [r for r in records if r[0] != first_sid]
     recovery_ms = (after[0][3] - t_listen) * 1e3 if after else None
@@ -398,8 +427,12 @@ def _summarise(
         if src is None:
             unmatched += 1
             continue
-        mad = float(np.abs(np.frombuffer(thumb, np.uint8).astype(int)
-                           - np.frombuffer(src, np.uint8).astype(int)).mean())
+        mad = float(
+            np.abs(
+                np.frombuffer(thumb, np.uint8).astype(int)
+                - np.frombuffer(src, np.uint8).astype(int)
+            ).mean()
+        )
         mads.append(mad)
         corrupt += mad > CORRUPT_MAD
     # Frames lost in transit: sequence gaps within each stream among shown frames,
@@ -407,7 +440,7 @@ def _summarise(
     lost = 0
     for sid in streams:
         seqs = sorted(r[1] for r in records if r[0] == sid)
-        lost += sum(b - a - 1 for a, b in zip(seqs, seqs[1:]) if b - a > 1)
+        lost += sum(b - a - 1 for a, b in zip(seqs, seqs[1:], strict=False) if b - a > 1)
     encoded_first = sorted(s for (sid, s) in source if sid == first_sid)
     shown_first = {r[1] for r in records if r[0] == first_sid}
     lost_at_restart = sum(1 for s in encoded_first if s > max(shown_first, default=-1))
@@ -423,13 +456,18 @@ def _summarise(
         "steady_duration_s": round(steady_s, 2),
         "latency_ms": _pct(latency, (50, 95, 99)),
         "latency_ms_max": round(max(latency), 2) if latency else None,
+        "latency_note": "capture (before rendering) to decoded RGB in the commander process",
+        "encoder_to_shown_ms": _pct(from_encoder, (50, 95, 99)),
         "render_ms": _pct(ex_report["render_samples_ms"]),
         "render_compare_ms": render_compare,
         "encode_ms": _pct(ex_report["encode_samples_ms"]),
         "decode_ms": _pct(decode),
         "join_ms": round(float(np.median(join_ms)), 2) if join_ms else None,
         "join_ms_all": [round(j, 2) for j in join_ms],
-        "joins_started_at_keyframe": sum(bool(j["key"]) for j in joins),
+        "join_first_frame_age_ms": [
+            round(j["age_ms"], 2) for j in joins if j["age_ms"] is not None
+        ],
+        "join_frames_decoded_to_catch_up": [j["frames_decoded_to_catch_up"] for j in joins],
         "recovery_ms": round(recovery_ms, 2) if recovery_ms is not None else None,
         "restart_outage_ms": round(outage_ms, 2) if outage_ms is not None else None,
         "frames_lost": lost,
@@ -443,10 +481,26 @@ def _summarise(
         "cpu": cpu,
         "physics": ex_report["physics"],
         "physics_after_restart": ex2_report["physics"],
-        "receiver": {k: rx_stats[k] for k in (
-            "connects", "connect_failures", "frames_received", "frames_decoded",
-            "skipped_waiting_key", "damaged", "gaps", "decode_errors", "rejected_corrupt",
-            "streams", "lost")},
-        "targets": {"latency_p95_ms": 60, "join_ms": 100, "recovery_ms": 1000,
-                    "corrupt_frames_shown": 0},
+        "receiver": {
+            k: rx_stats[k]
+            for k in (
+                "connects",
+                "connect_failures",
+                "frames_received",
+                "frames_decoded",
+                "skipped_waiting_key",
+                "damaged",
+                "gaps",
+                "decode_errors",
+                "rejected_corrupt",
+                "streams",
+                "lost",
+            )
+        },
+        "targets": {
+            "latency_p95_ms": 60,
+            "join_ms": 100,
+            "recovery_ms": 1000,
+            "corrupt_frames_shown": 0,
+        },
     }

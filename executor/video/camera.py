@@ -1,23 +1,28 @@
 """The executor's fixed camera: PyBullet renders, the stream gets (H, W, 3) uint8 RGB.
 
 Rendering uses PyBullet's EGL plugin (``ER_BULLET_HARDWARE_OPENGL``; Mesa's
-llvmpipe software rasteriser where there is no GPU).  The plugin must be
-loaded right after connecting and before any body is created, or the bodies
-created earlier are missing from the images: the simulation calls
-:func:`load_egl` first thing after ``connect``.
+llvmpipe software rasteriser where there is no GPU).  Two rules, both learnt
+the hard way:
 
-Rendering runs on the physics thread (PyBullet clients are not thread-safe),
-so its cost comes out of the physics budget.  Measured on 2 cores (see
-``telegrasp bench video``, ``render_ms``): 640 x 480 costs about twice as much
-as 320 x 240, so the default renders 320 x 240 and scales up to the
-640 x 480 stream with ``cv2.resize`` (bilinear), which costs well under 1 ms.
+- load the plugin right after connecting and before any body is created, or
+  the bodies created earlier are missing from the images (:func:`load_egl`);
+- render on the thread that loaded the plugin: its EGL context belongs to that
+  thread, and ``getCameraImage`` from any other thread crashes the process
+  (segmentation fault).  So the simulation must connect, load EGL and step on
+  its physics thread, and the camera renders there (``add_periodic``).
+
+The render's cost comes out of the physics thread's budget, and PyBullet keeps
+the GIL through it.  Measured on 2 cores with the robot scene
+(``telegrasp bench video``, ``render_compare_ms``): 640 x 480 takes 35-60 ms,
+320 x 240 about 21 ms, so the default renders 320 x 240 and scales to the
+640 x 480 stream with ``cv2.resize`` (bilinear, well under 1 ms); at 640 x 480
+the physics thread cannot keep 30 fps and real time together on such a machine.
 """
 
 from __future__ import annotations
 
 import logging
 import pkgutil
-from typing import Optional
 
 import cv2
 import numpy as np
@@ -28,7 +33,7 @@ from executor.video.config import CameraConfig
 log = logging.getLogger(__name__)
 
 
-def load_egl(client_id: int) -> Optional[int]:
+def load_egl(client_id: int) -> int | None:
     """Load the EGL renderer plugin into a PyBullet client; returns its id or None.
 
     Call right after ``pybullet.connect`` and before creating any body.  When

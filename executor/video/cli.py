@@ -7,7 +7,7 @@ import logging
 import sys
 import time
 from pathlib import Path
-from typing import Optional
+from typing import Annotated
 
 import typer
 
@@ -27,24 +27,33 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
     @bench.command("video")
     def bench_video(
-        json_path: Optional[Path] = typer.Option(
-            None, "--json", help="Also write the JSON result to this file."
-        ),
-        frames: int = typer.Option(
-            300, "--frames", min=30, help="Frames of steady streaming to measure (30 fps)."
-        ),
-        scene: Optional[str] = typer.Option(
-            None, "--scene",
-            help="'robot' (executor.robot's scene; default when importable) or 'dev' "
-            "(executor.video.devscene).",
-        ),
-        render: str = typer.Option(
-            "320x240", "--render", help="Render size WIDTHxHEIGHT, scaled to the 640x480 stream."
-        ),
-        joins: int = typer.Option(5, "--joins", min=1, help="Mid-stream joins to time."),
-        verbose: bool = typer.Option(
-            False, "--verbose", help="Log the two processes' video events (stderr)."
-        ),
+        json_path: Annotated[
+            Path | None, typer.Option("--json", help="Also write the JSON result to this file.")
+        ] = None,
+        frames: Annotated[
+            int,
+            typer.Option(
+                "--frames", min=30, help="Frames of steady streaming to measure (30 fps)."
+            ),
+        ] = 300,
+        scene: Annotated[
+            str | None,
+            typer.Option(
+                "--scene",
+                help="'robot' (executor.robot's scene; default when importable) or 'dev' "
+                "(executor.video.devscene).",
+            ),
+        ] = None,
+        render: Annotated[
+            str,
+            typer.Option(
+                "--render", help="Render size WIDTHxHEIGHT, scaled to the 640x480 stream."
+            ),
+        ] = "320x240",
+        joins: Annotated[int, typer.Option("--joins", min=1, help="Mid-stream joins to time.")] = 5,
+        verbose: Annotated[
+            bool, typer.Option("--verbose", help="Log the two processes' video events (stderr).")
+        ] = False,
     ) -> None:
         """Executor (scene, camera, HEVC encoder, TCP server) and commander receiver as two
         processes on loopback: latency, render/encode/decode time, join, restart recovery,
@@ -61,9 +70,14 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             bar.set_description_str(f"bench video: {msg}")
 
         try:
-            result = run_bench(frames=frames, scene=scene, render=_size(render), joins=joins,
-                               progress=progress,
-                               log_level=logging.INFO if verbose else logging.WARNING)
+            result = run_bench(
+                frames=frames,
+                scene=scene,
+                render=_size(render),
+                joins=joins,
+                progress=progress,
+                log_level=logging.INFO if verbose else logging.WARNING,
+            )
         finally:
             bar.close()
         lat = result["latency_ms"] or {}
@@ -79,11 +93,16 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
     @app.command("video-view")
     def video_view(
-        address: str = typer.Argument(..., help="The executor's video stream, HOST:PORT."),
-        seconds: float = typer.Option(
-            0.0, "--seconds", min=0.0, help="Stop after this long (0: until Ctrl-C)."
-        ),
-        every: float = typer.Option(1.0, "--every", min=0.1, help="Print stats this often, s."),
+        address: Annotated[
+            str, typer.Argument(help="The executor's video stream, HOST:PORT or tcp://HOST:PORT.")
+        ],
+        seconds: Annotated[
+            float,
+            typer.Option("--seconds", min=0.0, help="Stop after this long (0: until Ctrl-C)."),
+        ] = 0.0,
+        every: Annotated[
+            float, typer.Option("--every", min=0.1, help="Print stats this often, s.")
+        ] = 1.0,
     ) -> None:
         """Receive an executor's video stream and print the receiver's stats as JSON lines."""
         import logging

@@ -8,8 +8,6 @@ configuration embeds them; constructors take them, never globals.
 
 from __future__ import annotations
 
-from typing import Optional
-
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from shared.config import parse_host_port
@@ -45,9 +43,7 @@ class CameraConfig(BaseModel):
     up: tuple[float, float, float] = Field(
         (0.0, 0.0, 1.0), description="Up direction of the image, world frame (unitless)."
     )
-    fov_deg: float = Field(
-        55.0, gt=5, lt=150, description="Vertical field of view, degrees."
-    )
+    fov_deg: float = Field(55.0, gt=5, lt=150, description="Vertical field of view, degrees.")
     near_m: float = Field(0.05, gt=0, description="Near clipping plane distance, m.")
     far_m: float = Field(6.0, gt=0, description="Far clipping plane distance, m.")
     render_width: int = Field(
@@ -55,10 +51,12 @@ class CameraConfig(BaseModel):
         ge=16,
         le=3840,
         description="Width PyBullet renders at, pixels; the image is scaled to the stream size. "
-        "320 x 240 was chosen by measurement (telegrasp bench video): it keeps the physics "
-        "thread near real time on 2 cores, where 640 x 480 does not.",
+        "320 x 240 was chosen by measurement (telegrasp bench video: about 21 ms against "
+        "35-60 ms for 640 x 480 on 2 cores with the robot scene).",
     )
-    render_height: int = Field(240, ge=16, le=2160, description="Height PyBullet renders at, pixels.")
+    render_height: int = Field(
+        240, ge=16, le=2160, description="Height PyBullet renders at, pixels."
+    )
     shadows: bool = Field(False, description="Render shadows (costs render time), on/off.")
     egl: bool = Field(
         True,
@@ -67,7 +65,7 @@ class CameraConfig(BaseModel):
     )
 
     @model_validator(mode="after")
-    def _check(self) -> "CameraConfig":
+    def _check(self) -> CameraConfig:
         if self.far_m <= self.near_m:
             raise ValueError(f"far_m ({self.far_m}) must exceed near_m ({self.near_m})")
         if self.eye == self.target:
@@ -80,7 +78,7 @@ class VideoConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    bind: Optional[str] = Field(
+    bind: str | None = Field(
         None,
         description="TCP HOST:PORT the MPEG-TS server listens on; None means the command "
         "port + 1 on the command server's host; an empty string disables the TCP server "
@@ -93,7 +91,10 @@ class VideoConfig(BaseModel):
         30, ge=1, le=600, description="Frames between regular keyframes (IDR), count."
     )
     crf: float = Field(
-        28.0, ge=0, le=51, description="x265 constant rate factor (quality; lower is better), unitless."
+        28.0,
+        ge=0,
+        le=51,
+        description="x265 constant rate factor (quality; lower is better), unitless.",
     )
     keyframe_min_interval_s: float = Field(
         0.25,
@@ -110,6 +111,12 @@ class VideoConfig(BaseModel):
         False,
         description="Encode even when no viewer and no RTSP push is connected (otherwise "
         "frames are skipped to spare the CPU for physics), on/off.",
+    )
+    gop_cache: bool = Field(
+        True,
+        description="Send a joining viewer the current GOP (last keyframe and the frames "
+        "since) at once, so it shows the newest frame without waiting for a new keyframe "
+        "(on/off).",
     )
     max_viewers: int = Field(
         32, ge=1, le=1024, description="Most simultaneous TCP viewers; more are refused, count."
@@ -131,7 +138,7 @@ class VideoConfig(BaseModel):
         description="Kernel send buffer asked for each viewer socket (SO_SNDBUF); small, so a "
         "viewer that stops reading shows up in the queue limits quickly, bytes.",
     )
-    rtsp_url: Optional[str] = Field(
+    rtsp_url: str | None = Field(
         None,
         description="Also publish the stream to this RTSP server (e.g. "
         "rtsp://mediamtx:8554/telegrasp), pushed over TCP; None disables it.",
@@ -153,7 +160,7 @@ class VideoConfig(BaseModel):
 
     @field_validator("bind")
     @classmethod
-    def _check_bind(cls, value: Optional[str]) -> Optional[str]:
+    def _check_bind(cls, value: str | None) -> str | None:
         if value:
             parse_host_port(value)
         return value
@@ -167,7 +174,7 @@ class VideoConfig(BaseModel):
 
     @field_validator("rtsp_url")
     @classmethod
-    def _check_rtsp(cls, value: Optional[str]) -> Optional[str]:
+    def _check_rtsp(cls, value: str | None) -> str | None:
         if value is not None and not value.startswith(("rtsp://", "rtsps://")):
             raise ValueError(f"{value!r} is not an rtsp:// or rtsps:// URL")
         return value
@@ -176,7 +183,7 @@ class VideoConfig(BaseModel):
         """The ``x265-params`` string of DESIGN.md §2 with this config's keyint."""
         return X265_LOW_LATENCY.format(keyint=self.keyint)
 
-    def resolve_bind(self, command_bind: str) -> Optional[tuple[str, int]]:
+    def resolve_bind(self, command_bind: str) -> tuple[str, int] | None:
         """Where the TCP server listens, given the command server's ``HOST:PORT``.
 
         Returns ``None`` when the TCP server is disabled (``bind == ""``).

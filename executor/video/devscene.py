@@ -15,7 +15,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass
-from typing import Callable, Optional
+from typing import Callable
 
 import pybullet as p
 
@@ -37,8 +37,13 @@ class _Periodic:
     due: float
 
 
-def _box(cid: int, half: tuple[float, float, float], pos: tuple[float, float, float],
-         rgba: tuple[float, float, float, float], mass: float = 0.0) -> int:
+def _box(
+    cid: int,
+    half: tuple[float, float, float],
+    pos: tuple[float, float, float],
+    rgba: tuple[float, float, float, float],
+    mass: float = 0.0,
+) -> int:
     col = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=cid)
     vis = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=rgba, physicsClientId=cid)
     return p.createMultiBody(mass, col, vis, basePosition=pos, physicsClientId=cid)
@@ -67,8 +72,12 @@ class DevScene:
         cid = self.client_id
         p.setGravity(0, 0, -9.81, physicsClientId=cid)
         plane = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=cid)
-        floor = p.createVisualShape(p.GEOM_BOX, halfExtents=[3, 3, 0.001],
-                                    rgbaColor=[0.55, 0.57, 0.6, 1], physicsClientId=cid)
+        floor = p.createVisualShape(
+            p.GEOM_BOX,
+            halfExtents=[3, 3, 0.001],
+            rgbaColor=[0.55, 0.57, 0.6, 1],
+            physicsClientId=cid,
+        )
         p.createMultiBody(0, plane, floor, basePosition=(0, 0, FLOOR_Z), physicsClientId=cid)
         hx, hy = TABLE_SIZE[0] / 2, TABLE_SIZE[1] / 2
         _box(cid, (hx, hy, 0.02), (0, 0, -0.02), (0.62, 0.45, 0.30, 1))
@@ -78,43 +87,63 @@ class DevScene:
                 _box(cid, (0.025, 0.025, leg_h), (dx, dy, FLOOR_Z + leg_h), (0.35, 0.25, 0.18, 1))
         # Objects: a cube, a "cup" (cylinder) and a ball, where the demo scenario has them.
         _box(cid, (0.025, 0.025, 0.025), (0.0, 0.0, 0.025), (0.85, 0.2, 0.2, 1))
-        cup_c = p.createCollisionShape(p.GEOM_CYLINDER, radius=0.038, height=0.095,
-                                       physicsClientId=cid)
-        cup_v = p.createVisualShape(p.GEOM_CYLINDER, radius=0.038, length=0.095,
-                                    rgbaColor=[0.95, 0.93, 0.85, 1], physicsClientId=cid)
-        p.createMultiBody(0, cup_c, cup_v, basePosition=(-0.1, -0.1, 0.0475),
-                          physicsClientId=cid)
+        cup_c = p.createCollisionShape(
+            p.GEOM_CYLINDER, radius=0.038, height=0.095, physicsClientId=cid
+        )
+        cup_v = p.createVisualShape(
+            p.GEOM_CYLINDER,
+            radius=0.038,
+            length=0.095,
+            rgbaColor=[0.95, 0.93, 0.85, 1],
+            physicsClientId=cid,
+        )
+        p.createMultiBody(0, cup_c, cup_v, basePosition=(-0.1, -0.1, 0.0475), physicsClientId=cid)
         ball_c = p.createCollisionShape(p.GEOM_SPHERE, radius=0.037, physicsClientId=cid)
-        ball_v = p.createVisualShape(p.GEOM_SPHERE, radius=0.037, rgbaColor=[0.8, 0.1, 0.1, 1],
-                                     physicsClientId=cid)
-        p.createMultiBody(0, ball_c, ball_v, basePosition=(0.0, 0.1, 0.037),
-                          physicsClientId=cid)
+        ball_v = p.createVisualShape(
+            p.GEOM_SPHERE, radius=0.037, rgbaColor=[0.8, 0.1, 0.1, 1], physicsClientId=cid
+        )
+        p.createMultiBody(0, ball_c, ball_v, basePosition=(0.0, 0.1, 0.037), physicsClientId=cid)
         # Three open boxes.
-        for bx, by, colour in ((0.2, 0.2, (0.85, 0.75, 0.3, 1)), (0.2, -0.2, (0.3, 0.6, 0.85, 1)),
-                               (-0.1, 0.2, (0.4, 0.8, 0.4, 1))):
+        for bx, by, colour in (
+            (0.2, 0.2, (0.85, 0.75, 0.3, 1)),
+            (0.2, -0.2, (0.3, 0.6, 0.85, 1)),
+            (-0.1, 0.2, (0.4, 0.8, 0.4, 1)),
+        ):
             _box(cid, (0.085, 0.085, 0.003), (bx, by, 0.003), colour)
-            for sx, sy, ex, ey in ((0.082, 0, 0.003, 0.085), (-0.082, 0, 0.003, 0.085),
-                                   (0, 0.082, 0.085, 0.003), (0, -0.082, 0.085, 0.003)):
+            for sx, sy, ex, ey in (
+                (0.082, 0, 0.003, 0.085),
+                (-0.082, 0, 0.003, 0.085),
+                (0, 0.082, 0.085, 0.003),
+                (0, -0.082, 0.085, 0.003),
+            ):
                 _box(cid, (ex, ey, 0.03), (bx + sx, by + sy, 0.03), colour)
         # Gripper stand-in (kinematic, no collision) and its laser dot.
-        g_vis = p.createVisualShape(p.GEOM_CYLINDER, radius=0.03, length=0.08,
-                                    rgbaColor=[0.25, 0.25, 0.28, 1], physicsClientId=cid)
-        self.gripper = p.createMultiBody(0, -1, g_vis, basePosition=(0, 0, GRIPPER_HEIGHT),
-                                         physicsClientId=cid)
-        d_vis = p.createVisualShape(p.GEOM_SPHERE, radius=0.006,
-                                    rgbaColor=[1, 0.05, 0.05, 1], physicsClientId=cid)
-        self.dot = p.createMultiBody(0, -1, d_vis, basePosition=(0, 0, 0.001),
-                                     physicsClientId=cid)
+        g_vis = p.createVisualShape(
+            p.GEOM_CYLINDER,
+            radius=0.03,
+            length=0.08,
+            rgbaColor=[0.25, 0.25, 0.28, 1],
+            physicsClientId=cid,
+        )
+        self.gripper = p.createMultiBody(
+            0, -1, g_vis, basePosition=(0, 0, GRIPPER_HEIGHT), physicsClientId=cid
+        )
+        d_vis = p.createVisualShape(
+            p.GEOM_SPHERE, radius=0.006, rgbaColor=[1, 0.05, 0.05, 1], physicsClientId=cid
+        )
+        self.dot = p.createMultiBody(0, -1, d_vis, basePosition=(0, 0, 0.001), physicsClientId=cid)
 
     def animate(self, sim_time: float) -> None:
         """Move the gripper stand-in on a slow circle and its laser dot beneath it."""
         x = 0.15 * math.cos(0.8 * sim_time)
         y = 0.15 * math.sin(0.8 * sim_time)
         cid = self.client_id
-        p.resetBasePositionAndOrientation(self.gripper, (x, y, GRIPPER_HEIGHT),
-                                          (0, 0, 0, 1), physicsClientId=cid)
-        p.resetBasePositionAndOrientation(self.dot, (x, y, 0.001), (0, 0, 0, 1),
-                                          physicsClientId=cid)
+        p.resetBasePositionAndOrientation(
+            self.gripper, (x, y, GRIPPER_HEIGHT), (0, 0, 0, 1), physicsClientId=cid
+        )
+        p.resetBasePositionAndOrientation(
+            self.dot, (x, y, 0.001), (0, 0, 0, 1), physicsClientId=cid
+        )
 
     def close(self) -> None:
         """Disconnect the client."""
@@ -155,10 +184,10 @@ class DevSimulation:
     def __init__(self, hz: float = 240.0, egl: bool = True) -> None:
         self.egl = egl
         self.dt = 1.0 / hz
-        self.scene: Optional[DevScene] = None
+        self.scene: DevScene | None = None
         self._hooks: list[_Periodic] = []
         self._stop = threading.Event()
-        self._thread: Optional[threading.Thread] = None
+        self._thread: threading.Thread | None = None
         self.sim_time = 0.0
         self._steps = 0
         self._wall0 = 0.0

@@ -26,7 +26,7 @@ import time
 from collections import deque
 from dataclasses import dataclass
 from fractions import Fraction
-from typing import Callable, Optional, Protocol, Sequence
+from typing import Callable, Protocol, Sequence
 
 import av
 import numpy as np
@@ -107,7 +107,7 @@ class HevcTsEncoder:
     Not thread-safe: one thread calls :meth:`encode` (the :class:`EncoderThread`).
     """
 
-    def __init__(self, config: VideoConfig, stream_id: Optional[int] = None) -> None:
+    def __init__(self, config: VideoConfig, stream_id: int | None = None) -> None:
         self.config = config
         self.stream_id = random.getrandbits(32) if stream_id is None else stream_id
         self._sink = _Collector()
@@ -135,7 +135,7 @@ class HevcTsEncoder:
         self._last_pts = -1
 
     @property
-    def stream(self) -> "av.video.stream.VideoStream":
+    def stream(self) -> av.video.stream.VideoStream:
         """The PyAV output stream (a template for other outputs, e.g. RTSP)."""
         return self._stream
 
@@ -171,7 +171,7 @@ class HevcTsEncoder:
             out.append(self._mux(packet, t0))
         return out
 
-    def _mux(self, packet: "av.Packet", t0: float) -> EncodedFrame:
+    def _mux(self, packet: av.Packet, t0: float) -> EncodedFrame:
         pts = int(packet.pts)
         capture_time = pts / PTS_HZ
         key = bool(packet.is_keyframe)
@@ -268,8 +268,8 @@ class EncoderStats:
     repeated_for_join: int
     errors: int
     bytes_out: int
-    encode_ms_p50: Optional[float]
-    encode_ms_p95: Optional[float]
+    encode_ms_p50: float | None
+    encode_ms_p95: float | None
 
 
 def _check_frame(rgb: np.ndarray, width: int, height: int) -> None:
@@ -308,7 +308,7 @@ class EncoderThread:
         self._factory = encoder_factory
         self._clock = clock
         self._cond = threading.Condition()
-        self._slot: Optional[tuple[np.ndarray, float]] = None
+        self._slot: tuple[np.ndarray, float] | None = None
         self._stop = False
         self._limiter = KeyframeLimiter(config.keyframe_min_interval_s)
         self._counts = dict.fromkeys(
@@ -326,9 +326,9 @@ class EncoderThread:
             0,
         )
         self._encode_ms: deque[float] = deque(maxlen=1000)
-        self._thread: Optional[threading.Thread] = None
-        self._encoder: Optional[HevcTsEncoder] = None
-        self.stream_id: Optional[int] = None
+        self._thread: threading.Thread | None = None
+        self._encoder: HevcTsEncoder | None = None
+        self.stream_id: int | None = None
 
     def add_sink(self, sink: FrameSink) -> None:
         """Add an output (before :meth:`start`)."""
@@ -374,7 +374,7 @@ class EncoderThread:
             self._slot = (frame, float(capture_time))
             self._cond.notify()
 
-    def template_stream(self) -> "av.video.stream.VideoStream":
+    def template_stream(self) -> av.video.stream.VideoStream:
         """The encoder's PyAV stream (codec parameters for other outputs); after start."""
         if self._encoder is None:
             raise RuntimeError("the encoder is not started")
@@ -420,7 +420,7 @@ class EncoderThread:
         self.stream_id = encoder.stream_id
         self._encoder = encoder
         ready.set()
-        last: Optional[tuple[np.ndarray, float]] = None
+        last: tuple[np.ndarray, float] | None = None
         try:
             while True:
                 with self._cond:
@@ -455,7 +455,9 @@ class EncoderThread:
                     frames = encoder.encode(rgb, capture_time, force_key=force)
                 except Exception:
                     # One bad frame must not end the stream; the next one is tried.
-                    log.exception("HEVC encoding failed for the frame captured at %.3f", capture_time)
+                    log.exception(
+                        "HEVC encoding failed for the frame captured at %.3f", capture_time
+                    )
                     with self._cond:
                         self._counts["errors"] += 1
                     continue
@@ -466,9 +468,12 @@ class EncoderThread:
                         self._encode_ms.append(ef.encode_s * 1e3)
                         if ef.key:
                             if force:
-                                log.info("video: keyframe forced (seq %d, %s, %.1f ms)", ef.seq,
-                                         "last frame again" if repeat else "new frame",
-                                         ef.encode_s * 1e3)
+                                log.info(
+                                    "video: keyframe forced (seq %d, %s, %.1f ms)",
+                                    ef.seq,
+                                    "last frame again" if repeat else "new frame",
+                                    ef.encode_s * 1e3,
+                                )
                             self._counts["keyframes"] += 1
                             self._counts["forced_keyframes"] += int(force)
                             self._limiter.keyframe_sent(now, forced=force)
@@ -480,7 +485,7 @@ class EncoderThread:
         finally:
             encoder.close()
 
-    def _wait_timeout(self) -> Optional[float]:
+    def _wait_timeout(self) -> float | None:
         """How long to sleep when idle: until a rate-limited keyframe request is due."""
         if not self._limiter.pending:
             return None

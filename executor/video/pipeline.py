@@ -23,7 +23,7 @@ import logging
 import threading
 import time
 from collections import deque
-from typing import Any, Callable, Optional, Protocol
+from typing import Any, Callable, Protocol
 
 import numpy as np
 
@@ -45,7 +45,7 @@ class PeriodicHost(Protocol):
         ...
 
 
-def _pct(values: "deque[float]") -> Optional[dict[str, float]]:
+def _pct(values: deque[float]) -> dict[str, float] | None:
     if not values:
         return None
     arr = np.fromiter(values, float)
@@ -58,12 +58,12 @@ class _InProcess:
     def __init__(
         self,
         video: VideoConfig,
-        bind: Optional[tuple[str, int]],
+        bind: tuple[str, int] | None,
         encoder_factory: Callable[[VideoConfig], HevcTsEncoder],
     ) -> None:
         self.encoder = EncoderThread(video, encoder_factory=encoder_factory)
-        self.server: Optional[TsServer] = None
-        self.rtsp: Optional[RtspPusher] = None
+        self.server: TsServer | None = None
+        self.rtsp: RtspPusher | None = None
         self.video = video
         if bind is not None:
             self.server = TsServer(video, bind[0], bind[1], on_join=self.encoder.request_keyframe)
@@ -133,7 +133,7 @@ class VideoPipeline:
         self,
         video: VideoConfig,
         camera: CameraConfig,
-        bind: Optional[tuple[str, int]],
+        bind: tuple[str, int] | None,
         wall_clock: Callable[[], float] = time.time,
         encoder_factory: Callable[[VideoConfig], HevcTsEncoder] = HevcTsEncoder,
     ) -> None:
@@ -147,7 +147,7 @@ class VideoPipeline:
             if video.encoder_process
             else _InProcess(video, bind, encoder_factory)
         )
-        self._camera: Optional[Camera] = None
+        self._camera: Camera | None = None
         self._render_ms: deque[float] = deque(maxlen=1000)
         self._rendered = 0
         self._skipped = 0
@@ -155,7 +155,7 @@ class VideoPipeline:
         self._lock = threading.Lock()
 
     @property
-    def address(self) -> Optional[tuple[str, int]]:
+    def address(self) -> tuple[str, int] | None:
         """Where the TCP server listens (the real port when bound to port 0), after start."""
         return self._backend.address
 

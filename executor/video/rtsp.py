@@ -25,7 +25,7 @@ import subprocess
 import threading
 from collections import deque
 from dataclasses import dataclass
-from typing import Callable, Optional
+from typing import Callable
 
 from executor.video.config import VideoConfig
 from executor.video.encoder import EncodedFrame
@@ -55,7 +55,7 @@ class RtspStats:
     failures: int
     frames_sent: int
     frames_skipped: int
-    last_error: Optional[str]
+    last_error: str | None
 
 
 class RtspPusher:
@@ -69,9 +69,7 @@ class RtspPusher:
         Asks the encoder for a keyframe (a new ffmpeg must start at one).
     """
 
-    def __init__(
-        self, config: VideoConfig, on_need_key: Optional[Callable[[], None]] = None
-    ) -> None:
+    def __init__(self, config: VideoConfig, on_need_key: Callable[[], None] | None = None) -> None:
         if config.rtsp_url is None:
             raise ValueError("RtspPusher needs video.rtsp_url")
         ffmpeg = shutil.which(config.rtsp_ffmpeg)
@@ -87,10 +85,10 @@ class RtspPusher:
         self._queue: deque[EncodedFrame] = deque()
         self._cond = threading.Condition()
         self._stop = False
-        self._thread: Optional[threading.Thread] = None
-        self._proc: Optional[subprocess.Popen[bytes]] = None
+        self._thread: threading.Thread | None = None
+        self._proc: subprocess.Popen[bytes] | None = None
         self._counts = {"sessions": 0, "failures": 0, "frames_sent": 0, "frames_skipped": 0}
-        self._last_error: Optional[str] = None
+        self._last_error: str | None = None
 
     # -- FrameSink -------------------------------------------------------------------
 
@@ -145,7 +143,7 @@ class RtspPusher:
 
     # -- push thread -----------------------------------------------------------------
 
-    def _next(self) -> Optional[EncodedFrame]:
+    def _next(self) -> EncodedFrame | None:
         with self._cond:
             while not self._queue and not self._stop:
                 self._cond.wait()
@@ -170,7 +168,10 @@ class RtspPusher:
                 failures = self._counts["failures"]
             log.warning(
                 "video: RTSP push to %s stopped (%s); retrying in %g s (failure %d)",
-                self.url, error, self.config.rtsp_retry_s, failures,
+                self.url,
+                error,
+                self.config.rtsp_retry_s,
+                failures,
             )
             with self._cond:
                 self._cond.wait_for(lambda: self._stop, self.config.rtsp_retry_s)
@@ -192,7 +193,7 @@ class RtspPusher:
             self._counts["sessions"] += 1
         log.info("video: pushing to %s (ffmpeg pid %d)", self.url, proc.pid)
         assert proc.stdin is not None
-        frame: Optional[EncodedFrame] = first
+        frame: EncodedFrame | None = first
         why = "stopped"
         try:
             while frame is not None:
@@ -224,7 +225,7 @@ class RtspPusher:
         return f"{why}, exit code {code}" + (f": {detail}" if detail else "")
 
 
-def _read_errors(proc: "subprocess.Popen[bytes]", errors: list[str]) -> None:
+def _read_errors(proc: subprocess.Popen[bytes], errors: list[str]) -> None:
     """Log ffmpeg's error lines (and keep them for the failure message)."""
     assert proc.stderr is not None
     for raw in proc.stderr:

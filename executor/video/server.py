@@ -1,9 +1,13 @@
 """The MPEG-TS/TCP server: any number of viewers, none of them able to stall the encoder.
 
-:class:`Fanout` is the pure core: which viewer gets which bytes, when a viewer
-starts (at the next keyframe, whose TS chunk begins with PAT and PMT, so it is
-a clean start for any demuxer), and when one is dropped for falling behind
-(too many unsent bytes, or its oldest unsent frame too old).
+:class:`Fanout` is the pure core: which viewer gets which bytes, where a viewer
+starts, and when one is dropped for falling behind (too many unsent bytes, or
+its oldest unsent frame too old).  A joining viewer starts at a keyframe chunk
+(which begins with PAT and PMT, so it is a clean start for any demuxer): the
+server keeps the current GOP (the last keyframe and the frames since) and sends
+it to a new viewer at once, so the viewer can decode up to the newest frame
+within milliseconds instead of waiting for a keyframe to be encoded (a forced
+keyframe follows anyway, as DESIGN §2 asks).
 :class:`TsServer` is the socket shell: one I/O thread with a selector that
 accepts viewers, writes with non-blocking sockets, and reads (and discards)
 whatever viewers send, so garbage, silence and vanishing peers cost nothing.
@@ -20,7 +24,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Callable, Optional
+from typing import Callable
 
 from executor.video.config import VideoConfig
 from executor.video.encoder import EncodedFrame
@@ -63,10 +67,13 @@ class Fanout:
         A viewer whose oldest unsent chunk was published longer ago is dropped, s.
     """
 
-    def __init__(self, max_queue_bytes: int, max_lag_s: float) -> None:
+    def __init__(self, max_queue_bytes: int, max_lag_s: float, gop_cache: bool = True) -> None:
         self.max_queue_bytes = max_queue_bytes
         self.max_lag_s = max_lag_s
+        self.gop_cache = gop_cache
         self._viewers: dict[int, _Viewer] = {}
+        self._gop: list[bytes] = []  # the last keyframe chunk and the chunks since
+        self._gop_bytes = 0
 
     def __len__(self) -> int:
         return len(self._viewers)
@@ -75,10 +82,18 @@ class Fanout:
         return viewer in self._viewers
 
     def add(self, viewer: int, name: str, now: float) -> None:
-        """A viewer connected; it waits for the next keyframe."""
-        self._viewers[viewer] = _Viewer(name, now)
+        """A viewer connected: it gets the current GOP at once, or waits for a keyframe."""
+        v = _Viewer(name, now)
+        self._viewers[viewer] = v
+        # Only a GOP that fits comfortably in the viewer's queue is replayed.
+        if self._gop and self._gop_bytes <= self.max_queue_bytes // 2:
+            v.live = True
+            for chunk in self._gop:
+                v.queue.append((memoryview(chunk), now))
+                v.queued_bytes += len(chunk)
+                v.frames += 1
 
-    def remove(self, viewer: int) -> Optional[_Viewer]:
+    def remove(self, viewer: int) -> _Viewer | None:
         """Forget a viewer (closed or dropped); returns its state."""
         return self._viewers.pop(viewer, None)
 
@@ -88,6 +103,12 @@ class Fanout:
         A waiting viewer goes live at a keyframe.  Returns the viewers that
         have fallen too far behind; the caller closes and removes them.
         """
+        if self.gop_cache:
+            if key:
+                self._gop, self._gop_bytes = [chunk], len(chunk)
+            elif self._gop:
+                self._gop.append(chunk)
+                self._gop_bytes += len(chunk)
         view = memoryview(chunk)
         drops: list[Drop] = []
         for vid, v in self._viewers.items():
@@ -102,14 +123,14 @@ class Fanout:
                 drops.append(Drop(vid, reason))
         return drops
 
-    def _behind(self, v: _Viewer, now: float) -> Optional[str]:
+    def _behind(self, v: _Viewer, now: float) -> str | None:
         if v.queued_bytes > self.max_queue_bytes:
             return f"{v.queued_bytes} bytes unsent (limit {self.max_queue_bytes})"
         if v.queue and now - v.queue[0][1] > self.max_lag_s:
             return f"{now - v.queue[0][1]:.2f} s behind (limit {self.max_lag_s:g} s)"
         return None
 
-    def pending(self, viewer: int) -> Optional[memoryview]:
+    def pending(self, viewer: int) -> memoryview | None:
         """The next bytes to send to ``viewer``, or None when it is up to date."""
         v = self._viewers[viewer]
         return v.queue[0][0] if v.queue else None
@@ -169,7 +190,7 @@ class TsServer:
         config: VideoConfig,
         host: str,
         port: int,
-        on_join: Optional[Callable[[], None]] = None,
+        on_join: Callable[[], None] | None = None,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.config = config
@@ -196,7 +217,9 @@ class TsServer:
         self._listener.listen(16)
         self._listener.setblocking(False)
         self.address: tuple[str, int] = self._listener.getsockname()[:2]
-        self._fanout = Fanout(config.viewer_queue_bytes, config.viewer_max_lag_s)
+        self._fanout = Fanout(
+            config.viewer_queue_bytes, config.viewer_max_lag_s, gop_cache=config.gop_cache
+        )
         self._socks: dict[int, socket.socket] = {}
         self._inbox: deque[tuple[bytes, bool]] = deque()
         self._lock = threading.Lock()
@@ -207,10 +230,18 @@ class TsServer:
         self._stop = False
         self._sel = selectors.DefaultSelector()
         self._counts = dict.fromkeys(
-            ("accepted", "refused", "dropped_slow", "closed_by_peer", "garbage_bytes", "bytes_sent"), 0
+            (
+                "accepted",
+                "refused",
+                "dropped_slow",
+                "closed_by_peer",
+                "garbage_bytes",
+                "bytes_sent",
+            ),
+            0,
         )
         self._n_viewers = 0
-        self._thread: Optional[threading.Thread] = None
+        self._thread: threading.Thread | None = None
 
     # -- encoder side (any thread) -------------------------------------------------
 
@@ -300,9 +331,11 @@ class TsServer:
             except OSError as exc:  # e.g. EMFILE: keep serving those we have
                 log.warning("video: accept failed: %s", exc)
                 return
-            name = "%s:%d" % addr[:2]
+            name = f"{addr[0]}:{addr[1]}"
             if len(self._fanout) >= self.config.max_viewers:
-                log.warning("video: refusing viewer %s: %d viewers already", name, len(self._fanout))
+                log.warning(
+                    "video: refusing viewer %s: %d viewers already", name, len(self._fanout)
+                )
                 self._counts["refused"] += 1
                 sock.close()
                 continue
@@ -316,6 +349,7 @@ class TsServer:
             self._sel.register(sock, selectors.EVENT_READ, "viewer")
             self._counts["accepted"] += 1
             log.info("video: viewer %s connected (%d now)", name, self._n_viewers)
+            self._flush(fd)  # the cached GOP, if any
             if self._on_join is not None:
                 self._on_join()
 
@@ -358,7 +392,9 @@ class TsServer:
                 break
             except OSError as exc:
                 gone = exc.errno in (errno.EPIPE, errno.ECONNRESET)
-                self._close_viewer(fd, "closed by viewer" if gone else f"send error: {exc.strerror}")
+                self._close_viewer(
+                    fd, "closed by viewer" if gone else f"send error: {exc.strerror}"
+                )
                 self._counts["closed_by_peer"] += 1
                 return
             self._fanout.sent(fd, n)
@@ -371,7 +407,7 @@ class TsServer:
             self._counts["dropped_slow"] += 1
             self._close_viewer(drop.viewer, f"dropped, too slow: {drop.reason}")
 
-    def _close_viewer(self, fd: int, reason: Optional[str]) -> None:
+    def _close_viewer(self, fd: int, reason: str | None) -> None:
         sock = self._socks.pop(fd, None)
         state = self._fanout.remove(fd)
         self._n_viewers = len(self._fanout)

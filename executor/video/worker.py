@@ -21,9 +21,8 @@ from __future__ import annotations
 import logging
 import multiprocessing as mp
 import threading
-import time
 from multiprocessing import shared_memory
-from typing import Any, Callable, Optional
+from typing import Any, Callable
 
 import numpy as np
 
@@ -38,7 +37,9 @@ SLOTS = 3
 _HEADER = 16  # u64 generation, f64 capture time
 
 
-def _slot_views(buf: memoryview, size: int, width: int, height: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+def _slot_views(
+    buf: memoryview, size: int, width: int, height: int
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """(generation (1,) u64, capture time (1,) f64, frame (H, W, 3) u8) views per slot."""
     views = []
     for k in range(SLOTS):
@@ -52,7 +53,7 @@ def _slot_views(buf: memoryview, size: int, width: int, height: int) -> list[tup
 
 def _child(
     config: VideoConfig,
-    bind: Optional[tuple[str, int]],
+    bind: tuple[str, int] | None,
     shm_name: str,
     frames_conn: Any,
     control_conn: Any,
@@ -86,15 +87,17 @@ def _child(
         encoder.close()
         if server is not None:
             server.close()
-        del views
+        views.clear()
         shm.close()
         return
     control_conn.send(("ready", None if server is None else server.address))
     stop = threading.Event()
 
     def watching() -> bool:
-        return config.encode_when_idle or rtsp is not None or (
-            server is not None and server.wants_frames()
+        return (
+            config.encode_when_idle
+            or rtsp is not None
+            or (server is not None and server.wants_frames())
         )
 
     def read_frames() -> None:
@@ -127,8 +130,11 @@ def _child(
                 # stop and free the port for a restarted executor.
                 break
             if cmd == "stats":
-                out: dict[str, Any] = {"encoder": encoder.stats().__dict__, "torn_frames": torn,
-                                       "encode_samples_ms": encoder.encode_samples_ms()}
+                out: dict[str, Any] = {
+                    "encoder": encoder.stats().__dict__,
+                    "torn_frames": torn,
+                    "encode_samples_ms": encoder.encode_samples_ms(),
+                }
                 if server is not None:
                     out["server"] = server.stats().__dict__
                 if rtsp is not None:
@@ -144,7 +150,7 @@ def _child(
         encoder.close()
         if server is not None:
             server.close()
-        del views  # the numpy views must go before the buffer can be closed
+        views.clear()  # the numpy views must go before the buffer can be closed
         shm.close()
         try:
             control_conn.send(("stopped",))
@@ -169,25 +175,25 @@ class EncoderProcess:
     def __init__(
         self,
         config: VideoConfig,
-        bind: Optional[tuple[str, int]],
+        bind: tuple[str, int] | None,
         encoder_factory: Callable[[VideoConfig], HevcTsEncoder] = HevcTsEncoder,
     ) -> None:
         self.config = config
         self._bind = bind
         self._factory = encoder_factory
         self._size = _HEADER + config.width * config.height * 3
-        self._shm: Optional[shared_memory.SharedMemory] = None
+        self._shm: shared_memory.SharedMemory | None = None
         self._views: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         self._gens = [0] * SLOTS
         self._next = 0
-        self._proc: Optional[Any] = None
+        self._proc: Any | None = None
         self._frames: Any = None
         self._control: Any = None
         self._wants: Any = None
         self._lock = threading.Lock()
         self._submitted = 0
         self._lost_child = False
-        self.address: Optional[tuple[str, int]] = None
+        self.address: tuple[str, int] | None = None
 
     def start(self, timeout: float = 60.0) -> None:
         """Spawn the child and wait until it serves."""
@@ -199,9 +205,18 @@ class EncoderProcess:
         self._wants = ctx.Value("i", 0, lock=False)
         self._proc = ctx.Process(
             target=_child,
-            args=(self.config, self._bind, self._shm.name, frames_r, control_child,
-                  self._wants, self._factory, logging.getLogger().getEffectiveLevel()),
-            name="video-encoder", daemon=True,
+            args=(
+                self.config,
+                self._bind,
+                self._shm.name,
+                frames_r,
+                control_child,
+                self._wants,
+                self._factory,
+                logging.getLogger().getEffectiveLevel(),
+            ),
+            name="video-encoder",
+            daemon=True,
         )
         try:
             self._proc.start()
@@ -235,8 +250,10 @@ class EncoderProcess:
             if self._proc is None or not self._proc.is_alive():
                 if not self._lost_child and self._proc is not None:
                     self._lost_child = True
-                    log.error("video: the encoder process died (exit code %s); no video",
-                              self._proc.exitcode)
+                    log.error(
+                        "video: the encoder process died (exit code %s); no video",
+                        self._proc.exitcode,
+                    )
                 return
             slot = self._next
             self._next = (slot + 1) % SLOTS
