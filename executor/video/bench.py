@@ -1,8 +1,10 @@
 """``telegrasp bench video``: executor and commander as two processes on loopback.
 
-The executor process renders a PyBullet scene (the robot scene of
-``executor.robot`` when it is importable, else :mod:`executor.video.devscene`)
-on a real-time physics thread, encodes and serves it; the commander process
+The executor process renders a PyBullet scene (the robot of
+``executor.robot.pybullet_robot.PyBulletRobot`` with its scenario when it is
+importable, else :mod:`executor.video.devscene`) on its real-time physics
+thread, encodes and serves it (the encoder in its own process, as in
+operation); the commander process
 runs a :class:`~commander.video.receiver.VideoReceiver` (see
 :mod:`commander.video.probe`).  The benchmark then
 
@@ -71,7 +73,7 @@ class RecordingEncoder(HevcTsEncoder):
 
 
 class _SceneRunner:
-    """Builds a scene on its own physics thread and steps it in real time.
+    """Builds the development scene on its own physics thread and steps it in real time.
 
     The scene is built on the thread that renders because PyBullet's EGL
     context belongs to the thread that loaded the plugin.
@@ -102,35 +104,16 @@ class _SceneRunner:
             self._hooks.append((hz, fn))
 
     def _build(self) -> tuple[Any, Callable[[], None], float]:
-        if self.scene == "robot":
-            from executor.robot.config import RobotConfig
-            from executor.robot.sim import Simulation
-
-            sim = Simulation(RobotConfig(render=True))
-            return sim, lambda: sim.step(1), sim.config.dt
         from executor.video.devscene import DevSimulation
 
         dev = DevSimulation()
         dev.build()
         return dev, dev.step, dev.dt
 
-    def _compare_renders(self, client_id: int) -> None:
-        from executor.video.camera import Camera
-        from executor.video.config import CameraConfig
-
-        for w, h in self._render_sizes:
-            cam = Camera(client_id, CameraConfig(render_width=w, render_height=h))
-            times = []
-            for _ in range(25):
-                t0 = time.perf_counter()
-                cam.render()
-                times.append((time.perf_counter() - t0) * 1e3)
-            self.render_compare_ms[f"{w}x{h}"] = round(float(np.median(times[5:])), 2)
-
     def _run(self) -> None:
         try:
             sim, step, dt = self._build()
-            self._compare_renders(sim.client_id)
+            self.render_compare_ms = _compare_renders(sim.client_id, self._render_sizes)
         except BaseException as exc:
             self._error = exc
             self._ready.set()
@@ -161,6 +144,51 @@ class _SceneRunner:
         self._thread.join()
 
 
+def _compare_renders(client_id: int, sizes: list[tuple[int, int]]) -> dict[str, float]:
+    """Median render time per size on ``client_id``, ms (call on the rendering thread)."""
+    from executor.video.camera import Camera
+    from executor.video.config import CameraConfig
+
+    out = {}
+    for w, h in sizes:
+        cam = Camera(client_id, CameraConfig(render_width=w, render_height=h))
+        times = []
+        for _ in range(25):
+            t0 = time.perf_counter()
+            cam.render()
+            times.append((time.perf_counter() - t0) * 1e3)
+        out[f"{w}x{h}"] = round(float(np.median(times[5:])), 2)
+    return out
+
+
+class _RobotHost:
+    """The robot's own real-time shell (``executor.robot.pybullet_robot.PyBulletRobot``)."""
+
+    def __init__(self, sizes: list[tuple[int, int]]) -> None:
+        self._sizes = sizes
+        self.render_compare_ms: dict[str, float] = {}
+
+    def start(self) -> None:
+        from executor.robot.config import RobotConfig
+        from executor.robot.pybullet_robot import PyBulletRobot
+
+        self.robot = PyBulletRobot(RobotConfig(render=True))
+        self._t0 = time.monotonic()
+        self.render_compare_ms = self.robot.call(  # type: ignore[assignment]
+            lambda sim: _compare_renders(sim.client_id, self._sizes), 60.0
+        )
+
+    def add_periodic(self, hz: float, fn: Callable[[int, float], None]) -> None:
+        self.robot.add_periodic(hz, fn)
+
+    @property
+    def sim_time(self) -> float:
+        return self.robot.sim_time
+
+    def close(self) -> None:
+        self.robot.close()
+
+
 def executor_main(
     conn: Any, thumbs: Any, port: int, scene: str, render: tuple[int, int], log_level: int
 ) -> None:
@@ -172,7 +200,7 @@ def executor_main(
     from executor.video.pipeline import VideoPipeline
 
     sizes = sorted({(640, 480), (320, 240), render}, reverse=True)
-    runner = _SceneRunner(scene, sizes)
+    runner: Any = _RobotHost(sizes) if scene == "robot" else _SceneRunner(scene, sizes)
     runner.start()
     pipe = VideoPipeline(
         VideoConfig(),
@@ -184,18 +212,21 @@ def executor_main(
     t_listen = time.time()
     pipe.attach(runner)
     conn.send(("ready", pipe.address[1], t_listen, runner.render_compare_ms))
+    mark = (runner.sim_time, time.monotonic())
     try:
         while True:
             cmd = conn.recv()
-            if cmd == "report":
+            if cmd == "mark":
+                mark = (runner.sim_time, time.monotonic())
+                conn.send(("mark",))
+            elif cmd == "report":
                 stats = pipe.stats()
+                sim_dt = runner.sim_time - mark[0]
+                wall_dt = time.monotonic() - mark[1]
                 stats["physics"] = {
-                    "sim_time_s": round(runner.sim_time, 3),
-                    "wall_s": round(runner.wall, 3),
-                    "realtime_factor": round(runner.sim_time / runner.wall, 4)
-                    if runner.wall
-                    else None,
-                    "max_lag_s": round(runner.max_lag, 4),
+                    "sim_s": round(sim_dt, 3),
+                    "wall_s": round(wall_dt, 3),
+                    "realtime_factor": round(sim_dt / wall_dt, 4) if wall_dt > 0 else None,
                 }
                 stats["render_samples_ms"] = pipe.render_samples_ms()
                 stats["encode_samples_ms"] = pipe.encode_samples_ms()
@@ -270,7 +301,7 @@ class _Cpu:
 def default_scene() -> str:
     """``robot`` when the robot simulation is importable, else ``dev``."""
     try:
-        import executor.robot.sim  # noqa: F401
+        import executor.robot.pybullet_robot  # noqa: F401
     except Exception:
         return "dev"
     return "robot"
@@ -308,6 +339,7 @@ def run_bench(
     progress(f"executor serving on 127.0.0.1:{port}; starting commander")
     cm = _Proc(ctx, probe.run, "127.0.0.1", port, log_level)
     cm.expect(60)
+    ex.ask("mark")
     ex_cpu, cm_cpu = _Cpu(ex.proc.pid), _Cpu(cm.proc.pid)
     t_start = time.monotonic()
     n = 0
@@ -347,6 +379,7 @@ def run_bench(
     ex.proc.join()
     ex2 = _Proc(ctx, executor_main, thumbs_q, port, scene, render, log_level)
     _, port2, t_listen, _ = ex2.expect(120)
+    ex2.ask("mark")
     if port2 != port:
         raise RuntimeError(f"the restarted executor got port {port2}, not {port}")
     end = time.monotonic() + 30
@@ -435,12 +468,10 @@ def _summarise(
         )
         mads.append(mad)
         corrupt += mad > CORRUPT_MAD
-    # Frames lost in transit: sequence gaps within each stream among shown frames,
-    # except the tail of the killed executor (those died with it).
-    lost = 0
-    for sid in streams:
-        seqs = sorted(r[1] for r in records if r[0] == sid)
-        lost += sum(b - a - 1 for a, b in zip(seqs, seqs[1:], strict=False) if b - a > 1)
+    # Frames lost in transit: the receiver's count of sequence gaps among the access
+    # units it received (a frame decoded but superseded before it was shown, while
+    # catching up, is not lost: it is in "frames_superseded").
+    lost = int(rx_stats["lost"])
     encoded_first = sorted(s for (sid, s) in source if sid == first_sid)
     shown_first = {r[1] for r in records if r[0] == first_sid}
     lost_at_restart = sum(1 for s in encoded_first if s > max(shown_first, default=-1))
@@ -472,6 +503,7 @@ def _summarise(
         "restart_outage_ms": round(outage_ms, 2) if outage_ms is not None else None,
         "frames_lost": lost,
         "frames_lost_at_restart": lost_at_restart,
+        "frames_superseded": rx_stats["dropped"],
         "frames_dropped_encoder_busy": enc["dropped_busy"],
         "frames_encoded": enc["encoded"],
         "corrupt_frames_shown": int(corrupt),
