@@ -24,6 +24,7 @@ real time with the same result.  Units are volts.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -134,6 +135,8 @@ class VirtualSubject:
         self.n_channels = len(preset.ch_names)
         # one stream per process, each drawn sample-major, so the EEG is the same whatever
         # the chunking
+        # the GUI presents frames from its thread while a source thread generates EEG
+        self._lock = threading.Lock()
         self._rng = np.random.default_rng([seed, 1])
         self._rng_ap = np.random.default_rng([seed, 2])
         self._rng_al = np.random.default_rng([seed, 3])
@@ -190,18 +193,23 @@ class VirtualSubject:
         if luminance.shape != (t_flips.size, self.n_blocks):
             raise ValueError(f"luminance must be ({t_flips.size}, {self.n_blocks}), got "
                              f"{luminance.shape}")
-        if t_flips.size and self._ft.size and t_flips[0] < self._ft[-1]:
-            raise ValueError(f"frame at {t_flips[0]} s is before the last one at "
-                             f"{self._ft[-1]} s")
-        self._ft = np.concatenate([self._ft, t_flips])
-        self._fl = np.concatenate([self._fl, np.clip(luminance, 0.0, 1.0)])
+        with self._lock:
+            if t_flips.size and self._ft.size and t_flips[0] < self._ft[-1]:
+                raise ValueError(f"frame at {t_flips[0]} s is before the last one at "
+                                 f"{self._ft[-1]} s")
+            self._ft = np.concatenate([self._ft, t_flips])
+            self._fl = np.concatenate([self._fl, np.clip(luminance, 0.0, 1.0)])
 
     def look_at(self, block: int | None, now: float) -> None:
         """From ``now`` on, attend ``block`` (None: no block, e.g. looking at the video)."""
         if block is not None and not 0 <= block < self.n_blocks:
             raise ValueError(f"block {block} is not 0..{self.n_blocks - 1}")
-        self._gt.append(float(now))
-        self._gb.append(-1 if block is None else int(block))
+        with self._lock:
+            self._append_gaze(float(now), -1 if block is None else int(block))
+
+    def _append_gaze(self, now: float, block: int) -> None:
+        self._gt.append(now)
+        self._gb.append(block)
         self._gg.append(10 ** (self._rng_att.normal(0.0, self.pop.trial_gain_sd_db) / 20))
 
     # -- EEG ------------------------------------------------------------------------------
@@ -218,6 +226,10 @@ class VirtualSubject:
         data : (n_channels, n) float64 volts
         timestamps : (n,) float64 seconds
         """
+        with self._lock:
+            return self._generate(until)
+
+    def _generate(self, until: float) -> tuple[np.ndarray, np.ndarray]:
         n_end = int(np.floor((until - self.t0) * self.rate + 1e-9)) + 1
         n = max(0, n_end - self._n_next)
         idx = self._n_next + np.arange(n)
