@@ -292,6 +292,24 @@ def test_damage_freezes_until_the_next_keyframe() -> None:
     assert st.skipped_waiting_key >= 6 and (st.damaged + st.gaps) >= 1
 
 
+def test_garbage_before_the_stream_is_skipped() -> None:
+    """Whatever answers on the port first (junk, another protocol), the TS is found in it."""
+    frames = encode_stream(8)
+    rng = np.random.default_rng(3)
+    junk = [b"HTTP/1.1 400 Bad Request\r\n\r\n", rng.integers(0, 256, 5000, np.uint8).tobytes()]
+    port, t = serve_once(junk + [f.ts for f in frames])
+    rx = receiver(port, VideoReceiverConfig(reconnect_s=5.0))
+    shown: list[DecodedFrame] = []
+    rx.add_listener(shown.append)
+    try:
+        assert wait_for(lambda: len(shown) >= 8, 5.0)
+    finally:
+        rx.close()
+        t.join()
+    assert [f.seq for f in shown] == list(range(8))
+    assert rx.stats().decode_errors == 0
+
+
 def test_bad_viewers_do_not_disturb_a_good_one(caplog: pytest.LogCaptureFixture) -> None:
     caplog.set_level(logging.INFO, logger="executor.video.server")
     ex = Executor(VideoConfig(viewer_queue_bytes=64 * 1024, viewer_sndbuf_bytes=4096))

@@ -6,6 +6,7 @@ import multiprocessing as mp
 import os
 import signal
 import socket
+import threading
 import time
 
 import numpy as np
@@ -130,3 +131,37 @@ def test_join_reencodes_the_last_frame_as_a_keyframe_at_once() -> None:
         assert len(got) == 3  # nothing more without a request or a frame
     finally:
         enc.close()
+
+
+def test_a_dead_encoder_process_is_replaced_on_the_same_port() -> None:
+    proc = EncoderProcess(VideoConfig(), ("127.0.0.1", 0))
+    proc.start()
+    port = proc.address[1]
+    rx = VideoReceiver(VideoReceiverConfig(reconnect_s=0.05), ("127.0.0.1", port))
+    shown: list[DecodedFrame] = []
+    rx.add_listener(shown.append)
+    rx.start()
+    stop = threading.Event()
+
+    def feed() -> None:  # the physics thread's part: keeps submitting regardless
+        i = 0
+        while not stop.wait(1 / 30):
+            proc.submit(frame(i), time.time())
+            i += 1
+
+    feeder = threading.Thread(target=feed, name="video-test-feeder")
+    feeder.start()
+    try:
+        assert wait_for(lambda: len(shown) >= 5, 10.0)
+        first_stream = shown[-1].stream_id
+        os.kill(proc._child.proc.pid, signal.SIGKILL)  # type: ignore[union-attr]
+        assert wait_for(lambda: shown[-1].stream_id != first_stream, 20.0)
+        st = proc.stats()
+        assert st["process_restarts"] == 1 and st["dropped_no_process"] >= 1
+        assert proc.address == ("127.0.0.1", port)
+        assert rx.stats().streams == 2
+    finally:
+        stop.set()
+        feeder.join()
+        rx.close()
+        proc.close()

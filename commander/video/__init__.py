@@ -1,5 +1,12 @@
-"""The commander's video receiver: MPEG-TS over TCP → HEVC decoder → newest good frame."""
+"""The commander's video receiver: MPEG-TS over TCP → HEVC decoder → newest good frame.
+
+``VideoReceiver(config, address)`` with ``start()``, ``latest()``, ``stale``,
+``await next_frame(after)``, ``stats()`` and ``close()``; frames are
+:class:`DecodedFrame` values ((H, W, 3) uint8 RGB plus capture time, receive
+time and sequence number).
+"""
 
 from commander.video.config import VideoReceiverConfig
+from commander.video.receiver import DecodedFrame, ReceiverStats, VideoReceiver
 
-__all__ = ["VideoReceiverConfig"]
+__all__ = ["DecodedFrame", "ReceiverStats", "VideoReceiver", "VideoReceiverConfig"]

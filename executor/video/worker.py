@@ -21,6 +21,8 @@ from __future__ import annotations
 import logging
 import multiprocessing as mp
 import threading
+import time
+from dataclasses import dataclass
 from multiprocessing import shared_memory
 from typing import Any, Callable
 
@@ -34,6 +36,8 @@ from executor.video.server import TsServer
 log = logging.getLogger(__name__)
 
 SLOTS = 3
+#: Fewest seconds between two restarts of a dead encoder process.
+RESTART_AFTER_S = 1.0
 _HEADER = 16  # u64 generation, f64 capture time
 
 
@@ -158,8 +162,43 @@ def _child(
             pass
 
 
+@dataclass
+class _Child:
+    """One running child and what the parent holds of it."""
+
+    proc: Any
+    shm: shared_memory.SharedMemory
+    views: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
+    frames: Any
+    control: Any
+    wants: Any
+    address: tuple[str, int] | None
+
+    def close(self, timeout: float) -> None:
+        if self.proc.is_alive():
+            try:
+                self.control.send("stop")
+                self.control.poll(timeout)
+            except OSError:
+                pass
+        self.proc.join(timeout)
+        if self.proc.is_alive():
+            self.proc.kill()
+            self.proc.join()
+        self.frames.close()
+        self.control.close()
+        self.views.clear()
+        self.shm.close()
+        self.shm.unlink()
+
+
 class EncoderProcess:
     """The physics process's handle on an encoder + server child process.
+
+    When the child dies (a crash in FFmpeg, an out-of-memory kill), the next
+    :meth:`submit` starts a new one in the background on the same port, at
+    most once per ``RESTART_AFTER_S``; frames meanwhile are dropped and counted,
+    and viewers reconnect as they would to a restarted executor.
 
     Parameters
     ----------
@@ -182,82 +221,90 @@ class EncoderProcess:
         self._bind = bind
         self._factory = encoder_factory
         self._size = _HEADER + config.width * config.height * 3
-        self._shm: shared_memory.SharedMemory | None = None
-        self._views: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self._child: _Child | None = None
         self._gens = [0] * SLOTS
         self._next = 0
-        self._proc: Any | None = None
-        self._frames: Any = None
-        self._control: Any = None
-        self._wants: Any = None
         self._lock = threading.Lock()
         self._submitted = 0
-        self._lost_child = False
+        self._dropped_no_process = 0
+        self._restarts = 0
+        self._restarter: threading.Thread | None = None
+        self._last_restart = float("-inf")
+        self._closed = False
         self.address: tuple[str, int] | None = None
 
-    def start(self, timeout: float = 60.0) -> None:
-        """Spawn the child and wait until it serves."""
+    def _spawn(self, bind: tuple[str, int] | None, timeout: float) -> _Child:
         ctx = mp.get_context("spawn")
-        self._shm = shared_memory.SharedMemory(create=True, size=self._size * SLOTS)
-        self._views = _slot_views(self._shm.buf, self._size, self.config.width, self.config.height)
+        shm = shared_memory.SharedMemory(create=True, size=self._size * SLOTS)
+        views = _slot_views(shm.buf, self._size, self.config.width, self.config.height)
         frames_r, frames_w = ctx.Pipe(duplex=False)
         control_parent, control_child = ctx.Pipe()
-        self._wants = ctx.Value("i", 0, lock=False)
-        self._proc = ctx.Process(
+        wants = ctx.Value("i", 0, lock=False)
+        proc = ctx.Process(
             target=_child,
             args=(
                 self.config,
-                self._bind,
-                self._shm.name,
+                bind,
+                shm.name,
                 frames_r,
                 control_child,
-                self._wants,
+                wants,
                 self._factory,
                 logging.getLogger().getEffectiveLevel(),
             ),
             name="video-encoder",
             daemon=True,
         )
+        child = _Child(proc, shm, views, frames_w, control_parent, wants, None)
         try:
-            self._proc.start()
+            proc.start()
         except BaseException:
-            self._proc = None
-            self.close()
+            views.clear()
+            shm.close()
+            shm.unlink()
             raise
         frames_r.close()
         control_child.close()
-        self._frames, self._control = frames_w, control_parent
-        if not self._control.poll(timeout):
-            self.close()
+        if not control_parent.poll(timeout):
+            child.close(1.0)
             raise RuntimeError(f"the video encoder process did not start within {timeout:g} s")
-        reply = self._control.recv()
+        reply = control_parent.recv()
         if reply[0] != "ready":
-            self.close()
+            child.close(1.0)
             raise RuntimeError(f"the video encoder process failed: {reply[1]}")
-        self.address = reply[1]
+        child.address = reply[1]
+        return child
+
+    def start(self, timeout: float = 60.0) -> None:
+        """Spawn the child and wait until it serves."""
+        child = self._spawn(self._bind, timeout)
+        with self._lock:
+            self._child = child
+            self.address = child.address
 
     def wants_frames(self) -> bool:
         """True while the child has a viewer or an RTSP push (or encodes when idle)."""
-        return bool(self._wants is not None and self._wants.value)
+        child = self._child
+        return bool(child is not None and child.wants.value)
 
     def submit(self, rgb: np.ndarray, capture_time: float) -> None:
         """Hand a frame to the child: one copy into shared memory and a short notice.
 
-        Raises ValueError/TypeError for a frame of the wrong shape or type.
+        Never blocks on the child.  Raises ValueError/TypeError for a frame of
+        the wrong shape or type.
         """
         _check_frame(rgb, self.config.width, self.config.height)
         with self._lock:
-            if self._proc is None or not self._proc.is_alive():
-                if not self._lost_child and self._proc is not None:
-                    self._lost_child = True
-                    log.error(
-                        "video: the encoder process died (exit code %s); no video",
-                        self._proc.exitcode,
-                    )
+            child = self._child
+            if child is None or self._closed:
+                return
+            if self._restarter is not None or not child.proc.is_alive():
+                self._dropped_no_process += 1
+                self._maybe_restart(child)
                 return
             slot = self._next
             self._next = (slot + 1) % SLOTS
-            gen, t, frame = self._views[slot]
+            gen, t, frame = child.views[slot]
             g = self._gens[slot] + 1
             gen[0] = g  # odd: being written
             frame[...] = rgb
@@ -267,41 +314,74 @@ class EncoderProcess:
             self._gens[slot] = g
             self._submitted += 1
             try:
-                self._frames.send((slot, g))
+                child.frames.send((slot, g))
             except OSError:
                 pass
 
-    def stats(self, timeout: float = 5.0) -> dict[str, Any]:
-        """The child's encoder/server/RTSP counters (empty when it is gone)."""
+    def _maybe_restart(self, dead: _Child) -> None:
+        """(lock held) Start a restart thread unless one runs or one ran just now."""
+        now = time.monotonic()
+        if self._restarter is not None or now - self._last_restart < RESTART_AFTER_S:
+            return
+        self._last_restart = now
+        log.error(
+            "video: the encoder process died (exit code %s); starting a new one",
+            dead.proc.exitcode,
+        )
+        self._restarter = threading.Thread(
+            target=self._restart, args=(dead,), name="video-encoder-restart", daemon=True
+        )
+        self._restarter.start()
+
+    def _restart(self, dead: _Child) -> None:
+        dead.close(1.0)
+        # The same port as before, so viewers find the new one where they reconnect.
+        bind = dead.address if dead.address is not None else self._bind
+        try:
+            child: _Child | None = self._spawn(bind, 60.0)
+        except Exception:
+            log.exception("video: the encoder process could not be restarted; will retry")
+            child = None
         with self._lock:
-            if self._control is None or self._proc is None or not self._proc.is_alive():
-                return {}
-            self._control.send("stats")
-            if not self._control.poll(timeout):
-                return {}
-            return dict(self._control.recv()[1], submitted_to_process=self._submitted)
+            self._restarter = None
+            self._last_restart = time.monotonic()
+            if child is None:
+                return
+            if self._closed:
+                child.close(1.0)
+                return
+            self._child = child
+            self._gens = [0] * SLOTS
+            self._restarts += 1
+        log.info("video: encoder process restarted (%d so far)", self._restarts)
+
+    def stats(self, timeout: float = 5.0) -> dict[str, Any]:
+        """The child's encoder/server/RTSP counters plus the parent's own."""
+        own = {
+            "submitted_to_process": self._submitted,
+            "dropped_no_process": self._dropped_no_process,
+            "process_restarts": self._restarts,
+        }
+        with self._lock:
+            child = self._child
+            if child is None or self._restarter is not None or not child.proc.is_alive():
+                return own
+            try:
+                child.control.send("stats")
+                if not child.control.poll(timeout):
+                    return own
+                return dict(child.control.recv()[1], **own)
+            except (OSError, EOFError):
+                return own
 
     def close(self, timeout: float = 10.0) -> None:
         """Stop the child (it closes its sockets) and free the shared memory."""
         with self._lock:
-            if self._proc is not None:
-                if self._proc.is_alive() and self._control is not None:
-                    try:
-                        self._control.send("stop")
-                        self._control.poll(timeout)
-                    except OSError:
-                        pass
-                self._proc.join(timeout)
-                if self._proc.is_alive():
-                    self._proc.kill()
-                    self._proc.join()
-                self._proc = None
-            for c in (self._frames, self._control):
-                if c is not None:
-                    c.close()
-            self._frames = self._control = None
-            self._views = []
-            if self._shm is not None:
-                self._shm.close()
-                self._shm.unlink()
-                self._shm = None
+            self._closed = True
+            restarter = self._restarter
+        if restarter is not None:
+            restarter.join()
+        with self._lock:
+            child, self._child = self._child, None
+        if child is not None:
+            child.close(timeout)
