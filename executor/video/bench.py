@@ -211,6 +211,7 @@ def executor_main(
     pipe.start()  # returns once the encoder process listens
     t_listen = time.time()
     pipe.attach(runner)
+    assert pipe.address is not None
     conn.send(("ready", pipe.address[1], t_listen, runner.render_compare_ms))
     mark = (runner.sim_time, time.monotonic())
     try:
@@ -434,7 +435,7 @@ def _summarise(
     scene: str,
     render: tuple[int, int],
 ) -> dict[str, Any]:
-    streams = []
+    streams: list[int | None] = []
     for r in records:
         if not streams or streams[-1] != r[0]:
             streams.append(r[0])

@@ -13,10 +13,11 @@ the hard way:
 
 The render's cost comes out of the physics thread's budget, and PyBullet keeps
 the GIL through it.  Measured on 2 cores with the robot scene
-(``telegrasp bench video``, ``render_compare_ms``): 640 x 480 takes 35-60 ms,
-320 x 240 about 21 ms, so the default renders 320 x 240 and scales to the
-640 x 480 stream with ``cv2.resize`` (bilinear, well under 1 ms); at 640 x 480
-the physics thread cannot keep 30 fps and real time together on such a machine.
+(``telegrasp bench video``, ``render_compare_ms``): 640 x 480 takes 30-60 ms,
+320 x 240 about 20 ms (160 x 120 no less: that is PyBullet's fixed cost per
+image), so the default renders 320 x 240 and scales to the 640 x 480 stream
+with ``cv2.resize`` (bilinear, well under 1 ms).  At 640 x 480 the physics
+fell to 0.89 of real time and the latency p50 rose from 28 to 46 ms.
 """
 
 from __future__ import annotations
