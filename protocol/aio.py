@@ -247,9 +247,15 @@ class CommandClient:
             self._publish(events)
             delay = self.core.next_timer() - time.monotonic()
             if delay > 0:
+                # a timer handle, not asyncio.wait_for: before Python 3.12,
+                # wait_for can swallow a cancellation that races its timeout,
+                # and close() would then wait forever
                 self._wake.clear()
-                with contextlib.suppress(asyncio.TimeoutError):
-                    await asyncio.wait_for(self._wake.wait(), delay)
+                handle = asyncio.get_running_loop().call_later(delay, self._wake.set)
+                try:
+                    await self._wake.wait()
+                finally:
+                    handle.cancel()
 
 
 def _preview(data: bytes) -> str:
