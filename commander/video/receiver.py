@@ -117,7 +117,17 @@ class DecodedFrame:
 
 @dataclass(frozen=True)
 class ReceiverStats:
-    """A snapshot of a :class:`VideoReceiver`'s state and counters."""
+    """A snapshot of a :class:`VideoReceiver`'s state and counters (counts since start).
+
+    ``frames_received``: access units that arrived; ``frames_decoded``: those
+    decoded and trusted; ``dropped``: decoded frames never handed out (replaced
+    in the slot of one before anyone took them, or skipped while catching up);
+    ``skipped_waiting_key``: units not decoded while waiting for a keyframe;
+    ``lost``: frames missing from the sequence numbers; ``damaged``/``gaps``:
+    units or stretches the TS layer found broken; ``rejected_corrupt``: frames
+    the decoder flagged corrupt (never shown); ``latency_ms``: capture to
+    decoded, p50/p95/p99 over the last ``latency_window`` frames.
+    """
 
     address: str
     connected: bool
