@@ -48,28 +48,33 @@ EXPECTED: dict[tuple[Posture, str, int], str] = {
     (G, "standing_cylinder", 1): FAIL, (P, "standing_cylinder", 1): FAIL,
     (M, "standing_cylinder", 1): FAIL, (E, "standing_cylinder", 1): FAIL,
     (G, "mug", 1): FAIL, (P, "mug", 1): FAIL, (M, "mug", 1): FAIL, (E, "mug", 1): FAIL,
-    # Cube: the pinch's two opposed fingers press flat faces squarely and
-    # hold it at 15 N from every placement.
-    (M, "cube", 2): HOLD,
-    # Standing cylinder: three fingers at 120 degrees centre on a round
-    # section and hold it at 30 N; the pinch's opposed pair at 15 N.
-    (G, "standing_cylinder", 3): HOLD, (M, "standing_cylinder", 2): HOLD,
+    # Cube: flat faces suit the parallel posture's flat pads (the paper's
+    # choice for boxes), which hold it from the moderate level up; the pinch's
+    # two opposed fingers also press flat faces squarely at 15 N.
+    (P, "cube", 2): HOLD, (P, "cube", 3): HOLD, (M, "cube", 2): HOLD,
+    # Standing cylinder: the envelope wrap (the paper's choice for
+    # cylinders) holds it at 15 N; three fingers at 120 degrees centre on a
+    # round section and hold it at 30 N; the pinch's opposed pair from 15 N.
+    (E, "standing_cylinder", 2): HOLD, (G, "standing_cylinder", 3): HOLD,
+    (M, "standing_cylinder", 2): HOLD, (M, "standing_cylinder", 3): HOLD,
     # Apple (a 37 mm sphere, 180 g): three fingers, the parallel pads and the
     # envelope wrap all cage a sphere at 15 N; three fingers also at 30 N.
     (G, "apple", 2): HOLD, (G, "apple", 3): HOLD, (P, "apple", 2): HOLD,
     (E, "apple", 2): HOLD,
-    # Mug, 300 g: only three fingers at full force carry the heaviest object.
-    (G, "mug", 3): HOLD,
-    # An object nobody modelled (pybullet_data random_urdfs blob, 100 g):
-    # three fingers from above find opposing contacts on the irregular shape.
-    (G, "blob_012", 3): HOLD,
+    # Mug, 300 g, the heaviest: three fingers at full force carry it, and the
+    # pinch's two opposed fingers at full force.
+    (G, "mug", 3): HOLD, (M, "mug", 3): HOLD,
+    # Objects nobody modelled (pybullet_data random_urdfs): three fingers from
+    # above find opposing contacts on an irregular blob (100 g) at 30 N, the
+    # pinch at 15 N; the thin stick (60 g) lies across the parallel pads.
+    (G, "blob_012", 3): HOLD, (M, "blob_012", 2): HOLD, (P, "stick_009", 2): HOLD,
 }
 
 #: The reduced matrix of the default test run (the full one is marked slow).
 QUICK = [
-    (G, "paper_cup", 1), (M, "cube", 2), (P, "cube", 1), (G, "standing_cylinder", 3),
-    (M, "standing_cylinder", 2), (G, "apple", 2), (E, "apple", 2), (G, "mug", 1),
-    (G, "mug", 3), (G, "blob_012", 3),
+    (G, "paper_cup", 1), (P, "cube", 2), (P, "cube", 1), (E, "standing_cylinder", 2),
+    (G, "standing_cylinder", 3), (G, "apple", 2), (G, "mug", 1), (G, "mug", 3),
+    (G, "blob_012", 3), (P, "stick_009", 2),
 ]
 
 
