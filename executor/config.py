@@ -1,30 +1,34 @@
-"""The executor process's configuration (one model, sections per part)."""
+"""The executor process's configuration: one model, one section per part."""
 
 from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from executor.robot.config import RobotConfig
+from executor.video.config import CameraConfig, VideoConfig
 from protocol.config import DEFAULT_PORT, NetworkConfig
 from shared.config import parse_host_port
 
 
-def _host_port(value: str) -> str:
-    parse_host_port(value)
-    return value
-
-
 class ExecutorConfig(BaseModel):
-    """Settings of ``telegrasp executor``."""
+    """Settings of ``telegrasp executor`` (section ``[executor]`` of ``configs/executor.toml``)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     bind: str = Field(
         f"127.0.0.1:{DEFAULT_PORT}",
-        description="UDP HOST:PORT the command server listens on (loopback unless a key is set).",
+        description="UDP HOST:PORT of the command server. Loopback by default; another "
+        "address without a key is allowed but warned about.",
     )
-    robot: str = Field(
-        "pybullet", description="Robot backend name (registry in executor.robots)."
-    )
+    backend: str = Field("pybullet", description="Robot backend (registry executor.robots).")
+    video_enabled: bool = Field(True, description="Serve the camera as HEVC over MPEG-TS/TCP (on/off).")
     network: NetworkConfig = Field(default_factory=NetworkConfig, description="Command link.")
+    robot: RobotConfig = Field(default_factory=RobotConfig, description="Simulated robot and scene.")
+    video: VideoConfig = Field(default_factory=VideoConfig, description="Video encoder and server.")
+    camera: CameraConfig = Field(default_factory=CameraConfig, description="Scene camera.")
 
-    _check_bind = field_validator("bind")(_host_port)
+    @field_validator("bind")
+    @classmethod
+    def _check_bind(cls, value: str) -> str:
+        parse_host_port(value)
+        return value

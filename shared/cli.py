@@ -34,6 +34,7 @@ _PARTS = [
     "executor.video.cli",
     "commander.cli",
     "commander.signal_cli",
+    "commander.gui_cli",
 ]
 
 

@@ -19,6 +19,7 @@ parent whether anyone watches, so it can skip rendering.
 from __future__ import annotations
 
 import logging
+import signal
 import multiprocessing as mp
 import threading
 import time
@@ -66,6 +67,9 @@ def _child(
     log_level: int,
 ) -> None:
     """Child process entry point (spawn)."""
+    # Ctrl-C reaches the whole process group; the parent shuts the child down
+    # in order (closing the pipes), so the child itself ignores SIGINT.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     logging.basicConfig(level=log_level, format="video-encoder %(levelname)s %(name)s: %(message)s")
     shm = shared_memory.SharedMemory(name=shm_name)
     size = _HEADER + config.width * config.height * 3

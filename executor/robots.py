@@ -1,0 +1,34 @@
+"""Robot backends by name, imported lazily so a broken optional one breaks only itself."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Callable
+
+from executor.interface import Robot
+
+if TYPE_CHECKING:
+    from executor.config import ExecutorConfig
+
+
+def _pybullet(config: "ExecutorConfig") -> Robot:
+    from executor.robot.pybullet_robot import PyBulletRobot
+
+    return PyBulletRobot(config.robot)
+
+
+#: name -> factory taking the ExecutorConfig
+BACKENDS: dict[str, Callable[["ExecutorConfig"], Robot]] = {"pybullet": _pybullet}
+
+
+def create_robot(config: "ExecutorConfig") -> Robot:
+    """Build the robot named by ``config.backend``.
+
+    Raises
+    ------
+    ValueError
+        For an unknown backend name, listing the known ones.
+    """
+    factory = BACKENDS.get(config.backend)
+    if factory is None:
+        raise ValueError(f"executor.backend {config.backend!r} is unknown; known: {', '.join(BACKENDS)}")
+    return factory(config)

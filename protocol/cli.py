@@ -1,0 +1,122 @@
+"""``telegrasp send`` and ``telegrasp bench protocol``."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from shared.config import ConfigError, load_config, parse_host_port
+
+
+def _network(config: Optional[Path], key_file: Optional[Path]):
+    from protocol.config import NetworkConfig
+
+    overrides = {"key_file": str(key_file)} if key_file else {}
+    cfg = load_config(NetworkConfig, "network", path=config, overrides=overrides)
+    return cfg, cfg.load_key()
+
+
+def register(app: typer.Typer, bench: typer.Typer) -> None:
+    @app.command("send")
+    def send(
+        target: str = typer.Argument(..., help="Executor HOST:PORT, e.g. 127.0.0.1:47800."),
+        bodies: list[str] = typer.Argument(..., help="Table 2 command(s), e.g. '[O,T,x,50]' '[O,G,g,1]'."),
+        wait: bool = typer.Option(True, "--wait/--no-wait", help="Wait for each motion's completion."),
+        key_file: Optional[Path] = typer.Option(None, "--key-file", help="Pre-shared key file (or TELEGRASP_KEY)."),
+        config: Optional[Path] = typer.Option(None, "--config", "-c", help="TOML with a [network] table."),
+        timeout: float = typer.Option(30.0, "--timeout", help="Longest wait for a completion, s."),
+    ) -> None:
+        """Send command(s) to an executor and print its replies, for driving the robot by hand.
+
+        Exit status: 0 all done, 1 a command was refused or failed, 2 bad input, 3 no answer.
+        """
+        from protocol.aio import CommandClient
+        from protocol.client_core import Acked, Completed, Lost, Refused
+        from protocol.commands import BodyError, parse_body
+
+        try:
+            host, port = parse_host_port(target)
+            commands = [parse_body(b) for b in bodies]
+            net, key = _network(config, key_file)
+        except (BodyError, ValueError, ConfigError) as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2) from None
+
+        def show(state) -> str:
+            return (f"at ({state.x_mm:.1f}, {state.y_mm:.1f}, {state.z_mm:.1f}) mm, posture {state.posture.value}, "
+                    f"grip {state.grip}, {'holding' if state.holding else 'empty'}"
+                    f"{', CRUSHED' if state.crushed else ''}{', busy' if state.busy else ''}")
+
+        async def main() -> int:
+            client = await CommandClient.connect(host, port, net, key)
+            status = 0
+            try:
+                for cmd in commands:
+                    ev = await client.request(cmd)
+                    if isinstance(ev, Lost):
+                        typer.echo(f"{cmd}: no answer from {target} within {net.command_deadline_s} s "
+                                   "(executor down, wrong port or wrong key?)")
+                        return 3
+                    if isinstance(ev, Refused):
+                        typer.echo(f"{cmd}: refused {ev.reason}; {show(ev.state)}")
+                        status = 1
+                        continue
+                    assert isinstance(ev, Acked)
+                    typer.echo(f"{cmd}: accepted in {ev.rtt_s * 1000:.1f} ms; {show(ev.state)}")
+                    if not wait:
+                        continue
+                    done = await _completion(client, ev.seq, timeout)
+                    if done is None:
+                        typer.echo(f"{cmd}: no completion within {timeout} s")
+                        return 3
+                    verdict = "done" if done.ok else f"failed {done.reason}"
+                    typer.echo(f"{cmd}: {verdict}; {show(done.state)}")
+                    status = status or (0 if done.ok else 1)
+                return status
+            finally:
+                await client.close()
+
+        async def _completion(client, seq: int, limit: float):
+            async def wait_for_it():
+                while True:
+                    e = await client.events.get()
+                    if isinstance(e, Completed) and e.seq == seq:
+                        return e
+            try:
+                return await asyncio.wait_for(wait_for_it(), limit)
+            except asyncio.TimeoutError:
+                return None
+
+        raise typer.Exit(asyncio.run(main()))
+
+    @bench.command("protocol")
+    def bench_protocol(
+        json_path: Optional[Path] = typer.Option(None, "--json", help="Also write the JSON here."),
+        commands: int = typer.Option(2000, "--commands", "-n", min=10, help="Round trips per mode."),
+        executor: Optional[str] = typer.Option(
+            None, "--executor", help="Measure against a live executor HOST:PORT ([S] only) instead."),
+        key_file: Optional[Path] = typer.Option(None, "--key-file", help="Key of the live executor."),
+    ) -> None:
+        """Round trip command -> acknowledgement (p50/p99/max, plain and HMAC) and parse rate."""
+        from tqdm import tqdm
+
+        from protocol import bench as pb
+
+        key = None
+        target = None
+        if executor is not None:
+            target = parse_host_port(executor)
+            key = _network(None, key_file)[1]
+        total = commands * (1 if target else 2)
+        with tqdm(total=total, desc="round trips", unit="cmd", leave=False) as bar:
+            result = pb.run(commands, target, key, progress=bar.update)
+        text = json.dumps(result)
+        if json_path is not None:
+            json_path.write_text(text + "\n")
+        typer.echo(f"command -> ack over loopback: p50 {result['rtt_ms']['p50']} ms, "
+                   f"p99 {result['rtt_ms']['p99']} ms; parse {result['parse_per_s']}/s")
+        typer.echo(text)
