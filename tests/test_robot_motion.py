@@ -141,3 +141,14 @@ def test_laser_dot_follows_the_gripper_onto_an_object():
         sim.run_for(0.05)
         assert sim.laser_point[:2] == pytest.approx((0.1, 0.0), abs=2e-3)
         assert sim.laser_point[2] == pytest.approx(0.0, abs=2e-3)  # table
+
+
+def test_a_failing_hook_does_not_stop_the_simulation(sim, caplog):
+    def broken(cid: int, t: float) -> None:
+        raise RuntimeError("camera broke")
+
+    sim.add_periodic(30.0, broken)
+    assert sim.start(Translate(Axis.X, 50)) is None
+    assert sim.run_until_idle(2.0)
+    assert sim.state().x_mm == pytest.approx(50, abs=2)
+    assert "camera broke" in caplog.text

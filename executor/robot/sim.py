@@ -89,6 +89,7 @@ class _Periodic:
     period: float
     next_time: float
     fn: PeriodicFn
+    failures: int = 0
 
 
 @dataclass(slots=True)
@@ -753,7 +754,14 @@ class Simulation:
                     h.next_time += h.period
                     if h.next_time <= self.time:  # fell far behind: do not burst
                         h.next_time = self.time + h.period
-                    h.fn(self._cid, self.time)
+                    try:
+                        h.fn(self._cid, self.time)
+                    except Exception:
+                        # A broken hook (a camera) must not stop the robot.
+                        h.failures += 1
+                        if h.failures == 1 or h.failures % 100 == 0:
+                            log.exception("periodic hook %r failed (%d times)", h.fn,
+                                          h.failures)
 
     def run_for(self, seconds: float) -> None:
         """Advance ``seconds`` of simulated time."""
