@@ -49,18 +49,26 @@ class CalibrationConfig(BaseModel):
                                          description="Window lengths for the report, seconds.")
     seed: int = Field(0, ge=0, description="Seed of the target order.")
     n_harmonics: int = Field(5, ge=1, description="N_h of standard CCA (count).")
+    rest_trials: int = Field(
+        0, ge=0, description="Extra trials in which the cue asks to look at no block (count); "
+        "they teach the decoder the \"no control\" outcome."
+    )
     latency_s: float = Field(
         0.14, ge=0, le=0.5, description="Windows start this long after the gaze onset (visual "
         "latency), seconds; the live decoder must use the same."
     )
 
 
-def schedule(n_trials: int, n_blocks: int, seed: int) -> np.ndarray:
-    """Balanced, shuffled targets; raises when ``n_trials`` is not a multiple of ``n_blocks``."""
+def schedule(n_trials: int, n_blocks: int, seed: int, rest_trials: int = 0) -> np.ndarray:
+    """Balanced, shuffled targets, with ``rest_trials`` "no block" trials (-1) mixed in.
+
+    Raises when ``n_trials`` is not a multiple of ``n_blocks``.
+    """
     if n_trials % n_blocks:
         raise ValueError(f"n_trials={n_trials} is not a multiple of the {n_blocks} blocks, so "
                          "the targets cannot be balanced")
-    order = np.repeat(np.arange(n_blocks), n_trials // n_blocks)
+    order = np.concatenate([np.repeat(np.arange(n_blocks), n_trials // n_blocks),
+                            np.full(rest_trials, -1)])
     np.random.default_rng(seed).shuffle(order)
     return order
 
@@ -93,6 +101,7 @@ class CalibrationResult:
     accuracy: dict[str, dict[str, float]] = field(default_factory=dict)
     onsets: np.ndarray = field(default_factory=lambda: np.zeros(0))
     latency_s: float = 0.14
+    X_rest: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 0), np.float32))
 
     def report(self) -> str:
         """Short human-readable report."""
@@ -100,6 +109,8 @@ class CalibrationResult:
         for k, f in enumerate(self.freqs):
             lines.append(f"{k + 1:5d}  {f:8.2f}  {int(self.counts_before[k]):8d}  "
                          f"{int(self.counts_after[k]):15d}  {self.weights[k]:6.3f}")
+        if len(self.X_rest):
+            lines.append(f"rest trials (no block): {len(self.X_rest)}")
         lines.append("accuracy by window (s): " + "  ".join(self.accuracy.get("cca", {})))
         for name, by_w in self.accuracy.items():
             lines.append(f"  {name:13s} " + "  ".join(f"{v:.2f}" for v in by_w.values()))
@@ -143,6 +154,7 @@ def run_session(source: EEGSource, freqs: np.ndarray, config: CalibrationConfig,
                 on_cue: Callable[[int, float], None] | None = None,
                 on_onset: Callable[[int, float], None] | None = None,
                 on_gaze_end: Callable[[int, float], None] | None = None,
+                on_feedback: Callable[[int, int, float], None] | None = None,
                 progress: Callable[[int, int], None] | None = None,
                 max_stall_s: float = 5.0) -> CalibrationResult:
     """Run the session on an open ``source``.
@@ -152,6 +164,8 @@ def run_session(source: EEGSource, freqs: np.ndarray, config: CalibrationConfig,
     on_cue(target, t) : the target is shown at ``t`` (EEG clock)
     on_onset(target, t) : gaze onset: flicker phase restarts at ``t``
     on_gaze_end(target, t) : gaze ends at ``t``
+    on_feedback(target, chosen, t) : standard CCA's choice, shown from ``t``
+    (``target`` is -1 for a rest trial: look at no block)
     progress(done, total) : after each trial
     max_stall_s : a source that delivers nothing for this long aborts the session
 
@@ -165,7 +179,7 @@ def run_session(source: EEGSource, freqs: np.ndarray, config: CalibrationConfig,
     info = source.info
     buf = SignalBuffer(info, filters or FilterConfig(), quality or QualityConfig(),
                        keep_s=config.rest_s + config.cue_s + config.gaze_s + 20)
-    targets = schedule(config.n_trials, len(freqs), config.seed)
+    targets = schedule(config.n_trials, len(freqs), config.seed, config.rest_trials)
     trial_s = config.rest_s + config.cue_s + config.gaze_s + config.feedback_s
 
     def advance_to(t: float) -> None:
@@ -183,7 +197,7 @@ def run_session(source: EEGSource, freqs: np.ndarray, config: CalibrationConfig,
 
     advance_to(-1e300)  # the first chunk
     advance_to(buf.latest + 1.0)  # let the filters settle
-    windows, onsets = [], []
+    windows, onsets, rest_windows = [], [], []
     cca = CCADecoder(freqs, buf.rate, config.n_harmonics)
     for i, target in enumerate(targets):
         t0 = buf.latest
@@ -204,18 +218,25 @@ def run_session(source: EEGSource, freqs: np.ndarray, config: CalibrationConfig,
         win = buf.window(t_on + config.latency_s, config.gaze_s)
         if isinstance(win, BadWindow):
             raise SourceError(f"trial {i + 1}: no usable gaze window ({win.reason})")
-        windows.append(win)
-        onsets.append(t_on)
-        _ = cca.predict(win)  # the feedback shown during the next second
+        if target < 0:
+            rest_windows.append(win)
+        else:
+            windows.append(win)
+            onsets.append(t_on)
+        if on_feedback:
+            on_feedback(int(target), int(cca.predict(win)), t_end)
         advance_to(t0 + trial_s)
         if progress:
             progress(i + 1, len(targets))
     X = np.stack(windows).astype(np.float32)
-    a = analyse(X.astype(np.float64), targets, freqs, buf.rate, config.windows_s,
+    y = targets[targets >= 0]
+    a = analyse(X.astype(np.float64), y, freqs, buf.rate, config.windows_s,
                 config.n_harmonics)
-    return CalibrationResult(X, targets, freqs, tuple(info.ch_names), buf.rate, a["weights"],
+    X_rest = (np.stack(rest_windows).astype(np.float32) if rest_windows
+              else np.zeros((0, X.shape[1], X.shape[2]), np.float32))
+    return CalibrationResult(X, y, freqs, tuple(info.ch_names), buf.rate, a["weights"],
                              a["counts_before"], a["counts_after"], a["accuracy"],
-                             np.array(onsets), config.latency_s)
+                             np.array(onsets), config.latency_s, X_rest)
 
 
 class CalibrationMismatch(ValueError):
@@ -231,7 +252,7 @@ def save(result: CalibrationResult, path: Path) -> Path:
         ch_names=np.array(result.ch_names), rate=np.array(result.rate),
         weights=result.weights, counts_before=result.counts_before,
         counts_after=result.counts_after, onsets=result.onsets,
-        latency_s=np.array(result.latency_s),
+        latency_s=np.array(result.latency_s), X_rest=result.X_rest,
         accuracy=np.array(json.dumps(result.accuracy)), format=np.array("telegrasp-calibration-1"),
     )
     return path
@@ -266,7 +287,7 @@ def load(path: Path, ch_names: tuple[str, ...] | None = None, freqs: Any = None,
     return CalibrationResult(d["X"], d["y"].astype(np.int64), f, names, r, d["weights"],
                              d["counts_before"], d["counts_after"],
                              json.loads(str(d["accuracy"])), d["onsets"],
-                             float(d["latency_s"]))
+                             float(d["latency_s"]), d["X_rest"])
 
 
 def plot(result: CalibrationResult, path: Path) -> Path:

@@ -179,6 +179,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         subject: int = typer.Option(0, "--subject", help="Virtual subject index."),
         seed: int = typer.Option(0, "--seed", help="Population and target-order seed."),
         trials: int = typer.Option(60, "--trials", help="Trials (multiple of the blocks)."),
+        rest_trials: int = typer.Option(
+            0, "--rest-trials", help="Extra trials looking at no block (for no control)."),
         lsl_name: str | None = typer.Option(None, "--lsl-name", help="LSL stream name."),
         freqs: str = typer.Option("5,6,7,8,9,11", "--freqs",
                                   help="Block frequencies (Hz) for a real source."),
@@ -191,8 +193,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         from commander import calibration as cal
         from commander.eeg.base import Marker
 
-        cfg = cal.CalibrationConfig(n_trials=trials, seed=seed)
-        bar = tqdm(total=trials, desc="calibration", file=sys.stderr)
+        cfg = cal.CalibrationConfig(n_trials=trials, seed=seed, rest_trials=rest_trials)
+        bar = tqdm(total=trials + rest_trials, desc="calibration", file=sys.stderr)
 
         def prog(done: int, total: int) -> None:
             bar.update(done - bar.n)
@@ -210,7 +212,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             fr = np.array(p.freqs)
 
             def cue(target: int, t: float) -> None:
-                vs.look_at(target, t + 0.5)  # eyes reach the cued block during the cue
+                # eyes reach the cued block during the cue (-1: look at no block)
+                vs.look_at(target if target >= 0 else None, t + 0.5)
 
             def onset(target: int, t: float) -> None:
                 stim.onset(t, target)
@@ -235,7 +238,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             src = open_source(cfg_src)
 
             def cue(target: int, t: float) -> None:
-                tqdm.write(f"look at block {target + 1} ({fr[target]:g} Hz)", file=sys.stderr)
+                what = f"block {target + 1} ({fr[target]:g} Hz)" if target >= 0 else "no block"
+                tqdm.write(f"look at {what}", file=sys.stderr)
 
             def onset(target: int, t: float) -> None:
                 tqdm.write(f"gaze onset at {t:.3f} s on the EEG clock", file=sys.stderr)

@@ -22,6 +22,8 @@ def test_schedule_is_balanced_and_shuffled() -> None:
     assert not np.array_equal(s, np.sort(s))
     with pytest.raises(ValueError, match="multiple of the 6 blocks"):
         cal.schedule(61, 6, 0)
+    r = cal.schedule(12, 6, seed=2, rest_trials=4)
+    assert np.sum(r == -1) == 4 and np.all(np.bincount(r[r >= 0]) == 2)
 
 
 def _run(n_trials: int = 12, pop: PopulationConfig | None = None):
@@ -94,7 +96,9 @@ def test_cli_calibrate(tmp_path: Path) -> None:
     from shared.cli import app
 
     out = tmp_path / "u.npz"
-    res = CliRunner().invoke(app, ["calibrate", "--out", str(out), "--trials", "6"])
+    res = CliRunner().invoke(app, ["calibrate", "--out", str(out), "--trials", "6",
+                                   "--rest-trials", "2"])
     assert res.exit_code == 0, res.output
     assert out.exists() and out.with_suffix(".png").exists()
-    assert "after weighting" in res.stdout
+    assert "after weighting" in res.stdout and "rest trials (no block): 2" in res.stdout
+    assert cal.load(out).X_rest.shape[0] == 2

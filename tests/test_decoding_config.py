@@ -30,8 +30,9 @@ def calibration_file(tmp_path_factory) -> Path:
     vs = make_subject(PAPER, PopulationConfig(ssvep_uv=12.0, ssvep_sd_db=0.0), 0, 0)
     stim = StimulusGenerator(PAPER.freqs, PAPER.refresh_hz)
     src = VirtualSource(vs, stim, chunk_s=0.1)
-    res = cal.run_session(src, np.array(PAPER.freqs), cal.CalibrationConfig(n_trials=30),
-                          on_cue=lambda k, t: vs.look_at(k, t + 0.5),
+    res = cal.run_session(src, np.array(PAPER.freqs),
+                          cal.CalibrationConfig(n_trials=30, rest_trials=12),
+                          on_cue=lambda k, t: vs.look_at(k if k >= 0 else None, t + 0.5),
                           on_onset=lambda k, t: stim.onset(t, k),
                           on_gaze_end=lambda k, t: vs.look_at(None, t))
     return cal.save(res, tmp_path_factory.mktemp("cal") / "user.npz")
@@ -53,3 +54,21 @@ def test_build_refuses_other_montage_and_missing_file(calibration_file: Path) ->
         build_stopper(cfg, np.array(PAPER.freqs), 250.0, PAPER.ch_names[:-1])
     with pytest.raises(ValueError, match="needs a calibration file"):
         build_stopper(DecoderConfig(method="dsf"), np.array(PAPER.freqs), 250.0, PAPER.ch_names)
+
+
+def test_no_control_from_rest_trials(calibration_file: Path) -> None:
+    from commander.decoding.base import Outcome
+
+    c = cal.load(calibration_file)
+    assert c.X_rest.shape == (12, 9, 1000) and len(c.y) == 30
+    cfg = DecoderConfig(method="cca", calibration=calibration_file, steps_s=(4.0,),
+                        rest_pass=0.1)
+    stopper = build_stopper(cfg, np.array(PAPER.freqs), 250.0, PAPER.ch_names)
+    assert stopper.rule.no_control is not None
+    rest = [stopper.decide(x.astype(float)).outcome for x in c.X_rest]
+    targets = [stopper.decide(x.astype(float)).outcome for x in c.X]
+    assert rest.count(Outcome.NO_CONTROL) >= 9
+    assert targets.count(Outcome.BLOCK) >= 24
+    with pytest.raises(ValueError, match="rest trials"):
+        build_stopper(DecoderConfig(method="cca", rest_pass=0.1), np.array(PAPER.freqs), 250.0,
+                      PAPER.ch_names)

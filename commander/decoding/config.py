@@ -69,13 +69,15 @@ def build_stopper(config: DecoderConfig, freqs: np.ndarray, rate: float,
     """
     from commander import calibration as cal
     from commander.decoding.registry import make_decoder
-    from commander.decoding.stopping import DynamicStopper, StoppingRule, learn_margins
+    from commander.decoding.stopping import (DynamicStopper, StoppingRule, learn_margins,
+                                             learn_no_control)
 
     kw = {"n_harmonics": config.n_harmonics} if config.method in ("cca", "cca_weighted",
                                                                   "fbcca") else {}
     dec = make_decoder(config.method, freqs, rate, **kw)
     steps = config.steps_s
     margins = tuple(np.inf for _ in steps)
+    c = None
     if config.calibration is None:
         if dec.calibrated:
             raise ValueError(f"decoder {config.method!r} needs a calibration file "
@@ -92,6 +94,8 @@ def build_stopper(config: DecoderConfig, freqs: np.ndarray, rate: float,
         if config.method == "cca_weighted":
             dec.weights = np.asarray(c.weights, float)  # type: ignore[attr-defined]
         elif dec.calibrated:
+            # rest trials are not shown to the decoder here: they set the no-control
+            # threshold below, which must see them as new data
             dec.fit(X, c.y)
         if config.dynamic:
             scores = [np.empty((len(c.y), len(freqs))) for _ in steps]
@@ -106,4 +110,12 @@ def build_stopper(config: DecoderConfig, freqs: np.ndarray, rate: float,
             else:
                 scores = [dec.score(X[:, :, :int(round(s * rate))]) for s in steps]
             margins = learn_margins(scores, c.y, config.target_accuracy)
-    return DynamicStopper(dec, StoppingRule(steps, margins, None))
+    no_control = None
+    if config.rest_pass is not None:
+        if c is None or len(c.X_rest) == 0:
+            raise ValueError("rest_pass needs a calibration with rest trials "
+                             "(telegrasp calibrate --rest-trials N)")
+        n = int(round(steps[-1] * rate))
+        no_control = learn_no_control(dec.score(c.X_rest[:, :, :n].astype(np.float64)),
+                                      config.rest_pass)
+    return DynamicStopper(dec, StoppingRule(steps, margins, no_control))
