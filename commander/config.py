@@ -1,15 +1,19 @@
-"""The commander process's configuration (one model, sections per part)."""
+"""The commander process's configuration: one model, one section per part."""
 
 from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from commander.decoding.config import DecoderConfig
+from commander.eeg.config import EEGConfig
+from commander.gui.config import GuiConfig, RecorderConfig
+from commander.video.config import VideoReceiverConfig
 from protocol.config import DEFAULT_PORT, NetworkConfig
 from shared.config import parse_host_port
 
 
 class CommanderConfig(BaseModel):
-    """Settings of ``telegrasp commander``."""
+    """Settings of ``telegrasp commander`` (section ``[commander]`` of ``configs/commander.toml``)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -17,6 +21,12 @@ class CommanderConfig(BaseModel):
         f"127.0.0.1:{DEFAULT_PORT}", description="UDP HOST:PORT of the executor's command server."
     )
     network: NetworkConfig = Field(default_factory=NetworkConfig, description="Command link.")
+    video: VideoReceiverConfig = Field(default_factory=VideoReceiverConfig,
+                                       description="Video receiver (default: the executor host, port + 1).")
+    eeg: EEGConfig = Field(default_factory=EEGConfig, description="EEG source, filters, signal quality.")
+    decoder: DecoderConfig = Field(default_factory=DecoderConfig, description="SSVEP decoder.")
+    gui: GuiConfig = Field(default_factory=GuiConfig, description="Augmented GUI and stimulus.")
+    recorder: RecorderConfig = Field(default_factory=RecorderConfig, description="GUI recording.")
 
     @field_validator("executor")
     @classmethod

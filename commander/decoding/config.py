@@ -69,8 +69,12 @@ def build_stopper(config: DecoderConfig, freqs: np.ndarray, rate: float,
     """
     from commander import calibration as cal
     from commander.decoding.registry import make_decoder
-    from commander.decoding.stopping import (DynamicStopper, StoppingRule, learn_margins,
-                                             learn_no_control)
+    from commander.decoding.stopping import (
+        DynamicStopper,
+        StoppingRule,
+        learn_margins,
+        learn_no_control,
+    )
 
     kw = {"n_harmonics": config.n_harmonics} if config.method in ("cca", "cca_weighted",
                                                                   "fbcca") else {}
