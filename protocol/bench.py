@@ -86,6 +86,17 @@ async def _round_trips(host: str, port: int, key: Optional[bytes], n: int, stop_
         await client.close()
 
 
+def machine() -> str:
+    """CPU model and core count, for the figures' provenance."""
+    model = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as fh:
+            model = next(line.split(":", 1)[1].strip() for line in fh if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return f"{model}, {mp.cpu_count()} cores"
+
+
 def parse_rate(n: int = 20000, key: Optional[bytes] = None) -> float:
     """Datagrams per second through :meth:`ServerCore.receive` (decode, verify, parse, sequence)."""
     sid = "0123456789abcdef"
@@ -103,7 +114,7 @@ def run(commands: int, executor: Optional[tuple[str, int]] = None, key: Optional
     """Measure and return the benchmark's JSON object."""
     result: dict[str, Any] = {
         "commands": commands,
-        "machine": f"{platform.machine()} {platform.processor() or ''} {mp.cpu_count()} cores".strip(),
+        "machine": machine(),
         "python": platform.python_version(),
     }
     if executor is not None:
@@ -130,7 +141,7 @@ def run(commands: int, executor: Optional[tuple[str, int]] = None, key: Optional
                 if proc.is_alive():
                     proc.kill()
             result[label] = _percentiles(rtts)
-            result[label.replace("rtt", "failures")] = fails
+            result["failures" if k is None else "failures_auth"] = fails
         result["target"] = "executor process on loopback with an instant robot"
     result["parse_per_s"] = round(parse_rate())
     result["parse_auth_per_s"] = round(parse_rate(key=BENCH_KEY))
