@@ -208,7 +208,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             p = PRESETS[preset]
             vs = make_subject(p, PopulationConfig(), seed, subject)
             stim = StimulusGenerator(p.freqs, p.refresh_hz, phase_locked=True, seed=seed)
-            src = VirtualSource(vs, stim, chunk_s=0.1)
+            vsrc = VirtualSource(vs, stim, chunk_s=0.1)
             fr = np.array(p.freqs)
 
             def cue(target: int, t: float) -> None:
@@ -220,11 +220,11 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
             def end(target: int, t: float) -> None:
                 vs.look_at(None, t)
-                src.mark(Marker(t, "gaze_end", target))
+                vsrc.mark(Marker(t, "gaze_end", target))
 
             t_start = time.perf_counter()
-            with src:
-                res = cal.run_session(src, fr, cfg, on_cue=cue, on_onset=onset,
+            with vsrc:
+                res = cal.run_session(vsrc, fr, cfg, on_cue=cue, on_onset=onset,
                                       on_gaze_end=end, progress=prog)
             bar.close()
             print(f"simulated {trials} trials in {time.perf_counter() - t_start:.1f} s")

@@ -87,9 +87,10 @@ class Decoder(ABC):
     def n_classes(self) -> int:
         return int(self.freqs.size)
 
-    def fit(self, X: np.ndarray, y: np.ndarray) -> Decoder:
+    def fit(self, X: np.ndarray, y: np.ndarray, X_rest: np.ndarray | None = None) -> Decoder:
         """Fit on labelled trials ``X (n_trials, n_channels, n_samples)``, ``y (n_trials,)``
-        class indices 0..n_classes-1.  Uncalibrated decoders ignore it."""
+        class indices 0..n_classes-1, and optionally rest trials ``X_rest`` (looking at no
+        block) for decoders that use them.  Uncalibrated decoders ignore it."""
         return self
 
     @abstractmethod

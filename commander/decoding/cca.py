@@ -135,7 +135,8 @@ class WeightedCCADecoder(CCADecoder):
                              f"({self.n_classes},)")
         self.counts: np.ndarray | None = None
 
-    def fit(self, X: np.ndarray, y: np.ndarray) -> WeightedCCADecoder:
+    def fit(self, X: np.ndarray, y: np.ndarray,
+            X_rest: np.ndarray | None = None) -> WeightedCCADecoder:
         Xb, _ = as_batch(X)
         y = check_labels(y, self.n_classes, len(Xb))
         pred = np.argmax(super().score(Xb), axis=1)
