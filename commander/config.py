@@ -13,7 +13,7 @@ from shared.config import parse_host_port
 
 
 class CommanderConfig(BaseModel):
-    """Settings of ``telegrasp commander`` (section ``[commander]`` of ``configs/commander.toml``)."""
+    """Settings of ``telegrasp commander`` (``[commander]`` in ``configs/commander.toml``)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -21,9 +21,13 @@ class CommanderConfig(BaseModel):
         f"127.0.0.1:{DEFAULT_PORT}", description="UDP HOST:PORT of the executor's command server."
     )
     network: NetworkConfig = Field(default_factory=NetworkConfig, description="Command link.")
-    video: VideoReceiverConfig = Field(default_factory=VideoReceiverConfig,
-                                       description="Video receiver (default: the executor host, port + 1).")
-    eeg: EEGConfig = Field(default_factory=EEGConfig, description="EEG source, filters, signal quality.")
+    video: VideoReceiverConfig = Field(
+        default_factory=VideoReceiverConfig,
+        description="Video receiver (default: the executor host, port + 1).",
+    )
+    eeg: EEGConfig = Field(
+        default_factory=EEGConfig, description="EEG source, filters, signal quality."
+    )
     decoder: DecoderConfig = Field(default_factory=DecoderConfig, description="SSVEP decoder.")
     gui: GuiConfig = Field(default_factory=GuiConfig, description="Augmented GUI and stimulus.")
     recorder: RecorderConfig = Field(default_factory=RecorderConfig, description="GUI recording.")

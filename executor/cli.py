@@ -5,7 +5,6 @@ from __future__ import annotations
 import asyncio
 import signal
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -16,18 +15,27 @@ from shared.logs import setup_logging
 def register(app: typer.Typer, bench: typer.Typer) -> None:
     @app.command("executor")
     def executor(
-        config: Optional[Path] = typer.Option(
-            None, "--config", "-c", help="TOML file with an [executor] table (default configs/executor.toml)."
+        config: Path | None = typer.Option(
+            None,
+            "--config",
+            "-c",
+            help="TOML file with an [executor] table (default configs/executor.toml).",
         ),
-        bind: Optional[str] = typer.Option(
+        bind: str | None = typer.Option(
             None, "--bind", help="UDP HOST:PORT for commands [default 127.0.0.1:47800]."
         ),
-        video_bind: Optional[str] = typer.Option(
-            None, "--video-bind", help="TCP HOST:PORT for the HEVC stream [default: command port + 1]."
+        video_bind: str | None = typer.Option(
+            None,
+            "--video-bind",
+            help="TCP HOST:PORT for the HEVC stream [default: command port + 1].",
         ),
-        no_video: bool = typer.Option(False, "--no-video", help="Do not render or stream the camera."),
-        scenario: Optional[Path] = typer.Option(None, "--scenario", help="Scenario TOML (objects, boxes)."),
-        key_file: Optional[Path] = typer.Option(
+        no_video: bool = typer.Option(
+            False, "--no-video", help="Do not render or stream the camera."
+        ),
+        scenario: Path | None = typer.Option(
+            None, "--scenario", help="Scenario TOML (objects, boxes)."
+        ),
+        key_file: Path | None = typer.Option(
             None, "--key-file", help="File with the pre-shared HMAC key (or set TELEGRASP_KEY)."
         ),
         log_level: str = typer.Option("info", "--log-level", help="debug, info, warning or error."),

@@ -21,9 +21,13 @@ class ExecutorConfig(BaseModel):
         "address without a key is allowed but warned about.",
     )
     backend: str = Field("pybullet", description="Robot backend (registry executor.robots).")
-    video_enabled: bool = Field(True, description="Serve the camera as HEVC over MPEG-TS/TCP (on/off).")
+    video_enabled: bool = Field(
+        True, description="Serve the camera as HEVC over MPEG-TS/TCP (on/off)."
+    )
     network: NetworkConfig = Field(default_factory=NetworkConfig, description="Command link.")
-    robot: RobotConfig = Field(default_factory=RobotConfig, description="Simulated robot and scene.")
+    robot: RobotConfig = Field(
+        default_factory=RobotConfig, description="Simulated robot and scene."
+    )
     video: VideoConfig = Field(default_factory=VideoConfig, description="Video encoder and server.")
     camera: CameraConfig = Field(default_factory=CameraConfig, description="Scene camera.")
 

@@ -10,17 +10,17 @@ if TYPE_CHECKING:
     from executor.config import ExecutorConfig
 
 
-def _pybullet(config: "ExecutorConfig") -> Robot:
+def _pybullet(config: ExecutorConfig) -> Robot:
     from executor.robot.pybullet_robot import PyBulletRobot
 
     return PyBulletRobot(config.robot)
 
 
 #: name -> factory taking the ExecutorConfig
-BACKENDS: dict[str, Callable[["ExecutorConfig"], Robot]] = {"pybullet": _pybullet}
+BACKENDS: dict[str, Callable[[ExecutorConfig], Robot]] = {"pybullet": _pybullet}
 
 
-def create_robot(config: "ExecutorConfig") -> Robot:
+def create_robot(config: ExecutorConfig) -> Robot:
     """Build the robot named by ``config.backend``.
 
     Raises
@@ -30,5 +30,7 @@ def create_robot(config: "ExecutorConfig") -> Robot:
     """
     factory = BACKENDS.get(config.backend)
     if factory is None:
-        raise ValueError(f"executor.backend {config.backend!r} is unknown; known: {', '.join(BACKENDS)}")
+        raise ValueError(
+            f"executor.backend {config.backend!r} is unknown; known: {', '.join(BACKENDS)}"
+        )
     return factory(config)

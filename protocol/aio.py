@@ -10,7 +10,7 @@ import contextlib
 import logging
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Optional
+from typing import TYPE_CHECKING, Any
 
 from protocol.client_core import Acked, ClientCore, Completed, Event, Lost, Refused
 from protocol.commands import Command
@@ -27,19 +27,19 @@ Addr = Any  # (host, port) for IPv4, (host, port, flow, scope) for IPv6
 class CommandServer(asyncio.DatagramProtocol):
     """The executor's UDP endpoint: datagrams to :class:`ServerCore`, commands to the robot."""
 
-    def __init__(self, core: ServerCore, robot: "Robot", loop: asyncio.AbstractEventLoop):
+    def __init__(self, core: ServerCore, robot: Robot, loop: asyncio.AbstractEventLoop):
         self.core = core
         self.robot = robot
         self.loop = loop
-        self.transport: Optional[asyncio.DatagramTransport] = None
-        self._watchdog: Optional[asyncio.Task[None]] = None
+        self.transport: asyncio.DatagramTransport | None = None
+        self._watchdog: asyncio.Task[None] | None = None
 
     # asyncio.DatagramProtocol ----------------------------------------------------
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
         self.transport = transport  # type: ignore[assignment]
         self._watchdog = self.loop.create_task(self._watch())
 
-    def connection_lost(self, exc: Optional[Exception]) -> None:
+    def connection_lost(self, exc: Exception | None) -> None:
         if self._watchdog is not None:
             self._watchdog.cancel()
 
@@ -65,7 +65,7 @@ class CommandServer(asyncio.DatagramProtocol):
     def _execute(self, decision: Execute, addr: Addr) -> None:
         sid, seq, command = decision.sid, decision.seq, decision.command
 
-        def on_done(outcome: "Outcome") -> None:
+        def on_done(outcome: Outcome) -> None:
             self.loop.call_soon_threadsafe(self._completed, sid, seq, addr, outcome)
 
         try:
@@ -79,7 +79,7 @@ class CommandServer(asyncio.DatagramProtocol):
             log.info("robot refused %s: %s", command, refusal)
         self._send(self.core.executed(sid, seq, refusal, self.robot.state()), addr)
 
-    def _completed(self, sid: str, seq: Optional[int], addr: Addr, outcome: "Outcome") -> None:
+    def _completed(self, sid: str, seq: int | None, addr: Addr, outcome: Outcome) -> None:
         log.info("done seq %s: %s %s", seq, "ok" if outcome.ok else outcome.reason, outcome.detail)
         data = self.core.completed(sid, seq, outcome.ok, outcome.reason, self.robot.state())
         self._send(data, addr)
@@ -122,7 +122,7 @@ class ServerHandle:
 
 
 async def start_server(
-    robot: "Robot", host: str, port: int, network: NetworkConfig, key: Optional[bytes] = None
+    robot: Robot, host: str, port: int, network: NetworkConfig, key: bytes | None = None
 ) -> ServerHandle:
     """Bind the executor's UDP command server (``port`` 0 picks a free one)."""
     loop = asyncio.get_running_loop()
@@ -134,7 +134,7 @@ async def start_server(
 
 
 class _ClientProtocol(asyncio.DatagramProtocol):
-    def __init__(self, client: "CommandClient"):
+    def __init__(self, client: CommandClient):
         self.client = client
 
     def datagram_received(self, data: bytes, addr: Addr) -> None:
@@ -156,16 +156,16 @@ class CommandClient:
     def __init__(self, core: ClientCore):
         self.core = core
         self.events: asyncio.Queue[Event] = asyncio.Queue()
-        self._transport: Optional[asyncio.DatagramTransport] = None
+        self._transport: asyncio.DatagramTransport | None = None
         self._wake = asyncio.Event()
-        self._task: Optional[asyncio.Task[None]] = None
+        self._task: asyncio.Task[None] | None = None
         # seq -> (future of the answer, future of the completion)
         self._waiters: dict[int, tuple[asyncio.Future[Event], asyncio.Future[Event]]] = {}
 
     @classmethod
     async def connect(
-        cls, host: str, port: int, network: NetworkConfig, key: Optional[bytes] = None
-    ) -> "CommandClient":
+        cls, host: str, port: int, network: NetworkConfig, key: bytes | None = None
+    ) -> CommandClient:
         """Open a socket towards the executor at ``host:port`` and start heartbeats."""
         loop = asyncio.get_running_loop()
         core = ClientCore(

@@ -14,7 +14,7 @@ import asyncio
 import multiprocessing as mp
 import platform
 import time
-from typing import Any, Callable, Optional
+from typing import Any, Callable
 
 from executor.interface import DoneCallback, Outcome, Robot, RobotState
 from protocol.aio import CommandClient, start_server
@@ -36,7 +36,7 @@ class InstantRobot(Robot):
     def state(self) -> RobotState:
         return self._state
 
-    def execute(self, command: Command, on_done: DoneCallback) -> Optional[str]:
+    def execute(self, command: Command, on_done: DoneCallback) -> str | None:
         on_done(Outcome(True))
         return None
 
@@ -44,7 +44,7 @@ class InstantRobot(Robot):
         pass
 
 
-def _serve(key: Optional[bytes], port_out: Any, stop: Any) -> None:
+def _serve(key: bytes | None, port_out: Any, stop: Any) -> None:
     async def main() -> None:
         server = await start_server(InstantRobot(), "127.0.0.1", 0, NetworkConfig(), key)
         port_out.send(server.address[1])
@@ -64,8 +64,14 @@ def _percentiles(values: list[float]) -> dict[str, float]:
     return {"p50": round(q(0.5), 4), "p99": round(q(0.99), 4), "max": round(v[-1], 4)}
 
 
-async def _round_trips(host: str, port: int, key: Optional[bytes], n: int, stop_only: bool,
-                       progress: Callable[[int], None]) -> tuple[list[float], int]:
+async def _round_trips(
+    host: str,
+    port: int,
+    key: bytes | None,
+    n: int,
+    stop_only: bool,
+    progress: Callable[[int], None],
+) -> tuple[list[float], int]:
     client = await CommandClient.connect(host, port, NetworkConfig(), key)
     try:
         await client.request(Stop())  # learn the epoch, warm up
@@ -91,13 +97,15 @@ def machine() -> str:
     model = platform.processor() or platform.machine()
     try:
         with open("/proc/cpuinfo") as fh:
-            model = next(line.split(":", 1)[1].strip() for line in fh if line.startswith("model name"))
+            model = next(
+                line.split(":", 1)[1].strip() for line in fh if line.startswith("model name")
+            )
     except (OSError, StopIteration):
         pass
     return f"{model}, {mp.cpu_count()} cores"
 
 
-def parse_rate(n: int = 20000, key: Optional[bytes] = None) -> float:
+def parse_rate(n: int = 20000, key: bytes | None = None) -> float:
     """Datagrams per second through :meth:`ServerCore.receive` (decode, verify, parse, sequence)."""
     sid = "0123456789abcdef"
     core = ServerCore(key=key, epoch="3fa9c01d")
@@ -109,8 +117,12 @@ def parse_rate(n: int = 20000, key: Optional[bytes] = None) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def run(commands: int, executor: Optional[tuple[str, int]] = None, key: Optional[bytes] = None,
-        progress: Callable[[int], None] = lambda n: None) -> dict[str, Any]:
+def run(
+    commands: int,
+    executor: tuple[str, int] | None = None,
+    key: bytes | None = None,
+    progress: Callable[[int], None] = lambda n: None,
+) -> dict[str, Any]:
     """Measure and return the benchmark's JSON object."""
     result: dict[str, Any] = {
         "commands": commands,
@@ -119,8 +131,11 @@ def run(commands: int, executor: Optional[tuple[str, int]] = None, key: Optional
     }
     if executor is not None:
         rtts, fails = asyncio.run(_round_trips(*executor, key, commands, True, progress))
-        result.update(target=f"live executor {executor[0]}:{executor[1]} ([S] only)",
-                      rtt_ms=_percentiles(rtts), failures=fails)
+        result.update(
+            target=f"live executor {executor[0]}:{executor[1]} ([S] only)",
+            rtt_ms=_percentiles(rtts),
+            failures=fails,
+        )
         if key is not None:
             result["rtt_auth_ms"] = result["rtt_ms"]
     else:
@@ -134,7 +149,9 @@ def run(commands: int, executor: Optional[tuple[str, int]] = None, key: Optional
                 if not parent.poll(30):
                     raise RuntimeError("benchmark executor process did not start")
                 port = parent.recv()
-                rtts, fails = asyncio.run(_round_trips("127.0.0.1", port, k, commands, False, progress))
+                rtts, fails = asyncio.run(
+                    _round_trips("127.0.0.1", port, k, commands, False, progress)
+                )
             finally:
                 stop.set()
                 proc.join(5)

@@ -5,14 +5,20 @@ from __future__ import annotations
 import asyncio
 import json
 from pathlib import Path
-from typing import Optional
+from typing import TYPE_CHECKING
 
 import typer
 
 from shared.config import ConfigError, load_config, parse_host_port
 
+if TYPE_CHECKING:
+    from protocol.aio import CommandClient
+    from protocol.client_core import Completed
+    from protocol.config import NetworkConfig
+    from protocol.state import RobotState
 
-def _network(config: Optional[Path], key_file: Optional[Path]):
+
+def _network(config: Path | None, key_file: Path | None) -> tuple[NetworkConfig, bytes | None]:
     from protocol.config import NetworkConfig
 
     overrides = {"key_file": str(key_file)} if key_file else {}
@@ -24,10 +30,18 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     @app.command("send")
     def send(
         target: str = typer.Argument(..., help="Executor HOST:PORT, e.g. 127.0.0.1:47800."),
-        bodies: list[str] = typer.Argument(..., help="Table 2 command(s), e.g. '[O,T,x,50]' '[O,G,g,1]'."),
-        wait: bool = typer.Option(True, "--wait/--no-wait", help="Wait for each motion's completion."),
-        key_file: Optional[Path] = typer.Option(None, "--key-file", help="Pre-shared key file (or TELEGRASP_KEY)."),
-        config: Optional[Path] = typer.Option(None, "--config", "-c", help="TOML with a [network] table."),
+        bodies: list[str] = typer.Argument(
+            ..., help="Table 2 command(s), e.g. '[O,T,x,50]' '[O,G,g,1]'."
+        ),
+        wait: bool = typer.Option(
+            True, "--wait/--no-wait", help="Wait for each motion's completion."
+        ),
+        key_file: Path | None = typer.Option(
+            None, "--key-file", help="Pre-shared key file (or TELEGRASP_KEY)."
+        ),
+        config: Path | None = typer.Option(
+            None, "--config", "-c", help="TOML with a [network] table."
+        ),
         timeout: float = typer.Option(30.0, "--timeout", help="Longest wait for a completion, s."),
     ) -> None:
         """Send command(s) to an executor and print its replies, for driving the robot by hand.
@@ -46,10 +60,13 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(2) from None
 
-        def show(state) -> str:
-            return (f"at ({state.x_mm:.1f}, {state.y_mm:.1f}, {state.z_mm:.1f}) mm, posture {state.posture.value}, "
-                    f"grip {state.grip}, {'holding' if state.holding else 'empty'}"
-                    f"{', CRUSHED' if state.crushed else ''}{', busy' if state.busy else ''}")
+        def show(state: RobotState) -> str:
+            return (
+                f"at ({state.x_mm:.1f}, {state.y_mm:.1f}, {state.z_mm:.1f}) mm, "
+                f"posture {state.posture.value}, "
+                f"grip {state.grip}, {'holding' if state.holding else 'empty'}"
+                f"{', CRUSHED' if state.crushed else ''}{', busy' if state.busy else ''}"
+            )
 
         async def main() -> int:
             client = await CommandClient.connect(host, port, net, key)
@@ -58,8 +75,10 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                 for cmd in commands:
                     ev = await client.request(cmd)
                     if isinstance(ev, Lost):
-                        typer.echo(f"{cmd}: no answer from {target} within {net.command_deadline_s} s "
-                                   "(executor down, wrong port or wrong key?)")
+                        typer.echo(
+                            f"{cmd}: no answer from {target} within {net.command_deadline_s} s "
+                            "(executor down, wrong port or wrong key?)"
+                        )
                         return 3
                     if isinstance(ev, Refused):
                         typer.echo(f"{cmd}: refused {ev.reason}; {show(ev.state)}")
@@ -80,26 +99,30 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             finally:
                 await client.close()
 
-        async def _completion(client, seq: int, limit: float):
-            async def wait_for_it():
+        async def _completion(client: CommandClient, seq: int, limit: float) -> Completed | None:
+            async def wait_for_it() -> Completed:
                 while True:
                     e = await client.events.get()
                     if isinstance(e, Completed) and e.seq == seq:
                         return e
+
             try:
                 return await asyncio.wait_for(wait_for_it(), limit)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 return None
 
         raise typer.Exit(asyncio.run(main()))
 
     @bench.command("protocol")
     def bench_protocol(
-        json_path: Optional[Path] = typer.Option(None, "--json", help="Also write the JSON here."),
-        commands: int = typer.Option(2000, "--commands", "-n", min=10, help="Round trips per mode."),
-        executor: Optional[str] = typer.Option(
-            None, "--executor", help="Measure against a live executor HOST:PORT ([S] only) instead."),
-        key_file: Optional[Path] = typer.Option(None, "--key-file", help="Key of the live executor."),
+        json_path: Path | None = typer.Option(None, "--json", help="Also write the JSON here."),
+        commands: int = typer.Option(
+            2000, "--commands", "-n", min=10, help="Round trips per mode."
+        ),
+        executor: str | None = typer.Option(
+            None, "--executor", help="Measure against a live executor HOST:PORT ([S] only) instead."
+        ),
+        key_file: Path | None = typer.Option(None, "--key-file", help="Key of the live executor."),
     ) -> None:
         """Round trip command -> acknowledgement (p50/p99/max, plain and HMAC) and parse rate."""
         from tqdm import tqdm
@@ -117,6 +140,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         text = json.dumps(result)
         if json_path is not None:
             json_path.write_text(text + "\n")
-        typer.echo(f"command -> ack over loopback: p50 {result['rtt_ms']['p50']} ms, "
-                   f"p99 {result['rtt_ms']['p99']} ms; parse {result['parse_per_s']}/s")
+        typer.echo(
+            f"command -> ack over loopback: p50 {result['rtt_ms']['p50']} ms, "
+            f"p99 {result['rtt_ms']['p99']} ms; parse {result['parse_per_s']}/s"
+        )
         typer.echo(text)

@@ -21,7 +21,7 @@ from __future__ import annotations
 import secrets
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Optional, Union
+from typing import Union
 
 from protocol.commands import Command, Stop
 from protocol.envelope import (
@@ -66,7 +66,7 @@ class Completed:
     seq: int
     command: Command
     ok: bool
-    reason: Optional[str]
+    reason: str | None
     state: RobotState
 
 
@@ -130,7 +130,7 @@ class ClientCore:
     """
 
     now: float
-    key: Optional[bytes] = None
+    key: bytes | None = None
     heartbeat_s: float = 0.2
     retransmit_initial_s: float = 0.05
     retransmit_max_s: float = 0.2
@@ -139,16 +139,16 @@ class ClientCore:
     sid: str = field(default_factory=lambda: secrets.token_hex(8))
     counters: Counters = field(default_factory=Counters)
     epoch: str = "0"
-    state: Optional[RobotState] = None
+    state: RobotState | None = None
     lost: bool = False
 
     def __post_init__(self) -> None:
         self._seq = 0
         self._hb_seq = 0
         self._queue: deque[tuple[int, Command]] = deque()
-        self._in_flight: Optional[_InFlight] = None
+        self._in_flight: _InFlight | None = None
         self._awaiting_done: dict[int, Command] = {}
-        self._last_rx: Optional[float] = None
+        self._last_rx: float | None = None
         self._started = self.now
         self._next_hb = self.now
 
@@ -260,7 +260,9 @@ class ClientCore:
         """The latest time by which :meth:`poll` must be called again."""
         times = [self._next_hb]
         if not self.lost:
-            times.append((self._last_rx if self._last_rx is not None else self._started) + self.lost_after_s)
+            times.append(
+                (self._last_rx if self._last_rx is not None else self._started) + self.lost_after_s
+            )
         if self._in_flight is not None:
             times.append(self._in_flight.next_send)
             times.append(self._in_flight.first_sent + self.command_deadline_s)
@@ -270,14 +272,18 @@ class ClientCore:
 
     # -- internals ----------------------------------------------------------------
     def _encode_command(self, flight: _InFlight) -> bytes:
-        return encode(Request(Kind.CMD, self.sid, flight.seq, self.epoch, str(flight.command)), self.key)
+        return encode(
+            Request(Kind.CMD, self.sid, flight.seq, self.epoch, str(flight.command)), self.key
+        )
 
     def _handle(self, reply: Reply, now: float) -> list[Event]:
         flight = self._in_flight
         if reply.kind is Kind.HBA:
             return [StateUpdate(reply.state)]
         if reply.kind is Kind.DONE:
-            command = self._awaiting_done.pop(reply.seq, None) if reply.seq is not None else None
+            if reply.seq is None:
+                return []
+            command = self._awaiting_done.pop(reply.seq, None)
             if command is None:
                 return []
             ok = reply.result == "ok"
@@ -303,7 +309,9 @@ class ClientCore:
             command = self._awaiting_done.pop(seq)
             if seq == reply.done_seq:
                 ok = reply.done_result == "ok"
-                events.append(Completed(seq, command, ok, None if ok else reply.done_result, reply.state))
+                events.append(
+                    Completed(seq, command, ok, None if ok else reply.done_result, reply.state)
+                )
             else:
                 events.append(Completed(seq, command, False, "UNREPORTED", reply.state))
         return events

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Optional
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -23,14 +22,12 @@ class NetworkConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    key_file: Optional[Path] = Field(
+    key_file: Path | None = Field(
         None,
         description="File holding the pre-shared HMAC-SHA256 key (at least 16 bytes; "
         "surrounding whitespace ignored). Overrides TELEGRASP_KEY.",
     )
-    heartbeat_s: float = Field(
-        0.2, gt=0, le=5, description="Commander heartbeat interval, s."
-    )
+    heartbeat_s: float = Field(0.2, gt=0, le=5, description="Commander heartbeat interval, s.")
     watchdog_s: float = Field(
         1.0,
         gt=0,
@@ -38,10 +35,16 @@ class NetworkConfig(BaseModel):
         description="Executor holds the robot when no valid datagram arrived for this long, s.",
     )
     retransmit_initial_s: float = Field(
-        0.05, gt=0, le=5, description="First retransmission timeout of an unacknowledged command, s."
+        0.05,
+        gt=0,
+        le=5,
+        description="First retransmission timeout of an unacknowledged command, s.",
     )
     retransmit_max_s: float = Field(
-        0.2, gt=0, le=10, description="Largest retransmission timeout after back-off (x1.5 per try), s."
+        0.2,
+        gt=0,
+        le=10,
+        description="Largest retransmission timeout after back-off (x1.5 per try), s.",
     )
     command_deadline_s: float = Field(
         1.0, gt=0, le=60, description="Give up on a command not acknowledged within this time, s."
@@ -54,14 +57,14 @@ class NetworkConfig(BaseModel):
     )
 
     @model_validator(mode="after")
-    def _check_order(self) -> "NetworkConfig":
+    def _check_order(self) -> NetworkConfig:
         if self.retransmit_max_s < self.retransmit_initial_s:
             raise ValueError("retransmit_max_s must be >= retransmit_initial_s")
         if self.watchdog_s <= self.heartbeat_s:
             raise ValueError("watchdog_s must exceed heartbeat_s, or live links trip the watchdog")
         return self
 
-    def load_key(self) -> Optional[bytes]:
+    def load_key(self) -> bytes | None:
         """The pre-shared key, or ``None`` when none is configured.
 
         Raises

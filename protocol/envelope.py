@@ -24,7 +24,7 @@ import hashlib
 import hmac
 import re
 from dataclasses import dataclass, field
-from typing import Final, Optional, Union
+from typing import Final, Union
 
 from protocol.commands import Posture
 from protocol.state import RobotState
@@ -64,7 +64,7 @@ class WireError(ValueError):
         refusal can name the request it answers.
     """
 
-    def __init__(self, code: str, detail: str, sid: Optional[str] = None, seq: Optional[int] = None):
+    def __init__(self, code: str, detail: str, sid: str | None = None, seq: int | None = None):
         super().__init__(f"{code}: {detail}")
         self.code = code
         self.detail = detail
@@ -85,7 +85,7 @@ class Request:
     sid: str
     seq: int
     epoch: str
-    body: Optional[str] = None
+    body: str | None = None
 
     def __str__(self) -> str:
         head = f"{VERSION} {self.kind.value} sid={self.sid} seq={self.seq} ep={self.epoch}"
@@ -111,10 +111,10 @@ class Reply:
 
     kind: Kind
     sid: str
-    seq: Optional[int]
+    seq: int | None
     epoch: str
     state: RobotState
-    result: Optional[str] = None
+    result: str | None = None
     done_seq: int = 0
     done_result: str = "-"
 
@@ -164,7 +164,7 @@ def sign(unsigned: bytes, key: bytes) -> bytes:
     return unsigned + _MAC_SEP + tag
 
 
-def split_mac(data: bytes) -> tuple[bytes, Optional[bytes]]:
+def split_mac(data: bytes) -> tuple[bytes, bytes | None]:
     """Split a datagram into (signed part, tag) ; tag is ``None`` when absent."""
     head, sep, tag = data.rpartition(_MAC_SEP)
     if not sep:
@@ -172,7 +172,7 @@ def split_mac(data: bytes) -> tuple[bytes, Optional[bytes]]:
     return head, tag
 
 
-def verify(data: bytes, key: bytes) -> Optional[bytes]:
+def verify(data: bytes, key: bytes) -> bytes | None:
     """The signed part of ``data`` when its tag is valid for ``key``, else ``None``.
 
     The comparison is constant-time (:func:`hmac.compare_digest`).
@@ -184,7 +184,7 @@ def verify(data: bytes, key: bytes) -> Optional[bytes]:
     return head if hmac.compare_digest(expected, tag) else None
 
 
-def encode(message: Message, key: Optional[bytes] = None) -> bytes:
+def encode(message: Message, key: bytes | None = None) -> bytes:
     """Wire bytes of ``message``, signed when ``key`` is given."""
     raw = str(message).encode("ascii")
     out = sign(raw, key) if key is not None else raw
@@ -239,11 +239,16 @@ def parse_request(text: str) -> Request:
     kind = Kind(m.group(1))
     body = m.group(5)
     if (kind is Kind.CMD) != (body is not None):
-        raise WireError("MALFORMED", f"{kind.value} {'needs' if kind is Kind.CMD else 'takes no'} body",
-                        m.group(2), int(m.group(3)))
+        raise WireError(
+            "MALFORMED",
+            f"{kind.value} {'needs' if kind is Kind.CMD else 'takes no'} body",
+            m.group(2),
+            int(m.group(3)),
+        )
     if body is not None and not _BODY_RE.fullmatch(body):
-        raise WireError("MALFORMED", "body is not [...] of at most 40 characters",
-                        m.group(2), int(m.group(3)))
+        raise WireError(
+            "MALFORMED", "body is not [...] of at most 40 characters", m.group(2), int(m.group(3))
+        )
     return Request(kind, m.group(2), int(m.group(3)), m.group(4), body)
 
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 import secrets
 from collections import OrderedDict
 from dataclasses import dataclass, field
-from typing import Optional, Union
+from typing import Union
 
 from protocol.commands import BodyError, Command, parse_body
 from protocol.envelope import (
@@ -52,7 +52,7 @@ class Send:
     """Send ``data`` back to the sender; ``reason`` names a refusal, if it is one."""
 
     data: bytes
-    reason: Optional[str] = None
+    reason: str | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -60,7 +60,7 @@ class Execute:
     """Run ``command``; ``sid``/``seq`` are ``BARE``/``None`` for a bare body."""
 
     sid: str
-    seq: Optional[int]
+    seq: int | None
     command: Command
 
 
@@ -94,13 +94,13 @@ class ServerCore:
         This executor run's id (8 hex digits), random by default.
     """
 
-    key: Optional[bytes] = None
+    key: bytes | None = None
     max_sessions: int = 1024
     watchdog_s: float = 1.0
     epoch: str = field(default_factory=lambda: secrets.token_hex(4))
     counters: Counters = field(default_factory=Counters)
-    _sessions: "OrderedDict[str, _Session]" = field(default_factory=OrderedDict)
-    _last_valid: Optional[float] = None
+    _sessions: OrderedDict[str, _Session] = field(default_factory=OrderedDict)
+    _last_valid: float | None = None
     _watchdog_fired: bool = True  # nothing to hold before the first datagram
 
     # -- receiving ------------------------------------------------------------------
@@ -114,7 +114,9 @@ class ServerCore:
         if self.key is not None:
             signed = verify(text.encode("ascii"), self.key)
             if signed is None:
-                reason = "AUTH" if split_mac(text.encode("ascii"))[1] is not None else "AUTH_REQUIRED"
+                reason = (
+                    "AUTH" if split_mac(text.encode("ascii"))[1] is not None else "AUTH_REQUIRED"
+                )
                 self.counters.inc("dropped")
                 self.counters.inc("dropped_" + reason)
                 return Drop(reason)
@@ -183,21 +185,30 @@ class ServerCore:
         return Execute(request.sid, request.seq, command)
 
     # -- after the robot ----------------------------------------------------------
-    def executed(self, sid: str, seq: Optional[int], refusal: Optional[str], state: RobotState) -> bytes:
+    def executed(self, sid: str, seq: int | None, refusal: str | None, state: RobotState) -> bytes:
         """The reply to a command the robot accepted (``refusal`` None) or refused."""
         session = self._sessions.get(sid) if sid != BARE else None
         kind = Kind.ACK if refusal is None else Kind.NAK
         if refusal is not None:
             self._count_refusal(refusal)
-        reply = Reply(kind, sid, seq, self.epoch, state, refusal,
-                      session.done_seq if session else 0, session.done_result if session else "-")
+        reply = Reply(
+            kind,
+            sid,
+            seq,
+            self.epoch,
+            state,
+            refusal,
+            session.done_seq if session else 0,
+            session.done_result if session else "-",
+        )
         data = encode(reply, self.key)
         if session is not None and seq == session.last_seq:
             session.last_reply = data
         return data
 
-    def completed(self, sid: str, seq: Optional[int], ok: bool, reason: Optional[str],
-                  state: RobotState) -> bytes:
+    def completed(
+        self, sid: str, seq: int | None, ok: bool, reason: str | None, state: RobotState
+    ) -> bytes:
         """The ``DONE`` datagram for a finished motion; records it for ``done=``."""
         result = "ok" if ok else (reason or "FAILED")
         session = self._sessions.get(sid) if sid != BARE else None
@@ -205,8 +216,9 @@ class ServerCore:
             session.done_seq, session.done_result = seq, result
         done_seq, done_result = (session.done_seq, session.done_result) if session else (0, "-")
         self.counters.inc("completed")
-        return encode(Reply(Kind.DONE, sid, seq, self.epoch, state, result, done_seq, done_result),
-                      self.key)
+        return encode(
+            Reply(Kind.DONE, sid, seq, self.epoch, state, result, done_seq, done_result), self.key
+        )
 
     # -- watchdog -----------------------------------------------------------------
     def watchdog_due(self, now: float) -> bool:
@@ -219,7 +231,7 @@ class ServerCore:
             return True
         return False
 
-    def next_watchdog(self) -> Optional[float]:
+    def next_watchdog(self) -> float | None:
         """When :meth:`watchdog_due` may next fire (for the shell's timer)."""
         if self._watchdog_fired or self._last_valid is None:
             return None
@@ -241,12 +253,21 @@ class ServerCore:
             self._sessions.move_to_end(sid)
         return session
 
-    def _reply(self, kind: Kind, request: Request, state: RobotState, result: Optional[str],
-               session: _Session) -> Reply:
-        return Reply(kind, request.sid, request.seq, self.epoch, state, result,
-                     session.done_seq, session.done_result)
+    def _reply(
+        self, kind: Kind, request: Request, state: RobotState, result: str | None, session: _Session
+    ) -> Reply:
+        return Reply(
+            kind,
+            request.sid,
+            request.seq,
+            self.epoch,
+            state,
+            result,
+            session.done_seq,
+            session.done_result,
+        )
 
-    def _send(self, reply: Reply, reason: Optional[str] = None) -> Send:
+    def _send(self, reply: Reply, reason: str | None = None) -> Send:
         if reason is not None:
             self._count_refusal(reason)
         return Send(encode(reply, self.key), reason)

@@ -16,8 +16,12 @@ BEGIN, END = "<!-- vectors:begin -->", "<!-- vectors:end -->"
 def render() -> str:
     doc = json.loads((HERE / "vectors.json").read_text())
     lines = [BEGIN, "", f"Signed vectors use the key `{doc['key']}` (ASCII bytes).", ""]
-    titles = {"body": "Command bodies", "request": "Commander datagrams",
-              "reply": "Executor datagrams", "server": "What the executor does with a datagram"}
+    titles = {
+        "body": "Command bodies",
+        "request": "Commander datagrams",
+        "reply": "Executor datagrams",
+        "server": "What the executor does with a datagram",
+    }
     for layer, title in titles.items():
         lines += [f"#### {title}", "", "| name | datagram | key | expected |", "|---|---|---|---|"]
         for v in doc["vectors"]:

@@ -102,7 +102,7 @@ def _env_layer(name: str, environ: Mapping[str, str]) -> dict[str, Any]:
     for key, value in environ.items():
         if not key.startswith(prefix):
             continue
-        path = [part.lower() for part in key[len(prefix):].split("__") if part]
+        path = [part.lower() for part in key[len(prefix) :].split("__") if part]
         node = out
         for part in path[:-1]:
             node = node.setdefault(part, {})
@@ -121,7 +121,7 @@ def _sources(layers: list[tuple[str, Mapping[str, Any]]], loc: tuple[Any, ...]) 
             else:
                 break
         else:
-            return label
+            return str(label)
     return "default"
 
 
@@ -205,6 +205,8 @@ def describe(model: type[BaseModel], prefix: str = "") -> list[tuple[str, str, s
         if isinstance(ann, type) and issubclass(ann, BaseModel):
             rows.extend(describe(ann, prefix + fname + "."))
         else:
-            default = "" if field.is_required() else repr(field.get_default(call_default_factory=True))
+            default = (
+                "" if field.is_required() else repr(field.get_default(call_default_factory=True))
+            )
             rows.append((prefix + fname, default, field.description or ""))
     return rows

@@ -10,7 +10,7 @@ import asyncio
 import heapq
 import random
 from dataclasses import dataclass, field
-from typing import Any, Optional
+from typing import Any
 
 
 @dataclass(order=True)
@@ -29,8 +29,14 @@ class LossyLink:
     packets due by ``now`` as (endpoint, data) pairs.
     """
 
-    def __init__(self, seed: int, loss: float = 0.3, dup: float = 0.3, latency_s: float = 0.002,
-                 jitter_s: float = 0.02):
+    def __init__(
+        self,
+        seed: int,
+        loss: float = 0.3,
+        dup: float = 0.3,
+        latency_s: float = 0.002,
+        jitter_s: float = 0.02,
+    ):
         self.rng = random.Random(seed)
         self.loss, self.dup = loss, dup
         self.latency_s, self.jitter_s = latency_s, jitter_s
@@ -51,7 +57,7 @@ class LossyLink:
             due = now + self.latency_s + self.rng.random() * self.jitter_s
             heapq.heappush(self._heap, _Packet(due, self._order, data, to))
 
-    def next_due(self) -> Optional[float]:
+    def next_due(self) -> float | None:
         return self._heap[0].due if self._heap else None
 
     def deliver(self, now: float) -> list[tuple[str, bytes]]:
@@ -70,13 +76,19 @@ class UdpLossyProxy(asyncio.DatagramProtocol):
     (reordering) at random.
     """
 
-    def __init__(self, upstream: tuple[str, int], seed: int, loss: float = 0.3, dup: float = 0.3,
-                 jitter_s: float = 0.01):
+    def __init__(
+        self,
+        upstream: tuple[str, int],
+        seed: int,
+        loss: float = 0.3,
+        dup: float = 0.3,
+        jitter_s: float = 0.01,
+    ):
         self.upstream = upstream
         self.rng = random.Random(seed)
         self.loss, self.dup, self.jitter_s = loss, dup, jitter_s
-        self.client: Optional[Any] = None
-        self.transport: Optional[asyncio.DatagramTransport] = None
+        self.client: Any | None = None
+        self.transport: asyncio.DatagramTransport | None = None
         self.stats = {"forwarded": 0, "lost": 0, "duplicated": 0}
         self._handles: list[asyncio.TimerHandle] = []
 
@@ -99,7 +111,9 @@ class UdpLossyProxy(asyncio.DatagramProtocol):
                 self.stats["lost"] += 1
                 continue
             self.stats["forwarded"] += 1
-            self._handles.append(loop.call_later(self.rng.random() * self.jitter_s, self._out, data, dest))
+            self._handles.append(
+                loop.call_later(self.rng.random() * self.jitter_s, self._out, data, dest)
+            )
 
     def _out(self, data: bytes, dest: Any) -> None:
         if self.transport is not None and not self.transport.is_closing():

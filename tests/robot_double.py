@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import threading
 from dataclasses import replace
-from typing import Callable, Optional
+from typing import Callable
 
 from executor.interface import DoneCallback, Outcome, Robot, RobotState
 from protocol.commands import Axis, Command, Grasp, Release, Stop, Translate
@@ -19,7 +19,9 @@ class RecordingRobot(Robot):
     assert exactly-once, in-order execution against it.
     """
 
-    def __init__(self, motion_s: float = 0.0, refuse: Optional[Callable[[Command], Optional[str]]] = None):
+    def __init__(
+        self, motion_s: float = 0.0, refuse: Callable[[Command], str | None] | None = None
+    ):
         self.executed: list[Command] = []
         self.holds = 0
         self._state = RobotState()
@@ -32,7 +34,7 @@ class RecordingRobot(Robot):
         with self._lock:
             return self._state
 
-    def execute(self, command: Command, on_done: DoneCallback) -> Optional[str]:
+    def execute(self, command: Command, on_done: DoneCallback) -> str | None:
         if self._refuse is not None and (reason := self._refuse(command)):
             return reason
         with self._lock:

@@ -18,8 +18,14 @@ CLI = [sys.executable, "-m", "shared.cli"]
 
 
 def _run(*args, timeout=120, env=None):
-    return subprocess.run([*CLI, *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout,
-                          env={**os.environ, **(env or {})})
+    return subprocess.run(
+        [*CLI, *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env={**os.environ, **(env or {})},
+    )
 
 
 def _free_udp_port() -> int:
@@ -53,8 +59,13 @@ def live_executor(tmp_path):
     key = tmp_path / "key"
     key.write_text("cli-test-key-0123456789")
     port = _free_udp_port()
-    proc = subprocess.Popen([*CLI, "executor", "--bind", f"127.0.0.1:{port}", "--no-video", "--key-file", str(key)],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [*CLI, "executor", "--bind", f"127.0.0.1:{port}", "--no-video", "--key-file", str(key)],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     deadline = time.monotonic() + 90
     lines = []
     for line in proc.stdout:

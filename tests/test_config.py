@@ -18,13 +18,25 @@ def test_defaults(tmp_path):
 
 def test_precedence_file_env_cli(tmp_path):
     f = tmp_path / "executor.toml"
-    f.write_text('[executor]\nbind = "127.0.0.1:1000"\n[executor.network]\nwatchdog_s = 2.0\nheartbeat_s = 0.5\n')
+    f.write_text(
+        '[executor]\nbind = "127.0.0.1:1000"\n'
+        "[executor.network]\nwatchdog_s = 2.0\nheartbeat_s = 0.5\n"
+    )
     cfg = load_config(ExecutorConfig, "executor", path=f, environ={})
     assert (cfg.bind, cfg.network.watchdog_s) == ("127.0.0.1:1000", 2.0)
-    env = {"TELEGRASP_EXECUTOR__BIND": "127.0.0.1:2000", "TELEGRASP_EXECUTOR__NETWORK__WATCHDOG_S": "3"}
+    env = {
+        "TELEGRASP_EXECUTOR__BIND": "127.0.0.1:2000",
+        "TELEGRASP_EXECUTOR__NETWORK__WATCHDOG_S": "3",
+    }
     cfg = load_config(ExecutorConfig, "executor", path=f, environ=env)
-    assert (cfg.bind, cfg.network.watchdog_s, cfg.network.heartbeat_s) == ("127.0.0.1:2000", 3.0, 0.5)
-    cfg = load_config(ExecutorConfig, "executor", path=f, environ=env, overrides={"bind": "127.0.0.1:3000"})
+    assert (cfg.bind, cfg.network.watchdog_s, cfg.network.heartbeat_s) == (
+        "127.0.0.1:2000",
+        3.0,
+        0.5,
+    )
+    cfg = load_config(
+        ExecutorConfig, "executor", path=f, environ=env, overrides={"bind": "127.0.0.1:3000"}
+    )
     assert cfg.bind == "127.0.0.1:3000"
 
 
@@ -80,8 +92,10 @@ def test_key_rules(tmp_path, monkeypatch):
     assert NetworkConfig().load_key() == b"from-the-environment-0"
 
 
-@pytest.mark.parametrize("text,expected", [("127.0.0.1:80", ("127.0.0.1", 80)), ("[::1]:9", ("::1", 9)),
-                                           ("host.lan:0", ("host.lan", 0))])
+@pytest.mark.parametrize(
+    "text,expected",
+    [("127.0.0.1:80", ("127.0.0.1", 80)), ("[::1]:9", ("::1", 9)), ("host.lan:0", ("host.lan", 0))],
+)
 def test_host_port(text, expected):
     assert parse_host_port(text) == expected
 

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import pytest
-
 from lossy import LossyLink
+from robot_double import RecordingRobot
+
 from protocol.client_core import (
     Acked,
     ClientCore,
@@ -19,7 +20,6 @@ from protocol.commands import Axis, Grasp, Posture, Release, Stop, Translate
 from protocol.envelope import Kind, Request, encode, parse_reply, split_mac
 from protocol.server_core import Drop, Execute, Send, ServerCore
 from protocol.state import RobotState
-from robot_double import RecordingRobot
 
 KEY = b"k" * 32
 SID = "0123456789abcdef"
@@ -178,7 +178,9 @@ def _serve(client, server, robot, data, t, link):
         refusal = robot.execute(d.command, done.append)
         replies.append(server.executed(d.sid, d.seq, refusal, robot.state()))
         for outcome in done:
-            replies.append(server.completed(d.sid, d.seq, outcome.ok, outcome.reason, robot.state()))
+            replies.append(
+                server.completed(d.sid, d.seq, outcome.ok, outcome.reason, robot.state())
+            )
     for r in replies:
         if link:
             link.send(r, "a", t)
@@ -207,7 +209,7 @@ class TestClient:
             sends += [t for d in out if b" CMD " in d]
             events += ev
             t = max(t + 1e-3, client.next_timer())
-        gaps = [b - a for a, b in zip(sends, sends[1:])]
+        gaps = [b - a for a, b in zip(sends, sends[1:], strict=False)]
         assert gaps[0] == pytest.approx(0.05, abs=2e-3)
         assert gaps[1] == pytest.approx(0.075, abs=2e-3)
         assert max(gaps) <= 0.2 + 2e-3
@@ -279,9 +281,17 @@ class TestClient:
 
 
 # net motion zero, so repeating the list stays inside the workspace
-COMMANDS = [Translate(Axis.X, 50), Translate(Axis.Y, -50), Release(Posture.PARALLEL), Translate(Axis.Z, -50),
-            Grasp(Posture.PARALLEL, 2), Translate(Axis.Z, 50), Translate(Axis.X, -50), Translate(Axis.Y, 50),
-            Release(Posture.PARALLEL)]
+COMMANDS = [
+    Translate(Axis.X, 50),
+    Translate(Axis.Y, -50),
+    Release(Posture.PARALLEL),
+    Translate(Axis.Z, -50),
+    Grasp(Posture.PARALLEL, 2),
+    Translate(Axis.Z, 50),
+    Translate(Axis.X, -50),
+    Translate(Axis.Y, 50),
+    Release(Posture.PARALLEL),
+]
 
 
 @pytest.mark.parametrize("seed", range(8))

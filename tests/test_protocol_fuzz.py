@@ -54,7 +54,9 @@ def test_body_parser_only_raises_body_error(text):
 
 
 @fast
-@given(st.sampled_from(Kind), st.integers(1, 10**17), states, st.sampled_from([None, "STALE", "ok"]))
+@given(
+    st.sampled_from(Kind), st.integers(1, 10**17), states, st.sampled_from([None, "STALE", "ok"])
+)
 def test_reply_round_trip(kind, seq, state, result):
     if kind in (Kind.CMD, Kind.HB):
         return
@@ -113,7 +115,9 @@ def _mutate(data: bytes, ops: list[tuple[int, int, int]]) -> bytes:
     return bytes(b)
 
 
-mutations = st.lists(st.tuples(st.integers(0, 3), st.integers(0, 10**6), st.integers(0, 255)), min_size=1, max_size=4)
+mutations = st.lists(
+    st.tuples(st.integers(0, 3), st.integers(0, 10**6), st.integers(0, 255)), min_size=1, max_size=4
+)
 
 
 @fast

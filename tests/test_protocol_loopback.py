@@ -8,14 +8,14 @@ import socket
 import time
 
 import pytest
-
 from lossy import UdpLossyProxy
+from robot_double import RecordingRobot
+
 from protocol.aio import CommandClient, start_server
 from protocol.client_core import Acked, Completed, ExecutorLost, Lost, Refused
 from protocol.commands import Axis, Grasp, Posture, Release, Stop, Translate, parse_body
 from protocol.config import NetworkConfig
 from protocol.envelope import Kind, Request, encode
-from robot_double import RecordingRobot
 
 KEY = b"loopback-test-key-0123"
 NET = NetworkConfig()
@@ -28,7 +28,9 @@ async def served():
     async def make(key=None, client_key="same", motion_s=0.0, network=NET):
         robot = RecordingRobot(motion_s=motion_s)
         server = await start_server(robot, "127.0.0.1", 0, network, key)
-        client = await CommandClient.connect(*server.address, network, key if client_key == "same" else client_key)
+        client = await CommandClient.connect(
+            *server.address, network, key if client_key == "same" else client_key
+        )
         robots.append(robot)
         servers.append(server)
         clients.append(client)
@@ -172,11 +174,17 @@ async def test_exactly_once_through_lossy_udp_proxy(served, key):
     server = await start_server(robot, "127.0.0.1", 0, NET, key)
     net = NetworkConfig(command_deadline_s=20.0, lost_after_s=20.0)
     transport, proxy = await loop.create_datagram_endpoint(
-        lambda: UdpLossyProxy(server.address, seed=7, loss=0.3, dup=0.3), local_addr=("127.0.0.1", 0)
+        lambda: UdpLossyProxy(server.address, seed=7, loss=0.3, dup=0.3),
+        local_addr=("127.0.0.1", 0),
     )
     client = await CommandClient.connect(*transport.get_extra_info("sockname")[:2], net, key)
     try:
-        cmds = [Translate(Axis.X, 20), Translate(Axis.X, -20), Release(Posture.ENVELOPE), Grasp(Posture.ENVELOPE, 3)] * 8
+        cmds = [
+            Translate(Axis.X, 20),
+            Translate(Axis.X, -20),
+            Release(Posture.ENVELOPE),
+            Grasp(Posture.ENVELOPE, 3),
+        ] * 8
         for cmd in cmds:
             ev = await asyncio.wait_for(client.request(cmd), 20)
             assert isinstance(ev, Acked), ev

@@ -12,7 +12,15 @@ from pathlib import Path
 import pytest
 
 from protocol.commands import BodyError, Grasp, Release, Stop, Translate, parse_body
-from protocol.envelope import WireError, check_text, encode, parse_reply, parse_request, split_mac, verify
+from protocol.envelope import (
+    WireError,
+    check_text,
+    encode,
+    parse_reply,
+    parse_request,
+    split_mac,
+    verify,
+)
 from protocol.server_core import Drop, Execute, Send, ServerCore
 from protocol.state import RobotState
 
@@ -64,7 +72,13 @@ def test_request_vectors(vector):
     expect = vector["expect"]
     if expect["ok"]:
         req = parse_request(_signed_part(vector))
-        got = {"kind": req.kind.value, "sid": req.sid, "seq": req.seq, "epoch": req.epoch, "body": req.body}
+        got = {
+            "kind": req.kind.value,
+            "sid": req.sid,
+            "seq": req.seq,
+            "epoch": req.epoch,
+            "body": req.body,
+        }
         assert got == expect["value"]
         assert encode(req, vector["key"] and vector["key"].encode()).decode() == vector["datagram"]
     else:
@@ -80,9 +94,18 @@ def test_reply_vectors(vector):
         rep = parse_reply(_signed_part(vector))
         s = rep.state
         got = {
-            "kind": rep.kind.value, "sid": rep.sid, "seq": rep.seq, "epoch": rep.epoch, "result": rep.result,
-            "pos": [s.x_mm, s.y_mm, s.z_mm], "post": s.posture.value, "grip": s.grip, "hold": s.holding,
-            "crush": s.crushed, "busy": s.busy, "done": [rep.done_seq, rep.done_result],
+            "kind": rep.kind.value,
+            "sid": rep.sid,
+            "seq": rep.seq,
+            "epoch": rep.epoch,
+            "result": rep.result,
+            "pos": [s.x_mm, s.y_mm, s.z_mm],
+            "post": s.posture.value,
+            "grip": s.grip,
+            "hold": s.holding,
+            "crush": s.crushed,
+            "busy": s.busy,
+            "done": [rep.done_seq, rep.done_result],
         }
         assert got == expect["value"]
         assert encode(rep, vector["key"] and vector["key"].encode()).decode() == vector["datagram"]
