@@ -317,7 +317,8 @@ def plot(result: CalibrationResult, path: Path) -> Path:
     ax2.set_title("Accuracy by window length")
     ax2.legend(fontsize=8)
     ax2.grid(alpha=0.3)
-    fig.suptitle(f"Calibration: {len(result.y)} trials, {len(result.ch_names)} channels, "
+    rest = f" (+{len(result.X_rest)} rest)" if len(result.X_rest) else ""
+    fig.suptitle(f"Calibration: {len(result.y)} trials{rest}, {len(result.ch_names)} channels, "
                  f"{result.rate:g} Hz")
     fig.tight_layout()
     path = Path(path)
