@@ -227,7 +227,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                 res = cal.run_session(vsrc, fr, cfg, on_cue=cue, on_onset=onset,
                                       on_gaze_end=end, progress=prog)
             bar.close()
-            print(f"simulated {trials + rest_trials} trials in {time.perf_counter() - t_start:.1f} s")
+            took = time.perf_counter() - t_start
+            print(f"simulated {trials + rest_trials} trials in {took:.1f} s")
         elif source in ("lsl", "brainflow"):
             from commander.eeg.config import EEGConfig
             from commander.eeg.registry import open_source
