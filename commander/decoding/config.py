@@ -16,7 +16,7 @@ class DecoderConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     method: str = Field(
-        "cca_weighted", description="Decoder name: cca, cca_weighted, fbcca, trca, tdca or dsf "
+        "cca", description="Decoder name: cca, cca_weighted, fbcca, trca, tdca or dsf "
         "(all but cca and fbcca need a calibration file)."
     )
     n_harmonics: int = Field(5, ge=1, le=10, description="N_h of the CCA references (count).")
