@@ -85,6 +85,9 @@ class PyBulletRobot(Robot):
         self.config = config
         self._requests: queue.SimpleQueue[_Request] = queue.SimpleQueue()
         self._stop = threading.Event()
+        # Set when a request is queued: the physics thread, sleeping until its
+        # next step, wakes and answers at once instead of at the next step.
+        self._wake = threading.Event()
         self._state = RobotState()
         self._sim_time = 0.0
         self._wall_start = 0.0
@@ -116,6 +119,7 @@ class PyBulletRobot(Robot):
             return "CLOSED"
         answer: Future[str | None] = Future()
         self._requests.put(_Execute(command, on_done, answer))
+        self._wake.set()
         if isinstance(command, Stop):
             return None  # always accepted; takes effect at the next physics step
         try:
@@ -130,6 +134,7 @@ class PyBulletRobot(Robot):
     def hold(self) -> None:
         """Halt motion at once, keep the grip (the command-link watchdog)."""
         self._requests.put(_Hold())
+        self._wake.set()
 
     def add_periodic(self, hz: float, fn: PeriodicFn) -> None:
         """Run ``fn(client_id, sim_time)`` on the physics thread every ``1/hz`` s sim time.
@@ -139,6 +144,7 @@ class PyBulletRobot(Robot):
         """
         answer: Future[None] = Future()
         self._requests.put(_Periodic(hz, fn, answer))
+        self._wake.set()
         answer.result(timeout=ANSWER_TIMEOUT_S)
 
     def call(self, fn: Callable[[Simulation], object], timeout_s: float = ANSWER_TIMEOUT_S
@@ -150,6 +156,7 @@ class PyBulletRobot(Robot):
         """
         answer: Future[object] = Future()
         self._requests.put(_Call(fn, answer))
+        self._wake.set()
         return answer.result(timeout=timeout_s)
 
     def realtime_factor(self) -> float:
@@ -160,6 +167,7 @@ class PyBulletRobot(Robot):
     def close(self) -> None:
         """Stop the physics thread, cancel any motion, disconnect (idempotent)."""
         self._stop.set()
+        self._wake.set()
         if self._thread.is_alive() and threading.current_thread() is not self._thread:
             self._thread.join()
 
@@ -184,10 +192,8 @@ class PyBulletRobot(Robot):
                 self._sim_time = sim.time
                 if self.config.realtime:
                     next_wall += dt
-                    delay = next_wall - time.monotonic()
-                    if delay > 0:
-                        time.sleep(delay)
-                    elif delay < -MAX_LAG_S:
+                    self._sleep_until(next_wall, sim)
+                    if time.monotonic() - next_wall > MAX_LAG_S:
                         next_wall = time.monotonic()
         except BaseException:
             log.exception("physics thread failed")
@@ -196,6 +202,17 @@ class PyBulletRobot(Robot):
             self._drain(sim, refuse=True)
             sim.close()
             self._state = sim.state()
+
+    def _sleep_until(self, wall: float, sim: Simulation) -> None:
+        """Sleep until ``wall`` (monotonic s), answering requests as they arrive."""
+        while not self._stop.is_set():
+            delay = wall - time.monotonic()
+            if delay <= 0:
+                return
+            if self._wake.wait(delay):
+                self._wake.clear()
+                self._drain(sim)
+                self._state = sim.state()
 
     def _drain(self, sim: Simulation, refuse: bool = False) -> None:
         while True:
