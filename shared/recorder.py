@@ -218,7 +218,8 @@ class SessionRecorder:
                     arr = arr[:, None]
                 if arr.shape != (len(ts), s.info.channel_count):
                     raise ValueError(
-                        f"{s.info.name}: samples shaped {arr.shape}, expected ({len(ts)}, {s.info.channel_count})"
+                        f"{s.info.name}: samples shaped {arr.shape}, "
+                        f"expected ({len(ts)}, {s.info.channel_count})"
                     )
                 v = arr
             if len(ts) == 0:

@@ -1,4 +1,4 @@
-"""The XDF session recorder: pyxdf reads what it writes, and a killed writer loses at most a second."""
+"""The XDF session recorder: pyxdf reads it back; a killed writer loses at most a second."""
 
 from __future__ import annotations
 
