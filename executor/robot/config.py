@@ -6,8 +6,10 @@ from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-#: The scenario files shipped with the project.
-SCENARIO_DIR = Path(__file__).resolve().parents[2] / "configs" / "scenarios"
+from shared.config import default_config_dir
+
+#: The scenario files shipped with the project (``$TELEGRASP_CONFIG_DIR/scenarios`` if set).
+SCENARIO_DIR = default_config_dir() / "scenarios"
 
 
 class RobotConfig(BaseModel):
