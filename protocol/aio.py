@@ -91,8 +91,8 @@ class CommandServer(asyncio.DatagramProtocol):
     async def _watch(self) -> None:
         while True:
             due = self.core.next_watchdog()
-            delay = 0.05 if due is None else max(0.0, due - time.monotonic())
-            await asyncio.sleep(min(delay, 0.05) if due is None else delay)
+            # nothing to watch until a datagram arrives: look again in 50 ms
+            await asyncio.sleep(0.05 if due is None else max(0.0, due - time.monotonic()))
             if self.core.watchdog_due(time.monotonic()):
                 log.warning("no datagram for %.2f s: holding the robot", self.core.watchdog_s)
                 try:
