@@ -36,13 +36,15 @@ def test_window_ok_then_gap_refused() -> None:
 def test_nan_chunk_marks_window_bad() -> None:
     rng = np.random.default_rng(0)
     buf = SignalBuffer(INFO, FilterConfig(), QualityConfig())
-    for i, c in enumerate(_chunks(0.0, 1000, rng)):
+    for i, c in enumerate(_chunks(0.0, 2000, rng)):
         if i == 20:
             c.data[1, 3] = np.nan
         buf.feed(c)
     w = buf.window(1.5, 1.0)
     assert isinstance(w, BadWindow) and "NaN" in w.reason and "O1" in w.reason
-    assert isinstance(buf.window(2.5, 1.0), np.ndarray)
+    w = buf.window(2.5, 1.0)  # the filters restarted at 2.1 s and settle for 2 s
+    assert isinstance(w, BadWindow) and "settling" in w.reason
+    assert isinstance(buf.window(4.5, 1.0), np.ndarray)
 
 
 def test_wrong_montage_refused() -> None:
@@ -65,3 +67,36 @@ def test_wrong_rate_is_caught_over_a_span_not_per_chunk() -> None:
     reps = [slow.feed(make_chunk(c.data, c.timestamps * 250 / 200))  # really 200 Hz
             for c in _chunks(0.0, 1000, rng)]
     assert not reps[-1].ok and "measured rate" in str(reps[-1])
+
+
+def _offset_stream(t0: float, n: int, rng: np.random.Generator, size: int = 25,
+                   offset_v: float = 0.03):
+    """Chunks of 10 µV noise on a 30 mV electrode offset (unfiltered amplifiers have volts)."""
+    for i in range(0, n, size):
+        ts = t0 + (i + np.arange(size)) / 250.0
+        yield make_chunk(offset_v + rng.standard_normal((3, size)) * 1e-5, ts)
+
+
+def test_bad_chunk_is_not_filtered_and_the_restart_settles() -> None:
+    # A 10-sample NaN chunk on O1 at 4.0 s. Before the fix its samples were zeroed and filtered,
+    # and the windows 0, 0.5 and 1.0 s after it were accepted with O1 peaks of tens of mV.
+    rng = np.random.default_rng(1)
+    buf = SignalBuffer(INFO, FilterConfig(), QualityConfig())
+    for c in _offset_stream(0.0, 1000, rng):
+        buf.feed(c)
+    bad = make_chunk(0.03 + rng.standard_normal((3, 10)) * 1e-5, 4.0 + np.arange(10) / 250.0)
+    bad.data[1, :] = np.nan
+    assert not buf.feed(bad).ok
+    for c in _offset_stream(4.04, 2500, rng):
+        buf.feed(c)
+    accepted = []
+    for start in np.arange(4.04, 12.0, 0.25):
+        w = buf.window(float(start), 1.0)
+        if isinstance(w, np.ndarray):
+            assert np.isfinite(w).all()
+            peak_uv = float(np.abs(w).max()) * 1e6
+            assert peak_uv < 100.0, f"window at {start:.2f} s accepted with a {peak_uv:.0f} µV peak"
+            accepted.append(start)
+        else:
+            assert start <= 4.04 + QualityConfig().settle_s, (start, w.reason)
+    assert accepted and min(accepted) >= 4.04 + QualityConfig().settle_s

@@ -65,3 +65,7 @@ class QualityConfig(BaseModel):
         2.0, gt=0, description="The rate is measured over at least this much of the stream, "
         "seconds (chunk timestamps jitter; a short span would raise false alarms)."
     )
+    settle_s: float = Field(
+        2.0, ge=0, description="After the filters restart (a gap or a bad chunk), windows that "
+        "overlap this much of the stream are refused while the 0.5 Hz high-pass settles, seconds."
+    )

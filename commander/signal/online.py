@@ -59,6 +59,9 @@ class SignalBuffer:
         self.markers: list[Marker] = []
         self.last_report = QualityReport(True)
         self._rate_ts = np.zeros(0)  # raw timestamps since the last gap, for the rate check
+        # The filters restart at the first good sample after a bad chunk: bad samples are never
+        # filtered (a NaN or a zero against a volt-scale electrode offset rings for seconds).
+        self._reset_pending = False
 
     def feed(self, chunk: Chunk) -> QualityReport:
         """Add one raw chunk; returns its quality report."""
@@ -77,18 +80,28 @@ class SignalBuffer:
                            self.quality) if chunk.n_samples else QualityReport(True)
         rep = self._check_rate(chunk.timestamps, rep)
         self.last_report = rep
-        data = chunk.data
         if not rep.ok:
             self._bad.append((float(chunk.timestamps[0]), float(chunk.timestamps[-1]), str(rep)))
-            self.pre.reset()
-            data = np.nan_to_num(data, nan=0.0, posinf=0.0, neginf=0.0)
-        out = self.pre.process(data, chunk.timestamps)
+            self._reset_pending = True
+            return rep
+        if self._reset_pending and chunk.n_samples:
+            self._restart(float(chunk.timestamps[0]))
+        out = self.pre.process(chunk.data, chunk.timestamps)
         self._x = np.concatenate([self._x, out.data], axis=1)[:, -self._keep:]
         self._t = np.concatenate([self._t, out.timestamps])[-self._keep:]
         if self._t.size:
             horizon = self._t[0]
             self._bad = [b for b in self._bad if b[1] >= horizon]
         return rep
+
+    def _restart(self, t0: float) -> None:
+        """Restart the filters at the sample at ``t0`` and refuse windows while they settle."""
+        self.pre.reset()
+        self._reset_pending = False
+        settle = self.quality.settle_s
+        if settle > 0:
+            self._bad.append((t0, t0 + settle, f"filters settling for {settle:g} s after a "
+                              f"restart at {t0:.3f} s"))
 
     def _check_rate(self, ts: np.ndarray, rep: QualityReport) -> QualityReport:
         """The measured rate over the last ``rate_span_s`` or more of the stream."""
