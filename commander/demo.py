@@ -1,0 +1,303 @@
+"""``telegrasp demo``: the whole system on one machine, no hardware, no display.
+
+Two processes, as on two hosts: the executor (``telegrasp executor``, a
+subprocess on free loopback ports, HMAC key shared through the environment)
+and, in this process, the commander with a virtual subject whose gaze a
+:class:`~commander.operator.SimulatedOperator` directs.  The run records the
+GUI (lossless video and frame log) and the session (XDF: EEG, markers,
+commands and replies, robot state) and ends when the operator has put the
+object in its box (or given up, or the time limit passed).
+
+Without a calibration file the virtual subject is first calibrated in
+simulated time (the paper's session, a few seconds of computing), so the
+phase-locked decoders and dynamic stopping can be used; ``--decoder cca``
+needs no calibration.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import os
+import secrets
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from commander.loop import LoopConfig, SessionResult, run_commander
+from commander.operator import SimulatedOperator, task_from_scenario
+
+log = logging.getLogger(__name__)
+
+#: Decoders that need no calibration file.
+UNCALIBRATED = ("cca", "fbcca")
+
+
+def free_port_pair(host: str = "127.0.0.1", tries: int = 50) -> int:
+    """A port P with UDP P and TCP P + 1 both free on ``host`` (commands and video)."""
+    for _ in range(tries):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as u:
+            u.bind((host, 0))
+            port = u.getsockname()[1]
+            if port >= 65535:
+                continue
+            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as t:
+                try:
+                    t.bind((host, port + 1))
+                except OSError:
+                    continue
+        return port
+    raise OSError(f"no free UDP/TCP port pair on {host} after {tries} tries")
+
+
+class ExecutorProcess:
+    """``telegrasp executor`` in a child process, its log in a file.
+
+    Parameters
+    ----------
+    port : int
+        UDP command port (video on ``port + 1``).
+    key : bytes
+        The pre-shared HMAC key (handed over in ``TELEGRASP_KEY``).
+    log_path : Path
+        Where its stderr goes.
+    scenario : Path, optional
+    env : mapping, optional
+        Extra environment (``TELEGRASP_EXECUTOR__…`` settings).
+    """
+
+    def __init__(self, port: int, key: bytes, log_path: Path, scenario: Path | None = None,
+                 env: dict[str, str] | None = None) -> None:
+        self.port = port
+        self.log_path = log_path
+        cmd = [sys.executable, "-m", "shared.cli", "executor", "--bind", f"127.0.0.1:{port}",
+               "--log-level", "info"]
+        if scenario is not None:
+            cmd += ["--scenario", str(scenario)]
+        child_env = {**os.environ, **(env or {}), "TELEGRASP_KEY": key.decode()}
+        self._log = open(log_path, "wb")  # noqa: SIM115 - closed in stop()
+        root = Path(__file__).resolve().parent.parent
+        self.proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT,
+                                     env=child_env, cwd=root)
+
+    def wait_ready(self, timeout_s: float = 90.0) -> float:
+        """Block until the executor logs that it listens; returns the seconds it took.
+
+        Raises
+        ------
+        RuntimeError
+            When it exits first or does not get ready in time (with its log's tail).
+        """
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout_s:
+            text = self.log_path.read_text(errors="replace")
+            if "executor ready" in text:
+                return time.monotonic() - t0
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"executor exited with {self.proc.returncode}:\n"
+                                   + text[-2000:])
+            time.sleep(0.1)
+        raise RuntimeError(f"executor not ready after {timeout_s} s:\n"
+                           + self.log_path.read_text(errors="replace")[-2000:])
+
+    def stop(self, timeout_s: float = 20.0) -> int | None:
+        """Ask it to stop (SIGINT, as Ctrl-C), kill it if it does not; returns its exit code."""
+        try:
+            if self.proc.poll() is None:
+                self.proc.send_signal(signal.SIGINT)
+                try:
+                    self.proc.wait(timeout_s)
+                except subprocess.TimeoutExpired:
+                    log.warning("executor did not stop in %s s: killing it", timeout_s)
+                    self.proc.kill()
+                    self.proc.wait()
+            return self.proc.returncode
+        finally:
+            self._log.close()
+
+
+@dataclass
+class DemoOptions:
+    """What ``telegrasp demo`` runs (the CLI's options)."""
+
+    out: Path
+    gaze_s: float = 2.0
+    decoder: str = "tdca"
+    calibration: Path | None = None
+    object_name: str = "standing_cylinder"
+    scenario: Path | None = None
+    subject: int = 0
+    seed: int = 0
+    width: int = 640
+    height: int = 360
+    max_s: float = 300.0
+    calibration_trials: int = 60
+    video_fps: float = 15.0
+
+
+def calibrate_virtual(virtual: Any, path: Path, trials: int = 60) -> Path:
+    """The paper's calibration session with the configured virtual subject, in simulated time.
+
+    Parameters
+    ----------
+    virtual : VirtualSubjectConfig
+        The subject the demo's EEG comes from (same preset, seed and index).
+    path : Path
+        The per-user file to write.
+    """
+    import numpy as np
+
+    from commander import calibration as cal
+    from commander.eeg.base import Marker
+    from commander.eeg.virtual import VirtualSource
+    from commander.virtual.config import PRESETS
+    from commander.virtual.stimulus import StimulusGenerator
+    from commander.virtual.subject import make_subject
+
+    p = PRESETS[virtual.preset]
+    vs = make_subject(p, virtual.population, virtual.seed, virtual.subject)
+    stim = StimulusGenerator(p.freqs, p.refresh_hz, phase_locked=True, seed=virtual.seed)
+    src = VirtualSource(vs, stim, chunk_s=0.1)
+
+    def cue(target: int, t: float) -> None:
+        vs.look_at(target if target >= 0 else None, t + 0.5)
+
+    def onset(target: int, t: float) -> None:
+        stim.onset(t, target)
+
+    def end(target: int, t: float) -> None:
+        vs.look_at(None, t)
+        src.mark(Marker(t, "gaze_end", target))
+
+    cfg = cal.CalibrationConfig(n_trials=trials, seed=virtual.seed)
+    with src:
+        res = cal.run_session(src, np.array(p.freqs), cfg, on_cue=cue, on_onset=onset,
+                              on_gaze_end=end)
+    cal.save(res, path)
+    return path
+
+
+def gaze_steps(gaze_s: float) -> tuple[float, ...]:
+    """Dynamic-stopping steps up to ``gaze_s``: every 0.25 s from 0.5 s (and ``gaze_s``)."""
+    steps = [s / 4 for s in range(2, int(gaze_s * 4) + 1) if s / 4 < gaze_s - 1e-9]
+    return (*steps, gaze_s)
+
+
+def run_demo(opts: DemoOptions, progress: Any = None) -> dict[str, Any]:
+    """Run the demo; returns the summary (what ``--json`` writes).
+
+    Raises
+    ------
+    RuntimeError
+        When the executor cannot be started.
+    """
+    from commander.config import CommanderConfig
+    from commander.gui.compositor import Compositor
+    from shared.config import load_config
+
+    say = progress or (lambda s: None)
+    opts.out.mkdir(parents=True, exist_ok=True)
+    scenario = opts.scenario or Path(__file__).resolve().parent.parent / "configs" / \
+        "scenarios" / "default.toml"
+    task = task_from_scenario(scenario, opts.object_name)
+    calibration = opts.calibration
+    t_cal = 0.0
+    base = load_config(CommanderConfig, "commander", overrides={
+        "eeg": {"source": "virtual", "virtual": {"subject": opts.subject, "seed": opts.seed}},
+    })
+    if calibration is None and opts.decoder not in UNCALIBRATED:
+        calibration = opts.out / "calibration.npz"
+        say(f"calibrating virtual subject {opts.subject} in simulated time "
+            f"({opts.calibration_trials} trials) ...")
+        t0 = time.perf_counter()
+        if calibration.exists():
+            calibration.unlink()
+        calibrate_virtual(base.eeg.virtual, calibration, opts.calibration_trials)
+        t_cal = time.perf_counter() - t0
+    for old in ("session.xdf", "gui.mkv", "gui.framelog.csv"):
+        (opts.out / old).unlink(missing_ok=True)
+    port = free_port_pair()
+    key = secrets.token_hex(16).encode()
+    cfg = load_config(CommanderConfig, "commander", overrides={
+        "executor": f"127.0.0.1:{port}",
+        "eeg": {"source": "virtual", "virtual": {"subject": opts.subject, "seed": opts.seed}},
+        "decoder": {"method": opts.decoder, "steps_s": gaze_steps(opts.gaze_s),
+                    "calibration": str(calibration) if calibration else None,
+                    "dynamic": True},
+        "gui": {"width": opts.width, "height": opts.height},
+    })
+    say(f"starting the executor on udp://127.0.0.1:{port} (video tcp {port + 1}) ...")
+    ex = ExecutorProcess(port, key, opts.out / "executor.log", scenario,
+                         env={"TELEGRASP_EXECUTOR__VIDEO__FPS": f"{opts.video_fps:g}"})
+    try:
+        t_ready = ex.wait_ready()
+        say(f"executor ready in {t_ready:.1f} s; task: {task.object_name} to the "
+            f"{task.box_name} box ({task.posture.name.lower()}, grip level {task.level})")
+        table = Compositor(cfg.gui).table
+        operator = SimulatedOperator(task, table)
+        loop_cfg = LoopConfig(gaze_s=opts.gaze_s)
+        result = asyncio.run(run_commander(cfg, key, loop_config=loop_cfg, operator=operator,
+                                           record_dir=opts.out, max_s=opts.max_s))
+    finally:
+        code = ex.stop()
+    return summary(result, operator, opts, t_cal, t_ready, code, opts.out / "executor.log")
+
+
+def summary(result: SessionResult, operator: SimulatedOperator, opts: DemoOptions,
+            t_cal: float, t_ready: float, executor_code: int | None,
+            executor_log: Path) -> dict[str, Any]:
+    """The demo's summary as a JSON-ready dict."""
+    trials = result.trials
+    first = min((t.onset for t in trials), default=result.started)
+    done_at = max((c.t_done or c.t for c in result.commands), default=result.ended)
+    decided = [t for t in trials if t.outcome == "block"]
+    return {
+        "success": bool(operator.success),
+        "outcome": operator.outcome or (result.error or "not finished"),
+        "object": operator.task.object_name,
+        "box": operator.task.box_name,
+        "completion_s": round(done_at - first, 2) if operator.success else None,
+        "session_s": round(result.ended - result.started, 2),
+        "trials": len(trials),
+        "commands": len(result.commands),
+        "command_list": [c.command for c in result.commands],
+        "wrong_decisions": result.wrong_decisions,
+        "no_decision_trials": len(trials) - len(decided),
+        "mean_gaze_s": round(sum(t.gaze_s for t in trials) / len(trials), 3) if trials else None,
+        "decoder": opts.decoder,
+        "gaze_s": opts.gaze_s,
+        "calibration_s": round(t_cal, 2),
+        "executor_start_s": round(t_ready, 2),
+        "executor_exit": executor_code,
+        "waited_s": round(result.waited_s, 2),
+        "status_seen": result.status_seen,
+        "frames": result.frames,
+        "dropped_frames": result.dropped_frames,
+        "robot": None if result.robot is None else {
+            "x_mm": result.robot.x_mm, "y_mm": result.robot.y_mm, "z_mm": result.robot.z_mm,
+            "holding": result.robot.holding, "crushed": result.robot.crushed},
+        "files": {**result.files, "executor_log": str(executor_log)},
+    }
+
+
+def format_summary(s: dict[str, Any]) -> str:
+    """The summary for people."""
+    lines = [
+        f"task: {s['object']} to the {s['box']} box -> "
+        f"{'SUCCESS' if s['success'] else 'FAILED'} ({s['outcome']})",
+        f"completion time: {s['completion_s']} s" if s["success"] else
+        f"session time: {s['session_s']} s",
+        f"trials: {s['trials']}, commands: {s['commands']}, wrong decisions: "
+        f"{s['wrong_decisions']}, trials with no decision: {s['no_decision_trials']}",
+        f"decoder {s['decoder']}, gaze up to {s['gaze_s']} s (mean {s['mean_gaze_s']} s); "
+        f"calibration {s['calibration_s']} s, executor start {s['executor_start_s']} s",
+        f"GUI frames: {s['frames']} presented, {s['dropped_frames']} dropped",
+        "commands: " + " ".join(s["command_list"]),
+    ]
+    lines += [f"wrote {k}: {v}" for k, v in s["files"].items()]
+    return "\n".join(lines)

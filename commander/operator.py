@@ -1,0 +1,241 @@
+"""The simulated operator: a stand-in for the person who looks at the blocks.
+
+It knows the task as a person is told it: which object to take to which box
+(from the scenario file), and where on the table they stand (a person sees
+them in the video).  It sees what a person sees: the GUI (the substep and its
+block symbols: the FSM's state and block table) and the robot's reported
+state (gripper position, posture, holding, crushed).  It does not see the
+decoder's scores or the simulation.
+
+Before each trial it chooses the block to look at (:meth:`SimulatedOperator.choose`),
+by a table of what each substep's blocks do (the same table the GUI draws), so
+it also fixes the robot's mistakes after a wrong decision: a move the wrong
+way is undone by the next choice, a wrong "next" is answered with "previous",
+a wrong posture is chosen again, a grasp that came up empty is followed by
+descending again.
+
+Pure: no I/O, no clock (``now`` only stamps the log).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+from commander import fsm
+from commander.fsm import BlockTable, FsmState, Substep
+from commander.loop import Operator, TrialEnded
+from protocol.commands import Axis, Posture
+from protocol.state import RobotState
+
+log = logging.getLogger(__name__)
+
+#: The grip a person would choose per object shape (Kim et al. 2023 §2.3.2 and
+#: the executor's grasp matrix, tests/test_robot_grasp.py): posture and level.
+GRIP_BY_SHAPE: dict[str, tuple[Posture, int]] = {
+    "sphere": (Posture.THREE_FINGER, 2),
+    "box": (Posture.PARALLEL, 2),
+    "cylinder": (Posture.ENVELOPE, 2),
+    "mug": (Posture.THREE_FINGER, 3),
+    "cup": (Posture.THREE_FINGER, 1),  # fragile: only the minimum force keeps its shape
+    "urdf": (Posture.THREE_FINGER, 3),
+}
+
+
+@dataclass(frozen=True, slots=True)
+class Task:
+    """What the operator is asked to do, in the table frame (mm).
+
+    Attributes
+    ----------
+    object_name : str
+    object_xy : tuple of float
+        Where the object stands.
+    grasp_z : float
+        The gripper height at which the hand closes around it.
+    box_name : str
+    box_xy : tuple of float
+        Centre of the box.
+    box_half : float
+        Half the box's inner side, less a margin for the object.
+    posture : Posture
+    level : int
+        Grip level 1..3.
+    """
+
+    object_name: str
+    object_xy: tuple[float, float]
+    grasp_z: float
+    box_name: str
+    box_xy: tuple[float, float]
+    box_half: float
+    posture: Posture
+    level: int
+
+
+def task_from_scenario(path: Path | str, object_name: str,
+                       posture: Posture | None = None, level: int | None = None) -> Task:
+    """The task "take ``object_name`` to its box" from a scenario file.
+
+    Raises
+    ------
+    KeyError
+        When the scenario has no such object, or the object has no box.
+    """
+    from executor.robot.scenario import load_scenario
+
+    sc = load_scenario(path)
+    obj = sc.object(object_name)
+    if obj.box is None:
+        raise KeyError(f"object {object_name!r} has no box in {path}")
+    box = next(b for b in sc.boxes if b.name == obj.box)
+    p, lv = GRIP_BY_SHAPE.get(obj.shape, (Posture.THREE_FINGER, 2))
+    grasp_z = obj.grasp_height_mm if obj.grasp_height_mm is not None else 50.0
+    half = min(box.size_mm[0], box.size_mm[1]) / 2 - 35.0
+    return Task(obj.name, (float(obj.position_mm[0]), float(obj.position_mm[1])),
+                float(grasp_z), box.name, (float(box.position_mm[0]), float(box.position_mm[1])),
+                max(half, 10.0), posture or p, level or lv)
+
+
+def _moves(substep: Substep, table: BlockTable) -> dict[int, tuple[float, float]]:
+    """Block -> (dx, dy) in mm of the translations offered in ``substep``."""
+    out: dict[int, tuple[float, float]] = {}
+    for b in fsm.BLOCKS:
+        a = fsm.action_for(substep, b, table)
+        if isinstance(a, fsm.Send) and a.command.axis in (Axis.X, Axis.Y):
+            mm = float(a.command.mm)
+            out[b] = (mm, 0.0) if a.command.axis is Axis.X else (0.0, mm)
+    return out
+
+
+def _block_of(substep: Substep, table: BlockTable, kind: type, **match: object) -> int:
+    """The block whose action in ``substep`` is a ``kind`` with these attributes."""
+    for b in fsm.BLOCKS:
+        a = fsm.action_for(substep, b, table)
+        if isinstance(a, kind) and all(getattr(a, k) == v for k, v in match.items()):
+            return b
+    raise fsm.FsmTableError(f"no {kind.__name__} {match} in substep {substep.value}")
+
+
+def _toward(pos: tuple[float, float], goal: tuple[float, float],
+            moves: dict[int, tuple[float, float]]) -> int:
+    """The move that brings ``pos`` closest to ``goal`` (ties: the lower block)."""
+    def dist(b: int) -> float:
+        dx, dy = moves[b]
+        return abs(pos[0] + dx - goal[0]) + abs(pos[1] + dy - goal[1])
+    return min(sorted(moves), key=dist)
+
+
+class SimulatedOperator(Operator):
+    """Chooses the gaze for each trial to get the task done.
+
+    Parameters
+    ----------
+    task : Task
+    table : mapping
+        The block table the GUI draws (``Compositor.table``).
+    over_tol_mm : float
+        How close above the object the laser dot must be to go on (a person
+        judges "on the object" from the video).
+    """
+
+    def __init__(self, task: Task, table: BlockTable = fsm.BLOCK_TABLE,
+                 over_tol_mm: float = 20.0) -> None:
+        self.task = task
+        self.table = table
+        self.over_tol_mm = over_tol_mm
+        self.finished = False
+        self.success = False
+        self.outcome = ""
+        self._preshaped = False  # the posture was chosen in this attempt
+        self._grasped = False  # a grasp came up holding the object
+        self.intentions: list[int | None] = []
+
+    # -- what the operator sees -------------------------------------------------
+    def _over(self, robot: RobotState, xy: tuple[float, float], tol: float) -> bool:
+        return abs(robot.x_mm - xy[0]) <= tol and abs(robot.y_mm - xy[1]) <= tol
+
+    def _low_enough(self, robot: RobotState) -> bool:
+        # one more 5 cm step would not be needed: within half a step of the grasp height
+        return robot.z_mm <= self.task.grasp_z + fsm.DESCEND_STEP_MM / 2
+
+    # -- the choice ---------------------------------------------------------------
+    def choose(self, state: FsmState, robot: RobotState | None, now: float = 0.0) -> int | None:
+        """The block (1..6) to look at in the next trial, or None (look at the video)."""
+        choice = self._choose(state, robot)
+        self.intentions.append(choice)
+        log.debug("operator at %.2f s in %s: look at %s", now, state.substep.value, choice)
+        return choice
+
+    def _choose(self, state: FsmState, robot: RobotState | None) -> int | None:
+        if robot is None or self.finished:
+            return None
+        t, s, tab = self.task, state.substep, self.table
+        if s in (Substep.ASCENDING, Substep.RELEASING):
+            return None  # the robot works on its own: watch it
+        if robot.crushed:
+            self._end(False, f"{t.object_name} crushed")
+            return None
+        if s is Substep.TRANSLATE:
+            self._preshaped = False
+            if self._grasped and not robot.holding:
+                # the hand opened with the object in it (release does not move the gripper,
+                # so where it is now is where the object went down)
+                inside = self._over(robot, t.box_xy, t.box_half)
+                self._end(inside, f"released {'in' if inside else 'outside'} the "
+                          f"{t.box_name} box")
+                return None
+            if self._over(robot, t.object_xy, self.over_tol_mm):
+                return _block_of(s, tab, fsm.Goto, target=Substep.POSTURE)
+            return _toward((robot.x_mm, robot.y_mm), t.object_xy, _moves(s, tab))
+        if s is Substep.POSTURE:
+            if not self._over(robot, t.object_xy, self.over_tol_mm):
+                return _block_of(s, tab, fsm.Goto, target=Substep.TRANSLATE)
+            if self._preshaped and robot.posture is t.posture and state.posture is t.posture:
+                return _block_of(s, tab, fsm.Goto, target=Substep.DESCEND)
+            return _block_of(s, tab, fsm.PreShape, posture=t.posture)
+        if s is Substep.DESCEND:
+            if state.posture is not t.posture or robot.posture is not t.posture:
+                return _block_of(s, tab, fsm.Goto, target=Substep.POSTURE)
+            if not self._over(robot, t.object_xy, self.over_tol_mm):
+                return _block_of(s, tab, fsm.Goto, target=Substep.POSTURE)
+            if self._low_enough(robot):
+                return _block_of(s, tab, fsm.Goto, target=Substep.GRIP_FORCE)
+            return _lower_block(s, tab)
+        if s is Substep.GRIP_FORCE:
+            if not self._low_enough(robot) or not self._over(robot, t.object_xy,
+                                                             self.over_tol_mm):
+                return _block_of(s, tab, fsm.Goto, target=Substep.DESCEND)
+            # the force arrow's blocks: tail = 1, middle = 2, head = 3 (first match)
+            return _block_of(s, tab, fsm.GraspAt, level=t.level)
+        if s is Substep.TO_BOX:
+            if not robot.holding:
+                # it slipped out (or a wrong level never held it): release to start over
+                self._grasped = False
+                return _block_of(s, tab, fsm.ReleaseHeld)
+            self._grasped = True
+            if self._over(robot, t.box_xy, t.box_half):
+                return _block_of(s, tab, fsm.ReleaseHeld)
+            return _toward((robot.x_mm, robot.y_mm), t.box_xy, _moves(s, tab))
+        raise fsm.FsmTableError(f"operator has no rule for substep {s.value}")
+
+    def observe(self, ended: TrialEnded, state: FsmState, robot: RobotState | None) -> None:
+        """After a trial: remember the posture was chosen (the GUI showed the decided block)."""
+        shape = _block_of(Substep.POSTURE, self.table, fsm.PreShape, posture=self.task.posture)
+        if state.substep is Substep.POSTURE and ended.outcome == "block" and \
+                ended.block == shape:
+            # the robot's reported posture confirms it on the next choice
+            self._preshaped = True
+
+    def _end(self, success: bool, outcome: str) -> None:
+        self.finished, self.success, self.outcome = True, success, outcome
+        log.info("operator: task %s (%s)", "done" if success else "failed", outcome)
+
+
+def _lower_block(substep: Substep, table: BlockTable) -> int:
+    for b in fsm.BLOCKS:
+        a = fsm.action_for(substep, b, table)
+        if isinstance(a, fsm.Send) and a.command.axis is Axis.Z and a.command.mm < 0:
+            return b
+    raise fsm.FsmTableError(f"no descend block in substep {substep.value}")
