@@ -62,6 +62,7 @@ class SignalBuffer:
         # The filters restart at the first good sample after a bad chunk: bad samples are never
         # filtered (a NaN or a zero against a volt-scale electrode offset rings for seconds).
         self._reset_pending = False
+        self._latest = -np.inf  # newest sample received, refused ones included
 
     def feed(self, chunk: Chunk) -> QualityReport:
         """Add one raw chunk; returns its quality report."""
@@ -80,6 +81,8 @@ class SignalBuffer:
                            self.quality) if chunk.n_samples else QualityReport(True)
         rep = self._check_rate(chunk.timestamps, rep)
         self.last_report = rep
+        if chunk.n_samples:
+            self._latest = max(self._latest, float(chunk.timestamps[-1]))
         if not rep.ok:
             self._bad.append((float(chunk.timestamps[0]), float(chunk.timestamps[-1]), str(rep)))
             self._reset_pending = True
@@ -120,8 +123,12 @@ class SignalBuffer:
 
     @property
     def latest(self) -> float:
-        """Timestamp of the newest filtered sample (-inf when none)."""
-        return float(self._t[-1]) if self._t.size else -np.inf
+        """Timestamp of the newest sample received (-inf when none).
+
+        Refused samples count: they were there, and a window over them says why it is
+        refused rather than waiting for samples that will never be filtered.
+        """
+        return self._latest
 
     def window(self, t_start: float, duration_s: float) -> np.ndarray | BadWindow:
         """Filtered samples from ``t_start`` for ``duration_s`` seconds.
@@ -131,6 +138,12 @@ class SignalBuffer:
         (n_channels, round(duration_s * rate)) float32, or BadWindow
         """
         n = int(round(duration_s * self.rate))
+        # Refused stretches hold no filtered samples, so look at the span asked for first.
+        t_end = t_start + (n - 1) / self.rate
+        if t_end <= self._latest:
+            for b0, b1, why in self._bad:
+                if b0 <= t_end and b1 >= t_start:
+                    return BadWindow(why)
         i0 = int(np.searchsorted(self._t, t_start - 0.5 / self.rate))
         if i0 + n > self._t.size:
             if self._t.size and t_start < self._t[0]:
