@@ -25,12 +25,14 @@ def test_window_ok_then_gap_refused() -> None:
         buf.feed(c)
     w = buf.window(1.0, 2.0)
     assert isinstance(w, np.ndarray) and w.shape == (3, 500)
-    for c in _chunks(4.5, 1000, rng):  # 0.5 s of samples lost
+    for c in _chunks(4.5, 1500, rng):  # 0.5 s of samples lost
         buf.feed(c)
     bad = buf.window(3.0, 2.0)
     assert isinstance(bad, BadWindow) and "gap" in bad.reason
-    assert isinstance(buf.window(5.0, 2.0), np.ndarray)
-    assert isinstance(buf.window(7.0, 2.0), BadWindow)  # not there yet
+    settling = buf.window(5.0, 2.0)  # the filters restarted at 4.5 s
+    assert isinstance(settling, BadWindow) and "settling" in settling.reason
+    assert isinstance(buf.window(6.6, 2.0), np.ndarray)
+    assert isinstance(buf.window(9.0, 2.0), BadWindow)  # not there yet
 
 
 def test_nan_chunk_marks_window_bad() -> None:
@@ -100,3 +102,64 @@ def test_bad_chunk_is_not_filtered_and_the_restart_settles() -> None:
         else:
             assert start <= 4.04 + QualityConfig().settle_s, (start, w.reason)
     assert accepted and min(accepted) >= 4.04 + QualityConfig().settle_s
+
+
+def _with_gap(chunk_ts: np.ndarray, gap_s: float, at: int) -> np.ndarray:
+    ts = chunk_ts.copy()
+    ts[at:] += gap_s
+    return ts
+
+
+def test_gap_inside_a_chunk_restarts_the_filters_there() -> None:
+    # 50-sample chunks; the sender loses 0.5 s between samples 20 and 21 of one chunk and the
+    # electrode offset is different afterwards (30 mV -> -20 mV). Before the fix the filters
+    # ran straight across the gap and windows after it were accepted with mV transients.
+    rng = np.random.default_rng(2)
+    buf = SignalBuffer(INFO, FilterConfig(), QualityConfig())
+    n, size, t = 0, 50, 0.0
+    gap_at = None
+    while n < 3000:
+        ts = t + np.arange(size) / 250.0
+        off = np.full(size, 0.03)
+        if n == 1000:
+            ts = _with_gap(ts, 0.5, 21)
+            off[21:] = -0.02
+            gap_at = float(ts[21])
+        elif n > 1000:
+            off[:] = -0.02
+        buf.feed(make_chunk(off + rng.standard_normal((3, size)) * 1e-5, ts))
+        t, n = float(ts[-1]) + 1 / 250.0, n + size
+    assert gap_at is not None
+    accepted = []
+    for start in np.arange(gap_at - 0.2, t - 1.0, 0.25):
+        w = buf.window(float(start), 1.0)
+        if isinstance(w, np.ndarray):
+            peak_uv = float(np.abs(w).max()) * 1e6
+            assert peak_uv < 100.0, f"window at {start:.2f} s accepted with a {peak_uv:.0f} µV peak"
+            accepted.append(start)
+    assert accepted and min(accepted) >= gap_at + QualityConfig().settle_s
+
+
+def test_rate_is_measured_from_the_gap_inside_a_chunk() -> None:
+    # A 10 s loss inside a chunk: the samples before it must not enter the rate measurement
+    # (before the fix every chunk for ~4 s after was refused as "measured rate differs").
+    rng = np.random.default_rng(3)
+    buf = SignalBuffer(INFO, FilterConfig(), QualityConfig())
+    reps = []
+    for i, c in enumerate(_chunks(0.0, 3000, rng)):
+        ts = c.timestamps + (10.0 if i >= 60 else 0.0)
+        if i == 59:
+            ts = _with_gap(ts, 10.0, 10)
+        reps.append(buf.feed(make_chunk(c.data, ts)))
+    assert all(r.ok for r in reps), [str(r) for r in reps if not r.ok][:2]
+
+
+def test_empty_chunk_is_harmless() -> None:
+    buf = SignalBuffer(INFO, FilterConfig(), QualityConfig())
+    assert buf.feed(make_chunk(np.zeros((3, 0)), np.zeros(0))).ok  # was an IndexError
+    assert buf.latest == -np.inf
+    rng = np.random.default_rng(4)
+    for c in _chunks(0.0, 500, rng):
+        assert buf.feed(c).ok
+    assert buf.feed(make_chunk(np.zeros((3, 0)), np.zeros(0))).ok
+    assert isinstance(buf.window(0.5, 1.0), np.ndarray)

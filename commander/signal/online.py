@@ -72,30 +72,57 @@ class SignalBuffer:
             self.last_report = rep
             return rep
         self.markers.extend(chunk.markers)
-        for _, gap in self.gaps.feed(chunk.timestamps):
+        ts = chunk.timestamps
+        if not chunk.n_samples:
+            return QualityReport(True)
+        # Split the chunk at every gap: the filters restart at the first sample after it, and
+        # the rate is measured from there (timestamps from before the gap would skew it).
+        cuts = []
+        for i, gap in self.gaps.feed(ts):
             self._bad.append((gap.after, gap.before, f"gap of {gap.missing} samples between "
                               f"{gap.after:.3f} s and {gap.before:.3f} s"))
-            self.pre.reset()  # the filters' state belongs to the samples before the gap
-            self._rate_ts = np.zeros(0)
-        rep = check_window(chunk.data, chunk.timestamps, self.info.ch_names, self.info.rate,
-                           self.quality) if chunk.n_samples else QualityReport(True)
-        rep = self._check_rate(chunk.timestamps, rep)
+            cuts.append(i)
+        bounds = [0, *cuts, chunk.n_samples]
+        pieces = [(a, b, k > 0 or (cuts and cuts[0] == 0))
+                  for k, (a, b) in enumerate(zip(bounds[:-1], bounds[1:], strict=True))]
+        problems: list[str] = []
+        bad_channels: set[str] = set()
+        for a, b, after_gap in pieces:
+            if after_gap:
+                self._rate_ts = np.zeros(0)
+            if b == a:
+                continue
+            piece = check_window(chunk.data[:, a:b], ts[a:b], self.info.ch_names,
+                                 self.info.rate, self.quality)
+            piece = self._check_rate(ts[a:b], piece)
+            problems += [p for p in piece.problems if p not in problems]
+            bad_channels.update(piece.bad_channels)
+        rep = QualityReport(not problems, tuple(problems), tuple(sorted(bad_channels)))
         self.last_report = rep
-        if chunk.n_samples:
-            self._latest = max(self._latest, float(chunk.timestamps[-1]))
+        self._latest = max(self._latest, float(ts[-1]))
         if not rep.ok:
-            self._bad.append((float(chunk.timestamps[0]), float(chunk.timestamps[-1]), str(rep)))
+            self._bad.append((float(ts[0]), float(ts[-1]), str(rep)))
             self._reset_pending = True
+            self._prune()
             return rep
-        if self._reset_pending and chunk.n_samples:
-            self._restart(float(chunk.timestamps[0]))
-        out = self.pre.process(chunk.data, chunk.timestamps)
-        self._x = np.concatenate([self._x, out.data], axis=1)[:, -self._keep:]
-        self._t = np.concatenate([self._t, out.timestamps])[-self._keep:]
-        if self._t.size:
-            horizon = self._t[0]
-            self._bad = [b for b in self._bad if b[1] >= horizon]
+        for a, b, after_gap in pieces:
+            self._reset_pending |= bool(after_gap)
+            if b == a:
+                continue
+            if self._reset_pending:
+                self._restart(float(ts[a]))
+            out = self.pre.process(chunk.data[:, a:b], ts[a:b])
+            self._x = np.concatenate([self._x, out.data], axis=1)[:, -self._keep:]
+            self._t = np.concatenate([self._t, out.timestamps])[-self._keep:]
+        self._prune()
         return rep
+
+    def _prune(self) -> None:
+        """Forget refused spans that ended before the kept history."""
+        horizon = self._latest - self._keep / self.rate
+        if self._t.size:
+            horizon = max(horizon, float(self._t[0]))
+        self._bad = [b for b in self._bad if b[1] >= horizon]
 
     def _restart(self, t0: float) -> None:
         """Restart the filters at the sample at ``t0`` and refuse windows while they settle."""
@@ -109,8 +136,10 @@ class SignalBuffer:
     def _check_rate(self, ts: np.ndarray, rep: QualityReport) -> QualityReport:
         """The measured rate over the last ``rate_span_s`` or more of the stream."""
         self._rate_ts = np.concatenate([self._rate_ts, ts])
+        if not self._rate_ts.size:
+            return rep
         keep = self._rate_ts >= self._rate_ts[-1] - 2 * self.quality.rate_span_s
-        self._rate_ts = self._rate_ts[keep] if self._rate_ts.size else self._rate_ts
+        self._rate_ts = self._rate_ts[keep]
         t = self._rate_ts
         if t.size < 2 or t[-1] - t[0] < self.quality.rate_span_s:
             return rep
