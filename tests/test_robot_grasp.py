@@ -1,12 +1,13 @@
 """Blind grasps in simulated time: the posture x object x level matrix, the paper
 cup, an empty grasp, and release into a box.
 
-The matrix below is the specification: for each cell the expected result and,
-in the comment beside its group, why that is what physics should give with
-this hand.  ``HOLD``: the object is lifted at least 10 cm and moves less than
-5 mm in the hand.  ``CRUSH``: the cup is crushed.  ``FAIL``: the grasp is
-expected not to hold (the object slips or is pushed out).  Cells left out have
-no firm expectation (the result depends on the exact placement); the benchmark
+The matrix below is the specification: for each cell the expected result and
+the one-line reason why that is what physics should give with this hand.
+``HOLD``: the object is lifted at least 10 cm and moves less than 5 mm in the
+hand.  ``CRUSH``: the cup is crushed.  ``FAIL``: the grasp is expected not to
+hold (no cell is expected to fail at present: with a smooth ascent even
+level 1 carries the heaviest object).  Cells left out have no firm
+expectation (the result depends on the exact placement); the benchmark
 measures them all over seven placements.
 """
 
@@ -24,57 +25,71 @@ from protocol.commands import Axis, Grasp, Posture, Release, Translate
 HOLD, CRUSH, FAIL = "hold", "crush", "fail"
 G, P, M, E = Posture.THREE_FINGER, Posture.PARALLEL, Posture.PINCH, Posture.ENVELOPE
 
-#: (posture, object, level) -> expected result.  Levels ask for a summed
-#: normal force of 6, 15 and 30 N (max_grip_force_n = 30).  Friction: finger
-#: links 1.2, objects 0.9.
-EXPECTED: dict[tuple[Posture, str, int], str] = {
-    # Paper cup, 20 g, strength 10 N: at level 1 (6 N) every posture holds it
-    # (6 N of squeeze carries 20 g many times over) and it stays intact; 15 N
-    # and 30 N exceed its strength, so it is crushed whatever the posture
-    # (Kim et al. 2023, Fig. 7: only the minimum force keeps its shape).  The
-    # envelope wraps the tapered cup and lets it shift by about the 5 mm
-    # limit at level 1, so that cell has no firm expectation.
-    (G, "paper_cup", 1): HOLD, (P, "paper_cup", 1): HOLD, (M, "paper_cup", 1): HOLD,
-    (G, "paper_cup", 2): CRUSH, (P, "paper_cup", 2): CRUSH, (M, "paper_cup", 2): CRUSH,
-    (E, "paper_cup", 2): CRUSH,
-    (G, "paper_cup", 3): CRUSH, (P, "paper_cup", 3): CRUSH, (M, "paper_cup", 3): CRUSH,
-    (E, "paper_cup", 3): CRUSH,
-    # Minimum force on the heavier objects (cube 150 g, standing cylinder
-    # 200 g, mug 300 g): 6 N summed over two or three small fingertip/pad
-    # contacts lets them slide down through the fingers during the ascent
-    # (the contacts stay put on the fingertips while the object slides), so
-    # level 1 is for light or fragile things, as in the paper.
-    (G, "cube", 1): FAIL, (P, "cube", 1): FAIL, (M, "cube", 1): FAIL,
-    (G, "standing_cylinder", 1): FAIL, (P, "standing_cylinder", 1): FAIL,
-    (M, "standing_cylinder", 1): FAIL, (E, "standing_cylinder", 1): FAIL,
-    (G, "mug", 1): FAIL, (P, "mug", 1): FAIL, (M, "mug", 1): FAIL, (E, "mug", 1): FAIL,
-    # Cube: flat faces suit the parallel posture's flat pads (the paper's
-    # choice for boxes), which hold it from the moderate level up; the pinch's
-    # two opposed fingers also press flat faces squarely at 15 N.
-    (P, "cube", 2): HOLD, (P, "cube", 3): HOLD, (M, "cube", 2): HOLD,
-    # Standing cylinder: the envelope wrap (the paper's choice for
-    # cylinders) holds it at 15 N; three fingers at 120 degrees centre on a
-    # round section and hold it at 30 N; the pinch's opposed pair from 15 N.
-    (E, "standing_cylinder", 2): HOLD, (G, "standing_cylinder", 3): HOLD,
-    (M, "standing_cylinder", 2): HOLD, (M, "standing_cylinder", 3): HOLD,
-    # Apple (a 37 mm sphere, 180 g): three fingers, the parallel pads and the
-    # envelope wrap all cage a sphere at 15 N; three fingers also at 30 N.
-    (G, "apple", 2): HOLD, (G, "apple", 3): HOLD, (P, "apple", 2): HOLD,
-    (E, "apple", 2): HOLD,
-    # Mug, 300 g, the heaviest: three fingers at full force carry it, and the
-    # pinch's two opposed fingers at full force.
-    (G, "mug", 3): HOLD, (M, "mug", 3): HOLD,
-    # Objects nobody modelled (pybullet_data random_urdfs): three fingers from
-    # above find opposing contacts on an irregular blob (100 g) at 30 N, the
-    # pinch at 15 N; the thin stick (60 g) lies across the parallel pads.
-    (G, "blob_012", 3): HOLD, (M, "blob_012", 2): HOLD, (P, "stick_009", 2): HOLD,
+#: Level 1's 6 N summed normal force with friction 1.2 x 0.9 = 1.08 (Bullet
+#: multiplies the two coefficients) carries about 6.5 N of weight, more than
+#: twice the heaviest object (mug, 300 g, 2.9 N), so level 1 holds every
+#: object a posture grips squarely, provided the ascent is smooth.
+_L1 = "6 N x mu 1.08 ~ 6.5 N of friction > weight"
+
+#: (posture, object, level) -> (expected result, why).  Levels ask for a
+#: summed normal force of 6, 15 and 30 N (max_grip_force_n = 30).  Friction:
+#: finger links 1.2, objects 0.9.
+EXPECTED: dict[tuple[Posture, str, int], tuple[str, str]] = {
+    # Paper cup, 20 g, strength 10 N (Kim et al. 2023, Fig. 7).
+    (G, "paper_cup", 1): (HOLD, "6 N carries 20 g many times over, below the 10 N strength"),
+    (P, "paper_cup", 1): (HOLD, "6 N carries 20 g many times over, below the 10 N strength"),
+    (M, "paper_cup", 1): (HOLD, "6 N carries 20 g many times over, below the 10 N strength"),
+    (E, "paper_cup", 1): (HOLD, "the wrap at 6 N carries 20 g, below the 10 N strength"),
+    (G, "paper_cup", 2): (CRUSH, "15 N exceeds the cup's 10 N strength"),
+    (P, "paper_cup", 2): (CRUSH, "15 N exceeds the cup's 10 N strength"),
+    (M, "paper_cup", 2): (CRUSH, "15 N exceeds the cup's 10 N strength"),
+    (E, "paper_cup", 2): (CRUSH, "15 N exceeds the cup's 10 N strength"),
+    (G, "paper_cup", 3): (CRUSH, "30 N exceeds the cup's 10 N strength"),
+    (P, "paper_cup", 3): (CRUSH, "30 N exceeds the cup's 10 N strength"),
+    (M, "paper_cup", 3): (CRUSH, "30 N exceeds the cup's 10 N strength"),
+    (E, "paper_cup", 3): (CRUSH, "30 N exceeds the cup's 10 N strength"),
+    # Cube, 150 g (1.5 N), flat faces.
+    (G, "cube", 1): (HOLD, _L1 + " (1.5 N)"),
+    (P, "cube", 1): (HOLD, "flat pads on flat faces; " + _L1 + " (1.5 N)"),
+    (M, "cube", 1): (HOLD, "two opposed tips on flat faces; " + _L1 + " (1.5 N)"),
+    (P, "cube", 2): (HOLD, "flat pads on flat faces (the paper's choice for boxes)"),
+    (P, "cube", 3): (HOLD, "flat pads on flat faces (the paper's choice for boxes)"),
+    (M, "cube", 2): (HOLD, "two opposed fingers press flat faces squarely"),
+    # Standing cylinder, 200 g (2.0 N), 28 mm radius.
+    (G, "standing_cylinder", 1): (HOLD, "three fingers at 120 deg centre a round section; " + _L1),
+    (P, "standing_cylinder", 1): (HOLD, "opposed pads on a round section; " + _L1 + " (2.0 N)"),
+    (M, "standing_cylinder", 1): (HOLD, "opposed tips on a diameter; " + _L1 + " (2.0 N)"),
+    (E, "standing_cylinder", 1): (HOLD, "the wrap (the paper's cylinder grasp); " + _L1),
+    (P, "standing_cylinder", 2): (HOLD, "opposed pads on a round section; 15 N"),
+    (E, "standing_cylinder", 2): (HOLD, "the wrap (the paper's cylinder grasp) at 15 N"),
+    (G, "standing_cylinder", 3): (HOLD, "three fingers centre a round section; 30 N"),
+    (M, "standing_cylinder", 2): (HOLD, "opposed tips on a diameter; 15 N"),
+    (M, "standing_cylinder", 3): (HOLD, "opposed tips on a diameter; 30 N"),
+    # Apple: a 37 mm sphere, 180 g (1.8 N).
+    (G, "apple", 1): (HOLD, "three fingers cage a sphere; " + _L1 + " (1.8 N)"),
+    (P, "apple", 1): (HOLD, "opposed pads on a sphere's diameter; " + _L1 + " (1.8 N)"),
+    (M, "apple", 1): (HOLD, "opposed tips on a sphere's diameter; " + _L1 + " (1.8 N)"),
+    (E, "apple", 1): (HOLD, "the wrap cages a sphere; " + _L1 + " (1.8 N)"),
+    (G, "apple", 2): (HOLD, "three fingers cage a sphere at 15 N"),
+    (G, "apple", 3): (HOLD, "three fingers cage a sphere at 30 N"),
+    (P, "apple", 2): (HOLD, "opposed pads on a sphere's diameter at 15 N"),
+    (E, "apple", 2): (HOLD, "the wrap cages a sphere at 15 N"),
+    # Mug, 300 g (2.9 N), the heaviest; its handle is on the +x side.
+    (G, "mug", 1): (HOLD, "three fingers centre the round body; " + _L1 + " (2.9 N)"),
+    (M, "mug", 1): (HOLD, "opposed tips on the body's diameter; " + _L1 + " (2.9 N)"),
+    (G, "mug", 3): (HOLD, "three fingers centre the round body; 30 N"),
+    (M, "mug", 3): (HOLD, "opposed tips on the body's diameter; 30 N"),
+    # Objects nobody modelled (pybullet_data random_urdfs).
+    (G, "blob_012", 3): (HOLD, "three fingers find opposing contacts on a 100 g blob; 30 N"),
+    (M, "blob_012", 2): (HOLD, "two opposed tips on a 100 g blob; 15 N"),
+    (P, "stick_009", 2): (HOLD, "the thin 60 g stick lies across the parallel pads; 15 N"),
 }
 
 #: The reduced matrix of the default test run (the full one is marked slow).
 QUICK = [
     (G, "paper_cup", 1), (P, "cube", 2), (P, "cube", 1), (E, "standing_cylinder", 2),
-    (G, "standing_cylinder", 3), (G, "apple", 2), (G, "mug", 1), (G, "mug", 3),
-    (G, "blob_012", 3), (P, "stick_009", 2),
+    (M, "standing_cylinder", 1), (G, "standing_cylinder", 3), (G, "apple", 2), (G, "mug", 1),
+    (G, "mug", 3), (G, "blob_012", 3), (P, "stick_009", 2),
 ]
 
 
@@ -83,9 +98,10 @@ def scenario():
     return load_scenario(SCENARIO_DIR / "default.toml")
 
 
-def _check(result, expected: str) -> None:
-    detail = (f"{result.outcome} lift {result.lift_mm:.1f} mm slip {result.slip_mm:.1f} mm "
-              f"crushed {result.crushed}")
+def _check(result, cell: tuple[str, str]) -> None:
+    expected, why = cell
+    detail = (f"expected {expected} ({why}): {result.outcome} lift {result.lift_mm:.1f} mm "
+              f"slip {result.slip_mm:.1f} mm crushed {result.crushed}")
     if expected == HOLD:
         assert result.success, detail
         assert result.outcome.ok and result.outcome.reason is None, detail

@@ -56,6 +56,26 @@ def test_moves_end_within_2mm_in_under_1s(sim, axis, mm):
     assert abs(orn[3]) == pytest.approx(1.0, abs=1e-3)  # orientation held downward
 
 
+@pytest.mark.parametrize("axis", list(Axis))
+def test_motion_is_smooth_step_by_step(sim, axis):
+    """The hand's acceleration stays near the minimum-jerk profile's every step.
+
+    A 100 mm minimum-jerk move in 0.75 s peaks at 5.77 d / T^2 = 1.0 m/s^2.
+    Inverse kinematics runs every 4 steps; were the joint targets jumped to
+    each solution, the hand's speed would be a sawtooth with per-step
+    accelerations of 60-70 m/s^2, and a held object would slide out of a
+    moderate grip during a grasp's ascent.
+    """
+    got: list[Outcome] = []
+    assert sim.start(Translate(axis, -100 if axis is Axis.Z else 100), got.append) is None
+    velocities = []
+    while not got:
+        sim.step()
+        velocities.append(sim.grasp_centre_velocity())
+    accel = np.linalg.norm(np.diff(np.array(velocities), axis=0), axis=1) / sim.config.dt
+    assert accel.max() < 3.0, f"peak {accel.max():.1f} m/s^2"
+
+
 def _assert_still(sim: Simulation, refusal: str, command) -> None:
     before = _pos(sim)
     called: list[Outcome] = []

@@ -86,7 +86,8 @@ class RobotConfig(BaseModel):
     ik_every_steps: int = Field(
         4, ge=1, le=16,
         description="Inverse kinematics is recomputed every this many physics steps "
-        "(count); every 4 is as accurate as every step at half the cost.",
+        "(count); the joint targets are interpolated linearly in between, so every 4 is as "
+        "smooth and accurate as every step at half the cost.",
     )
     max_grip_force_n: float = Field(
         30.0, gt=0.0, le=200.0,

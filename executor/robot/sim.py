@@ -460,6 +460,12 @@ class Simulation:
                             physicsClientId=self._cid)
         return np.asarray(ls[4]), np.asarray(ls[5])
 
+    def grasp_centre_velocity(self) -> NDArray[np.float64]:
+        """Grasp-centre linear velocity in the table frame, shape (3,), m/s."""
+        ls = p.getLinkState(self.robot, self._grasp_link, computeLinkVelocity=True,
+                            computeForwardKinematics=True, physicsClientId=self._cid)
+        return np.asarray(ls[6])
+
     def object_pose(self, name: str) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Position (3,) m and orientation (4,) of object ``name`` (current body)."""
         pos, orn = p.getBasePositionAndOrientation(self.objects[name].body,
@@ -878,21 +884,34 @@ class Simulation:
 
     def _move_arm(self, start: NDArray[np.float64], target: NDArray[np.float64],
                   duration: float) -> Generator[None, None, None]:
-        """Track the straight line with IK every ``ik_every_steps`` steps."""
+        """Track the straight line with IK every ``ik_every_steps`` steps.
+
+        Between two IK solutions the joint targets are interpolated linearly
+        step by step.  Jumping the target straight to the solution 4 steps
+        ahead makes the position servo rush there in a step or two and then
+        wait: the hand's speed becomes a sawtooth with peaks at about 4 times
+        the mean, and a held object feels accelerations of several g at 60 Hz,
+        which a moderate grip cannot hold (objects slid out during the ascent).
+        """
         cfg = self.config
         t0 = self.time
         every = cfg.ik_every_steps
         h = every * cfg.dt
-        q_prev = self._arm_target.copy()
+        q_from = self._arm_target.copy()
+        q_next = q_from
+        v_from = v_next = self._arm_velocity.copy()
         k = 0
         while self.time - t0 < duration:
-            if k % every == 0:
+            j = k % every
+            if j == 0:
+                q_from, v_from = q_next, v_next
                 ahead = self.time - t0 + h
                 goal = line_point(start, target, ahead, duration)
-                q_next = self._solve_ik(goal, q_prev, iterations=2)
-                self._arm_velocity = (q_next - q_prev) / h
-                self._arm_target = q_next
-                q_prev = q_next
+                q_next = self._solve_ik(goal, q_from, iterations=2)
+                v_next = (q_next - q_from) / h
+            s = (j + 1) / every
+            self._arm_target = q_from + (q_next - q_from) * s
+            self._arm_velocity = v_from + (v_next - v_from) * s
             k += 1
             yield
 
