@@ -95,6 +95,15 @@ def test_keyframe_limiter() -> None:
     assert lim.should_force(0.26)
     lim.keyframe_sent(0.3, forced=False)  # a regular keyframe serves the request
     assert not lim.should_force(1.0)
+    lim.request()
+    g = lim.generation
+    lim.cancel(g)  # its viewer left: nothing is pending any more
+    assert not lim.pending and not lim.should_force(2.0)
+    lim.request()
+    g = lim.generation
+    lim.request()  # another viewer joined after g was read: its request stays
+    lim.cancel(g)
+    assert lim.pending and lim.should_force(2.0)
 
 
 def test_fanout_replays_the_current_gop_to_a_joining_viewer() -> None:

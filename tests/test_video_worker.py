@@ -133,6 +133,39 @@ def test_join_reencodes_the_last_frame_as_a_keyframe_at_once() -> None:
         enc.close()
 
 
+def test_a_keyframe_request_left_without_viewers_does_not_spin() -> None:
+    """A viewer joins and leaves before its keyframe is made: the encoder goes back to sleep."""
+    watching = [True]
+    got: list[EncodedFrame] = []
+
+    class Sink:
+        def wants_frames(self) -> bool:
+            return watching[0]
+
+        def on_frame(self, ef: EncodedFrame) -> None:
+            got.append(ef)
+
+    enc = EncoderThread(VideoConfig(), sinks=[Sink()])
+    enc.start()
+    try:
+        enc.submit(frame(0), 100.0)
+        assert wait_for(lambda: len(got) == 1)
+        watching[0] = False  # the viewer left ...
+        enc.request_keyframe()  # ... but its join request is still on its way
+        assert wait_for(lambda: enc.stats().skipped_idle >= 1, 5.0)
+        time.sleep(0.3)
+        # The request was dropped with the repeat nobody wanted; before, the thread kept
+        # breaking out to repeat the frame (about 500 000 times in 0.3 s, a core busy).
+        st = enc.stats()
+        assert st.skipped_idle == 1 and st.repeated_for_join == 1, st
+        watching[0] = True  # a new viewer joins: its request is served as before
+        enc.request_keyframe()
+        assert wait_for(lambda: len(got) == 2, 5.0)
+        assert got[1].key and enc.stats().repeated_for_join == 2
+    finally:
+        enc.close()
+
+
 def test_a_dead_encoder_process_is_replaced_on_the_same_port() -> None:
     proc = EncoderProcess(VideoConfig(), ("127.0.0.1", 0))
     proc.start()

@@ -218,10 +218,26 @@ class KeyframeLimiter:
         self.min_interval_s = min_interval_s
         self._requested = False
         self._last_key = float("-inf")
+        self._generation = 0  # counts requests, so a cancel cannot swallow a newer one
 
     def request(self) -> None:
         """A viewer joined and needs a keyframe."""
         self._requested = True
+        self._generation += 1
+
+    @property
+    def generation(self) -> int:
+        """Number of requests so far; pass it to :meth:`cancel`."""
+        return self._generation
+
+    def cancel(self, generation: int) -> None:
+        """Drop the pending request: nobody is left to receive the keyframe.
+
+        Only when no request came after ``generation`` was read (a viewer that
+        joined meanwhile keeps its request).
+        """
+        if generation == self._generation:
+            self._requested = False
 
     @property
     def pending(self) -> bool:
@@ -446,9 +462,14 @@ class EncoderThread:
                         self._slot = None
                     now = self._clock()
                     force = self._limiter.should_force(now)
+                    generation = self._limiter.generation
                 if not self._wants():
                     with self._cond:
                         self._counts["skipped_idle"] += 1
+                        # The viewer that asked for a keyframe left before it was made:
+                        # the request is moot, and left pending it would make the wait
+                        # above break out again at once, forever (a busy loop).
+                        self._limiter.cancel(generation)
                     continue
                 last = (rgb, capture_time)
                 try:
