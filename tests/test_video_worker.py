@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import multiprocessing as mp
 import os
 import signal
@@ -15,7 +16,7 @@ import pytest
 from commander.video.config import VideoReceiverConfig
 from commander.video.receiver import DecodedFrame, VideoReceiver
 from executor.video.config import VideoConfig
-from executor.video.encoder import EncodedFrame, EncoderThread
+from executor.video.encoder import EncodedFrame, EncoderThread, HevcTsEncoder
 from executor.video.worker import EncoderProcess
 
 
@@ -162,6 +163,41 @@ def test_a_keyframe_request_left_without_viewers_does_not_spin() -> None:
         enc.request_keyframe()
         assert wait_for(lambda: len(got) == 2, 5.0)
         assert got[1].key and enc.stats().repeated_for_join == 2
+    finally:
+        enc.close()
+
+
+def test_a_failing_forced_keyframe_is_retried_at_the_keyframe_rate() -> None:
+    class KeyFails(HevcTsEncoder):
+        def encode(self, rgb, capture_time, force_key=False):  # type: ignore[no-untyped-def]
+            if force_key:
+                raise RuntimeError("encoder refused the keyframe")
+            return super().encode(rgb, capture_time, force_key)
+
+    got: list[EncodedFrame] = []
+
+    class Sink:
+        def wants_frames(self) -> bool:
+            return True
+
+        def on_frame(self, ef: EncodedFrame) -> None:
+            got.append(ef)
+
+    enc = EncoderThread(
+        VideoConfig(keyframe_min_interval_s=0.25), sinks=[Sink()], encoder_factory=KeyFails
+    )
+    enc.start()
+    try:
+        enc.submit(frame(0), 100.0)
+        assert wait_for(lambda: len(got) == 1)
+        logging.disable(logging.ERROR)  # one traceback per try
+        try:
+            enc.request_keyframe()
+            time.sleep(0.6)
+        finally:
+            logging.disable(logging.NOTSET)
+        # Tried now, after 0.25 s and after 0.5 s; not thousands of times.
+        assert 1 <= enc.stats().errors <= 4, enc.stats()
     finally:
         enc.close()
 

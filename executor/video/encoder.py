@@ -252,6 +252,10 @@ class KeyframeLimiter:
         """True when the next frame must be forced to be a keyframe."""
         return self._requested and now - self._last_key >= self.min_interval_s
 
+    def failed(self, now: float) -> None:
+        """A forced keyframe could not be made at ``now``: retry after the interval, not at once."""
+        self._last_key = now
+
     def keyframe_sent(self, now: float, forced: bool) -> None:
         """Note a keyframe that went out at ``now``."""
         self._requested = False
@@ -481,6 +485,10 @@ class EncoderThread:
                     )
                     with self._cond:
                         self._counts["errors"] += 1
+                        if force:
+                            # Retrying the repeat at once would fail the same way, in a
+                            # busy loop; wait out the keyframe interval first.
+                            self._limiter.failed(now)
                     continue
                 for ef in frames:
                     with self._cond:
