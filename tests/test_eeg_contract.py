@@ -99,10 +99,9 @@ def test_contract_chunks(source) -> None:
         assert np.all(np.isfinite(c.data))
     ts = np.concatenate([c.timestamps for c in chunks])
     assert np.all(np.diff(ts) > 0), f"{src.kind}: timestamps must increase on one clock"
-    # LSL's dejitter needs a few seconds to settle on a loaded machine; the others are
-    # exact (BrainFlow's timestamps are rebuilt from its package counter)
-    tol = 25.0 if src.kind == "lsl" else 1.5
-    gaps = find_gaps(ts, info.rate, tolerance=tol)
+    # every source's timestamps are exact here (LSL: the sender stamps them exactly and the
+    # inlet only time-corrects and smooths; BrainFlow's are rebuilt from its package counter)
+    gaps = find_gaps(ts, info.rate, tolerance=1.5)
     assert not gaps, f"{src.kind}: gaps in a healthy stream: {gaps[:3]}"
     # volts, not microvolts: EEG is well under 1 V
     assert np.abs(np.concatenate([c.data for c in chunks], 1)).max() < 1.0
@@ -120,6 +119,59 @@ def test_gap_detector_finds_loss_across_chunks() -> None:
     found = g.feed(np.arange(20, 30) / 250)
     assert len(found) == 1 and found[0][0] == 0 and found[0][1].missing == 10
     assert find_gaps(np.array([0, 0.004, 0.008, 0.1]), 250.0)[0][0] == 3
+
+
+def test_timestamp_smoother_removes_push_jitter_and_keeps_a_loss_as_a_step() -> None:
+    from commander.eeg.base import TimestampSmoother
+
+    rng = np.random.default_rng(0)
+    rate, size = 250.0, 25
+    true = np.arange(5000) / rate + 100.0
+    true[2500:] += 50 / rate  # 50 samples (0.2 s) lost at 110 s
+    # each chunk stamped from its push time: 0..8 ms late
+    raw = true + np.repeat(rng.uniform(0, 0.008, true.size // size), size)
+    assert find_gaps(raw, rate), "the jitter alone must be enough to fake gaps"
+    sm = TimestampSmoother(rate, half_life_s=5.0, jump_s=0.05)
+    out = np.concatenate([sm(raw[i:i + size]) for i in range(0, raw.size, size)])
+    gaps = find_gaps(out, rate)
+    assert len(gaps) == 1 and gaps[0][0] == 2500 and abs(gaps[0][1].missing - 50) <= 2
+    err = np.abs(out - true - 0.004)  # the mean push delay stays (a constant latency)
+    assert err[250:2500].max() < 0.002 and err[2750:].max() < 0.002
+    assert sm.restarts == 1
+
+
+def test_lsl_inlet_passes_a_sample_loss_as_a_step() -> None:
+    # liblsl's own dejitter (90 s half-time fit) absorbed a 0.2 s loss slowly: no gap was
+    # found and the timestamps after it were wrong by up to 0.2 s for many seconds.
+    pytest.importorskip("pylsl")
+    from commander.eeg.base import SourceInfo, make_chunk
+    from commander.eeg.lsl import LSLOutlet, LSLSource, local_clock
+
+    name = f"test-{uuid.uuid4().hex[:8]}"
+    info = SourceInfo(name, ("Oz", "O1"), 250.0)
+    outlet = LSLOutlet(info, source_id=name)
+    src = LSLSource(name=name, resolve_timeout_s=10.0)
+    src.open()
+    try:
+        t0 = local_clock() - 10.0
+        sent = t0 + np.arange(2000) / 250.0
+        sent[1000:] += 50 / 250.0  # 50 samples lost after 4 s
+        got: list[np.ndarray] = []
+        for i in range(0, 2000, 25):
+            outlet.push(make_chunk(np.zeros((2, 25)), sent[i:i + 25]))
+        deadline = time.monotonic() + 10.0
+        while sum(g.size for g in got) < 2000 and time.monotonic() < deadline:
+            c = src.read(timeout=0.2)
+            if c is not None:
+                got.append(c.timestamps)
+        ts = np.concatenate(got)
+        assert ts.size == 2000
+        gaps = find_gaps(ts, 250.0)
+        assert len(gaps) == 1 and gaps[0][0] == 1000 and abs(gaps[0][1].missing - 50) <= 1
+        assert np.abs(ts - sent).max() < 0.002
+    finally:
+        src.close()
+        outlet.close()
 
 
 def test_npz_replay_marks_cues_and_leaves_gaps_between_epochs(tmp_path) -> None:

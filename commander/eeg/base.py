@@ -206,3 +206,67 @@ class GapDetector:
 
     def reset(self) -> None:
         self._last = None
+
+
+class TimestampSmoother:
+    """Removes chunk-timestamp jitter, and restarts at a jump so a sample loss stays a step.
+
+    Many senders stamp a whole chunk with the time it was pushed, so chunk-to-chunk
+    timestamps jitter by milliseconds (more than the gap tolerance of 1.5 samples).  The
+    smoother models sample ``k`` since the last restart as ``anchor + k / rate + offset``
+    and tracks ``offset`` (the mean jitter and the slow drift of the sender's clock) with an
+    exponential average of half-time ``half_life_s``.  A sample further than ``jump_s``
+    from that prediction (lost samples, a reconnect, a clock step) restarts the model at
+    that sample, so the jump passes through whole and :class:`GapDetector` sees it.  A
+    loss shorter than ``jump_s`` is absorbed (timestamps up to that much off, settling
+    within about ``half_life_s``).  Pure: feed it chunks, get smoothed timestamps.
+
+    Parameters
+    ----------
+    rate : nominal Hz
+    half_life_s : half-time of the offset average, seconds (0 = no smoothing)
+    jump_s : a deviation beyond this restarts the model, seconds
+    """
+
+    def __init__(self, rate: float, half_life_s: float = 5.0, jump_s: float = 0.05) -> None:
+        if rate <= 0 or half_life_s < 0 or jump_s <= 0:
+            raise ValueError(f"need rate > 0, half_life_s >= 0, jump_s > 0; got {rate}, "
+                             f"{half_life_s}, {jump_s}")
+        self.rate = float(rate)
+        self.half_life_s = float(half_life_s)
+        self.jump_s = float(jump_s)
+        # per-sample forgetting factor of the exponential average
+        self._alpha = 1.0 - 2.0 ** (-1.0 / (half_life_s * rate)) if half_life_s > 0 else 1.0
+        self.restarts = 0
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget everything (a new stream); the next sample starts the model."""
+        self._anchor: float | None = None
+        self._k = 0  # samples since the anchor
+        self._n = 0  # samples averaged since the anchor
+        self._offset = 0.0
+
+    def __call__(self, timestamps: np.ndarray) -> np.ndarray:
+        """Smoothed copy of ``timestamps`` ``(n,)`` seconds."""
+        ts = np.asarray(timestamps, dtype=np.float64)
+        if self.half_life_s == 0:
+            return ts.copy()
+        out = np.empty_like(ts)
+        step = 1.0 / self.rate
+        for i, t in enumerate(ts):
+            if self._anchor is None:
+                self._anchor, self._k, self._n, self._offset = float(t), 0, 0, 0.0
+            nominal = self._anchor + self._k * step
+            r = float(t) - nominal - self._offset
+            if abs(r) > self.jump_s:
+                self.restarts += 1
+                self._anchor, self._k, self._n, self._offset = float(t), 0, 0, 0.0
+                nominal, r = float(t), 0.0
+            # a plain mean until the average's memory is reached, so the first samples'
+            # jitter does not linger
+            self._n += 1
+            self._offset += max(1.0 / self._n, self._alpha) * r
+            out[i] = nominal + self._offset
+            self._k += 1
+        return out

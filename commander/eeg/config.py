@@ -28,6 +28,14 @@ class LSLConfig(BaseModel):
         "the stream is resolved again, seconds."
     )
     max_buffer_s: int = Field(30, ge=1, description="Inlet buffer length, seconds.")
+    dejitter_half_life_s: float = Field(
+        5.0, ge=0, description="Half-time of the timestamp smoothing (chunk-push jitter), "
+        "seconds; 0 = use the time-corrected timestamps as they come."
+    )
+    dejitter_jump_s: float = Field(
+        0.05, gt=0, description="A timestamp this far from the smoothed prediction (lost "
+        "samples, a clock step) restarts the smoothing, so it shows up as a gap, seconds."
+    )
 
 
 class BrainFlowConfig(BaseModel):

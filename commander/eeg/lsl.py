@@ -7,6 +7,12 @@ sender with the same source id; a restarted sender with a new id would leave
 the inlet waiting silently, so a watchdog re-resolves the stream (by name and
 type, unless the id was pinned) when no samples came for ``no_data_timeout_s``.
 The reconnect shows up as a gap in the timestamps.
+
+Timestamps are only time-corrected by liblsl (``proc_clocksync``), not dejittered:
+liblsl's dejitter is a linear fit with a 90 s half-time, which absorbs a sample loss
+slowly instead of passing it as a step, so gaps went undetected and timestamps were
+off by the loss for many seconds.  Chunk-push jitter is removed here instead by a
+:class:`~commander.eeg.base.TimestampSmoother`, which restarts at a jump.
 """
 
 from __future__ import annotations
@@ -17,7 +23,14 @@ from typing import Any
 
 import numpy as np
 
-from commander.eeg.base import Chunk, EEGSource, SourceError, SourceInfo, make_chunk
+from commander.eeg.base import (
+    Chunk,
+    EEGSource,
+    SourceError,
+    SourceInfo,
+    TimestampSmoother,
+    make_chunk,
+)
 
 try:
     import pylsl
@@ -58,17 +71,23 @@ class LSLSource(EEGSource):
     resolve_timeout_s : how long :meth:`open` looks for the stream
     no_data_timeout_s : watchdog period (see module docs)
     max_buffer_s : inlet buffer, seconds
+    dejitter_half_life_s, dejitter_jump_s : timestamp smoothing (see
+        :class:`~commander.eeg.base.TimestampSmoother`; half-life 0 = none)
     """
 
     kind = "lsl"
 
     def __init__(self, name: str | None = None, type: str | None = "EEG",
                  source_id: str | None = None, resolve_timeout_s: float = 5.0,
-                 no_data_timeout_s: float = 2.0, max_buffer_s: int = 30) -> None:
+                 no_data_timeout_s: float = 2.0, max_buffer_s: int = 30,
+                 dejitter_half_life_s: float = 5.0, dejitter_jump_s: float = 0.05) -> None:
         self.pred = _predicate(name, type, source_id)
         self.resolve_timeout_s = resolve_timeout_s
         self.no_data_timeout_s = no_data_timeout_s
         self.max_buffer_s = max_buffer_s
+        self.dejitter_half_life_s = dejitter_half_life_s
+        self.dejitter_jump_s = dejitter_jump_s
+        self._smoother: TimestampSmoother | None = None
         self._inlet: Any = None
         self._info: SourceInfo | None = None
         self._last_data = 0.0
@@ -79,7 +98,8 @@ class LSLSource(EEGSource):
         c = config.lsl
         kw = dict(name=c.name, type=c.type, source_id=c.source_id,
                   resolve_timeout_s=c.resolve_timeout_s, no_data_timeout_s=c.no_data_timeout_s,
-                  max_buffer_s=c.max_buffer_s)
+                  max_buffer_s=c.max_buffer_s, dejitter_half_life_s=c.dejitter_half_life_s,
+                  dejitter_jump_s=c.dejitter_jump_s)
         kw.update(overrides)
         return cls(**kw)
 
@@ -98,7 +118,7 @@ class LSLSource(EEGSource):
                                        pylsl.cf_int16):
             raise SourceError(f"LSL stream {si.name()!r} is not numeric")
         inlet = pylsl.StreamInlet(si, max_buflen=self.max_buffer_s, recover=True,
-                                  processing_flags=pylsl.proc_clocksync | pylsl.proc_dejitter)
+                                  processing_flags=pylsl.proc_clocksync)
         full = inlet.info(timeout=max(timeout, 1.0))
         if self._info is not None and (full.channel_count() != self._info.n_channels
                                        or full.nominal_srate() != self._info.rate):
@@ -115,6 +135,9 @@ class LSLSource(EEGSource):
         self._inlet = inlet
         self._info = SourceInfo(full.name(), _channel_names(full), float(full.nominal_srate()),
                                 full.source_id())
+        # a new connection is a new timeline: the reconnect must show as a step
+        self._smoother = TimestampSmoother(self._info.rate, self.dejitter_half_life_s,
+                                           self.dejitter_jump_s)
         self._last_data = time.monotonic()
         return True
 
@@ -130,7 +153,10 @@ class LSLSource(EEGSource):
         if ts:
             self._last_data = time.monotonic()
             data = np.asarray(samples, dtype=np.float32).T
-            return make_chunk(data, np.asarray(ts, dtype=np.float64))
+            stamps = np.asarray(ts, dtype=np.float64)
+            if self._smoother is not None:
+                stamps = self._smoother(stamps)
+            return make_chunk(data, stamps)
         if time.monotonic() - self._last_data > self.no_data_timeout_s:
             log.warning("no LSL data for %.1f s; resolving %s again", self.no_data_timeout_s,
                         self.pred)
