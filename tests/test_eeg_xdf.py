@@ -67,3 +67,20 @@ def test_xdf_replay_delivers_eeg_in_volts_with_markers(tmp_path: Path) -> None:
     assert labels == ["onset", "end"]
     with pytest.raises(SourceError, match="no stream 'nope'"):
         XdfReplay(path, stream="nope")
+
+
+def test_xdf_replay_keeps_a_short_loss_as_a_gap(tmp_path: Path) -> None:
+    # pyxdf's default dejitter fits one line across any gap under max(1 s, 500 samples), so a
+    # 20-sample loss was smeared over the whole recording and no gap was found.
+    from commander.eeg.replay import XdfReplay
+
+    ts = 50.0 + np.arange(400) / 100.0
+    ts[200:] += 0.2  # 20 samples lost at 52 s
+    data = np.vstack([np.arange(400), -np.arange(400)]).astype(np.float32)
+    path = tmp_path / "loss.xdf"
+    write_xdf(path, data, ts, [(51.0, "onset")])
+    chunks = list(XdfReplay(path, chunk_s=0.25).chunks())
+    t = np.concatenate([c.timestamps for c in chunks])
+    gaps = find_gaps(t, 100.0)
+    assert len(gaps) == 1 and gaps[0][0] == 200 and gaps[0][1].missing == 20
+    np.testing.assert_allclose(t, ts, atol=1e-9)

@@ -145,7 +145,9 @@ class XdfReplay(ArrayReplay):
         except ImportError as exc:
             raise SourceError("XDF replay needs pyxdf (pip install pyxdf)") from exc
         path = Path(path)
-        streams, _ = pyxdf.load_xdf(str(path))
+        # No dejitter: pyxdf's fits a line across any gap under max(1 s, 500 samples) and
+        # smears it away; gaps are found downstream by GapDetector on the raw timestamps.
+        streams, _ = pyxdf.load_xdf(str(path), dejitter_timestamps=False)
 
         def sinfo(s: dict, key: str) -> str:
             v = s["info"].get(key, [""])
