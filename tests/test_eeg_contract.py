@@ -238,6 +238,45 @@ def test_lsl_watchdog_reconnects_to_restarted_sender() -> None:
         src.close()
 
 
+def test_lsl_reconnect_to_a_reordered_montage_is_refused() -> None:
+    # Only the channel count and rate were compared after a reconnect, so a sender that came
+    # back with O1 and Oz swapped was decoded through the filters calibrated for Oz, O1.
+    pytest.importorskip("pylsl")
+    from commander.eeg.base import SourceInfo, make_chunk
+    from commander.eeg.lsl import LSLOutlet, LSLSource, local_clock
+
+    name = f"test-{uuid.uuid4().hex[:8]}"
+
+    def push(outlet: LSLOutlet, n: int = 10) -> None:
+        t = local_clock()
+        outlet.push(make_chunk(np.ones((2, n)) * 1e-6, t - np.arange(n)[::-1] / 100.0))
+
+    first = LSLOutlet(SourceInfo(name, ("Oz", "O1"), 100.0), source_id=name + "-a")
+    src = LSLSource(name=name, resolve_timeout_s=10.0, no_data_timeout_s=0.3)
+    src.open()
+    second = None
+    try:
+        got = None
+        for _ in range(20):
+            push(first)
+            got = src.read(timeout=0.2) or got
+            if got is not None:
+                break
+        assert got is not None
+        first.close()
+        del first
+        second = LSLOutlet(SourceInfo(name, ("O1", "Oz"), 100.0), source_id=name + "-b")
+        deadline = time.monotonic() + 15.0
+        with pytest.raises(SourceError, match=r"channels \['O1', 'Oz'\], was \['Oz', 'O1'\]"):
+            while time.monotonic() < deadline:
+                src.read(timeout=0.2)
+        assert src.reconnects == 0 and src.info.ch_names == ("Oz", "O1")
+    finally:
+        if second is not None:
+            second.close()
+        src.close()
+
+
 def test_brainflow_missing_package_message(monkeypatch) -> None:
     import builtins
     import sys

@@ -126,6 +126,14 @@ class LSLSource(EEGSource):
             raise SourceError(f"LSL stream {full.name()!r} came back with "
                               f"{full.channel_count()} channels at {full.nominal_srate()} Hz, "
                               f"was {self._info.n_channels} at {self._info.rate} Hz")
+        names = _channel_names(full)
+        if self._info is not None and names != self._info.ch_names:
+            # another EEG stream, or a sender that reordered its montage: decoding it through
+            # the filters calibrated on the old channels would be silently wrong
+            inlet.close_stream()
+            raise SourceError(f"LSL stream {full.name()!r} came back with channels "
+                              f"{list(names)}, was {list(self._info.ch_names)}; refusing to "
+                              "decode a different montage (recalibrate for it)")
         if full.nominal_srate() <= 0:
             inlet.close_stream()
             raise SourceError(f"LSL stream {full.name()!r} has no nominal rate (irregular)")
@@ -133,7 +141,7 @@ class LSLSource(EEGSource):
         if self._inlet is not None:
             self._inlet.close_stream()
         self._inlet = inlet
-        self._info = SourceInfo(full.name(), _channel_names(full), float(full.nominal_srate()),
+        self._info = SourceInfo(full.name(), names, float(full.nominal_srate()),
                                 full.source_id())
         # a new connection is a new timeline: the reconnect must show as a step
         self._smoother = TimestampSmoother(self._info.rate, self.dejitter_half_life_s,
