@@ -122,7 +122,8 @@ def analyse(X: np.ndarray, y: np.ndarray, freqs: np.ndarray, rate: float,
     """Counts, Eq. 5 weights and accuracy by window from gaze windows ``X (n, C, N)``.
 
     Weighted CCA is scored on the trials it was calibrated on, as in the paper;
-    DSF is scored by 5-fold cross-validation (it learns much more from the data).
+    DSF is scored by 5-fold cross-validation (it learns much more from the data), on
+    the trials of the folds whose training part holds every class (NaN when none does).
     """
     K = len(freqs)
     cca = CCADecoder(freqs, rate, n_harmonics)
@@ -138,14 +139,15 @@ def analyse(X: np.ndarray, y: np.ndarray, freqs: np.ndarray, rate: float,
         key = f"{win:.1f}"
         acc["cca"][key] = float(np.mean(cca.predict(X[:, :, :n]) == y))
         acc["cca_weighted"][key] = float(np.mean(wcca.predict(X[:, :, :n]) == y))
-        p = np.empty(len(y), np.int64)
+        p = np.full(len(y), -1, np.int64)  # -1: its fold could not be trained, not scored
         for f in range(5):
             tr, te = folds != f, folds == f
             if len(np.unique(y[tr])) < K:
                 continue
             p[te] = make_decoder("dsf", freqs, rate).fit(X[tr, :, :n], y[tr]).predict(
                 X[te, :, :n])
-        acc["dsf"][key] = float(np.mean(p == y))
+        scored = p >= 0
+        acc["dsf"][key] = float(np.mean(p[scored] == y[scored])) if scored.any() else np.nan
     return {"counts_before": before, "weights": w, "counts_after": after, "accuracy": acc}
 
 

@@ -102,3 +102,20 @@ def test_cli_calibrate(tmp_path: Path) -> None:
     assert out.exists() and out.with_suffix(".png").exists()
     assert "after weighting" in res.stdout and "rest trials (no block): 2" in res.stdout
     assert cal.load(out).X_rest.shape[0] == 2
+
+
+def test_dsf_accuracy_scores_only_the_folds_it_could_train() -> None:
+    # Block 6 is looked at only in trials 0 and 25, both in fold 0 (folds are trial % 5), so
+    # fold 0 cannot be trained. Its trials were left as np.empty garbage and scored.
+    rate, freqs = 250.0, np.array([8.0, 9.0, 10.0, 11.0, 12.0, 13.0])
+    y = np.array([(i // 5) % 5 for i in range(30)])
+    y[[0, 25]] = 5
+    rng = np.random.default_rng(0)
+    t = np.arange(250) / rate
+    X = np.stack([np.sin(2 * np.pi * freqs[k] * t + np.arange(3)[:, None])
+                  + 0.3 * rng.standard_normal((3, t.size)) for k in y]).astype(np.float32)
+    # fold 0's trials carry no response, so whatever is left in an unscored slot (often the
+    # last int64 array freed: plain CCA's predictions) cannot pass for a right answer
+    X[::5] = rng.standard_normal((6, 3, t.size))
+    out = cal.analyse(X, y, freqs, rate, (1.0,))
+    assert out["accuracy"]["dsf"]["1.0"] == 1.0  # the 24 trials of folds 1-4, all right
