@@ -80,3 +80,25 @@ def test_stopped_source_gives_signal_bad() -> None:
     decider, now = _setup(lambda i, c: c if i < 12 else None)  # stops at 1.2 s
     d = decider.decide(1.0, now + 2.0)
     assert d.outcome is Outcome.SIGNAL_BAD and "stopped" in d.reason
+
+
+def test_samples_not_there_yet_are_undecided_not_signal_bad() -> None:
+    # A sender whose clock runs 0.4 % slow (249 Hz for a nominal 250 Hz): the span since the
+    # onset holds a sample less than nominal, and the decider called that "signal bad".
+    from commander.eeg.base import SourceInfo
+
+    buf = SignalBuffer(SourceInfo("amp", ("Oz", "O1", "O2"), 250.0), FilterConfig(),
+                       QualityConfig())
+    stopper = DynamicStopper(CCADecoder(PAPER.freqs, 250.0),
+                             StoppingRule((1.0, 2.0), (np.inf, np.inf)))
+    decider = GazeDecider(buf, stopper)
+    rng = np.random.default_rng(0)
+    outcomes = []
+    for i in range(0, 1000, 25):
+        ts = (i + np.arange(25)) / 249.0
+        buf.feed(make_chunk(rng.standard_normal((3, 25)) * 1e-5, ts))
+        d = decider.decide(0.5, float(ts[-1]))
+        outcomes.append((d.outcome, d.reason))
+    assert not [o for o in outcomes if o[0] is Outcome.SIGNAL_BAD], outcomes
+    assert (Outcome.UNDECIDED, "not enough samples yet") in outcomes
+    assert outcomes[-1][0] is not Outcome.UNDECIDED  # decided once the samples came

@@ -52,7 +52,10 @@ class GazeDecider:
         length = min(have, self.stopper.max_s)
         win = self.buffer.window(start, length)
         if isinstance(win, BadWindow):
-            return Decision(Outcome.SIGNAL_BAD, None, np.zeros(0), 0.0, length, win.reason)
+            # samples still to come (e.g. a sender clock slightly slower than nominal) are
+            # not bad signal: wait for them
+            outcome = Outcome.UNDECIDED if win.pending else Outcome.SIGNAL_BAD
+            return Decision(outcome, None, np.zeros(0), 0.0, length, win.reason)
         if not self.buffer.last_report.ok:
             return Decision(Outcome.SIGNAL_BAD, None, np.zeros(0), 0.0, length,
                             str(self.buffer.last_report))

@@ -25,9 +25,14 @@ class StreamMismatch(ValueError):
 
 @dataclass(frozen=True)
 class BadWindow:
-    """No window: ``reason`` says why (a gap, bad signal, not enough samples)."""
+    """No window: ``reason`` says why (a gap, bad signal, not enough samples).
+
+    ``pending`` is True when the samples are simply not there yet (ask again later),
+    False when the span can never give a window (a gap, bad signal, history dropped).
+    """
 
     reason: str
+    pending: bool = False
 
 
 class SignalBuffer:
@@ -177,7 +182,7 @@ class SignalBuffer:
         if i0 + n > self._t.size:
             if self._t.size and t_start < self._t[0]:
                 return BadWindow("window starts before the kept history")
-            return BadWindow("not enough samples yet")
+            return BadWindow("not enough samples yet", pending=True)
         t0, t1 = self._t[i0], self._t[i0 + n - 1]
         for b0, b1, why in self._bad:
             if b0 <= t1 and b1 >= t0:
