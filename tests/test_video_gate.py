@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from commander.video.gate import FrameGate
-from commander.video.receiver import is_stale, unwrap_pts
+from commander.video.receiver import is_stale, reconnect_delay, unwrap_pts
 from commander.video.stamp import Stamp
 from executor.video.encoder import KeyframeLimiter
 from executor.video.server import Drop, Fanout
@@ -160,3 +160,12 @@ def test_fanout_drops_viewers_that_fall_behind() -> None:
     assert fan2.check(0.4) == []
     assert [d.viewer for d in fan2.check(0.6)] == [1]
     assert "behind" in fan2.check(0.6)[0].reason
+
+
+def test_reconnect_delay_backs_off_only_after_fruitless_connections() -> None:
+    assert reconnect_delay(0.1, 2.0, 0) == 0.1  # a stream that ended after frames
+    assert [reconnect_delay(0.1, 2.0, n) for n in (1, 2, 3, 4)] == pytest.approx(
+        [0.1, 0.2, 0.4, 0.8]
+    )
+    assert reconnect_delay(0.1, 2.0, 10) == 2.0 and reconnect_delay(0.1, 2.0, 10_000) == 2.0
+    assert reconnect_delay(5.0, 2.0, 3) == 5.0  # never below the normal wait

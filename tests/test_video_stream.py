@@ -228,6 +228,67 @@ def test_port_where_nothing_listens_keeps_trying(caplog: pytest.LogCaptureFixtur
         rx.close()
 
 
+def test_a_server_that_hangs_up_at_once_is_not_hammered() -> None:
+    """Accept-and-close (a full executor): the receiver backs off instead of reconnecting at once."""
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(16)
+    srv.settimeout(0.05)
+    accepted = [0]
+    stop = threading.Event()
+
+    def run() -> None:
+        while not stop.is_set():
+            try:
+                conn, _ = srv.accept()
+            except TimeoutError:
+                continue
+            accepted[0] += 1
+            conn.close()
+
+    cfg = VideoReceiverConfig(reconnect_s=0.05, reconnect_max_s=0.4)
+    t = threading.Thread(target=run, name="video-test-hangup")
+    t.start()
+    try:
+        rx = receiver(srv.getsockname()[1], cfg)
+        try:
+            time.sleep(1.0)
+            st = rx.stats()
+        finally:
+            rx.close()
+    finally:
+        stop.set()
+        t.join()
+        srv.close()
+    # 0.05, 0.1, 0.2, 0.4, 0.4 s apart: about 5 in a second (before: over 10 000 in 0.5 s).
+    assert 2 <= st.connects <= 10 and accepted[0] <= 10, (st.connects, accepted[0])
+    assert st.connect_failures == 0 and "closed" in (st.last_error or "")
+
+
+def test_a_full_server_refuses_quietly_and_the_viewer_backs_off(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    caplog.set_level(logging.INFO, logger="executor.video.server")
+    ex = Executor(VideoConfig(max_viewers=1))
+    rx1 = receiver(ex.port)
+    rx2: VideoReceiver | None = None
+    try:
+        assert wait_for(lambda: rx1.latest() is not None)
+        rx2 = receiver(ex.port, VideoReceiverConfig(reconnect_s=0.05, reconnect_max_s=0.4))
+        assert wait_for(lambda: ex.server.stats().refused >= 1, 5.0)
+        time.sleep(1.0)
+        refused = ex.server.stats().refused
+        assert rx2.latest() is None
+    finally:
+        if rx2 is not None:
+            rx2.close()
+        rx1.close()
+        ex.close()
+    assert refused <= 12, refused
+    warnings = [r for r in caplog.records if "refusing viewer" in r.getMessage()]
+    assert len(warnings) == 1, len(warnings)  # rate-limited: one per REFUSAL_LOG_EVERY_S
+
+
 def serve_once(chunks: list[bytes]) -> tuple[int, threading.Thread]:
     """A one-shot TCP server that sends ``chunks`` (one per frame, paced) and closes."""
     srv = socket.socket()

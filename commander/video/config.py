@@ -28,6 +28,14 @@ class VideoReceiverConfig(BaseModel):
         description="Mark the video stale when no new frame came for this long, s.",
     )
     reconnect_s: float = Field(0.1, gt=0, le=60, description="Wait between connection attempts, s.")
+    reconnect_max_s: float = Field(
+        2.0,
+        gt=0,
+        le=600,
+        description="Longest wait before reconnecting after connections that ended without "
+        "a frame (the wait doubles from reconnect_s after each; a server that accepts and "
+        "hangs up at once, e.g. one with all its viewer places taken), s.",
+    )
     connect_timeout_s: float = Field(
         1.0, gt=0, le=60, description="Give up one connection attempt after this long, s."
     )

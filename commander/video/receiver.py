@@ -20,7 +20,9 @@ frame is decoded − capture time, so across hosts it is only as good as the two
 clocks' synchronisation (NTP/PTP); on one host it is exact.
 
 Faults: when the executor goes away or restarts the receiver reconnects every
-``reconnect_s`` (and logs that it keeps trying); when no frame came for
+``reconnect_s`` (and logs that it keeps trying); after connections that end
+without a frame (a server that refuses by hanging up) the wait doubles up to
+``reconnect_max_s``; when no frame came for
 ``stale_after_s`` the video is :attr:`VideoReceiver.stale`; the last good frame
 stays available (frozen) through every fault.
 """
@@ -69,6 +71,31 @@ def _readable(sock: socket.socket) -> bool:
     """True when more bytes are already waiting on ``sock``."""
     ready, _, _ = select.select([sock], [], [], 0)
     return bool(ready)
+
+
+def reconnect_delay(base_s: float, max_s: float, fruitless: int) -> float:
+    """Wait before reconnecting after a connection ended, s.
+
+    Parameters
+    ----------
+    base_s : float
+        The normal wait (``reconnect_s``).
+    max_s : float
+        The longest wait (``reconnect_max_s``; never below ``base_s``).
+    fruitless : int
+        Connections in a row, this one included, that ended without a frame.
+
+    Returns
+    -------
+    float
+        ``base_s`` after a connection that delivered frames (an executor
+        restart is followed within ``base_s``), doubling for each fruitless
+        one up to ``max_s``, so a server that accepts and hangs up at once is
+        not hammered with connections.
+    """
+    if fruitless <= 0:
+        return base_s
+    return min(max(base_s, max_s), base_s * 2.0 ** min(fruitless - 1, 60))
 
 
 def is_stale(last_frame: float | None, now: float, stale_after_s: float) -> bool:
@@ -354,6 +381,7 @@ class VideoReceiver:
         attempts = 0
         failing_since: float | None = None
         next_log = 0.0
+        fruitless = 0  # connections in a row that ended without a frame
         while not self._stop.is_set():
             try:
                 sock = socket.create_connection(
@@ -393,11 +421,27 @@ class VideoReceiver:
                 log.info("video: connected to %s", self.address)
             attempts = 0
             failing_since = None
+            with self._lock:
+                shown_before = self._gate.counters.shown
             why = self._serve(sock)
+            with self._lock:
+                got_frames = self._gate.counters.shown > shown_before
+            fruitless = 0 if got_frames else fruitless + 1
             if not self._stop.is_set():
-                log.warning("video: stream from %s ended (%s); reconnecting", self.address, why)
+                # Also after a connection that ended: a server that accepts and closes
+                # at once (all viewer places taken) must not get a connect per millisecond.
+                delay = reconnect_delay(
+                    self.config.reconnect_s, self.config.reconnect_max_s, fruitless
+                )
+                log.warning(
+                    "video: stream from %s ended (%s); reconnecting in %g s",
+                    self.address,
+                    why,
+                    delay,
+                )
                 with self._lock:
                     self._last_error = why
+                self._stop.wait(delay)
 
     def _serve(self, sock: socket.socket) -> str:
         """Read one connection until it ends; returns why it ended."""

@@ -34,6 +34,10 @@ log = logging.getLogger(__name__)
 #: How long to keep trying a port that is still in use (a previous executor exiting), s.
 BIND_RETRY_S = 3.0
 
+#: At most one warning about refused viewers per this long (a viewer that retries
+#: at once would otherwise fill the log), s.
+REFUSAL_LOG_EVERY_S = 10.0
+
 
 @dataclass
 class _Viewer:
@@ -241,6 +245,8 @@ class TsServer:
             0,
         )
         self._n_viewers = 0
+        self._refusals_unlogged = 0
+        self._next_refusal_log = float("-inf")
         self._thread: threading.Thread | None = None
 
     # -- encoder side (any thread) -------------------------------------------------
@@ -333,11 +339,9 @@ class TsServer:
                 return
             name = f"{addr[0]}:{addr[1]}"
             if len(self._fanout) >= self.config.max_viewers:
-                log.warning(
-                    "video: refusing viewer %s: %d viewers already", name, len(self._fanout)
-                )
                 self._counts["refused"] += 1
                 sock.close()
+                self._log_refusal(name)
                 continue
             sock.setblocking(False)
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
@@ -352,6 +356,26 @@ class TsServer:
             self._flush(fd)  # the cached GOP, if any
             if self._on_join is not None:
                 self._on_join()
+
+    def _log_refusal(self, name: str) -> None:
+        """Warn about a refused viewer, at most once per ``REFUSAL_LOG_EVERY_S``."""
+        now = self._clock()
+        if now < self._next_refusal_log:
+            self._refusals_unlogged += 1
+            return
+        more = (
+            f" ({self._refusals_unlogged} more refused since the last warning)"
+            if self._refusals_unlogged
+            else ""
+        )
+        log.warning(
+            "video: refusing viewer %s: %d viewers already (max_viewers)%s",
+            name,
+            len(self._fanout),
+            more,
+        )
+        self._refusals_unlogged = 0
+        self._next_refusal_log = now + REFUSAL_LOG_EVERY_S
 
     def _read(self, fd: int) -> None:
         sock = self._socks[fd]
