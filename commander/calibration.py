@@ -129,7 +129,7 @@ def analyse(X: np.ndarray, y: np.ndarray, freqs: np.ndarray, rate: float,
     cca = CCADecoder(freqs, rate, n_harmonics)
     pred = cca.predict(X)
     before = np.bincount(pred, minlength=K)
-    w = correlation_weights(before, len(y) / K)
+    w = correlation_weights(before, np.bincount(y, minlength=K))  # n_t,k per block
     wcca = WeightedCCADecoder(freqs, rate, n_harmonics, weights=w)
     after = np.bincount(wcca.predict(X), minlength=K)
     acc: dict[str, dict[str, float]] = {"cca": {}, "cca_weighted": {}, "dsf": {}}

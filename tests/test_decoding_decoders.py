@@ -86,6 +86,31 @@ def test_eq5_weights() -> None:
     np.testing.assert_allclose(correlation_weights(np.full(6, 10), 10), np.ones(6))
 
 
+def test_eq5_weights_are_exact_for_balanced_targets() -> None:
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        n = rng.integers(1, 30, 6).astype(float)
+        n_t = 10.0
+        eq5 = np.sqrt(6) / (n_t * np.sqrt(np.sum(1 / n**2))) * (1 / (n / n_t))  # the paper's
+        np.testing.assert_allclose(correlation_weights(n, n_t), eq5, rtol=1e-12)
+        np.testing.assert_allclose(correlation_weights(n, np.full(6, n_t)), eq5, rtol=1e-12)
+
+
+def test_weights_use_each_blocks_own_target_count_when_unbalanced() -> None:
+    # Block 1 was the target 20 times, the others 10, and CCA chose each block exactly as
+    # often as it was the target: nothing to correct. With the mean target count (11.7) the
+    # weights halved block 1 against the others.
+    n_t = np.array([20, 10, 10, 10, 10, 10])
+    np.testing.assert_allclose(correlation_weights(n_t, n_t), np.ones(6))
+    with pytest.raises(ValueError, match="target at least once"):
+        correlation_weights(n_t, np.array([20, 10, 10, 10, 10, 0]))
+    X, y = trials(10, 1.0, 3.0, phase_locked=False, seed=5)
+    X, y = np.concatenate([X, X[y == 0]]), np.concatenate([y, y[y == 0]])  # 20, 10, ..., 10
+    dec = WeightedCCADecoder(FREQS, RATE).fit(X, y)
+    assert np.array_equal(dec.counts, np.bincount(y))  # perfectly decodable
+    np.testing.assert_allclose(dec.weights, np.ones(6))
+
+
 def test_weighted_cca_corrects_a_biased_block() -> None:
     X, y = trials(10, 1.0, 0.15, phase_locked=False, seed=3)
     # a 5 Hz artefact on every trial makes plain CCA over-detect block 1

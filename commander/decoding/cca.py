@@ -96,24 +96,36 @@ class CCADecoder(Decoder):
         return r[0] if single else r
 
 
-def correlation_weights(counts: np.ndarray, n_target: float, floor: float = 0.5) -> np.ndarray:
+def correlation_weights(counts: np.ndarray, n_target: float | np.ndarray,
+                        floor: float = 0.5) -> np.ndarray:
     """Per-user weights of Eq. 5 from detection counts.
+
+    Eq. 5 assumes every block was the target equally often (``n_t`` = 10 in the paper):
+    ``ω = sqrt(N) / (n_t sqrt(sum_k 1/n_k^2)) [n_t/n_1, ..., n_t/n_N]``, i.e. the ratios
+    ``n_t / n_k`` scaled to the norm ``sqrt(N)`` of all ones.  With unbalanced targets the
+    ratio that measures a block's over- or under-detection is its own ``n_t,k / n_k``, so
+    that is what is scaled; for balanced targets it is Eq. 5 exactly.
 
     Parameters
     ----------
     counts : (K,) how often standard CCA chose each block during calibration (n_k)
-    n_target : how often each block was the target (n_t)
+    n_target : how often each block was the target: a scalar (balanced, n_t) or (K,) (n_t,k);
+        every block must have been the target at least once
     floor : counts are clamped to at least this, because Eq. 5 divides by n_k and a block
         never chosen would otherwise get an infinite weight
 
     Returns
     -------
-    (K,) weights ``ω_k ∝ n_t / n_k`` normalised to norm ``sqrt(K)`` (the norm of all ones).
+    (K,) weights ``ω_k ∝ n_t,k / n_k`` normalised to norm ``sqrt(K)`` (the norm of all ones).
     """
     n = np.maximum(np.asarray(counts, dtype=np.float64), floor)
     k = n.size
-    w = n_target / n
-    return np.sqrt(k) / (n_target * np.sqrt(np.sum(1.0 / n**2))) * w
+    nt = np.broadcast_to(np.asarray(n_target, dtype=np.float64), n.shape)
+    if np.any(nt <= 0):
+        raise ValueError(f"every block must have been the target at least once; target "
+                         f"counts are {nt.tolist()}")
+    w = nt / n
+    return np.sqrt(k) / np.linalg.norm(w) * w
 
 
 class WeightedCCADecoder(CCADecoder):
@@ -141,8 +153,9 @@ class WeightedCCADecoder(CCADecoder):
         y = check_labels(y, self.n_classes, len(Xb))
         pred = np.argmax(super().score(Xb), axis=1)
         self.counts = np.bincount(pred, minlength=self.n_classes)
-        n_target = len(y) / self.n_classes
-        self.weights = correlation_weights(self.counts, n_target)
+        # per-block target counts: Eq. 5's n_t assumes a balanced calibration
+        self.weights = correlation_weights(self.counts,
+                                           np.bincount(y, minlength=self.n_classes))
         return self
 
     def score(self, X: np.ndarray) -> np.ndarray:
