@@ -11,8 +11,10 @@ import logging
 import re
 import shutil
 import socket
+import sys
 import threading
 import time
+from pathlib import Path
 from typing import Iterator
 
 import numpy as np
@@ -20,7 +22,7 @@ import pytest
 
 from executor.video.config import VideoConfig
 from executor.video.encoder import EncoderThread
-from executor.video.rtsp import RtspPusher
+from executor.video.rtsp import RtspPusher, ffmpeg_command
 
 pytestmark = pytest.mark.skipif(
     shutil.which("ffmpeg") is None,
@@ -199,3 +201,47 @@ def test_unreachable_server_never_blocks_the_encoder() -> None:
     pusher = run_push(cfg, lambda p: p.stats().failures >= 3, timeout=10.0)
     st = pusher.stats()
     assert st.failures >= 3 and "refused" in (st.last_error or "").lower()
+
+
+def test_close_returns_when_ffmpeg_stops_reading(tmp_path: Path) -> None:
+    """An ffmpeg stuck on a stalled server neither reads its input nor obeys SIGTERM."""
+    stuck = tmp_path / "stuck-ffmpeg"
+    stuck.write_text(
+        f"#!{sys.executable}\n"
+        "import signal, time\n"
+        "signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
+        "time.sleep(30)\n"
+    )
+    stuck.chmod(0o755)
+    cfg = VideoConfig(rtsp_url="rtsp://127.0.0.1:1/x", rtsp_ffmpeg=str(stuck))
+    enc = EncoderThread(cfg)
+    pusher = RtspPusher(cfg, on_need_key=enc.request_keyframe)
+    enc.add_sink(pusher)
+    enc.start()
+    pusher.start()
+    rng = np.random.default_rng(2)
+    try:
+        # Noise encodes to far more than the 64 KiB pipe: the first write blocks.
+        for _ in range(10):
+            enc.submit(rng.integers(0, 255, (480, 640, 3), dtype=np.uint8), time.time())
+            time.sleep(1 / 30)
+        assert wait_for(lambda: pusher.stats().sessions == 1, 5.0)
+        time.sleep(0.3)
+        assert pusher.stats().frames_sent == 0  # still blocked in the first write
+    finally:
+        enc.close()
+        closer = threading.Thread(target=pusher.close, name="video-test-close", daemon=True)
+        t0 = time.monotonic()
+        closer.start()
+        closer.join(10.0)
+    took = time.monotonic() - t0
+    # Before, close() waited for the writer's lock forever; now SIGTERM, 1 s grace, SIGKILL.
+    assert not closer.is_alive(), "RtspPusher.close() hangs"
+    assert took < 5.0, took
+    assert not pusher.stats().running
+
+
+def test_ffmpeg_gets_an_rtsp_io_timeout() -> None:
+    cmd = ffmpeg_command("ffmpeg", "rtsp://h:8554/x", timeout_s=2.5)
+    assert cmd[cmd.index("-timeout") + 1] == "2500000"  # µs
+    assert cmd.index("-timeout") > cmd.index("rtsp") and cmd[-1] == "rtsp://h:8554/x"

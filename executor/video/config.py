@@ -150,6 +150,13 @@ class VideoConfig(BaseModel):
     rtsp_retry_s: float = Field(
         2.0, gt=0, le=300, description="Wait before reconnecting a failed RTSP push, s."
     )
+    rtsp_timeout_s: float = Field(
+        5.0,
+        gt=0,
+        le=300,
+        description="ffmpeg gives up an RTSP connection whose server does not answer for this "
+        "long (its -timeout option; bounds the connect and the RTSP handshake), s.",
+    )
     rtsp_queue_frames: int = Field(
         30,
         ge=1,

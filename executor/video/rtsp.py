@@ -33,16 +33,40 @@ from executor.video.encoder import EncodedFrame
 log = logging.getLogger(__name__)
 
 
-def ffmpeg_command(ffmpeg: str, url: str) -> list[str]:
-    """The child's command line: MPEG-TS on stdin, RTSP push over TCP, no re-encode."""
+#: After asking ffmpeg to stop (SIGTERM: it finishes and sends TEARDOWN), how long
+#: to wait before killing it (it ignores SIGTERM while blocked on a stalled server), s.
+STOP_GRACE_S = 1.0
+
+
+def ffmpeg_command(ffmpeg: str, url: str, timeout_s: float = 5.0) -> list[str]:
+    """The child's command line: MPEG-TS on stdin, RTSP push over TCP, no re-encode.
+
+    ``timeout_s`` becomes the RTSP muxer's ``-timeout`` (µs): the TCP connect and
+    every RTSP request give up when the server does not answer for that long.
+    (``-rw_timeout`` is not used by FFmpeg's RTSP muxer: measured with FFmpeg
+    5.1, a server that accepts and never answers kept it waiting with
+    ``-rw_timeout`` and let it fail after the set time with ``-timeout``.)
+    """
     return [
         ffmpeg, "-hide_banner", "-nostdin", "-loglevel", "error",
         # Start from the first bytes: no probing delay, no input buffering.
         "-fflags", "nobuffer", "-flags", "low_delay", "-probesize", "32768",
         "-analyzeduration", "0", "-f", "mpegts", "-i", "pipe:0",
         "-map", "0:v:0", "-c", "copy",
-        "-f", "rtsp", "-rtsp_transport", "tcp", url,
+        "-f", "rtsp", "-rtsp_transport", "tcp", "-timeout", str(round(timeout_s * 1e6)), url,
     ]  # fmt: skip
+
+
+def _end_process(proc: subprocess.Popen[bytes], grace_s: float) -> None:
+    """Ask ``proc`` to stop, and kill it when it has not after ``grace_s``."""
+    try:
+        proc.terminate()
+        proc.wait(timeout=grace_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+    except OSError:  # already gone
+        pass
 
 
 @dataclass(frozen=True)
@@ -80,13 +104,14 @@ class RtspPusher:
             )
         self.url = config.rtsp_url
         self.config = config
-        self._cmd = ffmpeg_command(ffmpeg, config.rtsp_url)
+        self._cmd = ffmpeg_command(ffmpeg, config.rtsp_url, config.rtsp_timeout_s)
         self._on_need_key = on_need_key
         self._queue: deque[EncodedFrame] = deque()
         self._cond = threading.Condition()
         self._stop = False
         self._thread: threading.Thread | None = None
         self._proc: subprocess.Popen[bytes] | None = None
+        self._writing = False  # the push thread is writing to (or about to write to) ffmpeg
         self._counts = {"sessions": 0, "failures": 0, "frames_sent": 0, "frames_skipped": 0}
         self._last_error: str | None = None
 
@@ -121,16 +146,21 @@ class RtspPusher:
         self._thread.start()
 
     def close(self) -> None:
-        """Stop pushing; ffmpeg gets end-of-input (and sends TEARDOWN) or is killed."""
+        """Stop pushing; ffmpeg gets end-of-input (and sends TEARDOWN) or is stopped.
+
+        When the push thread is idle it ends the session itself (end of input,
+        ffmpeg finishes).  When it is writing (possibly blocked: an ffmpeg that
+        stopped reading because its server stalled), closing the pipe here
+        would wait on the writer's lock forever, so ffmpeg is terminated, and
+        killed after :data:`STOP_GRACE_S`, which breaks the pipe and frees the
+        thread.
+        """
         with self._cond:
             self._stop = True
             self._cond.notify()
-        proc = self._proc
-        if proc is not None and proc.stdin is not None:
-            try:
-                proc.stdin.close()
-            except OSError:
-                pass
+            proc = self._proc if self._writing else None
+        if proc is not None:
+            _end_process(proc, STOP_GRACE_S)
         if self._thread is not None:
             self._thread.join()
             self._thread = None
@@ -144,10 +174,17 @@ class RtspPusher:
     # -- push thread -----------------------------------------------------------------
 
     def _next(self) -> EncodedFrame | None:
+        """The next frame to write (and mark the thread as writing), None when stopping."""
         with self._cond:
+            self._writing = False
             while not self._queue and not self._stop:
                 self._cond.wait()
-            return None if self._stop else self._queue.popleft()
+            if self._stop:
+                return None
+            # Set together with taking the frame, so close() either sees the write
+            # coming or this thread sees the stop.
+            self._writing = True
+            return self._queue.popleft()
 
     def _run(self) -> None:
         while True:
@@ -191,9 +228,12 @@ class RtspPusher:
         with self._cond:
             self._proc = proc
             self._counts["sessions"] += 1
+            stopping = self._stop
+        if stopping:  # close() came while ffmpeg started; it did not see this process
+            _end_process(proc, STOP_GRACE_S)
         log.info("video: pushing to %s (ffmpeg pid %d)", self.url, proc.pid)
         assert proc.stdin is not None
-        frame: EncodedFrame | None = first
+        frame: EncodedFrame | None = None if stopping else first
         why = "stopped"
         try:
             while frame is not None:
