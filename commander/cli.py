@@ -98,8 +98,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
             if cfg.eeg.source != "virtual":
                 _exit_error("--operator needs the virtual EEG source (--eeg virtual)")
-            sc = scenario or Path(__file__).resolve().parent.parent / "configs" / \
-                "scenarios" / "default.toml"
+            from executor.robot.config import SCENARIO_DIR
+
+            sc = scenario or SCENARIO_DIR / "default.toml"
             try:
                 task = task_from_scenario(sc, operator_object)
             except (KeyError, ValueError) as exc:
@@ -153,6 +154,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         width: int = typer.Option(640, "--width", help="GUI canvas width, px."),
         height: int = typer.Option(360, "--height", help="GUI canvas height, px."),
         max_s: float = typer.Option(300.0, "--max-s", help="Give up after this long, s."),
+        target_accuracy: float = typer.Option(
+            0.95, "--target-accuracy", min=0.5, max=1.0, help="Accuracy that early (dynamic "
+            "stopping) decisions must have had in calibration."),
         log_level: str = typer.Option("warning", "--log-level", help="debug, info, warning."),
     ) -> None:
         """The whole task on this machine: executor subprocess, commander, virtual subject.
@@ -170,7 +174,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         setup_logging(log_level)
         opts = DemoOptions(out=out, gaze_s=gaze_s, decoder=decoder, calibration=calibration,
                            object_name=object_name, scenario=scenario, subject=subject,
-                           seed=seed, width=width, height=height, max_s=max_s)
+                           seed=seed, width=width, height=height, max_s=max_s,
+                           target_accuracy=target_accuracy)
         try:
             summary = run_demo(opts, progress=lambda s: typer.echo(s, err=True))
         except (KeyError, ValueError, OSError, RuntimeError) as exc:

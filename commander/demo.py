@@ -81,9 +81,8 @@ class ExecutorProcess:
             cmd += ["--scenario", str(scenario)]
         child_env = {**os.environ, **(env or {}), "TELEGRASP_KEY": key.decode()}
         self._log = open(log_path, "wb")  # noqa: SIM115 - closed in stop()
-        root = Path(__file__).resolve().parent.parent
         self.proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT,
-                                     env=child_env, cwd=root)
+                                     env=child_env)
 
     def wait_ready(self, timeout_s: float = 90.0) -> float:
         """Block until the executor logs that it listens; returns the seconds it took.
@@ -138,6 +137,7 @@ class DemoOptions:
     max_s: float = 300.0
     calibration_trials: int = 60
     video_fps: float = 15.0
+    target_accuracy: float = 0.95
 
 
 def calibrate_virtual(virtual: Any, path: Path, trials: int = 60) -> Path:
@@ -202,8 +202,9 @@ def run_demo(opts: DemoOptions, progress: Any = None) -> dict[str, Any]:
 
     say = progress or (lambda s: None)
     opts.out.mkdir(parents=True, exist_ok=True)
-    scenario = opts.scenario or Path(__file__).resolve().parent.parent / "configs" / \
-        "scenarios" / "default.toml"
+    from executor.robot.config import SCENARIO_DIR
+
+    scenario = opts.scenario or SCENARIO_DIR / "default.toml"
     task = task_from_scenario(scenario, opts.object_name)
     calibration = opts.calibration
     t_cal = 0.0
@@ -228,7 +229,7 @@ def run_demo(opts: DemoOptions, progress: Any = None) -> dict[str, Any]:
         "eeg": {"source": "virtual", "virtual": {"subject": opts.subject, "seed": opts.seed}},
         "decoder": {"method": opts.decoder, "steps_s": gaze_steps(opts.gaze_s),
                     "calibration": str(calibration) if calibration else None,
-                    "dynamic": True},
+                    "dynamic": True, "target_accuracy": opts.target_accuracy},
         "gui": {"width": opts.width, "height": opts.height},
     })
     say(f"starting the executor on udp://127.0.0.1:{port} (video tcp {port + 1}) ...")

@@ -15,7 +15,8 @@ Two layers:
 
 One trial
 ---------
-``BeginTrial`` asks the GUI for a new trial; the display thread calls back
+``PrepareTrial`` announces the next trial (the operator looks at a block),
+``gaze_shift_s`` later ``BeginTrial`` asks the GUI for its onset; the display thread calls back
 with the flip time of its first frame (:class:`OnsetShown`, the flicker phase
 is zero there and the time is recorded as the EEG marker).  During the gaze
 the shell asks the decoder every ``poll_s``; dynamic stopping may decide
@@ -65,6 +66,7 @@ class Phase(enum.Enum):
     """Where the loop is."""
 
     WAITING = "waiting"  # a link is down (or the loop has not started): nothing is sent
+    PREPARE = "prepare"  # the next trial is announced: the operator moves the eyes to a block
     STARTING = "starting"  # a trial was asked for; its onset frame is not shown yet
     GAZE = "gaze"  # the blocks flicker, the decoder watches
     MOTION = "motion"  # the result is shown while the robot moves
@@ -89,6 +91,12 @@ class LoopConfig:
     onset_timeout_s : float
         How long a requested trial may wait for its onset frame before it is
         asked for again (the display thread stalled).
+    gaze_shift_s : float
+        Time between the announcement of a trial (the substep's symbols shown,
+        the robot at rest) and its onset, in which the operator's eyes move to
+        the block (Kim et al. §3.2: the next block is chosen while watching the
+        motion, before the next trial begins).  Without it the first part of
+        the window sees a response still building up.
     """
 
     gaze_s: float = 4.0
@@ -96,10 +104,11 @@ class LoopConfig:
     decide_grace_s: float = 1.5
     reply_timeout_s: float = 30.0
     onset_timeout_s: float = 2.0
+    gaze_shift_s: float = 0.5
 
     def __post_init__(self) -> None:
         for name in ("gaze_s", "motion_s", "decide_grace_s", "reply_timeout_s",
-                     "onset_timeout_s"):
+                     "onset_timeout_s", "gaze_shift_s"):
             value = getattr(self, name)
             bound = "> 0" if name == "gaze_s" else ">= 0"
             if not value >= 0 or (name == "gaze_s" and value <= 0):
@@ -214,6 +223,14 @@ LoopInput = Union[Tick, OnsetShown, Decided, Replied]
 # Outputs.
 
 @dataclass(frozen=True, slots=True)
+class PrepareTrial:
+    """Trial ``trial`` is next, in the substep of ``fsm``: the operator chooses a block now."""
+
+    trial: int
+    fsm: FsmState
+
+
+@dataclass(frozen=True, slots=True)
 class BeginTrial:
     """Show trial ``trial``'s onset on the next frame (and report its flip time)."""
 
@@ -247,7 +264,7 @@ class SubstepShown:
     new: Substep
 
 
-LoopOutput = Union[BeginTrial, SendCommand, TrialEnded, SubstepShown]
+LoopOutput = Union[PrepareTrial, BeginTrial, SendCommand, TrialEnded, SubstepShown]
 
 
 @dataclass(frozen=True, slots=True)
@@ -262,10 +279,15 @@ class LoopStep:
 # The pure core.
 
 
-def _begin(state: LoopState, now: float) -> LoopStep:
+def _prepare(state: LoopState, now: float) -> LoopStep:
     trial = state.trial + 1
-    new = replace(state, phase=Phase.STARTING, trial=trial, since=now, decided=None, outcome="")
-    return LoopStep(new, (BeginTrial(trial, state.fsm),))
+    new = replace(state, phase=Phase.PREPARE, trial=trial, since=now, decided=None, outcome="")
+    return LoopStep(new, (PrepareTrial(trial, state.fsm),))
+
+
+def _begin(state: LoopState, now: float) -> LoopStep:
+    new = replace(state, phase=Phase.STARTING, since=now)
+    return LoopStep(new, (BeginTrial(state.trial, state.fsm),))
 
 
 def _fsm_outputs(step: fsm.Step) -> tuple[LoopOutput, ...]:
@@ -341,12 +363,19 @@ def step(state: LoopState, event: LoopInput, now: float, config: LoopConfig,
         state, outputs = replace(state, fsm=fs.state), _fsm_outputs(fs)
     if state.phase is Phase.WAITING:
         if _ready_for_trial(state, now):
+            s = _prepare(state, now)
+            return LoopStep(s.state, outputs + s.outputs)
+        return LoopStep(state, outputs)
+    if state.phase is Phase.PREPARE:
+        if now >= state.since + config.gaze_shift_s:
             s = _begin(state, now)
             return LoopStep(s.state, outputs + s.outputs)
         return LoopStep(state, outputs)
     if state.phase is Phase.STARTING:
         if now - state.since > config.onset_timeout_s:
-            s = _begin(replace(state, trial=state.trial), now)
+            # the onset frame never came: announce the trial again (a new number, so a
+            # late onset of this one is ignored)
+            s = _prepare(state, now)
             return LoopStep(s.state, outputs + s.outputs)
         return LoopStep(state, outputs)
     if state.phase is Phase.GAZE:
@@ -360,7 +389,7 @@ def step(state: LoopState, event: LoopInput, now: float, config: LoopConfig,
         return LoopStep(state, outputs)
     # MOTION
     if _ready_for_trial(state, now):
-        s = _begin(state, now)
+        s = _prepare(state, now)
         return LoopStep(s.state, outputs + s.outputs)
     return LoopStep(state, outputs)
 
@@ -385,6 +414,8 @@ def next_deadline(state: LoopState, config: LoopConfig) -> float:
         return state.motion_until
     if state.phase is Phase.STARTING:
         return state.since + config.onset_timeout_s
+    if state.phase is Phase.PREPARE:
+        return state.since + config.gaze_shift_s
     return float("inf")
 
 
@@ -680,13 +711,14 @@ async def run_commander(
 
         def perform(outputs: tuple[LoopOutput, ...], now: float) -> None:
             for out in outputs:
-                if isinstance(out, BeginTrial):
+                if isinstance(out, PrepareTrial):
                     robot = client.core.state
                     choice = operator.choose(out.fsm, robot, now) if operator else None
                     intended[out.trial] = choice
                     substep_of[out.trial] = out.fsm.substep.value
                     if subject is not None:
                         subject.look_at(None if choice is None else choice - 1, now)
+                elif isinstance(out, BeginTrial):
                     gui.set_scene(present_onset(out.trial, out.fsm, None))
                 elif isinstance(out, SendCommand):
                     seq = client.submit(out.command)
@@ -826,7 +858,8 @@ async def run_commander(
                 if scene != last_scene:
                     gui.set_scene(scene)
                     last_scene = scene
-            if operator is not None and operator.finished and state.phase is Phase.STARTING:
+            if operator is not None and operator.finished and \
+                    state.phase in (Phase.PREPARE, Phase.STARTING):
                 break
             if gui.error is not None:
                 raise RuntimeError(f"display loop failed: {gui.error}")

@@ -15,6 +15,7 @@ from commander.loop import (
     LoopState,
     OnsetShown,
     Phase,
+    PrepareTrial,
     Replied,
     SendCommand,
     SubstepShown,
@@ -26,17 +27,18 @@ from commander.loop import (
 )
 from protocol.commands import Axis, Grasp, Posture, Translate
 
-CFG = LoopConfig(gaze_s=2.0, motion_s=1.0, decide_grace_s=1.0, reply_timeout_s=10.0)
+CFG = LoopConfig(gaze_s=2.0, motion_s=1.0, decide_grace_s=1.0, reply_timeout_s=10.0,
+                 gaze_shift_s=0.0)
 UP = Health()
 NO_EXEC = Health(executor=False)
 NO_EEG = Health(eeg=False, eeg_reason="no samples for 1.2 s")
 
 
-def run(state: LoopState, events: list[tuple[float, object]]):
+def run(state: LoopState, events: list[tuple[float, object]], cfg: LoopConfig = CFG):
     """Feed (now, event) pairs; returns the final state and all outputs."""
     outs = []
     for now, ev in events:
-        s = step(state, ev, now, CFG)  # type: ignore[arg-type]
+        s = step(state, ev, now, cfg)  # type: ignore[arg-type]
         state = s.state
         outs.extend(s.outputs)
     return state, outs
@@ -44,8 +46,9 @@ def run(state: LoopState, events: list[tuple[float, object]]):
 
 def started(now: float = 0.0) -> LoopState:
     """A loop whose first trial's onset was shown at ``now + 0.02``."""
-    s, outs = run(LoopState(), [(now, Tick(UP)), (now + 0.02, OnsetShown(1, now + 0.02))])
-    assert outs == [BeginTrial(1, fsm.initial_state())]
+    s, outs = run(LoopState(), [(now, Tick(UP)), (now, Tick(UP)),
+                                (now + 0.02, OnsetShown(1, now + 0.02))])
+    assert outs == [PrepareTrial(1, fsm.initial_state()), BeginTrial(1, fsm.initial_state())]
     assert s.phase is Phase.GAZE and s.onset == pytest.approx(now + 0.02)
     return s
 
@@ -57,6 +60,18 @@ def test_first_tick_with_links_up_begins_a_trial_and_its_onset_starts_the_gaze()
     assert trial_view(s, 1.0, CFG).phase is TrialPhase.GAZE
     # past the window without a decision the indicator still says "ing"
     assert trial_view(s, 2.5, CFG).phase is TrialPhase.GAZE
+
+
+def test_the_onset_comes_gaze_shift_s_after_the_trial_is_announced():
+    cfg = LoopConfig(gaze_s=2.0, gaze_shift_s=0.5)
+    s, outs = run(LoopState(), [(0.0, Tick(UP)), (0.3, Tick(UP))], cfg)
+    assert outs == [PrepareTrial(1, fsm.initial_state())] and s.phase is Phase.PREPARE
+    assert next_deadline(s, cfg) == pytest.approx(0.5)
+    s, outs = run(s, [(0.5, Tick(UP))], cfg)
+    assert outs == [BeginTrial(1, fsm.initial_state())]
+    # a link lost while the eyes move: back to waiting, no onset
+    s, outs = run(LoopState(), [(0.0, Tick(UP)), (0.2, Tick(NO_EEG)), (0.6, Tick(NO_EEG))], cfg)
+    assert [type(o) for o in outs] == [PrepareTrial] and s.phase is Phase.WAITING
 
 
 def test_nothing_starts_while_a_link_is_down():
@@ -79,7 +94,7 @@ def test_a_decided_block_sends_the_table_command_and_the_next_trial_waits_for_th
     assert outs == [] and s.phase is Phase.MOTION
     assert next_deadline(s, CFG) == pytest.approx(1.7)
     s, outs = run(s, [(2.1, Replied(fsm.CommandDone(cmd, ok=True))), (2.12, Tick(UP))])
-    assert outs == [BeginTrial(2, s.fsm)] and s.trial == 2 and s.phase is Phase.STARTING
+    assert outs == [PrepareTrial(2, s.fsm)] and s.trial == 2 and s.phase is Phase.PREPARE
 
 
 def test_result_is_shown_for_motion_s_even_when_the_reply_is_quick():
@@ -89,7 +104,7 @@ def test_result_is_shown_for_motion_s_even_when_the_reply_is_quick():
                       (1.5, Tick(UP))])
     assert outs == [] and s.phase is Phase.MOTION
     s, outs = run(s, [(1.71, Tick(UP))])
-    assert isinstance(outs[0], BeginTrial)
+    assert isinstance(outs[0], PrepareTrial)
 
 
 def test_next_step_changes_substep_without_a_command():
@@ -98,7 +113,7 @@ def test_next_step_changes_substep_without_a_command():
     assert outs[1:] == [SubstepShown(Substep.TRANSLATE, Substep.POSTURE)]
     assert not any(isinstance(o, SendCommand) for o in outs)
     s, outs = run(s, [(1.8, Tick(UP))])
-    assert outs == [BeginTrial(2, s.fsm)] and s.fsm.substep is Substep.POSTURE
+    assert outs == [PrepareTrial(2, s.fsm)] and s.fsm.substep is Substep.POSTURE
 
 
 @pytest.mark.parametrize("outcome", ["no_control", "signal_bad"])
@@ -109,7 +124,7 @@ def test_no_control_and_bad_signal_send_nothing(outcome):
     if outcome == "signal_bad":
         assert "gap of 12 samples" in (s.fsm.notice or "")
     s, outs = run(s, [(1.8, Tick(UP))])
-    assert isinstance(outs[0], BeginTrial)
+    assert isinstance(outs[0], PrepareTrial)
 
 
 def test_a_link_lost_during_the_gaze_abandons_the_trial_and_its_decision_sends_nothing():
@@ -118,8 +133,10 @@ def test_a_link_lost_during_the_gaze_abandons_the_trial_and_its_decision_sends_n
     assert outs == [] and s.phase is Phase.WAITING and s.fsm.awaiting is None
     # back: a fresh trial, whose number differs, so a late onset of the old one is ignored
     s, outs = run(s, [(3.0, Tick(UP)), (3.01, OnsetShown(1, 3.01))])
+    assert outs == [PrepareTrial(2, s.fsm)] and s.phase is Phase.PREPARE
+    s, outs = run(s, [(3.02, Tick(UP)), (3.03, OnsetShown(1, 3.03))])
     assert outs == [BeginTrial(2, s.fsm)] and s.phase is Phase.STARTING
-    s, _ = run(s, [(3.02, OnsetShown(2, 3.02))])
+    s, _ = run(s, [(3.04, OnsetShown(2, 3.04))])
     assert s.phase is Phase.GAZE
 
 
@@ -130,7 +147,7 @@ def test_an_undecided_trial_is_given_up_after_the_window_and_grace():
     s, outs = run(s, [(3.1, Tick(UP))])
     assert [type(o) for o in outs] == [TrialEnded] and outs[0].outcome == "undecided"
     s, outs = run(s, [(3.12, Tick(UP))])
-    assert isinstance(outs[0], BeginTrial)
+    assert isinstance(outs[0], PrepareTrial)
 
 
 def test_the_grasp_waits_for_the_ascent_and_moves_to_the_box_substep():
@@ -143,7 +160,7 @@ def test_the_grasp_waits_for_the_ascent_and_moves_to_the_box_substep():
     assert outs == []  # the robot ascends on its own
     s, outs = run(s, [(15.0, Replied(fsm.CommandDone(grasp, ok=True))), (15.02, Tick(UP))])
     assert SubstepShown(Substep.ASCENDING, Substep.TO_BOX) in outs
-    assert isinstance(outs[-1], BeginTrial) and s.fsm.substep is Substep.TO_BOX
+    assert isinstance(outs[-1], PrepareTrial) and s.fsm.substep is Substep.TO_BOX
 
 
 def test_a_reply_that_never_comes_is_reported_failed_after_the_timeout():
@@ -153,12 +170,13 @@ def test_a_reply_that_never_comes_is_reported_failed_after_the_timeout():
     assert outs == []
     s, outs = run(s, [(10.8, Tick(UP))])
     assert s.fsm.awaiting is None and "NO_REPLY" in (s.fsm.notice or "")
-    assert isinstance(outs[-1], BeginTrial)
+    assert isinstance(outs[-1], PrepareTrial)
 
 
 def test_a_stalled_onset_is_asked_for_again():
-    s, outs = run(LoopState(), [(0.0, Tick(UP)), (2.5, Tick(UP))])
-    assert [o.trial for o in outs if isinstance(o, BeginTrial)] == [1, 2]
+    s, outs = run(LoopState(), [(0.0, Tick(UP)), (0.0, Tick(UP)), (2.5, Tick(UP))])
+    assert [type(o) for o in outs] == [PrepareTrial, BeginTrial, PrepareTrial]
+    assert [o.trial for o in outs if isinstance(o, PrepareTrial)] == [1, 2]
 
 
 def test_loop_config_rejects_bad_values():
