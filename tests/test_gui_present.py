@@ -135,6 +135,56 @@ def test_software_vsync_counts_missed_deadlines() -> None:
     assert v.dropped_frames == 2
 
 
+def test_a_late_frame_is_composed_for_the_flip_it_is_shown_at(tmp_path: Path) -> None:
+    """The loop is held up before composing: the frame skips ahead, its phase stays exact."""
+    now = [0.0]
+
+    def sleep(dt: float) -> None:
+        now[0] += dt
+
+    clock = lambda: now[0]  # noqa: E731
+    period = 1 / 64
+    comp = Compositor(CFG)
+    vsync = SoftwareVsyncPresenter(64.0, clock=clock, sleep=sleep)
+    held = {20: 1.5, 50: 2.5}  # frame number -> hold-up before composing, periods
+    calls = [0]
+
+    def scene_at(t: float) -> Scene:
+        if calls[0] in held:
+            now[0] += held[calls[0]] * period  # descheduled, GIL, a slow callback
+        calls[0] += 1
+        return Scene(FsmState(), TrialView(0.1, TrialPhase.GAZE))
+
+    log_path = tmp_path / "late.framelog.csv"
+    with FrameLogWriter(log_path, framelog_meta(comp, "test")) as w:
+        runner = GuiRunner(comp, [vsync], w, t0=0.1, timer=clock)
+        runner.run(scene_at, None, 100)
+    log = read_framelog(log_path)
+    want = np.array([comp.luminance(t, o) for t, o in zip(log.t_flip, log.t_onset, strict=True)])
+    err = np.abs(log.luminance - want).max(axis=1)
+    # Every frame's pixels carry the phase of the flip it was logged at.  Before, the
+    # held-up frames were composed for the flip they missed and logged at the next one
+    # (62 degrees out of phase at 11 Hz; luminance off by up to 0.5).
+    assert err.max() < 0.02, (err.max(), np.flatnonzero(err > 0.02))
+    np.testing.assert_allclose(np.diff(log.t_flip) / period, np.round(np.diff(log.t_flip) / period))
+    # The flips given up are dropped frames, visible as gaps in the frame numbers.
+    assert runner.skipped_flips == 1 + 2 and runner.late_frames == 0
+    assert vsync.dropped_frames == 3
+    assert np.count_nonzero(np.diff(log.frame) > 1) == 2
+    np.testing.assert_allclose(log.t_flip, 0.1 + log.frame * period, atol=1e-9)
+
+
+def test_achievable_flip_rounds_up_to_the_refresh_grid() -> None:
+    from commander.gui.presenters import achievable_flip
+
+    p = 0.02
+    assert achievable_flip(1.0, 0.99, 0.005, p) == 1.0  # ready in time
+    assert achievable_flip(1.0, 0.99, 0.015, p) == pytest.approx(1.02)  # one flip later
+    assert achievable_flip(1.0, 1.03, 0.0, p) == pytest.approx(1.04)  # already past two
+    v = SoftwareVsyncPresenter(50.0, clock=lambda: 1.03, sleep=lambda dt: None)
+    assert v.achievable_flip(1.0, 0.0) == pytest.approx(1.04)
+
+
 def test_registry_imports_lazily_and_names_what_is_missing() -> None:
     assert set(PRESENTERS) == {"window", "recorder", "probe", "headless"}
     assert presenter_class("probe") is ProbePresenter

@@ -35,6 +35,34 @@ PRESENTERS: dict[str, str] = {
 }
 
 
+def achievable_flip(target: float, now: float, lead_s: float, period: float) -> float:
+    """The first flip on the grid ``target + k * period`` (k >= 0) a frame can still make.
+
+    Parameters
+    ----------
+    target : float
+        The next flip on the display's grid, s.
+    now : float
+        The present time on the same clock, s.
+    lead_s : float
+        How long composing the frame is expected to take, s.
+    period : float
+        The refresh period, s.
+
+    Returns
+    -------
+    float
+        ``target`` when the frame can be ready by then, else the first later
+        flip after ``now + lead_s``: composing for that flip keeps the
+        flicker phase of the frame that is really shown (DESIGN §4); the flips
+        in between are dropped.
+    """
+    ready = now + lead_s
+    if ready <= target:
+        return target
+    return target + math.ceil((ready - target) / period) * period
+
+
 class PresenterUnavailable(RuntimeError):
     """A presenter whose optional package is not installed (the message names it)."""
 
@@ -66,6 +94,15 @@ class Presenter(abc.ABC):
         float
             The time the frame is (or was) on the screen, s.
         """
+
+    def achievable_flip(self, target: float, lead_s: float) -> float:
+        """The flip time a frame composed now, taking ``lead_s``, can be shown at, s.
+
+        Pacing presenters answer from their clock and refresh grid (see
+        :func:`achievable_flip`); the others (and a pacing presenter that
+        cannot tell) return ``target``.
+        """
+        return target
 
     @property
     def dropped_frames(self) -> int:
@@ -125,7 +162,8 @@ class SoftwareVsyncPresenter(Presenter):
     Flip times are the multiples of the refresh period after the first frame's
     target; a frame whose composition ended after its target is shown at the
     next boundary (a missed deadline: a dropped frame), as a real display
-    would.  Used headless: real-time recording over a live stream and the GUI
+    would.  Every refresh without a new frame counts as dropped, whether it
+    was missed or given up in advance (:meth:`achievable_flip`).  Used headless: real-time recording over a live stream and the GUI
     benchmark.
 
     Parameters
@@ -144,18 +182,27 @@ class SoftwareVsyncPresenter(Presenter):
         self.period = 1.0 / refresh_hz
         self._clock, self._sleep = clock, sleep
         self._missed = 0
+        self._last: float | None = None
 
     @property
     def dropped_frames(self) -> int:
         return self._missed
+
+    def achievable_flip(self, target: float, lead_s: float) -> float:
+        return achievable_flip(target, self._clock(), lead_s, self.period)
 
     def present(self, frame: np.ndarray, t_flip: float, index: int) -> float:
         now = self._clock()
         target = t_flip
         if now > t_flip:
             late = math.ceil((now - t_flip) / self.period)
-            self._missed += late
             target = t_flip + late * self.period
+            if self._last is None:
+                self._missed += late
+        if self._last is not None:
+            # Refreshes since the last frame that showed nothing new.
+            self._missed += max(0, round((target - self._last) / self.period) - 1)
+        self._last = target
         wait = target - self._clock()
         if wait > 0:
             self._sleep(wait)

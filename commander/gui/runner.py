@@ -1,11 +1,15 @@
 """The presentation shell: compose, present, measure, log — one display frame at a time.
 
 :class:`GuiRunner` is the thin adapter around the pure compositor.  For each
-display frame it takes the target flip time, asks the caller's scene for what
-to show then, composes the frame, hands it to the pacing presenter (window or
-software vsync, if any) which returns the real flip time, then to the other
-presenters (recorder, probe) with that time, and logs the flip time and the
-luminance measured from the frame's pixels.
+display frame it takes the target flip time, asks the pacing presenter (window
+or software vsync, if any) whether a frame started now can still make it
+(given the expected compositing time) and otherwise moves the target to the
+first flip it can make, so the frame is composed for the time it is shown and
+a late frame never carries the phase of a flip it missed (DESIGN §4; the
+flips given up are dropped frames).  It asks the caller's scene for what to
+show, composes the frame, hands it to the pacing presenter which returns the
+real flip time, then to the other presenters (recorder, probe) with that time,
+and logs the flip time and the luminance measured from the frame's pixels.
 
 :class:`DemoScript` is a scripted operator for headless demos
 (``telegrasp gui-record``): it replays a fixed list of decisions through the
@@ -18,6 +22,8 @@ from __future__ import annotations
 
 import bisect
 import logging
+import time
+from collections import deque
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
@@ -71,6 +77,29 @@ class PresentedFrame:
     compose_s: float = 0.0
 
 
+class ComposeLead:
+    """How long composing a frame is expected to take: a high quantile of recent times.
+
+    The 90th percentile of the last ``window`` compositing times, so one slow
+    frame does not make the runner give up flips for the next ones.
+    """
+
+    def __init__(self, window: int = 32, quantile: float = 0.9) -> None:
+        self._times: deque[float] = deque(maxlen=window)
+        self.quantile = quantile
+
+    def add(self, seconds: float) -> None:
+        """Note one compositing time, s."""
+        self._times.append(max(0.0, seconds))
+
+    def estimate(self) -> float:
+        """Expected compositing time, s (0 before the first frame)."""
+        if not self._times:
+            return 0.0
+        ordered = sorted(self._times)
+        return ordered[int(self.quantile * (len(ordered) - 1))]
+
+
 def framelog_meta(compositor: Compositor, presenter: str) -> FrameLogMeta:
     """The frame-log header for frames of ``compositor``."""
     cfg = compositor.config
@@ -99,7 +128,19 @@ class GuiRunner:
     t0 : float
         Target flip time of the first frame, s.
     timer : callable, optional
-        Wall clock used to measure compositing time (``time.perf_counter``).
+        Clock used to measure compositing time, reported as
+        :attr:`PresentedFrame.compose_s` (0 without one) and used to predict
+        whether the next flip can still be made (``time.perf_counter``
+        without one).  It must tick like the pacing presenter's clock.
+
+    Attributes
+    ----------
+    skipped_flips : int
+        Flips given up before composing because the frame could not be ready
+        in time (dropped frames).
+    late_frames : int
+        Frames that missed the flip they were composed for anyway (shown, and
+        logged, at the later flip: their luminance is that of the earlier one).
     """
 
     def __init__(self, compositor: Compositor, presenters: Sequence[Presenter],
@@ -118,20 +159,43 @@ class GuiRunner:
         self._k = 0
         self._next = t0
         self._timer = timer
+        self._lead_timer = timer or time.perf_counter
+        self._lead = ComposeLead()
+        self._planned: float | None = None
         self.presented = 0
+        self.skipped_flips = 0
+        self.late_frames = 0
         self.bad_video_frames = 0
         self._good_video: np.ndarray | None = None
         self._warned = False
 
     @property
     def next_flip(self) -> float:
-        """Target flip time of the next frame, s."""
+        """Target flip time of the next frame on the display's grid, s."""
         return self._next
+
+    def plan(self) -> float:
+        """The flip time the next frame will be composed for, s.
+
+        :attr:`next_flip`, or, when a frame started now could not be ready by
+        then (the loop was held up), the first later flip it can make, as the
+        pacing presenter says.  Never earlier than a previous answer for the
+        same frame; :meth:`show` asks again just before compositing.
+        """
+        target = self._next if self._planned is None else self._planned
+        if self.pacing is not None:
+            target = self.pacing.achievable_flip(target, self._lead.estimate())
+        self._planned = target
+        return target
 
     def show(self, video: np.ndarray | None, scene: Scene) -> PresentedFrame:
         """Compose and present the next frame."""
-        k, target = self._k, self._next
+        target = self.plan()
+        skipped = max(0, int(round((target - self._next) / self.period)))
+        self.skipped_flips += skipped
+        k = self._k + skipped
         c0 = self._timer() if self._timer else 0.0
+        l0 = self._lead_timer()
         try:
             frame = self.compositor.compose(target, video, scene.state, scene.trial, scene.status)
             self._good_video = video
@@ -143,17 +207,24 @@ class GuiRunner:
             self.bad_video_frames += 1
             frame = self.compositor.compose(target, self._good_video, scene.state, scene.trial,
                                             scene.status or "bad video frame")
+        self._lead.add(self._lead_timer() - l0)
         compose_s = (self._timer() - c0) if self._timer else 0.0
         t_flip = target
         if self.pacing is not None:
             t_flip = self.pacing.present(frame, target, k)
-            k += max(0, int(round((t_flip - target) / self.period)))
+            missed = max(0, int(round((t_flip - target) / self.period)))
+            if missed:
+                # Composing took longer than expected: it is shown (and logged) when
+                # it really was; its pixels are those of the flip it missed.
+                self.late_frames += 1
+                k += missed
         for p in self.others:
             p.present(frame, t_flip, k)
         lum = measure_luminance(frame, self.compositor.layout, self.compositor.config.display_gamma)
         if self.framelog is not None:
             self.framelog.append(k, t_flip, scene.trial.onset, scene.state.substep.value, lum)
         self._k = k + 1
+        self._planned = None
         # With a pacing presenter follow the real display; without, stay on the grid.
         self._next = t_flip + self.period if self.pacing is not None else \
             self.t0 + self._k * self.period
@@ -166,7 +237,7 @@ class GuiRunner:
         presenter is closed, e.g. its window); returns compose times (s)."""
         times = []
         while self._k < n_frames and not (self.pacing is not None and self.pacing.closed):
-            t = self._next
+            t = self.plan()
             video = source.latest() if source is not None else None
             before = self._k
             shown = self.show(video, scene_at(t))

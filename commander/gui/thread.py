@@ -75,7 +75,9 @@ class GuiThread:
             while not self._stop.is_set() and not pacing.closed:
                 pending, self._pending = self._pending, None
                 if pending is not None:
-                    self._scene = pending(self.runner.next_flip) if callable(pending) \
+                    # The flip the frame will really be composed for: a trial's onset
+                    # is the first frame shown, even when the loop was held up.
+                    self._scene = pending(self.runner.plan()) if callable(pending) \
                         else pending
                 video = self._source.latest() if self._source is not None else None
                 shown = self.runner.show(video, self._scene)

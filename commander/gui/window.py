@@ -24,7 +24,7 @@ from typing import Callable
 import numpy as np
 
 from commander.gui.config import GuiConfig
-from commander.gui.presenters import Presenter
+from commander.gui.presenters import Presenter, achievable_flip
 
 try:
     os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
@@ -83,6 +83,10 @@ class WindowPresenter(Presenter):
     def closed(self) -> bool:
         """True once the person closed the window or pressed Escape."""
         return self._closed
+
+    def achievable_flip(self, target: float, lead_s: float) -> float:
+        # ``target`` is the runner's last flip + one period: on the display's grid.
+        return achievable_flip(target, self._clock(), lead_s, self.period)
 
     def present(self, frame: np.ndarray, t_flip: float, index: int) -> float:
         if frame.shape != (self.size[1], self.size[0], 3):
