@@ -202,6 +202,34 @@ def test_a_failing_forced_keyframe_is_retried_at_the_keyframe_rate() -> None:
         enc.close()
 
 
+def test_a_stopped_encoder_process_never_blocks_submit() -> None:
+    """The child is alive but reads nothing (SIGSTOP): frames are dropped, not waited for."""
+    cfg = VideoConfig(width=32, height=16)
+    proc = EncoderProcess(cfg, ("127.0.0.1", 0))
+    proc.start()
+    child = proc._child
+    assert child is not None and child.proc.pid is not None
+    img = np.zeros((16, 32, 3), np.uint8)
+    done = threading.Event()
+
+    def flood() -> None:
+        for i in range(10_000):  # ~240 KB of notices, several times a pipe's capacity
+            proc.submit(img, 100.0 + i / 30)
+        done.set()
+
+    os.kill(child.proc.pid, signal.SIGSTOP)
+    try:
+        t = threading.Thread(target=flood, name="video-test-flood", daemon=True)
+        t.start()
+        # Before, submit() blocked in the pipe write once the pipe was full (forever).
+        assert done.wait(20.0), "submit() blocked on a child that does not read"
+        st = proc.stats(timeout=0.2)  # the stopped child cannot answer: the parent's own
+        assert st["submitted_to_process"] == 10_000 and st["dropped_pipe_full"] > 1000, st
+    finally:
+        os.kill(child.proc.pid, signal.SIGCONT)
+        proc.close()
+
+
 def test_a_dead_encoder_process_is_replaced_on_the_same_port() -> None:
     proc = EncoderProcess(VideoConfig(), ("127.0.0.1", 0))
     proc.start()

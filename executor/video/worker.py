@@ -19,8 +19,9 @@ parent whether anyone watches, so it can skip rendering.
 from __future__ import annotations
 
 import logging
-import signal
 import multiprocessing as mp
+import os
+import signal
 import threading
 import time
 from dataclasses import dataclass
@@ -231,6 +232,7 @@ class EncoderProcess:
         self._lock = threading.Lock()
         self._submitted = 0
         self._dropped_no_process = 0
+        self._dropped_pipe_full = 0
         self._restarts = 0
         self._restarter: threading.Thread | None = None
         self._last_restart = float("-inf")
@@ -269,6 +271,10 @@ class EncoderProcess:
             raise
         frames_r.close()
         control_child.close()
+        # A notice is far below PIPE_BUF, so a non-blocking send is all or nothing: a
+        # child that is alive but not reading (stopped, stuck) makes submit() drop the
+        # notice instead of blocking the physics thread once the pipe is full.
+        os.set_blocking(frames_w.fileno(), False)
         if not control_parent.poll(timeout):
             child.close(1.0)
             raise RuntimeError(f"the video encoder process did not start within {timeout:g} s")
@@ -319,6 +325,10 @@ class EncoderProcess:
             self._submitted += 1
             try:
                 child.frames.send((slot, g))
+            except BlockingIOError:
+                # The child does not keep up with its notices: this frame is dropped
+                # (the slot is overwritten later; the seqlock guards a stale notice).
+                self._dropped_pipe_full += 1
             except OSError:
                 pass
 
@@ -364,6 +374,7 @@ class EncoderProcess:
         own = {
             "submitted_to_process": self._submitted,
             "dropped_no_process": self._dropped_no_process,
+            "dropped_pipe_full": self._dropped_pipe_full,
             "process_restarts": self._restarts,
         }
         with self._lock:
