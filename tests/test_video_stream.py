@@ -407,6 +407,47 @@ def test_bad_viewers_do_not_disturb_a_good_one(caplog: pytest.LogCaptureFixture)
         ex.close()
 
 
+def test_an_error_in_the_servers_io_loop_is_logged_and_serving_goes_on(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    ex = Executor(VideoConfig())
+    rx = receiver(ex.port)
+    try:
+        assert wait_for(lambda: rx.latest() is not None)
+        check = ex.server._fanout.check
+        failed = []
+
+        def check_once(now: float) -> list:
+            if not failed:
+                failed.append(now)
+                raise RuntimeError("injected fault")
+            return check(now)
+
+        ex.server._fanout.check = check_once  # type: ignore[method-assign]
+        assert wait_for(lambda: failed, 5.0)
+        n0 = rx.stats().frames_decoded
+        # Before, the I/O thread died here and the viewer got nothing more.
+        assert wait_for(lambda: rx.stats().frames_decoded >= n0 + 10, 10.0)
+        assert ex.server.stats().io_errors == 1
+        assert "injected fault" in caplog.text
+    finally:
+        rx.close()
+        ex.close()
+
+
+def test_the_servers_inbox_is_bounded_when_its_thread_does_not_drain() -> None:
+    from executor.video.server import INBOX_FRAMES
+
+    srv = TsServer(VideoConfig(), "127.0.0.1", 0)  # not started: nothing drains the inbox
+    try:
+        for i in range(1000):
+            srv.publish(bytes(188), key=i % 30 == 0)
+        assert len(srv._inbox) == INBOX_FRAMES  # before: all 1000 kept
+        assert srv.stats().inbox_dropped == 1000 - INBOX_FRAMES
+    finally:
+        srv.close()
+
+
 def test_bad_frames_are_refused_with_a_clear_error() -> None:
     enc = EncoderThread(VideoConfig())
     enc.start()

@@ -38,6 +38,13 @@ BIND_RETRY_S = 3.0
 #: at once would otherwise fill the log), s.
 REFUSAL_LOG_EVERY_S = 10.0
 
+#: Encoded frames the encoder may queue for the I/O thread; beyond that the oldest
+#: is dropped (and counted), so a stalled I/O thread cannot grow memory without end.
+INBOX_FRAMES = 90
+
+#: Pause after an unexpected error in the I/O loop, so a persistent one cannot spin, s.
+ERROR_PAUSE_S = 0.05
+
 
 @dataclass
 class _Viewer:
@@ -171,6 +178,8 @@ class ServerStats:
     closed_by_peer: int
     garbage_bytes: int
     bytes_sent: int
+    inbox_dropped: int
+    io_errors: int
 
 
 class TsServer:
@@ -241,6 +250,8 @@ class TsServer:
                 "closed_by_peer",
                 "garbage_bytes",
                 "bytes_sent",
+                "inbox_dropped",
+                "io_errors",
             ),
             0,
         )
@@ -262,6 +273,11 @@ class TsServer:
     def publish(self, chunk: bytes, key: bool) -> None:
         """Queue one frame's TS packets; ``key`` marks a keyframe chunk."""
         with self._lock:
+            if len(self._inbox) >= INBOX_FRAMES:
+                # The I/O thread is not draining (stalled): old frames are worthless
+                # live; viewers see the gap and wait for the next keyframe.
+                self._inbox.popleft()
+                self._counts["inbox_dropped"] += 1
             self._inbox.append((chunk, key))
             wake = not self._woken
             self._woken = True
@@ -305,21 +321,32 @@ class TsServer:
 
     def _run(self) -> None:
         while not self._stop:
-            for key, events in self._sel.select(timeout=0.1):
-                tag = key.data
-                if tag == "listen":
-                    self._accept()
-                elif tag == "wake":
-                    self._drain_wake()
-                else:
-                    fd = key.fd
-                    if events & selectors.EVENT_READ:
-                        self._read(fd)
-                    if fd in self._socks and events & selectors.EVENT_WRITE:
-                        self._flush(fd)
-            self._deliver()
-            for drop in self._fanout.check(self._clock()):
-                self._drop(drop)
+            try:
+                self._step()
+            except Exception:
+                # One bad event must not end the service silently (the encoder would
+                # go on queueing for viewers nobody serves): log, count, carry on.
+                log.exception("video: error in the server's I/O loop; continuing")
+                self._counts["io_errors"] += 1
+                time.sleep(ERROR_PAUSE_S)
+
+    def _step(self) -> None:
+        """One round of the I/O loop: wait for events, handle them, deliver, check lag."""
+        for key, events in self._sel.select(timeout=0.1):
+            tag = key.data
+            if tag == "listen":
+                self._accept()
+            elif tag == "wake":
+                self._drain_wake()
+            else:
+                fd = key.fd
+                if events & selectors.EVENT_READ:
+                    self._read(fd)
+                if fd in self._socks and events & selectors.EVENT_WRITE:
+                    self._flush(fd)
+        self._deliver()
+        for drop in self._fanout.check(self._clock()):
+            self._drop(drop)
 
     def _drain_wake(self) -> None:
         try:
