@@ -141,6 +141,19 @@ async def test_event_loop_gets_the_newest_frame(executor: Executor) -> None:
         rx.close()
 
 
+async def test_close_ends_a_pending_next_frame() -> None:
+    import asyncio
+
+    rx = receiver(free_port())  # nothing there: no frame will ever come
+    waiting = asyncio.ensure_future(rx.next_frame())  # no timeout
+    await asyncio.sleep(0.05)
+    assert not waiting.done()
+    rx.close()
+    # Before, the waiter was left pending forever.
+    assert await asyncio.wait_for(waiting, 2.0) is None
+    assert await asyncio.wait_for(rx.next_frame(), 2.0) is None  # and after close, at once
+
+
 @pytest.mark.parametrize("gop_cache", [True, False])
 def test_second_viewer_joins_mid_stream_quickly(gop_cache: bool) -> None:
     ex = Executor(VideoConfig(gop_cache=gop_cache))

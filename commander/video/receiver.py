@@ -237,7 +237,7 @@ class VideoReceiver:
         self._index = 0
         # (loop, future, after): resolved by the first frame with index > after.
         self._waiters: list[
-            tuple[asyncio.AbstractEventLoop, asyncio.Future[DecodedFrame], int]
+            tuple[asyncio.AbstractEventLoop, asyncio.Future[DecodedFrame | None], int]
         ] = []
         self._listeners: list[Callable[[DecodedFrame], None]] = []
         self._latency: deque[float] = deque(maxlen=config.latency_window)
@@ -278,6 +278,15 @@ class VideoReceiver:
         if self._thread is not None:
             self._thread.join()
             self._thread = None
+        # Whoever still waits in next_frame() gets None now, not at its timeout
+        # (or never, without one).
+        with self._lock:
+            waiters, self._waiters = self._waiters, []
+        for loop, fut, _ in waiters:
+            try:
+                loop.call_soon_threadsafe(_resolve, fut, None)
+            except RuntimeError:  # that loop is closed; its waiter is gone too
+                pass
 
     def __enter__(self) -> VideoReceiver:
         self.start()
@@ -309,7 +318,7 @@ class VideoReceiver:
         self._listeners.append(fn)
 
     async def next_frame(self, after: int = 0, timeout: float | None = None) -> DecodedFrame | None:
-        """Wait for a frame newer than index ``after``; None on timeout.
+        """Wait for a frame newer than index ``after``; None on timeout or after :meth:`close`.
 
         Returns the newest frame at once when it is newer than ``after``.
         """
@@ -318,7 +327,9 @@ class VideoReceiver:
             if self._latest is not None and self._latest.index > after:
                 self._latest_taken = True
                 return self._latest
-            fut: asyncio.Future[DecodedFrame] = loop.create_future()
+            if self._stop.is_set():
+                return None  # closed: no frame will come
+            fut: asyncio.Future[DecodedFrame | None] = loop.create_future()
             waiter = (loop, fut, after)
             self._waiters.append(waiter)
         try:
@@ -329,6 +340,8 @@ class VideoReceiver:
             with self._lock:
                 if waiter in self._waiters:
                     self._waiters.remove(waiter)
+        if frame is None:  # the receiver was closed
+            return None
         with self._lock:
             self._latest_taken = True
             # A newer one may have come while the loop was busy: hand out the newest.
@@ -597,6 +610,6 @@ class VideoReceiver:
                 log.exception("video frame listener %r failed", fn)
 
 
-def _resolve(fut: asyncio.Future[DecodedFrame], frame: DecodedFrame) -> None:
+def _resolve(fut: asyncio.Future[DecodedFrame | None], frame: DecodedFrame | None) -> None:
     if not fut.done():
         fut.set_result(frame)
