@@ -368,6 +368,30 @@ def test_damage_freezes_until_the_next_keyframe() -> None:
     assert st.skipped_waiting_key >= 6 and (st.damaged + st.gaps) >= 1
 
 
+def test_a_corrupt_frame_while_catching_up_keeps_the_good_one_before_it() -> None:
+    """Decoded good frame waiting to be shown, then the decoder flags the next corrupt."""
+    from commander.video.ts import TsDemuxer
+
+    units = list(TsDemuxer().feed(b"".join(f.ts for f in encode_stream(2))))  # one per frame
+    rx = VideoReceiver(RX, ("127.0.0.1", 9))  # not started: its thread's steps by hand
+    decoder = rx._handle(units[0], None)  # the keyframe: decoded, pending (catching up)
+    assert rx._pending is not None and decoder is not None
+
+    class CorruptFrame:
+        is_corrupt = True
+
+    class FlagsCorrupt:
+        def decode(self, packet: object) -> list:
+            return [CorruptFrame()]
+
+    assert rx._handle(units[1], FlagsCorrupt()) is None  # type: ignore[arg-type]
+    # Before, the pending good frame was thrown away, neither shown nor counted.
+    shown = rx.latest()
+    assert shown is not None and shown.seq == 0 and shown.key
+    st = rx.stats()
+    assert st.rejected_corrupt == 1 and st.frames_decoded == 1 and st.dropped == 0
+
+
 def test_garbage_before_the_stream_is_skipped() -> None:
     """Whatever answers on the port first (junk, another protocol), the TS is found in it."""
     frames = encode_stream(8)

@@ -536,7 +536,9 @@ class VideoReceiver:
             with self._lock:
                 show = self._gate.decoded(bool(frame.is_corrupt))
             if not show:
-                self._pending = None
+                # A good frame decoded before this one (catching up) is the last good
+                # frame: show it, then freeze on it, rather than losing it uncounted.
+                self._show_pending()
                 log.warning(
                     "video: decoder flagged a frame corrupt; freezing until the next keyframe"
                 )
