@@ -379,3 +379,51 @@ def test_display_thread_takes_scenes_from_another_thread() -> None:
     np.testing.assert_allclose(subject.frames[i][1], 0.5, atol=1 / 255)
     with pytest.raises(ValueError, match="pacing"):
         GuiThread(GuiRunner(comp, []), scene)
+
+
+def test_a_scene_set_while_the_display_thread_takes_the_last_one_is_not_lost() -> None:
+    """set_scene() landing between the display thread's read and clear of the slot."""
+    import threading
+    import time
+
+    from commander.gui.thread import GuiThread
+
+    comp = Compositor(CFG)
+    runner = GuiRunner(comp, [SoftwareVsyncPresenter(64.0)], t0=time.perf_counter() + 0.02)
+    first = Scene(FsmState(), TrialView(0.0, TrialPhase.GAZE))
+    a = Scene(FsmState(substep=Substep.POSTURE), TrialView(0.0, TrialPhase.GAZE))
+    b = Scene(FsmState(substep=Substep.GRIP_FORCE), TrialView(0.0, TrialPhase.GAZE))
+    shown: list[Substep] = []
+
+    class Racing(GuiThread):
+        """Another thread calls set_scene(b) just as the display thread reads a."""
+
+        raced = False
+
+        @property  # type: ignore[override]
+        def _pending(self):  # type: ignore[no-untyped-def]
+            value = self.__dict__.get("_slot")
+            if value is a and not self.raced and threading.current_thread() is self._thread:
+                self.raced = True
+                other = threading.Thread(target=self.set_scene, args=(b,), name="gui-test-set")
+                other.start()
+                other.join(0.3)  # it lands now, before the slot is cleared (or waits for it)
+            return value
+
+        @_pending.setter
+        def _pending(self, value):  # type: ignore[no-untyped-def]
+            self.__dict__["_slot"] = value
+
+    gui = Racing(runner, first, on_frame=lambda f: shown.append(gui._scene.state.substep))
+    gui.start()
+    try:
+        time.sleep(0.05)
+        gui.set_scene(a)
+        assert_soon = time.monotonic() + 3.0
+        while Substep.GRIP_FORCE not in shown and time.monotonic() < assert_soon:
+            time.sleep(0.01)
+    finally:
+        gui.close()
+    assert gui.raced
+    # Before, the display thread cleared the slot after b landed in it: b was never shown.
+    assert Substep.POSTURE in shown and Substep.GRIP_FORCE in shown

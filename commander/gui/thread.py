@@ -2,9 +2,10 @@
 
 The commander's event loop (decoder, FSM, protocol client) and the display
 loop run at different rates; :class:`GuiThread` keeps them apart.  The loop
-owns the runner; other threads only hand over a new :class:`Scene` (one
-reference assignment, atomic in CPython), or a function of the flip time that
-builds it, so a trial's onset is exactly the flip time of its first frame.
+owns the runner; other threads only hand over a new :class:`Scene` (under a
+lock: taking the handed-over scene and clearing the slot must be one step, or
+a scene set in between is lost), or a function of the flip time that builds
+it, so a trial's onset is exactly the flip time of its first frame.
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ class GuiThread:
         self.runner = runner
         self._scene = scene
         self._pending: Scene | Callable[[float], Scene] | None = None
+        self._pending_lock = threading.Lock()
         self._source = source
         self._on_frame = on_frame
         self._stop = threading.Event()
@@ -57,7 +59,8 @@ class GuiThread:
         trial's onset exactly (``lambda t: Scene(state, TrialView(t, ONSET))``;
         record ``t`` there as the onset marker).
         """
-        self._pending = scene
+        with self._pending_lock:
+            self._pending = scene
 
     @property
     def next_flip(self) -> float:
@@ -73,7 +76,8 @@ class GuiThread:
         assert pacing is not None
         try:
             while not self._stop.is_set() and not pacing.closed:
-                pending, self._pending = self._pending, None
+                with self._pending_lock:
+                    pending, self._pending = self._pending, None
                 if pending is not None:
                     # The flip the frame will really be composed for: a trial's onset
                     # is the first frame shown, even when the loop was held up.
