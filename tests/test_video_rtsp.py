@@ -245,3 +245,37 @@ def test_ffmpeg_gets_an_rtsp_io_timeout() -> None:
     cmd = ffmpeg_command("ffmpeg", "rtsp://h:8554/x", timeout_s=2.5)
     assert cmd[cmd.index("-timeout") + 1] == "2500000"  # µs
     assert cmd.index("-timeout") > cmd.index("rtsp") and cmd[-1] == "rtsp://h:8554/x"
+
+
+def test_an_ffmpeg_that_takes_no_input_is_restarted(tmp_path: Path) -> None:
+    """A stalled server stops ffmpeg reading; the push gives up on it and starts afresh."""
+    stuck = tmp_path / "stuck-ffmpeg"
+    stuck.write_text(f"#!{sys.executable}\nimport time\ntime.sleep(30)\n")  # never reads
+    stuck.chmod(0o755)
+    cfg = VideoConfig(
+        rtsp_url="rtsp://127.0.0.1:1/x",
+        rtsp_ffmpeg=str(stuck),
+        rtsp_timeout_s=0.3,
+        rtsp_retry_s=0.1,
+    )
+    enc = EncoderThread(cfg)
+    pusher = RtspPusher(cfg, on_need_key=enc.request_keyframe)
+    enc.add_sink(pusher)
+    enc.start()
+    pusher.start()
+    rng = np.random.default_rng(3)
+    base = rng.integers(0, 255, (480, 640, 3), dtype=np.uint8)  # noise: big frames
+    try:
+        end = time.monotonic() + 15.0
+        i = 0
+        while time.monotonic() < end and pusher.stats().sessions < 2:
+            enc.submit(np.roll(base, 5 * i, axis=1), time.time())
+            i += 1
+            time.sleep(1 / 30)
+    finally:
+        pusher.close()
+        enc.close()
+    st = pusher.stats()
+    # Before, the first ffmpeg held the push for as long as it lived.
+    assert st.sessions >= 2 and st.failures >= 1, st
+    assert "exit code -9" in (st.last_error or ""), st.last_error

@@ -14,7 +14,8 @@ bytes a TCP viewer gets, starting at a keyframe, and remuxes them with
 The push has its own thread and a bounded queue: a slow or absent server never
 stalls the encoder.  When it falls behind, the queue is cleared and the push
 resumes at the next keyframe; when ffmpeg exits (server unreachable, server
-hung up), it is restarted every ``rtsp_retry_s``, and the log says so.
+hung up, or killed after taking no input for ``rtsp_timeout_s``: a stalled
+server), it is restarted every ``rtsp_retry_s``, and the log says so.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import logging
 import shutil
 import subprocess
 import threading
+import time
 from collections import deque
 from dataclasses import dataclass
 from typing import Callable
@@ -112,6 +114,7 @@ class RtspPusher:
         self._thread: threading.Thread | None = None
         self._proc: subprocess.Popen[bytes] | None = None
         self._writing = False  # the push thread is writing to (or about to write to) ffmpeg
+        self._write_started: float | None = None  # when the write in progress began
         self._counts = {"sessions": 0, "failures": 0, "frames_sent": 0, "frames_skipped": 0}
         self._last_error: str | None = None
 
@@ -124,6 +127,7 @@ class RtspPusher:
     def on_frame(self, frame: EncodedFrame) -> None:
         """Queue a frame for the push; never blocks."""
         with self._cond:
+            self._check_stall(time.monotonic())
             if len(self._queue) >= self.config.rtsp_queue_frames:
                 # Behind: old frames are useless live, and a partial GOP cannot be
                 # decoded, so restart at the next keyframe.
@@ -137,6 +141,28 @@ class RtspPusher:
             self._cond.notify()
 
     _need_key = True
+
+    def _check_stall(self, now: float) -> None:
+        """(lock held) Kill an ffmpeg that has not taken a frame for ``rtsp_timeout_s``.
+
+        FFmpeg's ``-timeout`` bounds the RTSP requests but not the interleaved
+        RTP writes (measured with FFmpeg 5.1: against a server that stopped
+        reading after RECORD it waited until killed), so a stalled server would
+        hold the push for ever; killed, the session fails and is retried.
+        """
+        started, proc = self._write_started, self._proc
+        if started is None or proc is None or now - started <= self.config.rtsp_timeout_s:
+            return
+        self._write_started = None  # once per stall
+        log.warning(
+            "video: ffmpeg (RTSP push to %s) took no input for %.1f s; stopping it",
+            self.url,
+            now - started,
+        )
+        try:
+            proc.kill()
+        except OSError:  # already gone
+            pass
 
     # -- lifecycle -------------------------------------------------------------------
 
@@ -237,14 +263,20 @@ class RtspPusher:
         why = "stopped"
         try:
             while frame is not None:
+                with self._cond:
+                    self._write_started = time.monotonic()
                 try:
-                    # A blocking write is fine here: only this thread waits, and the
-                    # encoder's on_frame() skips ahead if it waits too long.
+                    # A blocking write is fine here: only this thread waits, the
+                    # encoder's on_frame() skips ahead if it waits too long, and
+                    # kills ffmpeg if it takes nothing for rtsp_timeout_s.
                     proc.stdin.write(frame.ts)
                     proc.stdin.flush()
                 except (BrokenPipeError, ValueError, OSError):
                     why = "ffmpeg exited"
                     break
+                finally:
+                    with self._cond:
+                        self._write_started = None
                 with self._cond:
                     self._counts["frames_sent"] += 1
                 frame = self._next()
