@@ -242,7 +242,7 @@ def test_port_where_nothing_listens_keeps_trying(caplog: pytest.LogCaptureFixtur
 
 
 def test_a_server_that_hangs_up_at_once_is_not_hammered() -> None:
-    """Accept-and-close (a full executor): the receiver backs off instead of reconnecting at once."""
+    """Accept-and-close (a full executor): the receiver backs off, not reconnecting at once."""
     srv = socket.socket()
     srv.bind(("127.0.0.1", 0))
     srv.listen(16)

@@ -163,8 +163,8 @@ class SoftwareVsyncPresenter(Presenter):
     target; a frame whose composition ended after its target is shown at the
     next boundary (a missed deadline: a dropped frame), as a real display
     would.  Every refresh without a new frame counts as dropped, whether it
-    was missed or given up in advance (:meth:`achievable_flip`).  Used headless: real-time recording over a live stream and the GUI
-    benchmark.
+    was missed or given up in advance (:meth:`achievable_flip`).  Used
+    headless: real-time recording over a live stream and the GUI benchmark.
 
     Parameters
     ----------
