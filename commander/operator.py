@@ -138,13 +138,19 @@ class SimulatedOperator(Operator):
     over_tol_mm : float
         How close above the object the laser dot must be to go on (a person
         judges "on the object" from the video).
+    max_grasps : int
+        Grasp attempts after which the operator gives up (the object has
+        probably been knocked over).
     """
 
     def __init__(self, task: Task, table: BlockTable = fsm.BLOCK_TABLE,
-                 over_tol_mm: float = 20.0) -> None:
+                 over_tol_mm: float = 20.0, max_grasps: int = 3) -> None:
         self.task = task
         self.table = table
         self.over_tol_mm = over_tol_mm
+        self.max_grasps = max_grasps
+        self.grasps = 0
+        self._empty_looks = 0  # consecutive looks at an empty hand over the box substep
         self.finished = False
         self.success = False
         self.outcome = ""
@@ -207,11 +213,18 @@ class SimulatedOperator(Operator):
             if not self._low_enough(robot) or not self._over(robot, t.object_xy,
                                                              self.over_tol_mm):
                 return _block_of(s, tab, fsm.Goto, target=Substep.DESCEND)
+            if self.grasps >= self.max_grasps:
+                self._end(False, f"gave up after {self.grasps} grasps")
+                return None
+            self.grasps += 1
             # the force arrow's blocks: tail = 1, middle = 2, head = 3 (first match)
             return _block_of(s, tab, fsm.GraspAt, level=t.level)
         if s is Substep.TO_BOX:
-            if not robot.holding:
-                # it slipped out (or a wrong level never held it): release to start over
+            # The grasp's reply said it holds (else the FSM would not be here), but the
+            # reported flag can lag the reply by a moment: look twice at an empty hand
+            # before believing the object slipped out and releasing to start over.
+            self._empty_looks = 0 if robot.holding else self._empty_looks + 1
+            if self._empty_looks >= 2:
                 self._grasped = False
                 return _block_of(s, tab, fsm.ReleaseHeld)
             self._grasped = True

@@ -18,7 +18,7 @@ from commander import fsm
 from commander.fsm import Substep
 from commander.loop import TrialEnded
 from commander.operator import SimulatedOperator, Task, task_from_scenario
-from protocol.commands import Axis, Grasp, Posture, Release, Translate
+from protocol.commands import Grasp, Posture, Release, Translate
 from protocol.state import RobotState
 
 SCENARIO = Path(__file__).resolve().parent.parent / "configs" / "scenarios" / "default.toml"
@@ -142,3 +142,25 @@ def test_operator_moves_toward_the_object_through_the_screen_mapping():
     assert op.choose(fsm.FsmState(), RobotState()) == 4
     assert op.choose(fsm.FsmState(), RobotState(x_mm=100.0)) == 5  # over it: next
     assert op.choose(fsm.FsmState(Substep.ASCENDING), RobotState()) is None
+
+
+def test_a_lagging_holding_flag_does_not_make_the_operator_drop_the_object():
+    op = SimulatedOperator(TASK)
+    state = fsm.FsmState(Substep.TO_BOX, Posture.ENVELOPE)
+    empty = RobotState(x_mm=100.0, posture=Posture.ENVELOPE)
+    # the first look at an empty hand right after the grasp: keep going to the box
+    # (-y 10 cm, block 2, and +x 10 cm, block 4, bring it equally close: the lower wins)
+    assert op.choose(state, empty) == 2
+    assert op.choose(state, replace(empty, holding=True)) == 2
+    assert op.choose(state, empty) == 2
+    # an empty hand seen twice running: it slipped out, release to start over
+    assert op.choose(state, empty) == 5
+
+
+def test_the_operator_gives_up_after_max_grasps():
+    op = SimulatedOperator(TASK, max_grasps=2)
+    state = fsm.FsmState(Substep.GRIP_FORCE, Posture.ENVELOPE)
+    low = RobotState(x_mm=100.0, z_mm=50.0, posture=Posture.ENVELOPE)
+    assert op.choose(state, low) == 1 and op.choose(state, low) == 1  # level 2: block 1
+    assert op.choose(state, low) is None
+    assert op.finished and not op.success and "gave up after 2 grasps" in op.outcome
