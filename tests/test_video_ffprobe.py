@@ -36,9 +36,12 @@ def stream_port() -> Iterator[int]:
     base = rng.integers(0, 255, (480, 640, 3), dtype=np.uint8)
 
     def feed() -> None:
+        # Capture times on the exact 30 Hz grid: on a loaded machine the wake-ups
+        # jitter, and ffprobe guesses r_frame_rate from the timestamps (28.8 fps once).
+        t0 = time.time()
         i = 0
         while not stop.wait(1 / 30):
-            enc.submit(np.roll(base, 4 * i, axis=1), time.time())
+            enc.submit(np.roll(base, 4 * i, axis=1), t0 + i / 30)
             i += 1
 
     t = threading.Thread(target=feed, name="video-test-feeder")
