@@ -64,7 +64,8 @@ class GuiThread:
 
     @property
     def next_flip(self) -> float:
-        """The flip time the next frame is composited for, s."""
+        """The next flip on the display's grid, s (the frame may be composed for a
+        later one when the loop was held up: :meth:`GuiRunner.plan`)."""
         return self.runner.next_flip
 
     def start(self) -> None:
