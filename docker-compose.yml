@@ -1,0 +1,33 @@
+# Local two-container demo: the executor and the commander on a compose network,
+# started with the same CLI as on two hosts. The GUI recording and the session
+# recording land in ./runs on the host.
+#
+#   docker compose up --build            # or: docker-compose up --build
+#   ffplay tcp://127.0.0.1:47801          # watch the robot's camera from the host
+#
+# The command link is authenticated with TELEGRASP_KEY (a fixed demo default on
+# this private network; set your own for anything else).
+x-key: &key
+  TELEGRASP_KEY: ${TELEGRASP_KEY:-local-compose-demo-key-change-me}
+
+services:
+  executor:
+    build: .
+    image: telegrasp:local
+    command: ["executor", "--bind", "0.0.0.0:47800", "--video-bind", "0.0.0.0:47801"]
+    environment: *key
+    ports:
+      - "127.0.0.1:47801:47801/tcp"   # video, for ffplay on the host
+    networks: [telegrasp]
+
+  commander:
+    image: telegrasp:local
+    depends_on: [executor]
+    command: ["commander", "--executor", "executor:47800", "--record", "/runs"]
+    environment: *key
+    volumes:
+      - ./runs:/runs
+    networks: [telegrasp]
+
+networks:
+  telegrasp: {}
