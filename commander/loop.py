@@ -117,12 +117,17 @@ class LoopConfig:
 
 @dataclass(frozen=True, slots=True)
 class Health:
-    """Which links work; a reason per broken one."""
+    """Which links work; a reason per broken one.
+
+    ``connected`` is False until every link has been up once: then a missing
+    link is "not up yet" rather than "lost".
+    """
 
     executor: bool = True
     video: bool = True
     eeg: bool = True
     eeg_reason: str = ""
+    connected: bool = True
 
     @property
     def ok(self) -> bool:
@@ -130,13 +135,14 @@ class Health:
 
     def status(self) -> str | None:
         """The GUI's status line: what is lost (None when all is well)."""
+        word = "lost" if self.connected else "not up yet"
         parts = []
         if not self.executor:
-            parts.append("executor lost")
+            parts.append(f"executor {word}")
         if not self.video:
-            parts.append("video lost")
+            parts.append(f"video {word}")
         if not self.eeg:
-            parts.append("EEG lost" + (f" ({self.eeg_reason})" if self.eeg_reason else ""))
+            parts.append(f"EEG {word}" + (f" ({self.eeg_reason})" if self.eeg_reason else ""))
         return ("; ".join(parts) + ": waiting, nothing is sent") if parts else None
 
 
@@ -701,6 +707,7 @@ async def run_commander(
         waiting_since: float | None = None
         last_status: str | None = "starting"
         video_seen: float | None = None
+        connected = False
 
         def present_onset(trial: int, fs: FsmState, status: str | None) -> Callable[[float], Any]:
             def at(t: float) -> Scene:
@@ -820,7 +827,8 @@ async def run_commander(
             video_ok = receiver is None or (video_seen is not None
                                             and now - video_seen < video_lost_s)
             health = Health(robot is not None and not client.core.lost, video_ok, eeg_ok,
-                            eeg_reason)
+                            eeg_reason, connected)
+            connected = connected or health.ok
             s = step(state, Tick(health), now, lc, table)
             state = s.state
             perform(s.outputs, now)
@@ -843,7 +851,7 @@ async def run_commander(
                 waiting_since = None
             if status != last_status:
                 if status is not None:
-                    log.warning("%s", status)
+                    log.log(logging.WARNING if connected else logging.INFO, "%s", status)
                     result.status_seen.append(status)
                     mark("markers", f"status {status}", now)
                 elif last_status is not None:

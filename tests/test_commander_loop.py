@@ -184,3 +184,9 @@ def test_loop_config_rejects_bad_values():
         LoopConfig(gaze_s=0)
     with pytest.raises(ValueError, match="motion_s"):
         LoopConfig(motion_s=-1)
+
+
+def test_links_that_were_never_up_are_not_called_lost():
+    h = Health(executor=False, video=False, connected=False)
+    assert h.status() == "executor not up yet; video not up yet: waiting, nothing is sent"
+    assert not h.ok and Health().ok
