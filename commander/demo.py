@@ -43,7 +43,7 @@ def free_port_pair(host: str = "127.0.0.1", tries: int = 50) -> int:
     for _ in range(tries):
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as u:
             u.bind((host, 0))
-            port = u.getsockname()[1]
+            port = int(u.getsockname()[1])
             if port >= 65535:
                 continue
             with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as t:
