@@ -2,7 +2,7 @@
 
 Real sockets on loopback, the real client, FSM, decoder, GUI thread and a
 virtual subject in real time; the robot is the recording double (no video,
-``use_video=False``).  Each test runs about 10 s.
+``use_video=False``).  The outage tests run about 10 s each, the wrong key 3 s.
 """
 
 from __future__ import annotations
@@ -117,3 +117,26 @@ def test_the_commander_waits_for_a_restarted_executor_and_goes_on():
     # nothing new is sent once the link is known lost (lost_after_s = 0.6 s)
     assert [c for c in result.commands if t0 + 0.8 <= c.t <= t1] == []
     assert any(c.t > t1 for c in result.commands) or any(t.onset > t1 for t in result.trials)
+
+
+def test_a_commander_with_the_wrong_key_cannot_move_the_robot():
+    from commander.gui.compositor import Compositor
+
+    async def main():
+        robot = RecordingRobot()
+        server = await start_server(robot, "127.0.0.1", 0, NetworkConfig(), KEY)
+        try:
+            cfg = config(server.address[1])
+            op = SimulatedOperator(TASK, Compositor(cfg.gui).table)
+            result = await run_commander(
+                cfg, b"not-the-key-0123456789", loop_config=LoopConfig(gaze_s=1.0),
+                operator=op, use_video=False, max_s=3.0)
+            return robot, result, dict(server.core.counters.values)
+        finally:
+            server.close()
+            robot.close()
+
+    robot, result, counters = asyncio.run(main())
+    assert robot.executed == [] and result.commands == [] and result.trials == []
+    assert result.status_seen and all("executor not up yet" in s for s in result.status_seen)
+    assert counters.get("dropped_AUTH", 0) > 0  # its datagrams were dropped, unanswered
