@@ -14,6 +14,19 @@ import typer
 log = logging.getLogger(__name__)
 
 
+def _prune(d: dict[str, Any]) -> dict[str, Any]:
+    """``d`` without None values and empty sections (flags not given)."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            v = _prune(v)
+            if v:
+                out[k] = v
+        elif v is not None:
+            out[k] = v
+    return out
+
+
 def _exit_error(msg: str) -> None:
     typer.echo(f"error: {msg}", err=True)
     raise typer.Exit(2)
@@ -86,7 +99,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         if key_file is not None:
             overrides["network"] = {"key_file": str(key_file)}
         try:
-            cfg = load_config(CommanderConfig, "commander", path=config, overrides=overrides)
+            cfg = load_config(CommanderConfig, "commander", path=config,
+                              overrides=_prune(overrides))
             key = cfg.network.load_key()
         except (ConfigError, ValueError) as exc:
             _exit_error(str(exc))
