@@ -72,7 +72,9 @@ def test_demo_runs_the_whole_task_headless(tmp_path):
     assert len(onsets) >= summary["trials"] and len(decisions) == summary["trials"]
     commands = [m[0] for m in by_name["telegrasp-commands"]["time_series"]]
     assert sum(c.startswith("send ") for c in commands) == summary["commands"]
-    assert sum(c.startswith("done ") for c in commands) == summary["commands"]
+    # every command was answered: completed, refused (a move out of the workspace) or lost
+    answered = sum(c.split(" ", 1)[0] in ("done", "refused", "lost") for c in commands)
+    assert answered == summary["commands"], commands
     assert by_name["telegrasp-robot"]["time_series"].shape[1] == 7
     # the onsets are on the EEG clock: inside the recorded EEG span
     t_on = by_name["telegrasp-markers"]["time_stamps"][markers.index(onsets[0])]
