@@ -82,6 +82,19 @@ def _deep_merge(base: dict[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
+def _without_none(values: Mapping[str, Any]) -> dict[str, Any]:
+    """Drop unset (``None``) flags at every level, so they never hide a lower layer."""
+    out: dict[str, Any] = {}
+    for key, value in values.items():
+        if isinstance(value, Mapping):
+            value = _without_none(value)
+            if not value:
+                continue
+        if value is not None:
+            out[key] = value
+    return out
+
+
 def _read_toml(path: Path, name: str) -> dict[str, Any]:
     try:
         with path.open("rb") as fh:
@@ -162,7 +175,7 @@ def load_config(
     if file.exists():
         layers.append((str(file), _read_toml(file, name)))
     layers.append(("environment", _env_layer(name, os.environ if environ is None else environ)))
-    cli = {k: v for k, v in (overrides or {}).items() if v is not None}
+    cli = _without_none(overrides or {})
     layers.append(("command line", cli))
     merged: dict[str, Any] = {}
     for _, layer in layers:

@@ -40,6 +40,14 @@ def test_precedence_file_env_cli(tmp_path):
     assert cfg.bind == "127.0.0.1:3000"
 
 
+def test_unset_nested_flags_do_not_hide_lower_layers():
+    env = {"TELEGRASP_EXECUTOR__NETWORK__WATCHDOG_S": "3"}
+    cfg = load_config(
+        ExecutorConfig, "executor", environ=env, overrides={"network": {"watchdog_s": None}}
+    )
+    assert cfg.network.watchdog_s == 3.0
+
+
 def test_bad_value_names_field_value_source_and_rule(tmp_path):
     env = {"TELEGRASP_EXECUTOR__NETWORK__WATCHDOG_S": "-1"}
     with pytest.raises(ConfigError) as err:
