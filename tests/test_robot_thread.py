@@ -32,12 +32,23 @@ def test_threading_contract():
     try:
         assert robot.state().z_mm == pytest.approx(200, abs=1)
         done = _Done()
-        assert robot.execute(Translate(Axis.X, 50), done) is None
+        seen_in_callback = []
+        original = done.__call__
+
+        def recording(outcome: Outcome) -> None:
+            # what the command server reads when it builds the completion reply
+            seen_in_callback.append(robot.state())
+            original(outcome)
+
+        assert robot.execute(Translate(Axis.X, 50), recording) is None
         assert robot.state().busy  # the snapshot is updated before execute returns
         assert robot.execute(Translate(Axis.Y, 50), _Done()) == "BUSY"
         assert done.event.wait(5.0)
         assert done.outcomes[0].ok
         assert done.threads == ["pybullet-physics"]
+        # the completion sees the final state, not the one from before the motion ended
+        assert not seen_in_callback[0].busy
+        assert seen_in_callback[0].x_mm == pytest.approx(50, abs=2)
         assert not robot.state().busy
         assert robot.state().x_mm == pytest.approx(50, abs=2)
 

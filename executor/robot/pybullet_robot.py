@@ -214,6 +214,20 @@ class PyBulletRobot(Robot):
                 self._drain(sim)
                 self._state = sim.state()
 
+    def _publishing(self, sim: Simulation, on_done: DoneCallback) -> DoneCallback:
+        """``on_done`` after publishing the final state, so the completion reply carries it.
+
+        The callback runs on the physics thread inside ``sim.step()``, before the
+        loop refreshes the snapshot; without this the server's reply could read
+        the state from before the motion ended.
+        """
+
+        def done(outcome: Outcome) -> None:
+            self._state = sim.state()
+            on_done(outcome)
+
+        return done
+
     def _drain(self, sim: Simulation, refuse: bool = False) -> None:
         while True:
             try:
@@ -227,7 +241,7 @@ class PyBulletRobot(Robot):
                         req.on_done(Outcome(True, None, "stopped (robot closing)"))
                     continue
                 try:
-                    verdict = sim.start(req.command, req.on_done)
+                    verdict = sim.start(req.command, self._publishing(sim, req.on_done))
                 except Exception as exc:  # a bug must not kill the physics thread
                     log.exception("command %s failed to start", req.command)
                     req.answer.set_exception(exc)
