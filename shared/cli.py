@@ -35,6 +35,7 @@ _PARTS = [
     "commander.cli",
     "commander.signal_cli",
     "commander.gui_cli",
+    "commander.replay_cli",
 ]
 
 
