@@ -139,7 +139,7 @@ def replay(
                 d.window_s,
             )
         pending = still
-    for onset, n in pending:  # the recording ended inside this trial's window
+    for _, n in pending:  # the recording ended inside this trial's window
         t0, substep, intended = onsets[n]
         rec_outcome, rec_block = recorded.get(n, ("missing", None))
         results[n] = Trial(

@@ -34,7 +34,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             None, "--json", help="Also write the result here."
         ),
     ) -> None:
-        """Run a decoder over a recording's EEG, trial by trial, and compare with what was decided live.
+        """Run a decoder over a recording's EEG, trial by trial; compare with the live decisions.
 
         Prints a line per trial (intended, recorded and replayed block) and the
         accuracies; the JSON object is the last line.

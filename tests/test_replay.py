@@ -23,7 +23,7 @@ RATE = 250.0
 
 def _session(path: Path, targets: list[int], snr: float = 1.0, seed: int = 0) -> None:
     """A recording with known ground truth: a sinusoid at the target block's frequency
-    (and its second harmonic) after each onset, over white noise; decisions recorded as the truth."""
+    (and its second harmonic) after each onset, over white noise; decisions recorded as truth."""
     rng = np.random.default_rng(seed)
     trial_s, t0 = 5.0, 100.0
     n = int((len(targets) * trial_s + 2.0) * RATE)
