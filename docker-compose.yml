@@ -23,7 +23,10 @@ services:
   commander:
     image: telegrasp:local
     depends_on: [executor]
-    command: ["commander", "--executor", "executor:47800", "--record", "/runs"]
+    # the virtual subject and the simulated operator stand in for a person (paper settings:
+    # standard CCA, 4 s gaze); with a real amplifier use --eeg lsl --calibration FILE instead
+    command: ["commander", "--executor", "executor:47800", "--record", "/runs",
+              "--operator", "standing_cylinder"]
     environment: *key
     volumes:
       - ./runs:/runs
