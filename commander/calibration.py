@@ -245,6 +245,54 @@ class CalibrationMismatch(ValueError):
     """A calibration file made for another montage, frequency set or rate."""
 
 
+def run_virtual_session(preset: str, population: Any, seed: int, subject: int,
+                        config: CalibrationConfig,
+                        progress: Callable[[int, int], None] | None = None
+                        ) -> tuple[CalibrationResult, np.ndarray]:
+    """The calibration session with a virtual subject, in simulated time.
+
+    The stimulus is phase-locked to each gaze onset, as the GUI presents it;
+    the subject's eyes reach the cued block during the cue (0.5 s after it)
+    and leave at the end of the gaze.
+
+    Parameters
+    ----------
+    preset : name of a virtual-subject preset (``paper``, ``exo``)
+    population : PopulationConfig of the virtual subjects
+    seed, subject : which subject of the population
+
+    Returns
+    -------
+    the session's result and the preset's block frequencies (n_blocks,), Hz
+    """
+    from commander.eeg.base import Marker
+    from commander.eeg.virtual import VirtualSource
+    from commander.virtual.config import PRESETS
+    from commander.virtual.stimulus import StimulusGenerator
+    from commander.virtual.subject import make_subject
+
+    p = PRESETS[preset]
+    vs = make_subject(p, population, seed, subject)
+    stim = StimulusGenerator(p.freqs, p.refresh_hz, phase_locked=True, seed=seed)
+    src = VirtualSource(vs, stim, chunk_s=0.1)
+
+    def cue(target: int, t: float) -> None:
+        vs.look_at(target if target >= 0 else None, t + 0.5)  # -1: look at no block
+
+    def onset(target: int, t: float) -> None:
+        stim.onset(t, target)
+
+    def end(target: int, t: float) -> None:
+        vs.look_at(None, t)
+        src.mark(Marker(t, "gaze_end", target))
+
+    freqs = np.array(p.freqs)
+    with src:
+        result = run_session(src, freqs, config, on_cue=cue, on_onset=onset, on_gaze_end=end,
+                             progress=progress)
+    return result, freqs
+
+
 def save(result: CalibrationResult, path: Path) -> Path:
     """Write the per-user file (one npz; the report numbers also as JSON inside it)."""
     path = Path(path)

@@ -150,34 +150,11 @@ def calibrate_virtual(virtual: Any, path: Path, trials: int = 60) -> Path:
     path : Path
         The per-user file to write.
     """
-    import numpy as np
-
     from commander import calibration as cal
-    from commander.eeg.base import Marker
-    from commander.eeg.virtual import VirtualSource
-    from commander.virtual.config import PRESETS
-    from commander.virtual.stimulus import StimulusGenerator
-    from commander.virtual.subject import make_subject
-
-    p = PRESETS[virtual.preset]
-    vs = make_subject(p, virtual.population, virtual.seed, virtual.subject)
-    stim = StimulusGenerator(p.freqs, p.refresh_hz, phase_locked=True, seed=virtual.seed)
-    src = VirtualSource(vs, stim, chunk_s=0.1)
-
-    def cue(target: int, t: float) -> None:
-        vs.look_at(target if target >= 0 else None, t + 0.5)
-
-    def onset(target: int, t: float) -> None:
-        stim.onset(t, target)
-
-    def end(target: int, t: float) -> None:
-        vs.look_at(None, t)
-        src.mark(Marker(t, "gaze_end", target))
 
     cfg = cal.CalibrationConfig(n_trials=trials, seed=virtual.seed)
-    with src:
-        res = cal.run_session(src, np.array(p.freqs), cfg, on_cue=cue, on_onset=onset,
-                              on_gaze_end=end)
+    res, _ = cal.run_virtual_session(virtual.preset, virtual.population, virtual.seed,
+                                     virtual.subject, cfg)
     cal.save(res, path)
     return path
 

@@ -191,7 +191,6 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         from tqdm import tqdm
 
         from commander import calibration as cal
-        from commander.eeg.base import Marker
 
         cfg = cal.CalibrationConfig(n_trials=trials, seed=seed, rest_trials=rest_trials)
         bar = tqdm(total=trials + rest_trials, desc="calibration", file=sys.stderr)
@@ -200,32 +199,11 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             bar.update(done - bar.n)
 
         if source == "virtual":
-            from commander.eeg.virtual import VirtualSource
-            from commander.virtual.config import PRESETS, PopulationConfig
-            from commander.virtual.stimulus import StimulusGenerator
-            from commander.virtual.subject import make_subject
-
-            p = PRESETS[preset]
-            vs = make_subject(p, PopulationConfig(), seed, subject)
-            stim = StimulusGenerator(p.freqs, p.refresh_hz, phase_locked=True, seed=seed)
-            vsrc = VirtualSource(vs, stim, chunk_s=0.1)
-            fr = np.array(p.freqs)
-
-            def cue(target: int, t: float) -> None:
-                # eyes reach the cued block during the cue (-1: look at no block)
-                vs.look_at(target if target >= 0 else None, t + 0.5)
-
-            def onset(target: int, t: float) -> None:
-                stim.onset(t, target)
-
-            def end(target: int, t: float) -> None:
-                vs.look_at(None, t)
-                vsrc.mark(Marker(t, "gaze_end", target))
+            from commander.virtual.config import PopulationConfig
 
             t_start = time.perf_counter()
-            with vsrc:
-                res = cal.run_session(vsrc, fr, cfg, on_cue=cue, on_onset=onset,
-                                      on_gaze_end=end, progress=prog)
+            res, fr = cal.run_virtual_session(preset, PopulationConfig(), seed, subject, cfg,
+                                              progress=prog)
             bar.close()
             took = time.perf_counter() - t_start
             print(f"simulated {trials + rest_trials} trials in {took:.1f} s")
