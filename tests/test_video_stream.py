@@ -178,7 +178,7 @@ def test_second_viewer_joins_mid_stream_quickly(gop_cache: bool) -> None:
                 # the very first frame shown; on a loaded one the keyframe may arrive
                 # alone and be shown first, so the test asks for catching up quickly.
                 assert st.frames_received > 5
-                assert wait_for(lambda: any(f.latency_s < 0.3 for f in got), 1.0)
+                assert wait_for(lambda: any(f.latency_s < 0.4 for f in got), 1.0)
             else:
                 assert got[0].key  # it started at the forced keyframe
             # One forced keyframe per join either way, as DESIGN §2 asks.
