@@ -119,7 +119,52 @@ class Stop:
         return "[S]"
 
 
-Command = Union[Translate, Grasp, Release, Stop]
+#: Largest candidate id an autonomous grasp may name, and largest box number.
+MAX_OBJECT_ID: Final[int] = 99
+MAX_BOX_ID: Final[int] = 9
+
+
+@dataclass(frozen=True, slots=True)
+class AutoGrasp:
+    """Autonomous-mode extension (PROTOCOL.md §2.1, not in Table 2).
+
+    Plan and execute a grasp of candidate ``obj`` from the executor's latest
+    reported candidate list (the reply's ``obj=`` token), then lift it.
+    """
+
+    obj: int
+
+    def __post_init__(self) -> None:
+        if isinstance(self.obj, bool) or not isinstance(self.obj, int) or not (
+            1 <= self.obj <= MAX_OBJECT_ID
+        ):
+            raise BodyError("OUT_OF_RANGE", f"object id {self.obj!r} is not 1..{MAX_OBJECT_ID}")
+
+    def __str__(self) -> str:
+        return f"[A,G,{self.obj}]"
+
+
+@dataclass(frozen=True, slots=True)
+class AutoPlace:
+    """Autonomous-mode extension (PROTOCOL.md §2.1, not in Table 2).
+
+    Carry the held object to box ``box`` (the reply's ``box=`` token) and
+    release it there.
+    """
+
+    box: int
+
+    def __post_init__(self) -> None:
+        if isinstance(self.box, bool) or not isinstance(self.box, int) or not (
+            1 <= self.box <= MAX_BOX_ID
+        ):
+            raise BodyError("OUT_OF_RANGE", f"box {self.box!r} is not 1..{MAX_BOX_ID}")
+
+    def __str__(self) -> str:
+        return f"[A,P,{self.box}]"
+
+
+Command = Union[Translate, Grasp, Release, Stop, AutoGrasp, AutoPlace]
 
 # One regular expression per Table 2 row; the value part is matched loosely
 # (any sign and digits) so that an out-of-range number gets OUT_OF_RANGE and
@@ -128,6 +173,7 @@ _INT = r"(-?(?:0|[1-9][0-9]{0,5}))"
 _TRANSLATE = re.compile(r"\[O,T,([xyz]),%s\]" % _INT)
 _GRASP = re.compile(r"\[O,G,([gpme]),%s\]" % _INT)
 _RELEASE = re.compile(r"\[O,R,([gpme]),%s\]" % _INT)
+_AUTO = re.compile(r"\[A,([GP]),%s\]" % _INT)
 
 
 def parse_body(text: str) -> Command:
@@ -159,5 +205,8 @@ def parse_body(text: str) -> Command:
         if m.group(2) != "0":
             raise BodyError("OUT_OF_RANGE", f"release value must be 0, got {m.group(2)}")
         return Release(Posture(m.group(1)))
+    if m := _AUTO.fullmatch(text):
+        value = int(m.group(2))
+        return AutoGrasp(value) if m.group(1) == "G" else AutoPlace(value)
     shown = text if len(text) <= 40 else text[:37] + "..."
-    raise BodyError("BAD_BODY", f"{shown!r} is not a Table 2 command")
+    raise BodyError("BAD_BODY", f"{shown!r} is not a Table 2 or autonomous-mode command")

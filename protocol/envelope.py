@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from typing import Final, Union
 
 from protocol.commands import Posture
-from protocol.state import RobotState
+from protocol.state import Marker, RobotState
 
 VERSION: Final[str] = "TG1"
 MAX_DATAGRAM: Final[int] = 512
@@ -135,7 +135,33 @@ class Reply:
             f"busy={int(s.busy)}",
             f"done={self.done_seq}:{self.done_result}",
         ]
+        if s.objects is not None:
+            parts.append(f"obj={_format_markers(s.objects)}")
+        if s.boxes is not None:
+            parts.append(f"box={_format_markers(s.boxes)}")
         return " ".join(parts)
+
+
+def _format_markers(markers: tuple[Marker, ...]) -> str:
+    if not markers:
+        return "-"
+    return ",".join(f"{m.id}:{m.u}:{m.v}" for m in markers)
+
+
+def _parse_markers(text: str | None, what: str) -> tuple[Marker, ...] | None:
+    if text is None:
+        return None
+    if text == "-":
+        return ()
+    out = []
+    seen = set()
+    for item in text.split(","):
+        i, u, v = (int(t) for t in item.split(":"))
+        if i in seen:
+            raise WireError("MALFORMED", f"{what} id {i} listed twice")
+        seen.add(i)
+        out.append(Marker(i, u, v))
+    return tuple(out)
 
 
 Message = Union[Request, Reply]
@@ -147,12 +173,16 @@ _EP = r"(?:0|[0-9a-f]{8})"
 _CODE = r"[A-Z][A-Z0-9_]{1,23}"
 _NUM = r"-?(?:0|[1-9][0-9]{0,4})\.[0-9]"
 _BODY = r"\[[ -~]{1,40}?\]"
+# Autonomous-mode markers: id:u:v, at most 16 of them, or "-" for none.
+_MARKER = r"[1-9][0-9]?:(?:0|[1-9][0-9]{0,3}):(?:0|[1-9][0-9]{0,3})"
+_MARKERS = rf"(?:-|{_MARKER}(?:,{_MARKER}){{0,15}})"
 _REQ_HEAD = re.compile(rf"(CMD|HB) sid=({_SID}) seq=({_SEQ}) ep=({_EP})(?: body=(\S+))?")
 _REP_HEAD = re.compile(
     rf"(ACK|NAK|DONE|HBA) sid=({_SID}|-) seq=({_SEQ}|-) ep=({_EP})"
     rf"(?: (?:reason|result)=({_CODE}|ok))?"
     rf" pos=({_NUM}),({_NUM}),({_NUM}) post=([gpme]) grip=([0-3]) hold=([01]) crush=([01])"
     rf" busy=([01]) done=(0|{_SEQ}):({_CODE}|ok|-)"
+    rf"(?: obj=({_MARKERS}))?(?: box=({_MARKERS}))?"
 )
 _LOOSE = re.compile(rf"(\w+) sid=({_SID}) seq=({_SEQ})")
 _BODY_RE = re.compile(_BODY)
@@ -277,6 +307,8 @@ def parse_reply(text: str) -> Reply:
         holding=m.group(11) == "1",
         crushed=m.group(12) == "1",
         busy=m.group(13) == "1",
+        objects=_parse_markers(m.group(16), "object"),
+        boxes=_parse_markers(m.group(17), "box"),
     )
     seq = None if m.group(3) == "-" else int(m.group(3))
     return Reply(kind, m.group(2), seq, m.group(4), state, result, int(m.group(14)), m.group(15))

@@ -3,8 +3,27 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 from protocol.commands import Posture
+
+
+@dataclass(frozen=True, slots=True)
+class Marker:
+    """Something the operator can select in the autonomous mode (PROTOCOL.md §4.1).
+
+    Attributes
+    ----------
+    id : int
+        The number an ``[A,G,id]`` (object) or ``[A,P,id]`` (box) names.
+    u, v : int
+        Where it appears in the executor's video frame, pixels from the
+        top-left corner of the stream's full frame (640x480 by default).
+    """
+
+    id: int
+    u: int
+    v: int
 
 
 @dataclass(frozen=True, slots=True)
@@ -26,6 +45,13 @@ class RobotState:
         A fragile object was crushed by the last grasp.
     busy : bool
         A motion is in progress.
+    objects : tuple of Marker or None
+        Autonomous-mode extension: the object candidates the executor's own
+        perception found on the table (``obj=`` token), ``None`` when the
+        executor does not report them.
+    boxes : tuple of Marker or None
+        Autonomous-mode extension: the boxes an ``[A,P,n]`` can name
+        (``box=`` token), ``None`` when not reported.
     """
 
     x_mm: float = 0.0
@@ -36,3 +62,5 @@ class RobotState:
     holding: bool = False
     crushed: bool = False
     busy: bool = False
+    objects: Optional[tuple[Marker, ...]] = None
+    boxes: Optional[tuple[Marker, ...]] = None

@@ -44,7 +44,7 @@ from executor.robot.urdf import (
     THUMB_EFFORT,
     write_models,
 )
-from protocol.commands import Command, Grasp, Posture, Release, Stop, Translate
+from protocol.commands import AutoGrasp, AutoPlace, Command, Grasp, Posture, Release, Stop, Translate
 
 log = logging.getLogger(__name__)
 
@@ -806,6 +806,10 @@ class Simulation:
             task = self._grasp_task(command)
         elif isinstance(command, Release):
             task = self._release_task(command.posture)
+        elif isinstance(command, (AutoGrasp, AutoPlace)):
+            # The autonomous mode (PROTOCOL.md §2.1) needs the perception and
+            # planner; a robot without them refuses, and nothing moves.
+            return "UNSUPPORTED"
         else:  # pragma: no cover - Command is a closed union
             raise TypeError(f"not a command: {command!r}")
         self._task, self._task_done = task, done
