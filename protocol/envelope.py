@@ -145,7 +145,7 @@ class Reply:
 def _format_markers(markers: tuple[Marker, ...]) -> str:
     if not markers:
         return "-"
-    return ",".join(f"{m.id}:{m.u}:{m.v}" for m in markers)
+    return ",".join(f"{m.id}:{m.u}:{m.v}:{m.x_mm}:{m.y_mm}" for m in markers)
 
 
 def _parse_markers(text: str | None, what: str) -> tuple[Marker, ...] | None:
@@ -156,11 +156,11 @@ def _parse_markers(text: str | None, what: str) -> tuple[Marker, ...] | None:
     out = []
     seen = set()
     for item in text.split(","):
-        i, u, v = (int(t) for t in item.split(":"))
+        i, u, v, x, y = (int(t) for t in item.split(":"))
         if i in seen:
             raise WireError("MALFORMED", f"{what} id {i} listed twice")
         seen.add(i)
-        out.append(Marker(i, u, v))
+        out.append(Marker(i, u, v, x, y))
     return tuple(out)
 
 
@@ -173,8 +173,10 @@ _EP = r"(?:0|[0-9a-f]{8})"
 _CODE = r"[A-Z][A-Z0-9_]{1,23}"
 _NUM = r"-?(?:0|[1-9][0-9]{0,4})\.[0-9]"
 _BODY = r"\[[ -~]{1,40}?\]"
-# Autonomous-mode markers: id:u:v, at most 16 of them, or "-" for none.
-_MARKER = r"[1-9][0-9]?:(?:0|[1-9][0-9]{0,3}):(?:0|[1-9][0-9]{0,3})"
+# Autonomous-mode markers: id:u:v:x:y (pixels, mm), at most 16 of them, or "-" for none.
+_PIX = r"(?:0|[1-9][0-9]{0,3})"
+_MM = r"(?:0|-?[1-9][0-9]{0,3})"
+_MARKER = rf"[1-9][0-9]?:{_PIX}:{_PIX}:{_MM}:{_MM}"
 _MARKERS = rf"(?:-|{_MARKER}(?:,{_MARKER}){{0,15}})"
 _REQ_HEAD = re.compile(rf"(CMD|HB) sid=({_SID}) seq=({_SEQ}) ep=({_EP})(?: body=(\S+))?")
 _REP_HEAD = re.compile(

@@ -19,11 +19,16 @@ class Marker:
     u, v : int
         Where it appears in the executor's video frame, pixels from the
         top-left corner of the stream's full frame (640x480 by default).
+    x_mm, y_mm : int
+        Where the executor's perception puts it on the table, mm in the table
+        frame (what an operator recognises in the video as "that object").
     """
 
     id: int
     u: int
     v: int
+    x_mm: int = 0
+    y_mm: int = 0
 
 
 @dataclass(frozen=True, slots=True)
