@@ -14,6 +14,19 @@ sample's timestamp, so the same code runs in simulated time against the
 virtual subject (as fast as the CPU allows) and in real time against any
 source.  ``on_cue`` / ``on_onset`` hooks let a display (or the virtual
 subject's gaze) follow the protocol.
+
+Selection.  *Cued* (the paper's): the cue shows the target.  *Free* (Reichert
+et al. 2015 found it made their system most reliable): the cue asks the
+operator to choose any block; after the gaze the operator reports which one
+they chose (``on_report``), and that report is the trial's label.  Both write
+the same per-user file; it says which mode made it.
+
+Recording.  With a :class:`CalibrationRecording` the session's raw EEG and its
+markers (cue, onset, gaze end, report, feedback with the label and standard
+CCA's choice) go to one XDF file as they happen (:mod:`shared.recorder`: a
+killed process loses at most the last second).  The onset and decision
+markers have the commander's form, so ``telegrasp replay`` decides the
+calibration trials again from the recording.
 """
 
 from __future__ import annotations
@@ -22,7 +35,7 @@ import json
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -30,7 +43,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from commander.decoding.bench import itr_bpm
 from commander.decoding.cca import CCADecoder, WeightedCCADecoder, correlation_weights
 from commander.decoding.registry import make_decoder
-from commander.eeg.base import EEGSource, SourceError
+from commander.eeg.base import Chunk, EEGSource, SourceError, SourceInfo
 from commander.signal.config import FilterConfig, QualityConfig
 from commander.signal.online import BadWindow, SignalBuffer
 
@@ -57,13 +70,35 @@ class CalibrationConfig(BaseModel):
         0.14, ge=0, le=0.5, description="Windows start this long after the gaze onset (visual "
         "latency), seconds; the live decoder must use the same."
     )
+    selection: Literal["cued", "free"] = Field(
+        "cued", description="cued: the cue shows the target; free: the operator chooses any "
+        "block and reports it after the gaze (the report is the label)."
+    )
 
 
-def schedule(n_trials: int, n_blocks: int, seed: int, rest_trials: int = 0) -> np.ndarray:
+#: ``target`` given to the hooks of a free-selection trial before its report: any block.
+FREE = -2
+
+
+class CalibrationError(ValueError):
+    """A session whose labels cannot calibrate (a block never chosen, a bad report)."""
+
+
+def schedule(n_trials: int, n_blocks: int, seed: int, rest_trials: int = 0,
+             selection: str = "cued") -> np.ndarray:
     """Balanced, shuffled targets, with ``rest_trials`` "no block" trials (-1) mixed in.
 
-    Raises when ``n_trials`` is not a multiple of ``n_blocks``.
+    In free selection the block trials are :data:`FREE` (the operator chooses);
+    the rest trials stay cued.  Raises when ``n_trials`` is not a multiple of
+    ``n_blocks`` (cued selection only: free choices cannot be balanced by the
+    schedule anyway).
     """
+    if selection == "free":
+        order = np.concatenate([np.full(n_trials, FREE), np.full(rest_trials, -1)])
+        np.random.default_rng(seed).shuffle(order)
+        return order
+    if selection != "cued":
+        raise ValueError(f"selection must be 'cued' or 'free', got {selection!r}")
     if n_trials % n_blocks:
         raise ValueError(f"n_trials={n_trials} is not a multiple of the {n_blocks} blocks, so "
                          "the targets cannot be balanced")
@@ -88,6 +123,8 @@ class CalibrationResult:
     counts_before, counts_after : (K,) detections by CCA without / with the weights
     accuracy : {decoder: {window "1.0": accuracy}}
     onsets : (n_trials,) gaze onset times on the EEG clock
+    selection : "cued" (labels are the cued targets) or "free" (the operator's reports)
+    discarded : free-selection trials the operator reported no block for (not in ``X``)
     """
 
     X: np.ndarray
@@ -102,10 +139,20 @@ class CalibrationResult:
     onsets: np.ndarray = field(default_factory=lambda: np.zeros(0))
     latency_s: float = 0.14
     X_rest: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 0), np.float32))
+    selection: str = "cued"
+    discarded: int = 0
 
     def report(self) -> str:
         """Short human-readable report."""
-        lines = ["block  freq(Hz)  detected  after weighting  weight"]
+        if self.selection == "free":
+            chosen = np.bincount(self.y, minlength=len(self.freqs))
+            how = ("free (the operator chose each block and reported it; labels are the "
+                   f"reports): chosen {' '.join(str(int(c)) for c in chosen)} times")
+            if self.discarded:
+                how += f", {self.discarded} trials reported as no block (left out)"
+        else:
+            how = "cued (the cue showed each target)"
+        lines = [f"selection: {how}", "block  freq(Hz)  detected  after weighting  weight"]
         for k, f in enumerate(self.freqs):
             lines.append(f"{k + 1:5d}  {f:8.2f}  {int(self.counts_before[k]):8d}  "
                          f"{int(self.counts_after[k]):15d}  {self.weights[k]:6.3f}")
@@ -151,13 +198,104 @@ def analyse(X: np.ndarray, y: np.ndarray, freqs: np.ndarray, rate: float,
     return {"counts_before": before, "weights": w, "counts_after": after, "accuracy": acc}
 
 
+class CalibrationRecording:
+    """The calibration session's EEG and markers, written to one XDF file as they happen.
+
+    Two streams: the raw EEG (as the source delivered it, volts, on its clock)
+    and ``telegrasp-markers`` (strings on the same clock, blocks numbered from 1):
+
+    ``calibration selection=… trials=… rest_trials=… blocks=… freqs=… …``
+        once, at the start (the protocol of this recording)
+    ``cue trial=N target=B`` (``none``: look at no block; ``free``: choose any)
+    ``onset trial=N substep=calibration intended=B`` (``None`` until a free report)
+    ``gaze_end trial=N``
+    ``report trial=N block=B`` (free selection; ``none``: left out)
+    ``feedback trial=N target=B chosen=C`` (the label and standard CCA's choice)
+    ``decision trial=N outcome=selected block=C intended=B gaze_s=…``
+        (the same, in the commander's form, for ``telegrasp replay``)
+    ``end trials=N`` when the session completed
+
+    Parameters
+    ----------
+    path : Path
+        The ``.xdf`` file; an existing one is refused (recordings are never overwritten).
+    flush_s : float
+        Longest time data waits in memory before it is written, s.
+    """
+
+    def __init__(self, path: Path, flush_s: float = 1.0) -> None:
+        import uuid
+
+        from shared.recorder import SessionRecorder
+
+        self.path = Path(path)
+        self._rec = SessionRecorder(self.path, f"calibration-{uuid.uuid4().hex[:12]}",
+                                    flush_s=flush_s)
+        self._eeg: int | None = None
+        self._markers: int | None = None
+
+    @property
+    def started(self) -> bool:
+        """True once the streams are declared (:meth:`start`)."""
+        return self._eeg is not None
+
+    def start(self, info: SourceInfo, freqs: np.ndarray, config: CalibrationConfig,
+              t: float) -> None:
+        """Declare the streams and write the protocol marker at ``t`` (EEG clock)."""
+        from shared.recorder import StreamInfo
+
+        if self._eeg is not None:
+            raise ValueError(f"recording {self.path} has already started")
+        self._eeg = self._rec.add_stream(StreamInfo(
+            info.name or "EEG", "EEG", info.n_channels, info.rate, "float32",
+            tuple(info.ch_names), "volts", info.source_id))
+        self._markers = self._rec.add_stream(StreamInfo(
+            "telegrasp-markers", "Markers", 1, 0.0, "string", source_id="telegrasp-calibration"))
+        self.marker(
+            f"calibration selection={config.selection} trials={config.n_trials} "
+            f"rest_trials={config.rest_trials} blocks={len(freqs)} "
+            f"freqs={','.join(f'{f:g}' for f in freqs)} rest_s={config.rest_s:g} "
+            f"cue_s={config.cue_s:g} gaze_s={config.gaze_s:g} feedback_s={config.feedback_s:g} "
+            f"latency_s={config.latency_s:g} seed={config.seed}", t)
+
+    def chunk(self, chunk: Chunk) -> None:
+        """Queue a chunk's samples."""
+        if self._eeg is None:
+            raise ValueError(f"recording {self.path}: start() first")
+        if chunk.n_samples:
+            self._rec.push(self._eeg, chunk.data.T, chunk.timestamps)
+
+    def marker(self, text: str, t: float) -> None:
+        """Queue one marker at ``t`` (EEG clock)."""
+        if self._markers is None:
+            raise ValueError(f"recording {self.path}: start() first")
+        self._rec.marker(self._markers, text, t)
+
+    def close(self) -> None:
+        """Write what is pending and the stream footers (idempotent)."""
+        self._rec.close()
+
+    def __enter__(self) -> CalibrationRecording:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _block(k: int) -> str:
+    """A block index (0-based, -1 none, FREE) as the markers write it."""
+    return "none" if k == -1 else "free" if k == FREE else str(k + 1)
+
+
 def run_session(source: EEGSource, freqs: np.ndarray, config: CalibrationConfig,
                 filters: FilterConfig | None = None, quality: QualityConfig | None = None,
                 on_cue: Callable[[int, float], None] | None = None,
                 on_onset: Callable[[int, float], None] | None = None,
                 on_gaze_end: Callable[[int, float], None] | None = None,
                 on_feedback: Callable[[int, int, float], None] | None = None,
+                on_report: Callable[[int, float], int | None] | None = None,
                 progress: Callable[[int, int], None] | None = None,
+                recording: CalibrationRecording | None = None,
                 max_stall_s: float = 5.0) -> CalibrationResult:
     """Run the session on an open ``source``.
 
@@ -166,9 +304,15 @@ def run_session(source: EEGSource, freqs: np.ndarray, config: CalibrationConfig,
     on_cue(target, t) : the target is shown at ``t`` (EEG clock)
     on_onset(target, t) : gaze onset: flicker phase restarts at ``t``
     on_gaze_end(target, t) : gaze ends at ``t``
+    on_report(trial, t) : free selection only (required there): after the gaze of
+        ``trial`` (0-based) ended at ``t``, the block the operator chose (0-based),
+        or None when they did not keep their eyes on one block (the trial is left out)
     on_feedback(target, chosen, t) : standard CCA's choice, shown from ``t``
-    (``target`` is -1 for a rest trial: look at no block)
+    (``target`` is -1 for a rest trial: look at no block; :data:`FREE` in the cue,
+    onset and gaze-end hooks of a free-selection trial; the reported block in feedback)
     progress(done, total) : after each trial
+    recording : where the EEG and the markers go as they happen (see
+        :class:`CalibrationRecording`); the caller closes it
     max_stall_s : a source that delivers nothing for this long aborts the session
 
     Raises
@@ -176,12 +320,18 @@ def run_session(source: EEGSource, freqs: np.ndarray, config: CalibrationConfig,
     SourceError
         When the source stalls, or a trial's window stays unusable (gap, bad signal):
         the message names the trial and the reason.
+    CalibrationError
+        A report that is not a block, or (free selection) a block never chosen.
     """
     freqs = np.asarray(freqs, np.float64)
+    K = len(freqs)
+    free = config.selection == "free"
+    if free and on_report is None:
+        raise ValueError("free selection needs on_report: the operator's report is the label")
     info = source.info
     buf = SignalBuffer(info, filters or FilterConfig(), quality or QualityConfig(),
                        keep_s=config.rest_s + config.cue_s + config.gaze_s + 20)
-    targets = schedule(config.n_trials, len(freqs), config.seed, config.rest_trials)
+    targets = schedule(config.n_trials, K, config.seed, config.rest_trials, config.selection)
     trial_s = config.rest_s + config.cue_s + config.gaze_s + config.feedback_s
 
     def advance_to(t: float) -> None:
@@ -195,50 +345,95 @@ def run_session(source: EEGSource, freqs: np.ndarray, config: CalibrationConfig,
                                       f"{max_stall_s} s during calibration")
                 continue
             stall = 0
+            if recording is not None:
+                if not recording.started:
+                    recording.start(info, freqs, config, float(chunk.timestamps[0]))
+                recording.chunk(chunk)
             buf.feed(chunk)
+
+    def mark(text: str, t: float) -> None:
+        if recording is not None:
+            recording.marker(text, t)
 
     advance_to(-1e300)  # the first chunk
     advance_to(buf.latest + 1.0)  # let the filters settle
-    windows, onsets, rest_windows = [], [], []
+    windows, onsets, labels, rest_windows = [], [], [], []
+    discarded = 0
     cca = CCADecoder(freqs, buf.rate, config.n_harmonics)
     for i, target in enumerate(targets):
+        target = int(target)
+        n = i + 1
         t0 = buf.latest
         t_cue = t0 + config.rest_s
         t_on = t_cue + config.cue_s
         t_end = t_on + config.gaze_s
         advance_to(t_cue - 0.1)
+        mark(f"cue trial={n} target={_block(target)}", t_cue)
         if on_cue:
-            on_cue(int(target), t_cue)
+            on_cue(target, t_cue)
         advance_to(t_on - 0.1)
+        mark(f"onset trial={n} substep=calibration "
+             f"intended={target + 1 if target >= 0 else None}", t_on)
         if on_onset:
-            on_onset(int(target), t_on)
+            on_onset(target, t_on)
+        advance_to(t_end - 0.1)
+        mark(f"gaze_end trial={n}", t_end)
         if on_gaze_end:
-            advance_to(t_end - 0.1)
-            on_gaze_end(int(target), t_end)
+            on_gaze_end(target, t_end)
         # the response lags the stimulus: the window is the gaze shifted by the latency
         advance_to(t_end + config.latency_s + 0.1)
         win = buf.window(t_on + config.latency_s, config.gaze_s)
         if isinstance(win, BadWindow):
-            raise SourceError(f"trial {i + 1}: no usable gaze window ({win.reason})")
-        if target < 0:
+            raise SourceError(f"trial {n}: no usable gaze window ({win.reason})")
+        label = target
+        t_fb = t_end
+        if target == FREE:
+            assert on_report is not None
+            got = on_report(i, t_end)
+            if got is not None and not (isinstance(got, (int, np.integer)) and 0 <= got < K):
+                raise CalibrationError(f"trial {n}: the report {got!r} is not a block "
+                                       f"0..{K - 1} (or None for no block)")
+            t_fb = max(t_end, buf.latest)  # a person's answer takes time
+            mark(f"report trial={n} block={'none' if got is None else int(got) + 1}", t_fb)
+            if got is None:
+                discarded += 1
+                advance_to(t0 + trial_s)
+                if progress:
+                    progress(n, len(targets))
+                continue
+            label = int(got)
+        chosen = int(cca.predict(win))
+        if label < 0:
             rest_windows.append(win)
         else:
             windows.append(win)
             onsets.append(t_on)
+            labels.append(label)
+        mark(f"feedback trial={n} target={_block(label)} chosen={chosen + 1}", t_fb)
+        mark(f"decision trial={n} outcome=selected block={chosen + 1} "
+             f"intended={label + 1 if label >= 0 else None} gaze_s={config.gaze_s:.3f}", t_fb)
         if on_feedback:
-            on_feedback(int(target), int(cca.predict(win)), t_end)
+            on_feedback(label, chosen, t_fb)
         advance_to(t0 + trial_s)
         if progress:
-            progress(i + 1, len(targets))
+            progress(n, len(targets))
+    mark(f"end trials={len(targets)}", buf.latest)
+    y = np.array(labels, np.int64)
+    missing = [k + 1 for k in range(K) if not np.any(y == k)]
+    if missing:
+        raise CalibrationError(
+            f"block(s) {', '.join(map(str, missing))} never labelled in {len(y)} trials: "
+            "every block must be the target at least once"
+            + (" (in free selection choose each block about equally often)" if free else ""))
     X = np.stack(windows).astype(np.float32)
-    y = targets[targets >= 0]
     a = analyse(X.astype(np.float64), y, freqs, buf.rate, config.windows_s,
                 config.n_harmonics)
     X_rest = (np.stack(rest_windows).astype(np.float32) if rest_windows
               else np.zeros((0, X.shape[1], X.shape[2]), np.float32))
     return CalibrationResult(X, y, freqs, tuple(info.ch_names), buf.rate, a["weights"],
                              a["counts_before"], a["counts_after"], a["accuracy"],
-                             np.array(onsets), config.latency_s, X_rest)
+                             np.array(onsets), config.latency_s, X_rest, config.selection,
+                             discarded)
 
 
 class CalibrationMismatch(ValueError):
@@ -247,19 +442,23 @@ class CalibrationMismatch(ValueError):
 
 def run_virtual_session(preset: str, population: Any, seed: int, subject: int,
                         config: CalibrationConfig,
-                        progress: Callable[[int, int], None] | None = None
+                        progress: Callable[[int, int], None] | None = None,
+                        recording: CalibrationRecording | None = None,
                         ) -> tuple[CalibrationResult, np.ndarray]:
     """The calibration session with a virtual subject, in simulated time.
 
     The stimulus is phase-locked to each gaze onset, as the GUI presents it;
-    the subject's eyes reach the cued block during the cue (0.5 s after it)
-    and leave at the end of the gaze.
+    the subject's eyes reach the block during the cue (0.5 s after it) and
+    leave at the end of the gaze.  In free selection the subject chooses the
+    block itself (each block equally often over the session, as far as the
+    trial count allows, in an order of its own) and reports it truthfully.
 
     Parameters
     ----------
     preset : name of a virtual-subject preset (``paper``, ``exo``)
     population : PopulationConfig of the virtual subjects
     seed, subject : which subject of the population
+    recording : where the EEG and markers go (see :func:`run_session`)
 
     Returns
     -------
@@ -275,8 +474,16 @@ def run_virtual_session(preset: str, population: Any, seed: int, subject: int,
     vs = make_subject(p, population, seed, subject)
     stim = StimulusGenerator(p.freqs, p.refresh_hz, phase_locked=True, seed=seed)
     src = VirtualSource(vs, stim, chunk_s=0.1)
+    K = len(p.freqs)
+    # the free chooser's own order: balanced, shuffled apart from the session's schedule
+    choices = list(np.random.default_rng([seed, subject, 17]).permutation(
+        np.resize(np.arange(K), config.n_trials)))
+    chosen: dict[str, int | None] = {"now": None}
 
     def cue(target: int, t: float) -> None:
+        if target == FREE:
+            target = int(choices.pop(0))
+            chosen["now"] = target
         vs.look_at(target if target >= 0 else None, t + 0.5)  # -1: look at no block
 
     def onset(target: int, t: float) -> None:
@@ -286,10 +493,13 @@ def run_virtual_session(preset: str, population: Any, seed: int, subject: int,
         vs.look_at(None, t)
         src.mark(Marker(t, "gaze_end", target))
 
+    def report(trial: int, t: float) -> int | None:
+        return chosen["now"]
+
     freqs = np.array(p.freqs)
     with src:
         result = run_session(src, freqs, config, on_cue=cue, on_onset=onset, on_gaze_end=end,
-                             progress=progress)
+                             on_report=report, progress=progress, recording=recording)
     return result, freqs
 
 
@@ -304,6 +514,7 @@ def save(result: CalibrationResult, path: Path) -> Path:
         counts_after=result.counts_after, onsets=result.onsets,
         latency_s=np.array(result.latency_s), X_rest=result.X_rest,
         accuracy=np.array(json.dumps(result.accuracy)), format=np.array("telegrasp-calibration-1"),
+        selection=np.array(result.selection), discarded=np.array(result.discarded),
     )
     return path
 
@@ -337,7 +548,9 @@ def load(path: Path, ch_names: tuple[str, ...] | None = None, freqs: Any = None,
     return CalibrationResult(d["X"], d["y"].astype(np.int64), f, names, r, d["weights"],
                              d["counts_before"], d["counts_after"],
                              json.loads(str(d["accuracy"])), d["onsets"],
-                             float(d["latency_s"]), d["X_rest"])
+                             float(d["latency_s"]), d["X_rest"],
+                             str(d["selection"]) if "selection" in d.files else "cued",
+                             int(d["discarded"]) if "discarded" in d.files else 0)
 
 
 def plot(result: CalibrationResult, path: Path) -> Path:
@@ -368,8 +581,8 @@ def plot(result: CalibrationResult, path: Path) -> Path:
     ax2.legend(fontsize=8)
     ax2.grid(alpha=0.3)
     rest = f" (+{len(result.X_rest)} rest)" if len(result.X_rest) else ""
-    fig.suptitle(f"Calibration: {len(result.y)} trials{rest}, {len(result.ch_names)} channels, "
-                 f"{result.rate:g} Hz")
+    fig.suptitle(f"Calibration ({result.selection} selection): {len(result.y)} trials{rest}, "
+                 f"{len(result.ch_names)} channels, {result.rate:g} Hz")
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=110)
@@ -377,5 +590,6 @@ def plot(result: CalibrationResult, path: Path) -> Path:
     return path
 
 
-__all__ = ["CalibrationConfig", "CalibrationResult", "CalibrationMismatch", "run_session",
+__all__ = ["CalibrationConfig", "CalibrationResult", "CalibrationMismatch", "CalibrationError",
+           "CalibrationRecording", "FREE", "run_session", "run_virtual_session",
            "schedule", "analyse", "save", "load", "plot", "itr_bpm"]

@@ -7,7 +7,7 @@ import logging
 import sys
 import time
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any, Callable
 
 import numpy as np
 import typer
@@ -181,54 +181,134 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         trials: int = typer.Option(60, "--trials", help="Trials (multiple of the blocks)."),
         rest_trials: int = typer.Option(
             0, "--rest-trials", help="Extra trials looking at no block (for no control)."),
+        selection: str = typer.Option(
+            "cued", "--selection", help="cued: the cue shows the target; free: choose any "
+            "block, then report which (the report is the label)."),
         lsl_name: str | None = typer.Option(None, "--lsl-name", help="LSL stream name."),
         freqs: str = typer.Option("5,6,7,8,9,11", "--freqs",
                                   help="Block frequencies (Hz) for a real source."),
         plot_path: Annotated[Path | None, typer.Option(
             "--plot", help="PNG report (default: beside --out).")] = None,
+        xdf: Annotated[Path | None, typer.Option(
+            "--xdf", help="XDF recording of the session's EEG and markers (default: beside "
+            "--out, numbered if one is there already).")] = None,
+        no_xdf: bool = typer.Option(False, "--no-xdf", help="Do not record the session."),
     ) -> None:
-        """The paper's calibration session: 1 s rest, 2 s cue, 4 s gaze, 1 s feedback."""
+        """The paper's calibration session: 1 s rest, 2 s cue, 4 s gaze, 1 s feedback.
+
+        Writes the per-user file (--out), its PNG report and an XDF recording of
+        the raw EEG and the markers (cue, onset, gaze end, report, feedback),
+        written as the session runs. With --selection free no target is cued:
+        choose any block during the cue, look at it, and type its number when
+        asked (0: I did not keep to one block; the trial is left out).
+        """
         from tqdm import tqdm
 
         from commander import calibration as cal
 
-        cfg = cal.CalibrationConfig(n_trials=trials, seed=seed, rest_trials=rest_trials)
+        if source not in ("virtual", "lsl", "brainflow"):
+            raise typer.BadParameter("--source must be virtual, lsl or brainflow")
+        if selection not in ("cued", "free"):
+            raise typer.BadParameter(f"--selection must be cued or free, got {selection!r}")
+        try:
+            cfg = cal.CalibrationConfig(n_trials=trials, seed=seed, rest_trials=rest_trials,
+                                        selection=selection)
+        except ValueError as exc:
+            raise typer.BadParameter(str(exc)) from None
+        xdf_path = None if no_xdf else _recording_path(xdf, out)
         bar = tqdm(total=trials + rest_trials, desc="calibration", file=sys.stderr)
 
         def prog(done: int, total: int) -> None:
             bar.update(done - bar.n)
 
-        if source == "virtual":
-            from commander.virtual.config import PopulationConfig
+        recording = cal.CalibrationRecording(xdf_path) if xdf_path is not None else None
+        try:
+            if source == "virtual":
+                from commander.virtual.config import PopulationConfig
 
-            t_start = time.perf_counter()
-            res, fr = cal.run_virtual_session(preset, PopulationConfig(), seed, subject, cfg,
-                                              progress=prog)
+                t_start = time.perf_counter()
+                res, fr = cal.run_virtual_session(preset, PopulationConfig(), seed, subject, cfg,
+                                                  progress=prog, recording=recording)
+                bar.close()
+                took = time.perf_counter() - t_start
+                print(f"simulated {trials + rest_trials} trials in {took:.1f} s")
+            else:
+                res, fr = _calibrate_real(cal, cfg, source, freqs, lsl_name, board_id, prog,
+                                          recording)
+                bar.close()
+        except (cal.CalibrationError, RuntimeError, EOFError) as exc:  # SourceError: Runtime
             bar.close()
-            took = time.perf_counter() - t_start
-            print(f"simulated {trials + rest_trials} trials in {took:.1f} s")
-        elif source in ("lsl", "brainflow"):
-            from commander.eeg.config import EEGConfig
-            from commander.eeg.registry import open_source
-
-            fr = np.array([float(f) for f in freqs.split(",")])
-            cfg_src = EEGConfig(source=source, lsl={"name": lsl_name},
-                                brainflow={"board_id": board_id})
-            src = open_source(cfg_src)
-
-            def cue(target: int, t: float) -> None:
-                what = f"block {target + 1} ({fr[target]:g} Hz)" if target >= 0 else "no block"
-                tqdm.write(f"look at {what}", file=sys.stderr)
-
-            def onset(target: int, t: float) -> None:
-                tqdm.write(f"gaze onset at {t:.3f} s on the EEG clock", file=sys.stderr)
-
-            with src:
-                res = cal.run_session(src, fr, cfg, on_cue=cue, on_onset=onset, progress=prog)
-            bar.close()
-        else:
-            raise typer.BadParameter("--source must be virtual, lsl or brainflow")
+            kept = f"; the recording {xdf_path} keeps the session" if recording else ""
+            typer.echo(f"error: {exc}{kept}", err=True)
+            raise typer.Exit(1) from None
+        finally:
+            if recording is not None:
+                recording.close()
         cal.save(res, out)
         png = cal.plot(res, plot_path or out.with_suffix(".png"))
         print(res.report())
-        print(f"saved {out} and {png}")
+        print(f"saved {out} and {png}" + (f"; recorded the session to {xdf_path}"
+                                          if xdf_path is not None else ""))
+
+
+def _recording_path(xdf: Path | None, out: Path) -> Path:
+    """The XDF path: ``xdf`` (refused when it exists), else beside ``out``, numbered."""
+    if xdf is not None:
+        if xdf.exists():
+            raise typer.BadParameter(f"{xdf} exists: recordings are never overwritten; give "
+                                     "another --xdf or --no-xdf")
+        xdf.parent.mkdir(parents=True, exist_ok=True)
+        return xdf
+    out.parent.mkdir(parents=True, exist_ok=True)
+    path, n = out.with_suffix(".xdf"), 1
+    while path.exists():
+        path, n = out.with_name(f"{out.stem}-{n}.xdf"), n + 1
+    return path
+
+
+def _ask_block(n_blocks: int, trial: int) -> int | None:
+    """Ask the operator which block they chose (terminal); None for none."""
+    while True:
+        sys.stderr.write(f"trial {trial + 1}: which block did you look at? "
+                         f"(1-{n_blocks}, 0 = none) ")
+        sys.stderr.flush()
+        line = sys.stdin.readline()
+        if not line:
+            raise EOFError("no report on standard input: the session was stopped")
+        text = line.strip()
+        if text.isdigit() and 0 <= int(text) <= n_blocks:
+            return None if int(text) == 0 else int(text) - 1
+        sys.stderr.write(f"  {text!r} is not a block number 0-{n_blocks}\n")
+
+
+def _calibrate_real(cal: Any, cfg: Any, source: str, freqs: str, lsl_name: str | None,
+                    board_id: int, prog: Callable[[int, int], None],
+                    recording: Any) -> tuple[Any, np.ndarray]:
+    """The session on a real source, in real time, with prompts in the terminal."""
+    from tqdm import tqdm
+
+    from commander.eeg.config import EEGConfig
+    from commander.eeg.registry import open_source
+
+    fr = np.array([float(f) for f in freqs.split(",")])
+    cfg_src = EEGConfig(source=source, lsl={"name": lsl_name},
+                        brainflow={"board_id": board_id})
+    src = open_source(cfg_src)
+
+    def cue(target: int, t: float) -> None:
+        if target == cal.FREE:
+            what = "any block you choose (remember which)"
+        else:
+            what = f"block {target + 1} ({fr[target]:g} Hz)" if target >= 0 else "no block"
+        tqdm.write(f"look at {what}", file=sys.stderr)
+
+    def onset(target: int, t: float) -> None:
+        tqdm.write(f"gaze onset at {t:.3f} s on the EEG clock", file=sys.stderr)
+
+    def report(trial: int, t: float) -> int | None:
+        return _ask_block(len(fr), trial)
+
+    with src:
+        res = cal.run_session(src, fr, cfg, on_cue=cue, on_onset=onset, on_report=report,
+                              progress=prog, recording=recording)
+    return res, fr
