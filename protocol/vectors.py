@@ -21,6 +21,9 @@ def render() -> str:
         "request": "Commander datagrams",
         "reply": "Executor datagrams",
         "server": "What the executor does with a datagram",
+        "auto-body": "Autonomous-mode extension: command bodies (§2.1)",
+        "auto-reply": "Autonomous-mode extension: replies with markers (§4.1)",
+        "auto-server": "Autonomous-mode extension: what the executor does with a datagram",
     }
     for layer, title in titles.items():
         lines += [f"#### {title}", "", "| name | datagram | key | expected |", "|---|---|---|---|"]
