@@ -32,6 +32,33 @@ def _exit_error(msg: str) -> None:
     raise typer.Exit(2)
 
 
+def _display_option(gui: Any, requested: str, fullscreen: bool, screen: int | None,
+                    run: Any) -> dict[str, Any]:
+    """``run_commander``'s display argument for ``--display`` (logged: which and why).
+
+    Headless is run_commander's own software vsync (no argument); a window is
+    handed over as ``display=`` (its window opens on the display thread).
+    """
+    import inspect
+
+    from commander.gui.presenters import choose_display, make_display_presenter
+
+    kind, why = choose_display(requested)
+    log.info("display: %s (%s)", kind, why)
+    if kind == "headless":
+        if fullscreen or screen is not None:
+            raise ValueError("--fullscreen and --screen need the window display")
+        return {}
+    if "display" not in inspect.signature(run).parameters:
+        if requested == "auto":
+            log.warning("display: headless after all: the trial loop takes no display "
+                        "presenter yet (run_commander has no display argument)")
+            return {}
+        raise RuntimeError("the trial loop takes no display presenter yet (run_commander has "
+                           "no display argument): use --display headless")
+    return {"display": make_display_presenter(gui, kind, fullscreen=fullscreen, screen=screen)}
+
+
 def register(app: typer.Typer, bench: typer.Typer) -> None:
     """Add ``commander`` and ``demo`` to ``app``."""
 
@@ -68,6 +95,12 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         width: int | None = typer.Option(None, "--width", help="GUI canvas width, px."),
         height: int | None = typer.Option(None, "--height", help="GUI canvas height, px."),
         max_s: float | None = typer.Option(None, "--max-s", help="Stop after this long, s."),
+        display: str = typer.Option(
+            "auto", "--display", help="window (vsync-locked, for a person), headless (software "
+            "vsync) or auto: a window when DISPLAY/WAYLAND_DISPLAY is set and pygame is there."),
+        fullscreen: bool = typer.Option(False, "--fullscreen", help="Window: cover the screen."),
+        screen: int | None = typer.Option(
+            None, "--screen", min=0, help="Window: which display (0-based)."),
         log_level: str = typer.Option("info", "--log-level", help="debug, info, warning, error."),
     ) -> None:
         """Run the trial loop: gaze window, decision, command, robot motion, repeated.
@@ -121,6 +154,12 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                 _exit_error(str(exc))
                 return
             operator = SimulatedOperator(task, Compositor(cfg.gui).table)
+        shown: dict[str, Any] = {}
+        try:
+            shown = _display_option(cfg.gui, display, fullscreen, screen, run_commander)
+        except (ValueError, RuntimeError) as exc:
+            _exit_error(str(exc))
+            return
 
         async def main() -> Any:
             stop = asyncio.Event()
@@ -130,13 +169,16 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             return await run_commander(
                 cfg, key, loop_config=LoopConfig(gaze_s=cfg.decoder.steps_s[-1]),
                 operator=operator, record_dir=record, stop=stop, max_s=max_s,
-                use_video=not no_video)
+                use_video=not no_video, **shown)
 
         try:
             result = asyncio.run(main())
         except (ValueError, OSError, RuntimeError) as exc:
             _exit_error(str(exc))
             return
+        finally:
+            if "display" in shown:
+                shown["display"].close()
         typer.echo(f"{len(result.trials)} trials, {len(result.commands)} commands, "
                    f"{result.wrong_decisions} wrong decisions")
         for k, v in result.files.items():
