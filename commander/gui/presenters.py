@@ -20,9 +20,11 @@ from __future__ import annotations
 
 import abc
 import importlib
+import importlib.util
 import math
+import os
 import time
-from typing import Any, Callable, ClassVar
+from typing import Any, Callable, ClassVar, Mapping
 
 import numpy as np
 
@@ -207,3 +209,90 @@ class SoftwareVsyncPresenter(Presenter):
         if wait > 0:
             self._sleep(wait)
         return target
+
+
+#: What ``telegrasp commander --display`` accepts.
+DISPLAY_KINDS = ("auto", "window", "headless")
+
+
+def choose_display(requested: str, env: Mapping[str, str] | None = None,
+                   have_pygame: bool | None = None) -> tuple[str, str]:
+    """The display kind to use and why: ``("window" | "headless", reason)``.
+
+    Parameters
+    ----------
+    requested : str
+        ``auto`` (a window where a display and pygame are there, else
+        headless), ``window`` or ``headless``.
+    env : mapping, optional
+        The environment (default ``os.environ``): ``DISPLAY``,
+        ``WAYLAND_DISPLAY``, ``SDL_VIDEODRIVER``.
+    have_pygame : bool, optional
+        Whether pygame is installed (default: looked up, without importing it).
+
+    Raises
+    ------
+    ValueError
+        For an unknown kind, or ``window`` where none can open (the message says why).
+    """
+    env = os.environ if env is None else env
+    if requested not in DISPLAY_KINDS:
+        raise ValueError(f"display must be one of {', '.join(DISPLAY_KINDS)}, got {requested!r}")
+    if requested == "headless":
+        return "headless", "--display headless"
+    if have_pygame is None:
+        have_pygame = importlib.util.find_spec("pygame") is not None
+    screen = next((f"{k}={env[k]}" for k in ("WAYLAND_DISPLAY", "DISPLAY") if env.get(k)), None)
+    driver = env.get("SDL_VIDEODRIVER")
+    if requested == "window":
+        if not have_pygame:
+            raise ValueError("--display window needs pygame: install the 'display' extra "
+                             "(pip install 'telegrasp[display]')")
+        if screen is None and not driver:
+            raise ValueError("--display window: no display (DISPLAY and WAYLAND_DISPLAY are "
+                             "unset; SDL_VIDEODRIVER=dummy runs a window without one)")
+        return "window", f"--display window ({screen or f'SDL_VIDEODRIVER={driver}'})"
+    if screen is None:
+        return "headless", "no display (DISPLAY and WAYLAND_DISPLAY are unset)"
+    if not have_pygame:
+        return "headless", f"{screen} but pygame is not installed (extra 'display')"
+    return "window", f"{screen} and pygame are there"
+
+
+def make_display_presenter(config: Any, kind: str, *, fullscreen: bool = False,
+                           screen: int | None = None,
+                           clock: Callable[[], float] = time.perf_counter) -> Presenter:
+    """The pacing presenter of a commander run: a window for a person, or the software vsync.
+
+    Parameters
+    ----------
+    config : GuiConfig
+        Canvas size and refresh rate.
+    kind : str
+        ``window`` or ``headless`` (see :func:`choose_display`).
+    fullscreen, screen : window only
+        Cover the screen; which display (0-based).
+    clock : callable
+        The flip clock (the commander's EEG clock).
+
+    Returns
+    -------
+    Presenter
+        The window opens at its first frame, on the thread that presents
+        (SDL wants a window used from the thread that made it).
+
+    Raises
+    ------
+    ValueError
+        For an unknown kind, or window options given for a headless display.
+    PresenterUnavailable
+        For a window without pygame.
+    """
+    if kind == "headless":
+        if fullscreen or screen is not None:
+            raise ValueError("--fullscreen and --screen need the window display")
+        return SoftwareVsyncPresenter(config.refresh_hz, clock=clock)
+    if kind == "window":
+        return create_presenter("window", config, fullscreen=fullscreen, clock=clock,
+                                screen=screen, open_now=False)
+    raise ValueError(f"display must be window or headless, got {kind!r}")

@@ -11,6 +11,11 @@ counted.  Where the driver offers no vsync (SDL's ``dummy`` driver in tests and
 CI, some remote desktops) the presenter says so in the log and paces the
 frames itself by sleeping until each target time; flip times are then those
 targets, not the display's.
+
+Threads: SDL wants a window and its renderer used from the thread that made
+them.  The commander presents from its display thread, so it constructs the
+presenter with ``open_now=False``: the window opens at the first frame, on
+the thread that presents (:func:`~commander.gui.presenters.make_display_presenter`).
 """
 
 from __future__ import annotations
@@ -47,6 +52,16 @@ class WindowPresenter(Presenter):
         Cover the whole screen (set the desktop to ``refresh_hz`` first).
     clock, sleep : callable
         Monotonic clock and sleep.
+    screen : int, optional
+        Which display (0-based) the window goes on; default SDL's choice.
+    open_now : bool
+        Open the window now (True), or at the first :meth:`present`, on the
+        thread that presents (False).
+
+    Raises
+    ------
+    ValueError
+        For a ``screen`` the system does not have (when the window opens).
     """
 
     name = "window"
@@ -54,26 +69,50 @@ class WindowPresenter(Presenter):
 
     def __init__(self, config: GuiConfig, fullscreen: bool = False,
                  clock: Callable[[], float] = time.perf_counter,
-                 sleep: Callable[[float], None] = time.sleep) -> None:
+                 sleep: Callable[[float], None] = time.sleep,
+                 screen: int | None = None, open_now: bool = True) -> None:
+        if screen is not None and screen < 0:
+            raise ValueError(f"screen must be >= 0, got {screen}")
         self.size = (config.width, config.height)
         self.period = 1.0 / config.refresh_hz
+        self.fullscreen = fullscreen
+        self.display_index = screen
         self._clock, self._sleep = clock, sleep
+        self.screen: pygame.Surface | None = None
+        self.vsync = False
+        self._last: float | None = None
+        self._dropped = 0
+        self._closed = False
+        if open_now:
+            self.open()
+
+    def open(self) -> None:
+        """Open the window (once; :meth:`present` calls it when needed)."""
+        if self.screen is not None:
+            return
         pygame.display.init()
-        flags = pygame.SCALED | (pygame.FULLSCREEN if fullscreen else 0)
+        n = pygame.display.get_num_displays()
+        if self.display_index is not None and self.display_index >= n:
+            pygame.display.quit()
+            raise ValueError(f"screen {self.display_index} does not exist: this system has "
+                             f"{n} display(s), 0..{n - 1}")
+        flags = pygame.SCALED | (pygame.FULLSCREEN if self.fullscreen else 0)
+        where = {} if self.display_index is None else {"display": self.display_index}
         try:
-            self.screen = pygame.display.set_mode(self.size, flags, vsync=1)
+            self.screen = pygame.display.set_mode(self.size, flags, vsync=1, **where)
             self.vsync = pygame.display.get_driver() != "dummy"
         except pygame.error as exc:
             log.warning("no vsync on this display (%s): frames are paced in software", exc)
-            self.screen = pygame.display.set_mode(self.size, flags)
+            self.screen = pygame.display.set_mode(self.size, flags, **where)
             self.vsync = False
         if not self.vsync:
             log.warning("display driver %r has no vsync: flip times are software-paced targets",
                         pygame.display.get_driver())
+        else:
+            log.info("window %dx%d on display %s, vsync on (driver %r)", *self.size,
+                     "default" if self.display_index is None else self.display_index,
+                     pygame.display.get_driver())
         pygame.display.set_caption("telegrasp")
-        self._last: float | None = None
-        self._dropped = 0
-        self._closed = False
 
     @property
     def dropped_frames(self) -> int:
@@ -91,6 +130,9 @@ class WindowPresenter(Presenter):
     def present(self, frame: np.ndarray, t_flip: float, index: int) -> float:
         if frame.shape != (self.size[1], self.size[0], 3):
             raise ValueError(f"frame must be {self.size[1]}x{self.size[0]}x3, got {frame.shape}")
+        if self.screen is None:
+            self.open()
+        assert self.screen is not None
         surface = pygame.image.frombuffer(np.ascontiguousarray(frame).data, self.size, "RGB")
         self.screen.blit(surface, (0, 0))
         if not self.vsync:
@@ -117,8 +159,12 @@ class WindowPresenter(Presenter):
 
     def screen_pixels(self) -> np.ndarray:
         """What the window shows now, ``(H, W, 3)`` uint8 RGB (for tests)."""
+        if self.screen is None:
+            raise ValueError("the window is not open yet")
         return np.transpose(pygame.surfarray.array3d(self.screen), (1, 0, 2)).copy()
 
     def close(self) -> None:
-        """Close the window."""
-        pygame.display.quit()
+        """Close the window (idempotent)."""
+        if self.screen is not None:
+            self.screen = None
+            pygame.display.quit()
