@@ -1,0 +1,156 @@
+"""The commander's display: choosing window or headless, and the window in a GUI run.
+
+The window runs under SDL's dummy driver (no screen, software pacing), in the
+commander's display thread, for about a second of real time.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from commander.gui.config import GuiConfig
+from commander.gui.presenters import (
+    SoftwareVsyncPresenter,
+    choose_display,
+    make_display_presenter,
+)
+
+
+@pytest.mark.parametrize(("requested", "env", "pygame", "kind", "why"), [
+    ("auto", {"DISPLAY": ":0"}, True, "window", "DISPLAY=:0 and pygame"),
+    ("auto", {"WAYLAND_DISPLAY": "wayland-0"}, True, "window", "WAYLAND_DISPLAY=wayland-0"),
+    ("auto", {}, True, "headless", "no display"),
+    ("auto", {"DISPLAY": ":0"}, False, "headless", "pygame is not installed"),
+    ("headless", {"DISPLAY": ":0"}, True, "headless", "--display headless"),
+    ("window", {"DISPLAY": ":1"}, True, "window", "DISPLAY=:1"),
+    ("window", {"SDL_VIDEODRIVER": "dummy"}, True, "window", "SDL_VIDEODRIVER=dummy"),
+])
+def test_choose_display(requested: str, env: dict, pygame: bool, kind: str, why: str) -> None:
+    got, reason = choose_display(requested, env, have_pygame=pygame)
+    assert got == kind and why in reason
+
+
+def test_choose_display_refuses_what_cannot_work() -> None:
+    with pytest.raises(ValueError, match="one of auto, window, headless"):
+        choose_display("vr", {})
+    with pytest.raises(ValueError, match="no display"):
+        choose_display("window", {}, have_pygame=True)
+    with pytest.raises(ValueError, match="'display' extra"):
+        choose_display("window", {"DISPLAY": ":0"}, have_pygame=False)
+    with pytest.raises(ValueError, match="need the window"):
+        make_display_presenter(GuiConfig(), "headless", fullscreen=True)
+    with pytest.raises(ValueError, match="window or headless"):
+        make_display_presenter(GuiConfig(), "auto")
+
+
+def test_headless_is_the_software_vsync() -> None:
+    p = make_display_presenter(GuiConfig(refresh_hz=60.0), "headless")
+    assert isinstance(p, SoftwareVsyncPresenter) and p.period == pytest.approx(1 / 60)
+
+
+@pytest.fixture
+def dummy_video(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
+    pytest.importorskip("pygame")
+
+
+@pytest.mark.filterwarnings("ignore:no fast renderer")
+def test_the_window_runs_a_gui_run_in_the_display_thread(dummy_video: None, tmp_path: Path,
+                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    from commander.fsm import initial_state
+    from commander.gui.compositor import Compositor, TrialPhase, TrialView
+    from commander.gui.framelog import FrameLogWriter, read_framelog
+    from commander.gui.runner import GuiRunner, Scene, framelog_meta
+    from commander.gui.thread import GuiThread
+    from commander.gui.window import WindowPresenter
+
+    opened_on: list[str] = []
+    real_open = WindowPresenter.open
+
+    def open_(self: WindowPresenter) -> None:
+        opened_on.append(threading.current_thread().name)
+        real_open(self)
+
+    monkeypatch.setattr(WindowPresenter, "open", open_)
+    cfg = GuiConfig(width=320, height=180, refresh_hz=64.0)
+    window = make_display_presenter(cfg, "window")
+    assert isinstance(window, WindowPresenter) and window.screen is None  # not open yet
+    comp = Compositor(cfg)
+    log_path = tmp_path / "gui.framelog.csv"
+    logw = FrameLogWriter(log_path, framelog_meta(comp, "window"))
+    runner = GuiRunner(comp, [window], logw, t0=time.perf_counter() + 0.05)
+    gui = GuiThread(runner, Scene(initial_state(), TrialView(), "starting"))
+    onsets: list[float] = []
+
+    def onset(t: float) -> Scene:
+        onsets.append(t)
+        return Scene(initial_state(), TrialView(t, TrialPhase.ONSET), None)
+
+    try:
+        gui.start()
+        time.sleep(0.3)
+        gui.set_scene(onset)  # a trial starts: the flicker phase restarts at its first flip
+        time.sleep(1.2)
+    finally:
+        gui.close()
+        logw.close()
+    try:
+        assert opened_on == ["gui-display"]  # SDL's window lives on the thread that flips
+        shown = window.screen_pixels()
+        assert shown.shape == (180, 320, 3) and shown.any()
+    finally:
+        window.close()
+    log = read_framelog(log_path)
+    assert log.meta.presenter == "window" and log.meta.refresh_hz == 64.0
+    assert len(log) >= 0.5 * 1.5 * 64  # wide margin for a loaded machine
+    steps = np.diff(log.t_flip)
+    frames = np.diff(log.frame)
+    # flips on the 64 Hz grid: each step is a whole number of periods, mostly one
+    np.testing.assert_allclose(steps, frames / 64.0, atol=1e-6)
+    assert np.median(steps) == pytest.approx(1 / 64, rel=0.05)
+    assert frames.sum() - len(frames) == window.dropped_frames
+    # the onset is a presented frame's flip, and the log's trial onset from then on
+    assert len(onsets) == 1 and np.min(np.abs(log.t_flip - onsets[0])) < 1e-6  # log: ns
+    after = log.t_flip >= onsets[0] - 1e-6
+    assert after.sum() > 32
+    np.testing.assert_allclose(log.t_onset[after], onsets[0], atol=1e-6)
+
+
+@pytest.mark.filterwarnings("ignore:no fast renderer")
+def test_a_screen_that_does_not_exist_is_refused(dummy_video: None) -> None:
+    from commander.gui.window import WindowPresenter
+
+    win = make_display_presenter(GuiConfig(width=320, height=180), "window", screen=7)
+    assert isinstance(win, WindowPresenter)
+    with pytest.raises(ValueError, match="screen 7 does not exist"):
+        win.present(np.zeros((180, 320, 3), np.uint8), time.perf_counter(), 0)
+    win.close()
+
+
+def test_the_commander_cli_hands_the_window_over_only_where_it_can(
+        dummy_video: None, caplog: pytest.LogCaptureFixture) -> None:
+    import logging
+
+    from commander.cli import _display_option
+    from commander.gui.window import WindowPresenter
+
+    def with_hook(display=None) -> None: ...  # noqa: ANN001
+
+    def without_hook() -> None: ...
+
+    cfg = GuiConfig(width=320, height=180)
+    with caplog.at_level(logging.INFO, logger="commander.cli"):
+        got = _display_option(cfg, "window", False, None, with_hook)
+    assert isinstance(got["display"], WindowPresenter) and got["display"].screen is None
+    got["display"].close()
+    assert "display: window (--display window (SDL_VIDEODRIVER=dummy))" in caplog.text
+    assert _display_option(cfg, "headless", False, None, with_hook) == {}
+    with pytest.raises(RuntimeError, match="no display argument"):
+        _display_option(cfg, "window", False, None, without_hook)
+    with pytest.raises(ValueError, match="need the window"):
+        _display_option(cfg, "headless", False, 1, with_hook)
