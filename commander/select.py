@@ -257,8 +257,14 @@ def _reslot(slots: tuple[int | None, ...], ids: list[int]) -> tuple[int | None, 
     return tuple(out)
 
 
+def shows_boxes(state: SelectState) -> bool:
+    """The screen is about boxes (choosing one, or placing in one), not objects."""
+    return state.screen in (S.BOXES, S.PLACING) or (
+        state.screen is S.STOPPING and isinstance(state.awaiting, AutoPlace))
+
+
 def _slots(state: SelectState) -> tuple[int | None, ...]:
-    return state.box_slots if state.screen in (S.BOXES, S.PLACING) else state.object_slots
+    return state.box_slots if shows_boxes(state) else state.object_slots
 
 
 def _paged(slots: tuple[int | None, ...]) -> bool:
@@ -279,8 +285,13 @@ def page_slots(slots: tuple[int | None, ...], page: int) -> tuple[int | None, ..
     return slots[page * PAGE_SIZE:(page + 1) * PAGE_SIZE]
 
 
+def page_slots_of(state: SelectState) -> tuple[int | None, ...]:
+    """All the slots of the screen's kind (objects, or boxes while choosing or placing one)."""
+    return _slots(state)
+
+
 def _markers(state: SelectState) -> dict[int, Marker]:
-    ms = state.boxes if state.screen in (S.BOXES, S.PLACING) else state.objects
+    ms = state.boxes if shows_boxes(state) else state.objects
     return {m.id: m for m in ms or ()}
 
 

@@ -12,7 +12,11 @@ Layers, bottom to top:
    multiplied by ``video_alpha`` over the stimulus window's black background —
    the paper's two windows superimposed by transparency (Kim et al. §2.2);
 2. the substep's symbols (opaque, outlined), the dotted rings of unassigned
-   blocks and the block numbers;
+   blocks and the block numbers; in the selection mode (:mod:`commander.select`)
+   the screen's symbols and a mark beside every candidate in the video: the
+   badge (colour and number) of the block that selects it, placed at the
+   marker's ``(u, v)`` mapped through the video's scaling
+   (:meth:`Compositor._marker_geometry`);
 3. the green ring around the decided block, the lower-right indicator (the
    substep's colour and caption, the trial phase), any notice;
 4. six opaque discs whose value comes from the flip time alone (DESIGN §4):
@@ -37,6 +41,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
+from commander import select
 from commander.fsm import FsmState, PreShape, Substep, assignments, block_table
 from commander.gui.config import GuiConfig
 from commander.gui.layout import CanvasLayout, luminance_to_value, resolve_layout
@@ -48,9 +53,25 @@ from commander.gui.symbols import (
     ORANGE,
     RED,
     RGB,
+    SELECT_INDICATOR,
     Layer,
+    select_symbol_layer,
     symbol_layer,
 )
+
+#: What the GUI draws: the substep FSM's state or the selection mode's.
+ModeState = FsmState | select.SelectState
+
+#: The executor's video frame size that marker pixel positions refer to when no
+#: frame has been shown yet (PROTOCOL.md §4.1).
+NOMINAL_VIDEO_SIZE = (640, 480)
+
+
+def state_label(state: ModeState) -> str:
+    """The substep's or selection screen's name (frame logs, markers)."""
+    if isinstance(state, select.SelectState):
+        return f"select_{state.screen.value}"
+    return state.substep.value
 
 
 class TrialPhase(enum.Enum):
@@ -160,6 +181,8 @@ class Compositor:
         self._static: dict[object, tuple[np.ndarray, np.ndarray, tuple[slice, ...], int]] = {}
         self._serial = 0
         self._video_rect: tuple[int, int, int, int] | None = None
+        self._video_size: tuple[int, int] | None = None
+        self._select_symbols: dict[object, Layer] = {}
         self._bg_key: object = None
         self._bg: np.ndarray | None = None
 
@@ -176,6 +199,35 @@ class Compositor:
         layer = self._symbols.get(substep)
         if layer is None:
             layer = self._symbols[substep] = symbol_layer(substep, self.layout, self.table)
+        return layer
+
+    def _marker_geometry(self) -> tuple[tuple[int, int], tuple[int, int, int, int]]:
+        """(frame size, canvas rect) that marker pixel positions map through.
+
+        The shown video's; before the first frame, the nominal 640 x 480 frame
+        fitted as the configured ``video_fit`` would."""
+        if self._video_size is not None and self._video_rect is not None:
+            return self._video_size, self._video_rect
+        fw, fh = NOMINAL_VIDEO_SIZE
+        w, h = self.layout.width, self.layout.height
+        if self.config.video_fit == "stretch":
+            return (fw, fh), (0, 0, w, h)
+        sc = min(w / fw, h / fh)
+        tw, th = max(1, int(round(fw * sc))), max(1, int(round(fh * sc)))
+        return (fw, fh), ((w - tw) // 2, (h - th) // 2, tw, th)
+
+    def select_symbols(self, state: select.SelectState) -> Layer:
+        """The symbol layer of a selection screen, with the marks beside the objects
+        (built when the screen, page, markers or video geometry change)."""
+        size, rect = self._marker_geometry()
+        key = (state.screen, state.page, state.objects, state.boxes, state.object_slots,
+               state.box_slots, state.awaiting, size, rect)
+        layer = self._select_symbols.get(key)
+        if layer is None:
+            if len(self._select_symbols) >= 8:
+                self._select_symbols.pop(next(iter(self._select_symbols)))
+            layer = self._select_symbols[key] = select_symbol_layer(
+                state, self.layout, size, rect)
         return layer
 
     def _video(self, frame: np.ndarray | None) -> np.ndarray:
@@ -197,6 +249,7 @@ class Compositor:
             canvas[:] = 24
             put_text(canvas, "no video", (w / 2, h / 2), 0.05 * h, (150, 150, 150))
             self._video_rect = None
+            self._video_size = None
         else:
             rgb = as_rgb(frame)
             # Scale the opacity at the source size: it is the cheaper one.
@@ -210,6 +263,7 @@ class Compositor:
                 tw, th = max(1, int(round(fw * s))), max(1, int(round(fh * s)))
             x0, y0 = (w - tw) // 2, (h - th) // 2
             rect = (x0, y0, tw, th)
+            self._video_size = (fw, fh)
             if rect != self._video_rect:  # new geometry: clear the bars once
                 canvas[:] = 0
                 self._video_rect = rect
@@ -218,7 +272,7 @@ class Compositor:
         self._video_key, self._video_ref = key, frame
         return canvas
 
-    def static_layer(self, state: FsmState, trial: TrialView,
+    def static_layer(self, state: ModeState, trial: TrialView,
                      status: str | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Symbols plus overlays (ring, indicator, notices) as ``(rgb, mask)``.
 
@@ -229,13 +283,19 @@ class Compositor:
         rgb, mask, _, _ = self._static_entry(state, trial, status)
         return rgb, mask
 
-    def _static_entry(self, state: FsmState, trial: TrialView, status: str | None
+    def _static_entry(self, state: ModeState, trial: TrialView, status: str | None
                       ) -> tuple[np.ndarray, np.ndarray, tuple[slice, ...], int]:
-        key = (state.substep, state.posture, state.notice, trial.phase, trial.decided, status)
+        if isinstance(state, select.SelectState):
+            geometry = self._marker_geometry()
+            key: object = ("select", state, trial.phase, trial.decided, status, geometry)
+        else:
+            key = (state.substep, state.posture, state.notice, trial.phase, trial.decided,
+                   status)
         hit = self._static.get(key)
         if hit is not None:
             return hit
-        sym = self.symbols(state.substep)
+        sym = self.select_symbols(state) if isinstance(state, select.SelectState) \
+            else self.symbols(state.substep)
         rgb, mask = sym.rgb.copy(), sym.mask.copy()
         self._draw_overlay(rgb, state, trial, status, lambda c: c)
         self._draw_overlay(mask, state, trial, status, lambda c: (255, 255, 255))
@@ -248,7 +308,7 @@ class Compositor:
         entry = self._static[key] = (rgb, mask, bands, self._serial)
         return entry
 
-    def background(self, video_frame: np.ndarray | None, state: FsmState, trial: TrialView,
+    def background(self, video_frame: np.ndarray | None, state: ModeState, trial: TrialView,
                    status: str | None = None) -> np.ndarray:
         """Everything but the discs (cached; do not modify the returned array)."""
         video = self._video(video_frame)
@@ -265,15 +325,20 @@ class Compositor:
         self._bg_key = key
         return bg
 
-    def _draw_overlay(self, img: np.ndarray, state: FsmState, trial: TrialView,
+    def _draw_overlay(self, img: np.ndarray, state: ModeState, trial: TrialView,
                       status: str | None, ink: Callable[[RGB], RGB]) -> None:
         # Drawn twice: into the layer's image with ``ink`` = identity, and into
         # its mask with every colour mapped to 255.
         lay = self.layout
         u = lay.symbol_size
         # The chosen posture, marked while postures are on show.
-        for b, action in zip(lay.blocks, assignments(state.substep, self.table), strict=True):
-            if isinstance(action, PreShape) and action.posture is state.posture:
+        if isinstance(state, FsmState):
+            shown = assignments(state.substep, self.table)
+        else:
+            shown = ()
+        for b, action in zip(lay.blocks, shown, strict=False):
+            if isinstance(action, PreShape) and isinstance(state, FsmState) and \
+                    action.posture is state.posture:
                 cx, cy = b.symbol_centre
                 cv2.rectangle(img, (int(cx - 0.62 * u), int(cy - 0.62 * u)),
                               (int(cx + 0.62 * u), int(cy + 0.62 * u)), ink(ORANGE),
@@ -285,7 +350,10 @@ class Compositor:
             cv2.circle(img, (b.cx, b.cy), ring, ink(GREEN), max(2, int(round(10 * lay.scale))),
                        cv2.LINE_AA)
         # The indicator: substep colour and caption, trial phase.
-        colour, caption, text_ink = INDICATOR[state.substep]
+        if isinstance(state, select.SelectState):
+            colour, caption, text_ink = SELECT_INDICATOR[state.screen]
+        else:
+            colour, caption, text_ink = INDICATOR[state.substep]
         x, y, w, h = lay.indicator
         cv2.rectangle(img, (x, y), (x + w, y + h), ink(colour), -1)
         cv2.rectangle(img, (x, y), (x + w, y + h), ink(BLACK), max(1, int(3 * lay.scale)))
@@ -296,7 +364,8 @@ class Compositor:
             put_text(img, text, (x + w / 2, y + 0.68 * h), 0.32 * h, ink(text_ink), ink,
                      outline=False)
         # Notices (refusals, failures) and link status, lower left.
-        lines = [s for s in (status, state.notice) if s]
+        mode_status = select.status(state) if isinstance(state, select.SelectState) else None
+        lines = [s for s in (status, mode_status, state.notice) if s]
         for k, s in enumerate(lines):
             put_text(img, s, None, 0.028 * lay.height, ink(RED), ink,
                      left=(int(0.02 * lay.width), int(lay.height * (0.96 - 0.045 * k))))
@@ -307,7 +376,7 @@ class Compositor:
         """The six blocks' luminance at ``t_flip``, shape ``(n_blocks,)`` in [0, 1]."""
         return block_luminance(self.layout, t_flip, onset)
 
-    def compose(self, t_flip: float, video_frame: np.ndarray | None, state: FsmState,
+    def compose(self, t_flip: float, video_frame: np.ndarray | None, state: ModeState,
                 trial: TrialView, status: str | None = None) -> np.ndarray:
         """The frame shown at flip time ``t_flip``.
 
@@ -318,8 +387,10 @@ class Compositor:
         video_frame : np.ndarray or None
             The newest decoded video frame ``(h, w, 3)`` uint8 RGB, any size;
             ``None`` before the first one.  Must not be modified afterwards.
-        state : FsmState
-            The substep FSM's state (substep, posture, notice).
+        state : FsmState or SelectState
+            The substep FSM's state (substep, posture, notice), or the selection
+            mode's (screen, markers, page, notice: its symbols and the marks
+            beside the objects in the video).
         trial : TrialView
             Trial onset, phase and decided block.
         status : str, optional

@@ -33,9 +33,11 @@ from commander import fsm
 from commander.fsm import BlockDecided, CommandDone, FsmState, NoControl, Substep
 from commander.gui.compositor import (
     Compositor,
+    ModeState,
     TrialPhase,
     TrialView,
     VideoFrameError,
+    state_label,
     trial_phase,
 )
 from commander.gui.framelog import FrameLogMeta, FrameLogWriter
@@ -48,9 +50,13 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True, slots=True)
 class Scene:
-    """What the GUI shows at one moment (everything but the video)."""
+    """What the GUI shows at one moment (everything but the video).
 
-    state: FsmState
+    ``state`` is the substep FSM's state or the selection mode's
+    (:class:`commander.select.SelectState`).
+    """
+
+    state: ModeState
     trial: TrialView
     status: str | None = None
 
@@ -222,7 +228,7 @@ class GuiRunner:
             p.present(frame, t_flip, k)
         lum = measure_luminance(frame, self.compositor.layout, self.compositor.config.display_gamma)
         if self.framelog is not None:
-            self.framelog.append(k, t_flip, scene.trial.onset, scene.state.substep.value, lum)
+            self.framelog.append(k, t_flip, scene.trial.onset, state_label(scene.state), lum)
         self._k = k + 1
         self._planned = None
         # With a pacing presenter follow the real display; without, stay on the grid.

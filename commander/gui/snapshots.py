@@ -18,11 +18,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from commander import fsm
+from commander import fsm, select
 from commander.fsm import FsmState, Substep
 from commander.gui.compositor import Compositor, TrialPhase, TrialView
 from commander.gui.config import GuiConfig
 from commander.gui.sources import TestPattern
+from protocol.commands import Stop
 
 SNAPSHOT_T_FLIP = 0.3
 
@@ -64,3 +65,105 @@ def write_snapshots(out_dir: Path, width: int, height: int) -> list[Path]:
             raise OSError(f"cannot write {path}")
         paths.append(path)
     return paths
+
+
+# --------------------------------------------------------------------------
+# Selection mode (commander/select.py).
+#
+# Regenerate with::
+#
+#     python -m commander.gui.snapshots --select tests/golden 480 270
+#     python -m commander.gui.snapshots --select docs/img 960 540
+
+#: Objects on the snapshot's table: id, pixel position in the 640x480 frame, table
+#: position (mm), colour and size of the drawn object.
+_SNAP_OBJECTS: tuple[tuple[int, int, int, int, int, tuple[int, int, int], int], ...] = (
+    (1, 250, 175, -50, -50, (215, 50, 50), 18),
+    (2, 395, 165, -50, 50, (50, 180, 80), 14),
+    (3, 255, 310, 50, -50, (230, 150, 30), 16),
+    (4, 385, 305, 50, 50, (200, 30, 30), 15),
+    (5, 110, 330, 100, -150, (60, 120, 220), 13),
+    (6, 520, 330, 100, 150, (230, 230, 60), 12),
+    (7, 190, 430, 200, -100, (180, 90, 200), 14),
+)
+_SNAP_BOXES: tuple[tuple[int, int, int, int, int, tuple[int, int, int]], ...] = (
+    (1, 540, 180, -100, 200, (215, 190, 75)),
+    (2, 470, 410, 200, 200, (75, 150, 215)),
+    (3, 90, 200, -100, -200, (100, 200, 100)),
+)
+
+
+def select_scene_frame() -> np.ndarray:
+    """A still of a table with the snapshot's objects and boxes, ``(480, 640, 3)`` RGB."""
+    img = np.zeros((480, 640, 3), np.uint8)
+    img[:] = (60, 60, 70)
+    cv2.fillPoly(img, [np.array([[40, 90], [600, 90], [640, 480], [0, 480]], np.int32)],
+                 (150, 120, 90))
+    for _, u, v, _, _, colour in _SNAP_BOXES:
+        cv2.rectangle(img, (u - 45, v - 35), (u + 45, v + 35), colour, 6)
+    for _, u, v, _, _, colour, r in _SNAP_OBJECTS:
+        cv2.circle(img, (u, v), r, colour, -1, cv2.LINE_AA)
+        cv2.circle(img, (u - r // 3, v - r // 3), max(2, r // 4), (240, 240, 240), -1)
+    return img
+
+
+def select_snapshot_state(screen: str) -> tuple[select.SelectState, TrialView]:
+    """The selection state and trial drawn for the snapshot of ``screen``
+    (``objects``: seven candidates over five blocks and "next page";
+    ``grasping``: object 2's grasp running, the stop block; ``boxes``: object 2
+    held, three boxes)."""
+    from protocol.state import Marker, RobotState
+
+    objs = tuple(Marker(i, u, v, x, y) for i, u, v, x, y, _, _ in _SNAP_OBJECTS)
+    boxes = tuple(Marker(i, u, v, x, y) for i, u, v, x, y, _ in _SNAP_BOXES)
+    s = select.observe(select.initial_state(), RobotState(objects=objs, boxes=boxes)).state
+    if screen == "objects":
+        return s, TrialView(0.0, TrialPhase.RESULT, 2)
+    s = select.decide(s, fsm.BlockDecided(2)).state
+    if screen == "grasping":
+        return s, TrialView(0.0, TrialPhase.GAZE)
+    if screen != "boxes":
+        raise ValueError(f"no selection snapshot {screen!r} (objects, grasping, boxes)")
+    held = select.observe(s, RobotState(objects=objs[:1] + objs[2:], boxes=boxes,
+                                        holding=True)).state
+    s = select.on_reply(held, fsm.CommandDone(s.awaiting or Stop(), ok=True)).state
+    return s, TrialView(0.0, TrialPhase.RESULT, 2)
+
+
+SELECT_SCREENS: tuple[str, ...] = ("objects", "grasping", "boxes")
+
+
+def render_select_snapshot(screen: str, width: int, height: int) -> np.ndarray:
+    """The snapshot of selection screen ``screen``, ``(height, width, 3)`` uint8 RGB."""
+    comp = Compositor(GuiConfig(width=width, height=height))
+    state, trial = select_snapshot_state(screen)
+    return comp.compose(SNAPSHOT_T_FLIP, select_scene_frame(), state, trial)
+
+
+def select_snapshot_path(out_dir: Path, screen: str) -> Path:
+    """``out_dir/select_<screen>.png``."""
+    return Path(out_dir) / f"select_{screen}.png"
+
+
+def write_select_snapshots(out_dir: Path, width: int, height: int) -> list[Path]:
+    """Write one PNG per selection screen into ``out_dir``; returns the paths."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for screen in SELECT_SCREENS:
+        img = render_select_snapshot(screen, width, height)
+        path = select_snapshot_path(out_dir, screen)
+        if not cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR),
+                           [cv2.IMWRITE_PNG_COMPRESSION, 9]):
+            raise OSError(f"cannot write {path}")
+        paths.append(path)
+    return paths
+
+
+if __name__ == "__main__":
+    import sys
+
+    if len(sys.argv) != 5 or sys.argv[1] != "--select":
+        raise SystemExit("usage: python -m commander.gui.snapshots --select OUT_DIR WIDTH HEIGHT")
+    for written in write_select_snapshots(Path(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])):
+        print(written)

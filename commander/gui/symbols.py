@@ -7,7 +7,9 @@ symbols over the video with one masked copy.
 
 Which symbol a block gets is decided by the type of its action in
 :data:`commander.fsm.BLOCK_TABLE` (table :data:`_DRAWERS`); nothing here knows
-the substeps' assignments.
+the substeps' assignments.  The selection mode's symbols (candidate badges,
+"next page", "stop") and the marks beside the objects in the video come from
+:func:`commander.select.assignments` the same way (:func:`select_symbol_layer`).
 """
 
 from __future__ import annotations
@@ -17,10 +19,10 @@ from typing import Callable, Final
 import cv2
 import numpy as np
 
-from commander import fsm
+from commander import fsm, select
 from commander.fsm import Substep
 from commander.gui.layout import BlockGeometry, CanvasLayout
-from protocol.commands import Axis, Posture, Translate
+from protocol.commands import AutoGrasp, AutoPlace, Axis, Posture, Translate
 
 RGB = tuple[int, int, int]
 
@@ -348,4 +350,162 @@ def symbol_layer(substep: Substep, layout: CanvasLayout,
         layer.text(str(b.number), (b.cx - off, b.cy - off), 0.2 * layout.symbol_size, GREY)
     if any(isinstance(a, fsm.GraspAt) for a in actions):
         draw_force_arrow(layer, layout)
+    return layer
+
+
+# --------------------------------------------------------------------------
+# Selection mode (commander/select.py): candidate badges, next page, stop, and the
+# selection marks drawn beside the objects in the video.
+
+#: Each block's mark colour: the badge beside the block and the mark beside the
+#: object in the video share it (and the block's number), so the two are found
+#: together.  No green (the decided-block ring) and no grey (empty slots).
+MARK_COLOURS: Final[dict[int, RGB]] = {
+    1: (0, 200, 255),
+    2: (235, 70, 235),
+    3: (255, 220, 0),
+    4: (255, 130, 20),
+    5: (140, 120, 255),
+    6: (255, 110, 150),
+}
+
+#: Indicator background colour, caption, and caption colour per selection screen.
+SELECT_INDICATOR: Final[dict[select.Screen, tuple[RGB, str, RGB]]] = {
+    select.Screen.OBJECTS: ((255, 255, 255), "object", BLACK),
+    select.Screen.GRASPING: ((35, 75, 215), "grasping", WHITE),
+    select.Screen.BOXES: ((250, 220, 40), "box", BLACK),
+    select.Screen.PLACING: ((250, 240, 170), "placing", BLACK),
+    select.Screen.STOPPING: ((215, 35, 35), "stopping", WHITE),
+}
+
+
+def draw_badge(layer: Layer, centre: tuple[float, float], radius: float, number: int,
+               color: RGB) -> None:
+    """A filled disc in ``color`` with ``number`` on it: a block's selection mark."""
+    layer.circle(centre, radius, color, -1)
+    layer.text(str(number), centre, 1.1 * radius, BLACK, outline=False)
+
+
+def draw_pick_object(layer: Layer, b: BlockGeometry, size: int,
+                     action: select.PickObject) -> None:
+    """The block's badge over "object <id>": look here to grasp the object marked so."""
+    cx, cy, u = _slot(b, size)
+    draw_badge(layer, (cx, cy - 0.2 * u), 0.42 * u, b.number, MARK_COLOURS[b.number])
+    layer.text(f"object {action.marker.id}", (cx, cy + 0.62 * u), 0.36 * u, WHITE)
+
+
+def draw_pick_box(layer: Layer, b: BlockGeometry, size: int, action: select.PickBox) -> None:
+    """An open box in the block's colour with the badge in it, over "box <id>"."""
+    cx, cy, u = _slot(b, size)
+    colour = MARK_COLOURS[b.number]
+    layer.polygon([(cx - 0.7 * u, cy - 0.55 * u), (cx - 0.7 * u, cy + 0.25 * u),
+                   (cx + 0.7 * u, cy + 0.25 * u), (cx + 0.7 * u, cy - 0.55 * u)],
+                  colour, filled=False, thickness=layer.th(7))
+    draw_badge(layer, (cx, cy - 0.2 * u), 0.3 * u, b.number, colour)
+    layer.text(f"box {action.marker.id}", (cx, cy + 0.7 * u), 0.36 * u, WHITE)
+
+
+def draw_next_page(layer: Layer, b: BlockGeometry, size: int, action: select.NextPage,
+                   page: tuple[int, int] = (1, 1)) -> None:
+    """``>>`` over "page k/n": show the other candidates."""
+    cx, cy, u = _slot(b, size)
+    w = 0.35 * u
+    for k in (-1, 1):
+        x = cx + k * 0.3 * u
+        layer.polygon([(x - w / 2, cy - 0.75 * u), (x + w / 2, cy - 0.4 * u),
+                       (x - w / 2, cy - 0.05 * u)], WHITE, filled=False, thickness=layer.th(8))
+    layer.text("Next", (cx, cy + 0.3 * u), 0.42 * u, WHITE)
+    layer.text(f"page {page[0]}/{page[1]}", (cx, cy + 0.8 * u), 0.36 * u, WHITE)
+
+
+def draw_stop(layer: Layer, b: BlockGeometry, size: int, action: select.StopMotion) -> None:
+    """A red octagon with STOP: halt the robot's own motion (``[S]``)."""
+    cx, cy, u = _slot(b, size)
+    r = 0.6 * u
+    pts = [(cx + r * np.cos(np.deg2rad(22.5 + 45 * k)), cy - 0.1 * u + r * np.sin(
+        np.deg2rad(22.5 + 45 * k))) for k in range(8)]
+    layer.polygon(pts, RED)
+    layer.text("STOP", (cx, cy - 0.1 * u), 0.3 * u, WHITE, outline=False)
+    layer.text("stop [S]", (cx, cy + 0.8 * u), 0.32 * u, RED)
+
+
+_DRAWERS.update({
+    select.PickObject: draw_pick_object,
+    select.PickBox: draw_pick_box,
+    select.StopMotion: draw_stop,
+})
+
+
+def video_point(u: float, v: float, frame_size: tuple[int, int],
+                rect: tuple[int, int, int, int]) -> tuple[float, float]:
+    """Canvas position of pixel ``(u, v)`` of a ``frame_size`` = (w, h) video frame
+    shown in ``rect`` = (x0, y0, w, h) of the canvas."""
+    fw, fh = frame_size
+    x0, y0, tw, th = rect
+    return x0 + (u + 0.5) * tw / fw, y0 + (v + 0.5) * th / fh
+
+
+def _badge_place(layout: CanvasLayout, x: float, y: float, r: float) -> tuple[float, float]:
+    """Where the badge of an object at ``(x, y)`` goes: the first of up-right, up-left,
+    down-right, down-left whose badge clears every disc (up-right when none does)."""
+    options = [(x + sx * 1.3 * r, y + sy * 1.9 * r) for sx, sy in
+               ((1, -1), (-1, -1), (1, 1), (-1, 1))]
+    for bx, by in options:
+        if all(np.hypot(bx - b.cx, by - b.cy) > b.radius + 1.3 * r for b in layout.blocks):
+            return bx, by
+    return options[0]
+
+
+def draw_selection_marks(layer: Layer, layout: CanvasLayout, state: select.SelectState,
+                         frame_size: tuple[int, int], rect: tuple[int, int, int, int]) -> None:
+    """A mark beside every candidate in the video, at its ``(u, v)`` through the video's
+    scaling: the badge (colour and number) of the block that selects it, on a short
+    stem from the object; candidates on another page get a small grey ring.  While
+    the robot works on one (grasping, placing, stopping) it is ringed in orange."""
+    markers = (state.boxes if select.shows_boxes(state) else state.objects) or ()
+    blocks = {a.marker.id: b for b, a in zip(fsm.BLOCKS, select.assignments(state), strict=True)
+              if isinstance(a, (select.PickObject, select.PickBox))}
+    target = state.awaiting.obj if isinstance(state.awaiting, AutoGrasp) else \
+        state.awaiting.box if isinstance(state.awaiting, AutoPlace) else None
+    u = layout.symbol_size
+    r = max(5.0, 0.2 * u)
+    choosing = state.screen in (select.Screen.OBJECTS, select.Screen.BOXES)
+    for m in markers:
+        if not choosing and m.id != target:
+            continue  # while the robot works, only what it works on is marked
+        x, y = video_point(m.u, m.v, frame_size, rect)
+        if not (rect[0] <= x <= rect[0] + rect[2] and rect[1] <= y <= rect[1] + rect[3]):
+            continue  # outside the picture: nothing to point at
+        if m.id == target:
+            layer.circle((x, y), 1.6 * r, ORANGE, layer.th(5))
+        block = blocks.get(m.id)
+        if block is None:
+            layer.circle((x, y), 0.45 * r, GREY, layer.th(3))
+            continue
+        # the badge sits beside the object on a stem, up and to the right unless a
+        # block's disc (drawn over everything) would cover it there
+        bx, by = _badge_place(layout, x, y, r)
+        layer.line((x, y), (bx, by), MARK_COLOURS[block], layer.th(4))
+        layer.circle((x, y), 0.3 * r, MARK_COLOURS[block], -1)
+        draw_badge(layer, (bx, by), r, block, MARK_COLOURS[block])
+
+
+def select_symbol_layer(state: select.SelectState, layout: CanvasLayout,
+                        frame_size: tuple[int, int] | None,
+                        rect: tuple[int, int, int, int] | None) -> Layer:
+    """Every static symbol of a selection screen: badges, next page, stop, dotted rings,
+    block numbers, and the selection marks in the video (when it is shown)."""
+    layer = Layer(layout.height, layout.width, layout.scale)
+    actions = select.assignments(state)
+    slots = select.page_slots_of(state)
+    page = (state.page + 1, select.page_count(slots))
+    for b, action in zip(layout.blocks, actions, strict=True):
+        if isinstance(action, select.NextPage):
+            draw_next_page(layer, b, layout.symbol_size, action, page)
+        else:
+            _DRAWERS[type(action)](layer, b, layout.symbol_size, action)
+        off = b.radius * 0.92 + 0.1 * layout.symbol_size
+        layer.text(str(b.number), (b.cx - off, b.cy - off), 0.2 * layout.symbol_size, GREY)
+    if frame_size is not None and rect is not None:
+        draw_selection_marks(layer, layout, state, frame_size, rect)
     return layer
