@@ -12,6 +12,198 @@ from shared.config import default_config_dir
 SCENARIO_DIR = default_config_dir() / "scenarios"
 
 
+class PerceptionConfig(BaseModel):
+    """The depth-camera perception of the autonomous mode (``executor.perception``)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    width: int = Field(
+        480, ge=64, le=1920,
+        description="Depth render width, pixels (same aspect as the stream: marker pixels "
+        "are scaled to it). 320 x 240 gives about 4 mm per pixel on the table.",
+    )
+    height: int = Field(360, ge=48, le=1080, description="Depth render height, pixels.")
+    table_clearance_mm: float = Field(
+        4.0, gt=0.0, le=50.0,
+        description="Points less than this above the table plane (z = 0) are table, mm.",
+    )
+    robot_margin_mm: float = Field(
+        8.0, ge=0.0, le=50.0,
+        description="The robot's link shapes are inflated by this for the self-filter, mm.",
+    )
+    fixture_margin_mm: float = Field(
+        3.0, ge=0.0, le=100.0,
+        description="The known boxes' footprints are masked with this margin, mm.",
+    )
+    gap_factor: float = Field(
+        3.0, gt=0.5, le=20.0,
+        description="Neighbouring depth pixels belong to one object when their points are "
+        "closer than this many pixel footprints (range x pixel angle; 3 allows surfaces "
+        "seen up to about 70 degrees off face-on), unitless.",
+    )
+    min_gap_mm: float = Field(
+        2.0, gt=0.1, le=50.0, description="Floor of that neighbour distance, mm."
+    )
+    min_points: int = Field(
+        40, ge=1, le=100000,
+        description="Clusters with fewer depth pixels are dropped as specks (count).",
+    )
+    min_height_mm: float = Field(
+        8.0, gt=0.0, le=200.0,
+        description="Clusters lower than this are not objects (flat debris), mm.",
+    )
+    max_base_height_mm: float = Field(
+        40.0, gt=0.0, le=500.0,
+        description="A cluster whose lowest seen point is higher than this is not on the "
+        "table (an object in the hand), mm; a sphere's lowest seen point is well above the "
+        "table (the apple's: about 16 mm).",
+    )
+    attach_gap_mm: float = Field(
+        20.0, gt=0.0, le=100.0,
+        description="A cluster that does not reach the table (a cup's inner wall seen over "
+        "its rim) joins the grounded cluster whose top-down outline is within this "
+        "distance, mm; else it is dropped as not on the table.",
+    )
+    occluded_fraction: float = Field(
+        0.15, ge=0.0, le=1.0,
+        description="An object whose outline lies next to a nearer surface for more than "
+        "this fraction is treated as partly hidden (its footprint is mirrored through its "
+        "top layer's centre), unitless.",
+    )
+    model_cell_mm: float = Field(
+        3.0, gt=0.5, le=20.0, description="Height-field cell of an object model, mm."
+    )
+    pole_spacing_mm: float = Field(
+        6.0, gt=1.0, le=50.0, description="Spacing of the object point poles, mm."
+    )
+    match_radius_mm: float = Field(
+        40.0, gt=0.0, le=500.0,
+        description="A candidate keeps its id across scans if its centre moved less, mm.",
+    )
+    max_candidates: int = Field(
+        9, ge=1, le=99,
+        description="Most candidates reported (the reply stays under 600 bytes at 9), count.",
+    )
+    settle_s: float = Field(
+        0.3, ge=0.0, le=5.0,
+        description="Rescan this long after a motion ends (objects come to rest), s of "
+        "simulated time.",
+    )
+
+
+class PlannerConfig(BaseModel):
+    """The point-pole grasp planner (``executor.planner``; Reichert et al. 2015, appendix)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    distance_unit_mm: float = Field(
+        10.0, gt=0.1, le=1000.0,
+        description="Unit of the distance d in Eq. 1's force magnitude e^-d, mm (10: cm).",
+    )
+    pair_cos_max: float = Field(
+        0.0, ge=-1.0, le=1.0,
+        description="Eq. 2: an object pole attracts a manipulator pole only when the dot "
+        "product of their normals is below this (0: opposing, as in the equation).",
+    )
+    max_iterations: int = Field(
+        400, ge=1, le=100000,
+        description="Iteration budget of the pole simulation per plan (count).",
+    )
+    iterations_per_step: int = Field(
+        8, ge=1, le=1000,
+        description="Planner iterations run per physics step while planning (count); the "
+        "rest of the robot keeps stepping.",
+    )
+    dt_per_mm: float = Field(
+        0.02, gt=0.0, le=10.0,
+        description="Eqs. 5-6 time frame per mm of mean pole distance (arbitrary time "
+        "unit / mm).",
+    )
+    damping: float = Field(
+        0.5, ge=0.0, lt=1.0,
+        description="Fraction of the joint velocities removed after every time frame "
+        "(viscous damping, so the simulation comes to rest), unitless.",
+    )
+    max_step_mm: float = Field(
+        4.0, gt=0.05, le=50.0,
+        description="Largest pole displacement of one time frame (a trust region on the "
+        "Eq. 6 update), mm.",
+    )
+    clearance_mm: float = Field(
+        1.0, ge=0.0, le=20.0,
+        description="An accepted posture keeps every robot link at least this far from the "
+        "table, the perceived objects and the boxes, mm.",
+    )
+    contact_mm: float = Field(
+        6.0, gt=0.0, le=30.0,
+        description="A manipulator pole this close to the object's surface is a contact for "
+        "the force-closure test, mm.",
+    )
+    friction: float = Field(
+        0.5, gt=0.0, le=3.0,
+        description="Friction coefficient of the closure test's contact cones (8-edge "
+        "pyramids), unitless; below the simulated fingers' 1.08 for margin.",
+    )
+    min_quality: float = Field(
+        0.005, ge=0.0, le=1.0,
+        description="Force closure needs the origin at least this deep inside the grasp "
+        "wrench space hull (epsilon quality, unit wrenches, torque / characteristic length).",
+    )
+    approach_clearance_mm: float = Field(
+        25.0, gt=0.0, le=200.0,
+        description="The approach pose keeps the open hand this far above the object's "
+        "top, mm.",
+    )
+    fingertip_table_mm: float = Field(
+        8.0, gt=0.0, le=100.0,
+        description="The approach descent stops with the fingertips this far above the "
+        "table, mm.",
+    )
+    open_margin_mm: float = Field(
+        20.0, gt=0.0, le=100.0,
+        description="The pre-shape opens the fingertips this far beyond the object's "
+        "half-width along the closing line, mm.",
+    )
+    grip_level: int = Field(
+        1, ge=1, le=3,
+        description="Grip level of the autonomous grasp (1 = 20 %, 2 = 50 %, 3 = 100 % of "
+        "max_grip_force_n); perception cannot tell a paper cup from a mug, and level 1 "
+        "holds every scenario object.",
+    )
+    close_backoff_rad: float = Field(
+        0.15, ge=0.0, le=1.0,
+        description="The hand follows the planned path up to this far (per joint) short of "
+        "the planned closure; the guarded close does the rest against real contact, rad.",
+    )
+    release_clearance_mm: float = Field(
+        25.0, gt=0.0, le=200.0,
+        description="A placed object is released with its bottom this far above the box "
+        "floor, mm.",
+    )
+    travel_speed_mm_s: float = Field(
+        200.0, gt=10.0, le=1000.0,
+        description="Mean speed of the autonomous mode's straight-line moves, mm/s.",
+    )
+
+
+class AutonomousConfig(BaseModel):
+    """Object-selection mode: ``[A,G,id]`` / ``[A,P,box]`` (PROTOCOL.md §2.1)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    enabled: bool = Field(
+        True,
+        description="Perceive the objects, report candidates and boxes in every reply and "
+        "accept [A,G]/[A,P] (on/off); off refuses them UNSUPPORTED.",
+    )
+    perception: PerceptionConfig = Field(
+        default_factory=PerceptionConfig, description="Depth perception."
+    )
+    planner: PlannerConfig = Field(
+        default_factory=PlannerConfig, description="Point-pole grasp planner and execution."
+    )
+
+
 class RobotConfig(BaseModel):
     """The PyBullet robot: physics, motion, grasp and scene settings."""
 
@@ -116,6 +308,10 @@ class RobotConfig(BaseModel):
     release_s: float = Field(
         0.6, gt=0.05, le=5.0,
         description="Time to open into a posture's pre-shape, s of simulated time.",
+    )
+    autonomous: AutonomousConfig = Field(
+        default_factory=AutonomousConfig,
+        description="The autonomous object-selection mode (perception and grasp planner).",
     )
     state_hz: float = Field(
         60.0, gt=1.0, le=1000.0,

@@ -337,14 +337,20 @@ class Simulation:
 
     @staticmethod
     def _cup_indices(n: int) -> list[int]:
-        """Triangles of the cup's side wall and bottom (open top), outward facing."""
+        """Triangles of the cup's side wall and bottom (open top), both faces.
+
+        Each triangle is listed twice, outward and inward facing: renderers
+        cull back faces, and a one-sided open cup would show the table through
+        its opening instead of its inner wall and bottom (to the eye and to a
+        depth image).
+        """
         idx: list[int] = []
         for k in range(n):
             a, b = k, (k + 1) % n
             idx += [a, b, n + b, a, n + b, n + a]
         for k in range(1, n - 1):
             idx += [0, k + 1, k]
-        return idx
+        return idx + [v for t in range(0, len(idx), 3) for v in (idx[t], idx[t + 2], idx[t + 1])]
 
     def _make_object(self, obj: ObjectSpec, position: NDArray[np.float64] | None = None,
                      orientation: tuple[float, ...] | None = None,
@@ -541,6 +547,9 @@ class Simulation:
         if self._twin_error(target) * 1000 > self.config.ik_tolerance_mm:
             raise ValueError(f"{position_mm} mm is not reachable")
         self.teleport_joints(q)
+        # translations measure from the commanded point, not the solved one (a
+        # 1e-5 mm IK residual put a step to the workspace's edge outside it)
+        self._rest_target = np.asarray(position_mm, dtype=float).copy()
         self._update_state()
 
     def _open_shape(self, posture: Posture) -> dict[int, float]:
