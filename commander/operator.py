@@ -14,6 +14,11 @@ way is undone by the next choice, a wrong "next" is answered with "previous",
 a wrong posture is chosen again, a grasp that came up empty is followed by
 descending again.
 
+:class:`SelectOperator` does the same for the selection mode
+(:mod:`commander.select`): it recognises the task's object and box among the
+executor's markers by their table positions and looks at the blocks that
+select them.
+
 Pure: no I/O, no clock (``now`` only stamps the log).
 """
 
@@ -22,12 +27,15 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
-from commander import fsm
+import numpy as np
+
+from commander import fsm, select
 from commander.fsm import BlockTable, FsmState, Substep
 from commander.loop import Operator, TrialEnded
-from protocol.commands import Axis, Posture
-from protocol.state import RobotState
+from protocol.commands import AutoGrasp, AutoPlace, Axis, Posture
+from protocol.state import Marker, RobotState
 
 log = logging.getLogger(__name__)
 
@@ -252,3 +260,171 @@ def _lower_block(substep: Substep, table: BlockTable) -> int:
         if isinstance(a, fsm.Send) and a.command.axis is Axis.Z and a.command.mm < 0:
             return b
     raise fsm.FsmTableError(f"no descend block in substep {substep.value}")
+
+
+# --------------------------------------------------------------------------
+# The selection mode (commander/select.py).
+
+
+def _nearest(markers: tuple[Marker, ...], xy: tuple[float, float]) -> tuple[Marker, float]:
+    """The marker whose table position is nearest ``xy``, and its distance in mm."""
+    best = min(markers, key=lambda m: (np.hypot(m.x_mm - xy[0], m.y_mm - xy[1]), m.id))
+    return best, float(np.hypot(best.x_mm - xy[0], best.y_mm - xy[1]))
+
+
+class SelectOperator(Operator):
+    """Chooses the gaze in the selection mode to get the task done.
+
+    A person recognises the task's object in the video: here, the candidate
+    whose reported table position is nearest the object's place in the
+    scenario, and likewise the box.  The operator sees the GUI (the screen, the
+    blocks' badges and the marks beside the objects: the selection state) and
+    the robot's reported state, nothing else.
+
+    Wrong decisions are fixed where they can be: a wrong page is paged on
+    (the pages wrap around); a grasp of the wrong object, or a place into the
+    wrong box, is halted with the stop block while the robot still works on
+    it; a wrong object that ends up in the hand anyway is put away in a box
+    (the nearest one other than the task's, if there is one) and the task's
+    object chosen again.  The task object released into the wrong box cannot be
+    undone: that ends the task as failed, and so do ``max_attempts`` grasps of
+    it that did not hold it, or an executor that reports no objects.
+
+    Parameters
+    ----------
+    task : Task
+        What to take where (:func:`task_from_scenario`).
+    recognise_mm : float
+        The farthest a candidate may be from the object's place (or a box's
+        from the box's centre) and still be taken for it.
+    max_attempts : int
+        Grasps of the task's object after which the operator gives up.
+    patience : int
+        Choices made while the executor reports no objects at all before the
+        operator concludes it has no autonomous mode.
+    """
+
+    def __init__(self, task: Task, recognise_mm: float = 60.0, max_attempts: int = 4,
+                 patience: int = 3) -> None:
+        self.task = task
+        self.recognise_mm = recognise_mm
+        self.max_attempts = max_attempts
+        self.patience = patience
+        self.finished = False
+        self.success = False
+        self.outcome = ""
+        self.target: int | None = None  # the task object's candidate id, as recognised
+        self.box: int | None = None  # the task box's id
+        self.attempts = 0  # grasps of the task object started
+        self.wrong_grasps = 0  # wrong objects that ended up in the hand
+        self.stops = 0  # stop blocks looked at
+        self.intentions: list[int | None] = []
+        self._blind = 0
+        self._seen_place: tuple[int | None, int] | None = None
+        self._prev: select.SelectState | None = None
+        self._last_screen: select.Screen | None = None
+
+    def choose(self, state: Any, robot: RobotState | None, now: float = 0.0) -> int | None:
+        """The block (1..6) to look at in the next trial, or None (watch the robot)."""
+        if not isinstance(state, select.SelectState):
+            raise TypeError(f"SelectOperator needs the selection mode, got {type(state).__name__}")
+        if state.screen is select.Screen.BOXES and self._last_screen is not select.Screen.BOXES \
+                and state.held != self.target:
+            self.wrong_grasps += 1  # the wrong object came up in the hand
+        self._last_screen = state.screen
+        choice = self._choose(state, robot)
+        self.intentions.append(choice)
+        log.debug("select operator at %.2f s on %s: look at %s", now, state.screen.value, choice)
+        return choice
+
+    def _choose(self, state: select.SelectState, robot: RobotState | None) -> int | None:
+        if robot is None or self.finished:
+            return None
+        if state.last_placed is not None and state.last_placed != self._seen_place:
+            self._seen_place = state.last_placed
+            obj, box = state.last_placed
+            if obj is not None and obj == self.target:
+                ok = box == self.box
+                self._end(ok, f"{self.task.object_name} released in box {box} "
+                          f"({'the' if ok else 'not the'} {self.task.box_name} box)")
+                return None
+            log.info("select operator: a wrong object (%s) put away in box %s", obj, box)
+        screen = state.screen
+        if screen is select.Screen.OBJECTS:
+            return self._choose_object(state)
+        if screen is select.Screen.BOXES:
+            return self._choose_box(state, robot)
+        if screen is select.Screen.GRASPING:
+            wrong = isinstance(state.awaiting, AutoGrasp) and state.awaiting.obj != self.target
+            return self._stop() if wrong else None
+        if screen is select.Screen.PLACING:
+            carrying_task = state.held is not None and state.held == self.target
+            wrong = isinstance(state.awaiting, AutoPlace) and carrying_task and \
+                state.awaiting.box != self.box
+            return self._stop() if wrong else None
+        return None  # stopping: wait for the robot
+
+    def _stop(self) -> int:
+        self.stops += 1
+        return select.NEXT_BLOCK
+
+    def _find(self, state: select.SelectState, marker_id: int) -> int | None:
+        """The block selecting ``marker_id``, or "next page" when it is on another page."""
+        block = select.block_of(state, marker_id)
+        if block is not None:
+            return block
+        if select.page_of(state, marker_id) is not None:
+            return select.NEXT_BLOCK
+        return None
+
+    def _choose_object(self, state: select.SelectState) -> int | None:
+        if state.objects is None:
+            self._blind += 1
+            if self._blind >= self.patience:
+                self._end(False, "executor reports no objects: it has no autonomous mode")
+            return None
+        self._blind = 0
+        if not state.objects:
+            self._end(False, "no objects on the table")
+            return None
+        if self.attempts >= self.max_attempts:
+            self._end(False, f"gave up after {self.attempts} grasps of "
+                      f"{self.task.object_name}")
+            return None
+        marker, dist = _nearest(state.objects, self.task.object_xy)
+        if dist > self.recognise_mm:
+            self._end(False, f"{self.task.object_name} is not among the candidates "
+                      f"(nearest {dist:.0f} mm away)")
+            return None
+        self.target = marker.id
+        return self._find(state, marker.id)
+
+    def _choose_box(self, state: select.SelectState, robot: RobotState) -> int | None:
+        if not state.boxes:
+            self._end(False, "executor reports no boxes")
+            return None
+        box, dist = _nearest(state.boxes, self.task.box_xy)
+        if dist > self.recognise_mm:
+            self._end(False, f"the {self.task.box_name} box is not among the boxes")
+            return None
+        self.box = box.id
+        if state.held is not None and state.held == self.target:
+            return self._find(state, box.id)
+        # a wrong object in the hand: put it away, preferably not in the task's box
+        others = tuple(m for m in state.boxes if m.id != box.id) or state.boxes
+        away, _ = _nearest(others, (robot.x_mm, robot.y_mm))
+        return self._find(state, away.id)
+
+    def observe(self, ended: TrialEnded, state: Any, robot: RobotState | None) -> None:
+        """After a trial: count the grasps begun and the wrong objects that came up."""
+        if not isinstance(state, select.SelectState):
+            return
+        prev, self._prev = self._prev, state
+        if state.screen is select.Screen.GRASPING and isinstance(state.awaiting, AutoGrasp) \
+                and (prev is None or prev.screen is not select.Screen.GRASPING) \
+                and state.awaiting.obj == self.target:
+            self.attempts += 1
+
+    def _end(self, success: bool, outcome: str) -> None:
+        self.finished, self.success, self.outcome = True, success, outcome
+        log.info("select operator: task %s (%s)", "done" if success else "failed", outcome)

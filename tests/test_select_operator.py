@@ -1,0 +1,253 @@
+"""The selection operator with the real selection FSM and an autonomous robot double, in
+virtual time.
+
+The double stands for an executor with perception and a grasp planner: it
+reports its candidates and boxes as markers (ids it keeps across rescans), takes
+a few trials to grasp or place, can be halted with ``[S]`` (a grasp halted
+before the lift leaves the object on the table, after it holds it), and drops
+the grasped object from its candidates.  The operator sees only the markers,
+the selection state and the reported robot state.
+"""
+
+from __future__ import annotations
+
+import random
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+
+from commander import fsm
+from commander import select as sel
+from commander.loop import TrialEnded
+from commander.operator import SelectOperator, Task, task_from_scenario
+from protocol.commands import AutoGrasp, AutoPlace, Posture, Stop
+from protocol.state import Marker, RobotState
+
+SCENARIO = Path(__file__).resolve().parent.parent / "configs" / "scenarios" / "default.toml"
+TASK = Task("standing_cylinder", (100.0, 0.0), 70.0, "kitchen", (200.0, -200.0), 50.0,
+            Posture.ENVELOPE, 2)
+
+#: The default scenario's objects and boxes as the double's perception reports them
+#: (ids deliberately not in list order; table positions a few mm off, as perceived).
+OBJECTS = {3: (-2, 1), 5: (103, -2), 8: (-98, 3), 11: (1, 97)}  # cube, cylinder, ..., apple
+BOXES = {1: (201, 198), 2: (198, -203), 3: (-101, 202)}  # fruit, kitchen, toys
+
+
+@dataclass
+class AutoRobotDouble:
+    """An executor with an autonomous mode, enough to judge the operator."""
+
+    objects: dict[int, tuple[int, int]]
+    boxes: dict[int, tuple[int, int]] = field(default_factory=lambda: dict(BOXES))
+    motion_trials: int = 3  # a grasp or place lasts this many trials
+    lift_at: int = 1  # a grasp halted with this many trials left already holds it
+    report: bool = True
+    held: int | None = None
+    contents: dict[int, list[int]] = field(default_factory=dict)
+    running: tuple[AutoGrasp | AutoPlace, int] | None = None
+    x_mm: float = 0.0
+    y_mm: float = 0.0
+
+    def state(self) -> RobotState:
+        def marks(d: dict[int, tuple[int, int]]) -> tuple[Marker, ...]:
+            # the list order changes with every rescan: sorted by the perceived y
+            return tuple(Marker(i, 320 + x // 2, 240 - y // 2, x, y)
+                         for i, (x, y) in sorted(d.items(), key=lambda kv: (kv[1][1], kv[0])))
+        return RobotState(x_mm=self.x_mm, y_mm=self.y_mm, holding=self.held is not None,
+                          busy=self.running is not None,
+                          objects=marks(self.objects) if self.report else None,
+                          boxes=marks(self.boxes) if self.report else None)
+
+    def submit(self, cmd) -> list[fsm.Reply]:
+        if isinstance(cmd, Stop):
+            out: list[fsm.Reply] = [fsm.CommandDone(cmd, ok=True)]
+            if self.running is not None:
+                running, left = self.running
+                self.running = None
+                if isinstance(running, AutoGrasp) and left <= self.lift_at:
+                    self._pick(running.obj)
+                out.append(fsm.CommandDone(running, ok=False, reason="STOPPED"))
+            return out
+        if not self.report:
+            return [fsm.CommandRefused(cmd, "UNSUPPORTED")]
+        if self.running is not None:
+            return [fsm.CommandRefused(cmd, "BUSY")]
+        if isinstance(cmd, AutoGrasp):
+            if cmd.obj not in self.objects:
+                return [fsm.CommandRefused(cmd, "NO_OBJECT")]
+            if self.held is not None:
+                return [fsm.CommandRefused(cmd, "BUSY")]
+        elif isinstance(cmd, AutoPlace):
+            if self.held is None:
+                return [fsm.CommandRefused(cmd, "NOT_HOLDING")]
+            if cmd.box not in self.boxes:
+                return [fsm.CommandRefused(cmd, "NO_BOX")]
+        else:
+            raise AssertionError(f"the selection mode sent {cmd}")
+        self.running = (cmd, self.motion_trials)
+        return []
+
+    def _pick(self, obj: int) -> None:
+        self.x_mm, self.y_mm = self.objects.pop(obj)
+        self.held = obj
+
+    def tick(self) -> list[fsm.Reply]:
+        """One trial's time passes."""
+        if self.running is None:
+            return []
+        cmd, left = self.running
+        if left > 1:
+            self.running = (cmd, left - 1)
+            return []
+        self.running = None
+        if isinstance(cmd, AutoGrasp):
+            self._pick(cmd.obj)
+        else:
+            self.x_mm, self.y_mm = self.boxes[cmd.box]
+            assert self.held is not None
+            self.contents.setdefault(cmd.box, []).append(self.held)
+            self.held = None
+        return [fsm.CommandDone(cmd, ok=True)]
+
+
+def play(error_rate: float, seed: int, objects=None, max_trials: int = 200, **double):
+    """Operator + selection FSM + robot double; the decoder picks another block at
+    ``error_rate`` whenever the operator looks at one."""
+    rng = random.Random(seed)
+    robot = AutoRobotDouble(dict(OBJECTS if objects is None else objects), **double)
+    op = SelectOperator(TASK)
+    state = sel.observe(sel.initial_state(), robot.state()).state
+    looks = wrong = 0
+
+    def answer(replies):
+        nonlocal state
+        for r in replies:
+            state = sel.observe(state, robot.state()).state
+            state = sel.on_reply(state, r).state
+
+    for trial in range(1, max_trials + 1):
+        block = op.choose(state, robot.state(), float(trial))
+        if op.finished:
+            return op, robot, looks, wrong
+        if block is None:
+            decided = None
+        else:
+            looks += 1
+            if rng.random() < error_rate:
+                decided = rng.choice([b for b in fsm.BLOCKS if b != block])
+                wrong += 1
+            else:
+                decided = block
+        step = sel.decide(state, fsm.NoControl() if decided is None
+                          else fsm.BlockDecided(decided))
+        state = step.state
+        op.observe(TrialEnded(trial, "block" if decided else "no_control", decided, 1.0),
+                   state, robot.state())
+        for e in step.emissions:
+            if not isinstance(e, sel.ScreenChanged):
+                answer(robot.submit(e))
+        answer(robot.tick())
+        state = sel.observe(state, robot.state()).state
+    raise AssertionError(f"not finished in {max_trials} trials ({wrong} wrong decisions)")
+
+
+CYLINDER, KITCHEN = 5, 2
+
+
+def test_with_a_perfect_decoder_it_takes_two_decisions():
+    op, robot, looks, wrong = play(0.0, 0)
+    assert op.success, op.outcome
+    assert robot.contents == {KITCHEN: [CYLINDER]} and robot.held is None
+    assert looks == 2 and wrong == 0 and op.attempts == 1 and op.stops == 0
+    assert op.target == CYLINDER and op.box == KITCHEN
+
+
+def test_a_candidate_on_the_second_page_costs_one_more_decision():
+    many = {i: (-200 + 40 * i, 150) for i in range(1, 9)}  # eight objects on a row
+    many[9] = (103, -2)  # the cylinder, last: on page 2
+    op, robot, looks, _ = play(0.0, 0, objects=many)
+    assert op.success and robot.contents == {KITCHEN: [9]}
+    assert looks == 3  # next page, the object, the box
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_the_operator_fixes_wrong_decisions(seed):
+    op, robot, looks, wrong = play(0.25, seed)
+    assert op.finished
+    in_kitchen = CYLINDER in robot.contents.get(KITCHEN, [])
+    if op.success:
+        assert in_kitchen
+    else:  # only the cylinder released into another box is beyond repair
+        assert not in_kitchen and "not the kitchen box" in op.outcome
+        assert any(CYLINDER in v for v in robot.contents.values())
+    assert wrong > 0 or looks == 2
+
+
+def test_most_runs_with_one_error_in_four_succeed():
+    runs = [play(0.25, seed) for seed in range(30)]
+    assert sum(op.success for op, *_ in runs) >= 24
+    # the fixes were needed and made: wrong grasps halted, wrong objects put away
+    assert sum(op.stops for op, *_ in runs) > 0
+    assert sum(wrong for *_, wrong in runs) > 20
+
+
+def test_a_wrong_grasp_is_halted_before_the_lift():
+    robot = AutoRobotDouble(dict(OBJECTS))
+    op = SelectOperator(TASK)
+    state = sel.observe(sel.initial_state(), robot.state()).state
+    wrong_block = next(b for b in fsm.BLOCKS if isinstance(sel.action_for(state, b), sel.PickObject)
+                       and sel.action_for(state, b).marker.id != CYLINDER)
+    step = sel.decide(state, fsm.BlockDecided(wrong_block))
+    robot.submit(step.emissions[0])
+    # the operator sees the wrong object's grasp running and looks at "stop"
+    assert op.choose(step.state, robot.state()) == sel.NEXT_BLOCK
+    stop = sel.decide(step.state, fsm.BlockDecided(sel.NEXT_BLOCK))
+    assert stop.emissions[0] == Stop() and stop.state.screen is sel.Screen.STOPPING
+    state = stop.state
+    for r in robot.submit(Stop()):
+        state = sel.on_reply(sel.observe(state, robot.state()).state, r).state
+    assert state.screen is sel.Screen.OBJECTS and robot.held is None
+    assert "STOPPED" in state.notice
+
+
+def test_a_wrong_object_in_the_hand_is_put_away_and_the_task_goes_on():
+    robot = AutoRobotDouble(dict(OBJECTS))
+    robot._pick(3)  # the cube came up (a stop too late)
+    op = SelectOperator(TASK)
+    op.target = CYLINDER
+    state = sel.observe(sel.initial_state(), robot.state()).state
+    state = replace_held(state, 3)
+    assert state.screen is sel.Screen.BOXES
+    block = op.choose(state, robot.state())
+    box = sel.action_for(state, block).marker.id
+    assert box != KITCHEN and op.wrong_grasps == 1
+
+
+def replace_held(state, held):
+    from dataclasses import replace
+    return replace(state, held=held)
+
+
+def test_an_executor_without_markers_gets_nothing_and_the_operator_reports_it():
+    op, robot, looks, wrong = play(0.0, 0, report=False)
+    assert not op.success and "no autonomous mode" in op.outcome
+    assert looks == 0 and robot.running is None and robot.contents == {}
+
+
+def test_the_operator_gives_up_when_the_object_is_not_there():
+    op, *_ = play(0.0, 0, objects={3: (-2, 1), 11: (1, 97)})
+    assert not op.success and "not among the candidates" in op.outcome
+
+
+def test_the_select_operator_refuses_the_substep_state():
+    with pytest.raises(TypeError, match="selection mode"):
+        SelectOperator(TASK).choose(fsm.initial_state(), RobotState())
+
+
+def test_the_task_comes_from_the_scenario():
+    t = task_from_scenario(SCENARIO, "standing_cylinder")
+    op = SelectOperator(t)
+    state = sel.observe(sel.initial_state(), AutoRobotDouble(dict(OBJECTS)).state()).state
+    block = op.choose(state, RobotState())
+    assert sel.action_for(state, block).marker.id == CYLINDER
