@@ -213,3 +213,50 @@ def test_cli_records_beside_the_file_and_never_overwrites(tmp_path: Path) -> Non
     assert r5.exit_code == 0, r5.output
     assert other.exists() and not other.with_suffix(".xdf").exists()
     assert "selection: cued" in r5.stdout
+
+
+def test_a_killed_calibration_leaves_a_readable_recording(tmp_path: Path) -> None:
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "u.npz"
+    xdf = tmp_path / "u.xdf"
+    proc = subprocess.Popen([sys.executable, "-m", "shared.cli", "calibrate", "--out", str(out),
+                             "--trials", "600"], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 60 and (not xdf.exists() or xdf.stat().st_size < 2e6):
+            time.sleep(0.05)
+        assert proc.poll() is None, "the session ended before it could be killed"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert not out.exists()  # it never got to the end
+    eeg, markers = _read(xdf)  # footers missing: still readable, whole chunks only
+    ts = np.asarray(eeg["time_stamps"])
+    assert len(ts) == round((ts[-1] - ts[0]) * RATE) + 1 and len(ts) > 10 * RATE
+    texts = [m for _, m in markers]
+    assert texts[0].startswith("calibration selection=cued trials=600")
+    assert sum(t.startswith("cue ") for t in texts) >= 1
+
+
+def test_the_terminal_report_asks_until_it_gets_a_block(monkeypatch: pytest.MonkeyPatch,
+                                                        capsys: pytest.CaptureFixture) -> None:
+    import io
+
+    from commander.signal_cli import _ask_block
+
+    monkeypatch.setattr("sys.stdin", io.StringIO("left\n9\n 3 \n0\n"))
+    assert _ask_block(6, 4) == 2
+    err = capsys.readouterr().err
+    assert "trial 5: which block did you look at? (1-6, 0 = none)" in err
+    assert "'left' is not a block number 0-6" in err and "'9' is not" in err
+    assert _ask_block(6, 5) is None  # 0: none, the trial is left out
+    with pytest.raises(EOFError, match="no report"):
+        _ask_block(6, 6)
