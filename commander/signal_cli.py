@@ -15,7 +15,7 @@ import typer
 log = logging.getLogger(__name__)
 
 
-def _emit(result: dict, json_path: Path | None) -> None:
+def _emit(result: dict[str, Any], json_path: Path | None) -> None:
     text = json.dumps(result)
     if json_path is not None:
         json_path.parent.mkdir(parents=True, exist_ok=True)
@@ -122,7 +122,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         out.mkdir(parents=True, exist_ok=True)
         for i in tqdm(range(subjects), desc="subjects", file=sys.stderr):
             d = simulate_subject(PRESETS[preset], PopulationConfig(), seed, i)
-            np.savez_compressed(out / f"subject{i + 1:02d}.npz", **d)
+            np.savez_compressed(out / f"subject{i + 1:02d}.npz", **d)  # type: ignore[arg-type]
         print(f"wrote {subjects} files to {out}")
 
     @app.command("simulate-eeg")
