@@ -5,9 +5,11 @@ Two layers:
 * a pure core, :func:`step`, that takes the loop's state, one input
   (:class:`Tick`, :class:`OnsetShown`, :class:`Decided`, :class:`Replied`) and
   ``now`` and returns the new state and what to do (:class:`BeginTrial`,
-  :class:`SendCommand`, :class:`TrialEnded`, :class:`SubstepShown`).  The
-  substep logic is :mod:`commander.fsm`'s; the core only sequences trials and
-  refuses to act while a link is down;
+  :class:`SendCommand`, :class:`TrialEnded`, :class:`SubstepShown`).  What a
+  decision does is the :class:`Mode`'s: the substep mode of
+  :mod:`commander.fsm` (:class:`SubstepMode`, the default) or the object
+  selection mode of :mod:`commander.select` (:class:`SelectMode`); the core
+  only sequences trials and refuses to act while a link is down;
 * a thin asyncio shell, :func:`run_commander`, that joins the EEG source, the
   signal buffer and decoder, the FSM, the protocol client, the GUI thread
   (pacing, probe and recorder presenters), the video receiver and the session
@@ -25,6 +27,18 @@ command it emits is sent at once.  The result is shown for at least
 ``motion_s`` (the paper's 1 s of motion) and the next trial starts when that
 time has passed and the robot has answered the command (a grasp answers after
 its automatic ascent, so the loop waits for it).
+
+Modes
+-----
+A :class:`Mode` is the machine behind the blocks: its state (``LoopState.fsm``),
+what a decision and a reply do to it, what the robot's reported state does to
+it (the selection mode takes its markers from it; :class:`Tick` and
+:class:`Replied` carry it) and whether a trial may begin (the substep mode
+waits for the robot's answer; the selection mode keeps running trials while
+the robot grasps or places on its own, so its stop block can be chosen).  A
+decision is applied only to the screen it was made for: when the mode's
+screen changed during the trial (the grasp ended and the boxes came up) the
+decision is dropped and the operator told.
 
 Links
 -----
@@ -45,13 +59,13 @@ import time
 import uuid
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable, Union
+from typing import Any, Callable, Protocol, Union
 
 import numpy as np
 
-from commander import fsm
+from commander import fsm, select
 from commander.fsm import BlockTable, FsmState, Substep
-from commander.gui.compositor import TrialPhase, TrialView, trial_phase
+from commander.gui.compositor import TrialPhase, TrialView, state_label, trial_phase
 from protocol.commands import Command
 from protocol.state import RobotState
 
@@ -153,8 +167,8 @@ class LoopState:
     Attributes
     ----------
     phase : Phase
-    fsm : FsmState
-        The substep machine's state.
+    fsm : FsmState or SelectState
+        The mode's state (the substep machine's by default).
     trial : int
         Number of the current (or last) trial, 0 before the first.
     onset : float
@@ -171,10 +185,13 @@ class LoopState:
         When the command the FSM awaits was sent, s.
     health : Health
         The links as last reported.
+    shown : object
+        The mode's screen when the current trial was announced (its decision
+        applies only to that screen).
     """
 
     phase: Phase = Phase.WAITING
-    fsm: FsmState = field(default_factory=fsm.initial_state)
+    fsm: Any = field(default_factory=fsm.initial_state)
     trial: int = 0
     onset: float = 0.0
     since: float = 0.0
@@ -183,15 +200,18 @@ class LoopState:
     motion_until: float = 0.0
     awaiting_since: float = 0.0
     health: Health = field(default_factory=lambda: Health(False, False, False, "not started"))
+    shown: object = None
 
 
 # Inputs.
 
 @dataclass(frozen=True, slots=True)
 class Tick:
-    """Time passed; ``health`` is the links' state now."""
+    """Time passed; ``health`` is the links' state now, ``robot`` the robot's last
+    reported state (None: not known, or the mode does not look at it)."""
 
     health: Health
+    robot: RobotState | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -218,9 +238,12 @@ class Decided:
 
 @dataclass(frozen=True, slots=True)
 class Replied:
-    """The executor answered a command (or it was lost: ``CommandDone(ok=False, 'LOST')``)."""
+    """The executor answered a command (or it was lost: ``CommandDone(ok=False, 'LOST')``).
+
+    ``robot`` is the state the answer carried (None for a lost one)."""
 
     reply: fsm.Reply
+    robot: RobotState | None = None
 
 
 LoopInput = Union[Tick, OnsetShown, Decided, Replied]
@@ -264,10 +287,10 @@ class TrialEnded:
 
 @dataclass(frozen=True, slots=True)
 class SubstepShown:
-    """The FSM changed substep."""
+    """The FSM changed substep (or the selection mode its screen)."""
 
-    old: Substep
-    new: Substep
+    old: Substep | select.Screen
+    new: Substep | select.Screen
 
 
 LoopOutput = Union[PrepareTrial, BeginTrial, SendCommand, TrialEnded, SubstepShown]
@@ -282,12 +305,133 @@ class LoopStep:
 
 
 # --------------------------------------------------------------------------
+# Modes.
+
+
+class ModeStep(Protocol):
+    """What a mode's transition returns (``fsm.Step``, ``select.Step``)."""
+
+    @property
+    def state(self) -> Any: ...
+
+    @property
+    def emissions(self) -> tuple[Any, ...]: ...
+
+
+@dataclass(frozen=True, slots=True)
+class _Same:
+    state: Any
+    emissions: tuple[Any, ...] = ()
+
+
+class Mode(Protocol):
+    """The machine behind the blocks (see the module's "Modes")."""
+
+    @property
+    def name(self) -> str:
+        """"substep" or "select"."""
+
+    def initial_state(self) -> Any:
+        """The state at start."""
+
+    def decide(self, state: Any, decision: fsm.Decision) -> ModeStep:
+        """Apply a decoder outcome."""
+
+    def on_reply(self, state: Any, reply: fsm.Reply) -> ModeStep:
+        """Apply an executor reply."""
+
+    def observe(self, state: Any, robot: RobotState) -> ModeStep:
+        """Take in the robot's reported state."""
+
+    def ready(self, state: Any) -> bool:
+        """Whether a new trial may be announced (time aside)."""
+
+    def screen(self, state: Any) -> object:
+        """What the blocks mean now: a decision applies only to the screen it was made on."""
+
+
+@dataclass(frozen=True)
+class SubstepMode:
+    """Kim et al. 2023: the substep FSM of :mod:`commander.fsm` with block table ``table``."""
+
+    table: BlockTable = field(default_factory=lambda: fsm.BLOCK_TABLE)
+    name: str = "substep"
+
+    def initial_state(self) -> FsmState:
+        return fsm.initial_state()
+
+    def decide(self, state: FsmState, decision: fsm.Decision) -> fsm.Step:
+        return fsm.decide(state, decision, self.table)
+
+    def on_reply(self, state: FsmState, reply: fsm.Reply) -> fsm.Step:
+        return fsm.on_reply(state, reply)
+
+    def observe(self, state: FsmState, robot: RobotState) -> ModeStep:
+        return _Same(state)  # the operator reads the robot's state; the FSM does not
+
+    def ready(self, state: FsmState) -> bool:
+        return state.awaiting is None  # the robot answered (a grasp after its ascent)
+
+    def screen(self, state: FsmState) -> object:
+        return state.substep
+
+
+@dataclass(frozen=True)
+class SelectMode:
+    """Reichert et al. 2015: object selection and autonomous grasps (:mod:`commander.select`)."""
+
+    name: str = "select"
+
+    def initial_state(self) -> select.SelectState:
+        return select.initial_state()
+
+    def decide(self, state: select.SelectState, decision: fsm.Decision) -> select.Step:
+        return select.decide(state, decision)
+
+    def on_reply(self, state: select.SelectState, reply: fsm.Reply) -> select.Step:
+        return select.on_reply(state, reply)
+
+    def observe(self, state: select.SelectState, robot: RobotState) -> select.Step:
+        return select.observe(state, robot)
+
+    def ready(self, state: select.SelectState) -> bool:
+        # trials go on while the robot works on its own: the stop block is offered
+        return state.awaiting is None or state.screen in (select.Screen.GRASPING,
+                                                          select.Screen.PLACING)
+
+    def screen(self, state: select.SelectState) -> object:
+        return (state.screen, state.page, state.object_slots if state.screen is
+                select.Screen.OBJECTS else state.box_slots)
+
+
+MODES: dict[str, Callable[[BlockTable], Mode]] = {
+    "substep": lambda table: SubstepMode(table),
+    "select": lambda table: SelectMode(),
+}
+
+
+def make_mode(name: str, table: BlockTable = fsm.BLOCK_TABLE) -> Mode:
+    """The mode called ``name`` ("substep" or "select").
+
+    Raises
+    ------
+    ValueError
+        Naming the unknown mode.
+    """
+    try:
+        return MODES[name](table)
+    except KeyError:
+        raise ValueError(f"mode {name!r} is not one of {', '.join(MODES)}") from None
+
+
+# --------------------------------------------------------------------------
 # The pure core.
 
 
-def _prepare(state: LoopState, now: float) -> LoopStep:
+def _prepare(state: LoopState, now: float, mode: Mode) -> LoopStep:
     trial = state.trial + 1
-    new = replace(state, phase=Phase.PREPARE, trial=trial, since=now, decided=None, outcome="")
+    new = replace(state, phase=Phase.PREPARE, trial=trial, since=now, decided=None, outcome="",
+                  shown=mode.screen(state.fsm))
     return LoopStep(new, (PrepareTrial(trial, state.fsm),))
 
 
@@ -296,22 +440,22 @@ def _begin(state: LoopState, now: float) -> LoopStep:
     return LoopStep(new, (BeginTrial(state.trial, state.fsm),))
 
 
-def _fsm_outputs(step: fsm.Step) -> tuple[LoopOutput, ...]:
+def _fsm_outputs(step: ModeStep) -> tuple[LoopOutput, ...]:
     out: list[LoopOutput] = []
     for e in step.emissions:
-        if isinstance(e, fsm.SubstepChanged):
+        if isinstance(e, (fsm.SubstepChanged, select.ScreenChanged)):
             out.append(SubstepShown(e.old, e.new))
         else:
             out.append(SendCommand(e))
     return tuple(out)
 
 
-def _ready_for_trial(state: LoopState, now: float) -> bool:
-    return state.fsm.awaiting is None and now >= state.motion_until
+def _ready_for_trial(state: LoopState, now: float, mode: Mode) -> bool:
+    return mode.ready(state.fsm) and now >= state.motion_until
 
 
 def step(state: LoopState, event: LoopInput, now: float, config: LoopConfig,
-         table: BlockTable = fsm.BLOCK_TABLE) -> LoopStep:
+         table: BlockTable = fsm.BLOCK_TABLE, mode: Mode | None = None) -> LoopStep:
     """Apply one input at time ``now`` (the flip clock, s).
 
     Parameters
@@ -322,14 +466,23 @@ def step(state: LoopState, event: LoopInput, now: float, config: LoopConfig,
     config : LoopConfig
     table : mapping
         The FSM's block table (the compositor's, so commands match the arrows).
+    mode : Mode, optional
+        The machine behind the blocks (default: the substep mode with ``table``).
 
     Returns
     -------
     LoopStep
     """
+    if mode is None:
+        mode = SubstepMode(table)
     if isinstance(event, Replied):
-        fs = fsm.on_reply(state.fsm, event.reply)
-        return LoopStep(replace(state, fsm=fs.state), _fsm_outputs(fs))
+        outputs: tuple[LoopOutput, ...] = ()
+        ms = state.fsm
+        if event.robot is not None:
+            seen = mode.observe(ms, event.robot)
+            ms, outputs = seen.state, _fsm_outputs(seen)
+        answered = mode.on_reply(ms, event.reply)
+        return LoopStep(replace(state, fsm=answered.state), outputs + _fsm_outputs(answered))
 
     if isinstance(event, OnsetShown):
         if state.phase is not Phase.STARTING or event.trial != state.trial:
@@ -343,12 +496,18 @@ def step(state: LoopState, event: LoopInput, now: float, config: LoopConfig,
         ended = TrialEnded(event.trial, event.outcome, event.block, gaze, event.reason)
         new = replace(state, phase=Phase.MOTION, since=now, decided=event.block,
                       outcome=event.outcome, motion_until=now + config.motion_s)
-        if event.outcome == "block" and event.block is not None:
-            fs = fsm.decide(state.fsm, fsm.BlockDecided(event.block), table)
+        fs: ModeStep
+        if state.shown is not None and mode.screen(state.fsm) != state.shown:
+            # the robot ended its motion during the trial and the blocks mean something
+            # else now: the gaze was for the old screen
+            fs = _Same(replace(state.fsm, notice="the screen changed during the trial: "
+                                                 "decision dropped"))
+        elif event.outcome == "block" and event.block is not None:
+            fs = mode.decide(state.fsm, fsm.BlockDecided(event.block))
         elif event.outcome == "no_control":
-            fs = fsm.decide(state.fsm, fsm.NoControl(), table)
+            fs = mode.decide(state.fsm, fsm.NoControl())
         else:  # a bad signal decides nothing; say why
-            fs = fsm.Step(replace(state.fsm, notice=f"no decision: {event.reason}"), ())
+            fs = _Same(replace(state.fsm, notice=f"no decision: {event.reason}"))
         if fs.state.awaiting is not None and fs.state.awaiting != state.fsm.awaiting:
             new = replace(new, awaiting_since=now)
         return LoopStep(replace(new, fsm=fs.state), (ended, *_fsm_outputs(fs)))
@@ -356,20 +515,24 @@ def step(state: LoopState, event: LoopInput, now: float, config: LoopConfig,
     # Tick
     health = event.health
     state = replace(state, health=health)
+    outputs = ()
+    if event.robot is not None:
+        seen = mode.observe(state.fsm, event.robot)
+        if seen.state != state.fsm or seen.emissions:
+            state, outputs = replace(state, fsm=seen.state), _fsm_outputs(seen)
     if not health.ok:
         if state.phase is Phase.WAITING:
-            return LoopStep(state)
-        return LoopStep(replace(state, phase=Phase.WAITING, since=now, decided=None))
-    outputs: tuple[LoopOutput, ...] = ()
+            return LoopStep(state, outputs)
+        return LoopStep(replace(state, phase=Phase.WAITING, since=now, decided=None), outputs)
     if state.fsm.awaiting is not None and now - state.awaiting_since > config.reply_timeout_s:
         # the answer never came (an executor restart lost it): the robot did not report
         # the motion ended, so the FSM treats it as failed and the operator goes on
         done = fsm.CommandDone(state.fsm.awaiting, ok=False, reason="NO_REPLY")
-        fs = fsm.on_reply(state.fsm, done)
-        state, outputs = replace(state, fsm=fs.state), _fsm_outputs(fs)
+        fs = mode.on_reply(state.fsm, done)
+        state, outputs = replace(state, fsm=fs.state), outputs + _fsm_outputs(fs)
     if state.phase is Phase.WAITING:
-        if _ready_for_trial(state, now):
-            s = _prepare(state, now)
+        if _ready_for_trial(state, now, mode):
+            s = _prepare(state, now, mode)
             return LoopStep(s.state, outputs + s.outputs)
         return LoopStep(state, outputs)
     if state.phase is Phase.PREPARE:
@@ -381,7 +544,7 @@ def step(state: LoopState, event: LoopInput, now: float, config: LoopConfig,
         if now - state.since > config.onset_timeout_s:
             # the onset frame never came: announce the trial again (a new number, so a
             # late onset of this one is ignored)
-            s = _prepare(state, now)
+            s = _prepare(state, now, mode)
             return LoopStep(s.state, outputs + s.outputs)
         return LoopStep(state, outputs)
     if state.phase is Phase.GAZE:
@@ -394,8 +557,8 @@ def step(state: LoopState, event: LoopInput, now: float, config: LoopConfig,
             return LoopStep(new, (*outputs, ended))
         return LoopStep(state, outputs)
     # MOTION
-    if _ready_for_trial(state, now):
-        s = _prepare(state, now)
+    if _ready_for_trial(state, now, mode):
+        s = _prepare(state, now, mode)
         return LoopStep(s.state, outputs + s.outputs)
     return LoopStep(state, outputs)
 
@@ -546,6 +709,7 @@ async def run_commander(
     video_lost_s: float = 1.0,
     clock: Callable[[], float] = time.perf_counter,
     on_status: Callable[[str | None], None] | None = None,
+    mode: Mode | str = "substep",
 ) -> SessionResult:
     """Run the commander until ``stop`` is set, ``max_s`` has passed or the operator is done.
 
@@ -570,6 +734,12 @@ async def run_commander(
     clock : callable
         The flip and EEG clock, s (``time.perf_counter``, which is the same
         monotonic clock as ``pylsl.local_clock`` on Linux).
+    on_status : callable, optional
+        Called with each new status line (None when all is well again).
+    mode : Mode or str
+        The machine behind the blocks: ``"substep"`` (Kim et al. 2023, the
+        default) or ``"select"`` (object selection, Reichert et al. 2015; the
+        executor must report markers, else the GUI says so and nothing is sent).
 
     Returns
     -------
@@ -601,6 +771,7 @@ async def run_commander(
     stop = stop or asyncio.Event()
     comp = Compositor(config.gui)
     table = comp.table
+    mode_ = make_mode(mode, table) if isinstance(mode, str) else mode
     freqs = np.array([b.freq_hz for b in config.gui.blocks.block])
     lc = loop_config or LoopConfig(gaze_s=config.decoder.steps_s[-1])
     result = SessionResult(started=clock())
@@ -688,7 +859,7 @@ async def run_commander(
             result.files["gui_video"] = str(record_dir / "gui.mkv")
             result.files["frame_log"] = str(record_dir / "gui.framelog.csv")
         runner = GuiRunner(comp, presenters, logw, t0=clock() + 0.05)
-        state = LoopState(since=clock())
+        state = LoopState(since=clock(), fsm=mode_.initial_state())
         gui = GuiThread(runner, Scene(state.fsm, TrialView(), "starting"), source)
         gui.start()
         closers.append(gui.close)
@@ -722,7 +893,7 @@ async def run_commander(
                     robot = client.core.state
                     choice = operator.choose(out.fsm, robot, now) if operator else None
                     intended[out.trial] = choice
-                    substep_of[out.trial] = out.fsm.substep.value
+                    substep_of[out.trial] = state_label(out.fsm)
                     if subject is not None:
                         subject.look_at(None if choice is None else choice - 1, now)
                 elif isinstance(out, BeginTrial):
@@ -771,6 +942,7 @@ async def run_commander(
             while not client.events.empty():
                 ev = client.events.get_nowait()
                 reply: fsm.Reply | None = None
+                carried: RobotState | None = None
                 if isinstance(ev, Acked):
                     r = sent.get(ev.seq)
                     if r is not None:
@@ -783,6 +955,7 @@ async def run_commander(
                         r.answer, r.t_answer = f"refused {ev.reason}", now
                     mark("commands", f"refused seq={ev.seq} {ev.command} {ev.reason}", now)
                     reply = fsm.CommandRefused(ev.command, ev.reason)
+                    carried = ev.state
                 elif isinstance(ev, Completed):
                     r = sent.get(ev.seq)
                     if r is not None:
@@ -790,6 +963,7 @@ async def run_commander(
                     mark("commands", f"done seq={ev.seq} {ev.command} "
                          f"{'ok' if ev.ok else ev.reason}", now)
                     reply = fsm.CommandDone(ev.command, ev.ok, ev.reason)
+                    carried = ev.state
                 elif isinstance(ev, Lost):
                     r = sent.get(ev.seq)
                     if r is not None:
@@ -801,7 +975,7 @@ async def run_commander(
                 elif isinstance(ev, ExecutorBack):
                     mark("markers", f"executor back (restarted={ev.restarted})", now)
                 if reply is not None:
-                    s = step(state, Replied(reply), now, lc, table)
+                    s = step(state, Replied(reply, carried), now, lc, table, mode_)
                     state = s.state
                     perform(s.outputs, now)
             robot = client.core.state
@@ -811,9 +985,9 @@ async def run_commander(
             # onsets from the display thread
             while not onsets.empty():
                 trial, t = onsets.get_nowait()
-                s = step(state, OnsetShown(trial, t), now, lc, table)
+                s = step(state, OnsetShown(trial, t), now, lc, table, mode_)
                 if s.state.phase is Phase.GAZE and state.phase is not Phase.GAZE:
-                    mark("markers", f"onset trial={trial} substep={state.fsm.substep.value} "
+                    mark("markers", f"onset trial={trial} substep={state_label(state.fsm)} "
                          f"intended={intended.get(trial)}", t)
                 state = s.state
             # links
@@ -829,7 +1003,7 @@ async def run_commander(
             health = Health(robot is not None and not client.core.lost, video_ok, eeg_ok,
                             eeg_reason, connected)
             connected = connected or health.ok
-            s = step(state, Tick(health), now, lc, table)
+            s = step(state, Tick(health, robot), now, lc, table, mode_)
             state = s.state
             perform(s.outputs, now)
             # the gaze: ask the decoder
@@ -838,7 +1012,7 @@ async def run_commander(
                 if d.outcome is not Outcome.UNDECIDED:
                     block = None if d.block is None else d.block + 1
                     s = step(state, Decided(state.trial, d.outcome.value, block, d.reason),
-                             now, lc, table)
+                             now, lc, table, mode_)
                     state = s.state
                     perform(s.outputs, now)
             # status

@@ -19,7 +19,23 @@ import pytest
 
 from commander import fsm
 from commander import select as sel
-from commander.loop import TrialEnded
+from commander.loop import (
+    Decided,
+    Health,
+    LoopConfig,
+    LoopState,
+    OnsetShown,
+    Phase,
+    PrepareTrial,
+    Replied,
+    SelectMode,
+    SendCommand,
+    SubstepShown,
+    Tick,
+    TrialEnded,
+    make_mode,
+    step,
+)
 from commander.operator import SelectOperator, Task, task_from_scenario
 from protocol.commands import AutoGrasp, AutoPlace, Posture, Stop
 from protocol.state import Marker, RobotState
@@ -251,3 +267,95 @@ def test_the_task_comes_from_the_scenario():
     state = sel.observe(sel.initial_state(), AutoRobotDouble(dict(OBJECTS)).state()).state
     block = op.choose(state, RobotState())
     assert sel.action_for(state, block).marker.id == CYLINDER
+
+
+# -- the trial loop's core drives the selection mode ------------------------------------------
+
+
+CFG = LoopConfig(gaze_s=2.0, motion_s=1.0, decide_grace_s=1.0, reply_timeout_s=20.0,
+                 gaze_shift_s=0.0)
+MODE = SelectMode()
+
+
+def loop_run(state, events):
+    outs = []
+    for now, ev in events:
+        s = step(state, ev, now, CFG, mode=MODE)
+        state = s.state
+        outs.extend(s.outputs)
+    return state, outs
+
+
+def _trial(state, now, decided, robot=None):
+    """One trial from the announcement: onset, then the decoder's outcome."""
+    state, outs = loop_run(state, [(now, Tick(Health(), robot))])
+    assert any(isinstance(o, PrepareTrial) for o in outs), outs
+    state, more = loop_run(state, [(now, Tick(Health(), robot)),
+                                   (now + 0.01, OnsetShown(state.trial, now + 0.01))])
+    outs += more
+    outcome = ("block", decided) if decided is not None else ("no_control", None)
+    state, more = loop_run(state, [(now + 1.0, Decided(state.trial, *outcome))])
+    return state, outs + more
+
+
+def _sent(outs):
+    return [o.command for o in outs if isinstance(o, SendCommand)]
+
+
+def test_the_loop_keeps_running_trials_while_the_robot_grasps_so_stop_can_be_chosen():
+    robot = AutoRobotDouble(dict(OBJECTS)).state()
+    state = LoopState(fsm=MODE.initial_state())
+    state, outs = _trial(state, 0.0, 1, robot)  # block 1: the candidate on it
+    grasp = _sent(outs)
+    assert len(grasp) == 1 and isinstance(grasp[0], AutoGrasp)
+    assert any(isinstance(o, SubstepShown) and o.new is sel.Screen.GRASPING for o in outs)
+    # no answer yet, but after the motion time a new trial is announced (stop offered)
+    state, outs = _trial(state, 2.5, sel.NEXT_BLOCK, robot)
+    assert _sent(outs) == [Stop()] and state.fsm.screen is sel.Screen.STOPPING
+    # while stopping no trial begins until the halted grasp's end is reported
+    state, outs = loop_run(state, [(5.0, Tick(Health(), robot))])
+    assert not any(isinstance(o, PrepareTrial) for o in outs)
+    state, outs = loop_run(state, [(5.1, Replied(fsm.CommandDone(grasp[0], False, "STOPPED"),
+                                                 robot)),
+                                   (5.2, Tick(Health(), robot))])
+    assert state.fsm.screen is sel.Screen.OBJECTS
+    assert any(isinstance(o, PrepareTrial) for o in outs)
+
+
+def test_a_decision_made_for_a_screen_that_changed_during_the_trial_is_dropped():
+    double = AutoRobotDouble(dict(OBJECTS))
+    state = LoopState(fsm=MODE.initial_state())
+    state, outs = _trial(state, 0.0, 2, double.state())
+    (grasp,) = _sent(outs)
+    state, _ = loop_run(state, [(2.5, Tick(Health(), double.state()))])  # trial announced
+    state, _ = loop_run(state, [(2.5, Tick(Health(), double.state())),
+                                (2.51, OnsetShown(state.trial, 2.51))])
+    assert state.phase is Phase.GAZE and state.fsm.screen is sel.Screen.GRASPING
+    double._pick(grasp.obj)  # the grasp ends during the gaze: the boxes come up
+    state, outs = loop_run(state, [(3.0, Replied(fsm.CommandDone(grasp, True), double.state()))])
+    assert state.fsm.screen is sel.Screen.BOXES
+    # the decoder now decides block 1 (during the grasp it meant nothing): not sent
+    state, outs = loop_run(state, [(3.5, Decided(state.trial, "block", 1))])
+    assert _sent(outs) == [] and "decision dropped" in state.fsm.notice
+    assert any(isinstance(o, TrialEnded) for o in outs)
+    # the next trial is for the box screen and its decision is sent
+    state, outs = _trial(state, 5.0, 1, double.state())
+    assert [type(c) for c in _sent(outs)] == [AutoPlace]
+
+
+def test_without_markers_the_loop_sends_nothing_and_says_why():
+    robot = RobotState()  # a robot without the autonomous mode: no obj= token
+    state = LoopState(fsm=MODE.initial_state())
+    sent = []
+    for k in range(6):
+        state, outs = _trial(state, 3.0 * k, (k % 6) + 1, robot)
+        sent += _sent(outs)
+    assert sent == [] and state.trial == 6
+    assert sel.status(state.fsm) == "executor reports no objects: it has no autonomous mode"
+
+
+def test_make_mode_names_the_modes():
+    assert make_mode("select").name == "select"
+    assert make_mode("substep").name == "substep"
+    with pytest.raises(ValueError, match="mode 'teleport' is not one of substep, select"):
+        make_mode("teleport")
