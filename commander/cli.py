@@ -101,6 +101,11 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         fullscreen: bool = typer.Option(False, "--fullscreen", help="Window: cover the screen."),
         screen: int | None = typer.Option(
             None, "--screen", min=0, help="Window: which display (0-based)."),
+        mode: str = typer.Option(
+            "substep", "--mode", help="substep: the substeps of Kim et al. 2023 (translate, "
+            "posture, descend, grip force, to box); select: object selection (Reichert et al. "
+            "2015), one block per object candidate the executor reports, which then grasps "
+            "and places on its own ([A,G,id], [A,P,box])."),
         log_level: str = typer.Option("info", "--log-level", help="debug, info, warning, error."),
     ) -> None:
         """Run the trial loop: gaze window, decision, command, robot motion, repeated.
@@ -115,11 +120,13 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
         from commander.config import CommanderConfig
         from commander.demo import gaze_steps
-        from commander.loop import LoopConfig, run_commander
+        from commander.loop import MODES, LoopConfig, run_commander
         from shared.config import ConfigError, load_config
         from shared.logs import setup_logging
 
         setup_logging(log_level)
+        if mode not in MODES:
+            _exit_error(f"--mode {mode!r} is not one of {', '.join(MODES)}")
         dec: dict[str, Any] = {"method": decoder,
                                "calibration": str(calibration) if calibration else None}
         if gaze_s is not None:
@@ -141,7 +148,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         operator = None
         if operator_object is not None:
             from commander.gui.compositor import Compositor
-            from commander.operator import SimulatedOperator, task_from_scenario
+            from commander.operator import SelectOperator, SimulatedOperator, task_from_scenario
 
             if cfg.eeg.source != "virtual":
                 _exit_error("--operator needs the virtual EEG source (--eeg virtual)")
@@ -153,7 +160,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             except (KeyError, ValueError) as exc:
                 _exit_error(str(exc))
                 return
-            operator = SimulatedOperator(task, Compositor(cfg.gui).table)
+            operator = SelectOperator(task) if mode == "select" else \
+                SimulatedOperator(task, Compositor(cfg.gui).table)
         shown: dict[str, Any] = {}
         try:
             shown = _display_option(cfg.gui, display, fullscreen, screen, run_commander)
@@ -169,7 +177,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             return await run_commander(
                 cfg, key, loop_config=LoopConfig(gaze_s=cfg.decoder.steps_s[-1]),
                 operator=operator, record_dir=record, stop=stop, max_s=max_s,
-                use_video=not no_video, **shown)
+                use_video=not no_video, mode=mode, **shown)
 
         try:
             result = asyncio.run(main())
@@ -213,6 +221,11 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         target_accuracy: float = typer.Option(
             0.95, "--target-accuracy", min=0.5, max=1.0, help="Accuracy that early (dynamic "
             "stopping) decisions must have had in calibration."),
+        mode: str = typer.Option(
+            "substep", "--mode", help="substep: the substeps of Kim et al. 2023 (translate, "
+            "posture, descend, grip force, to box); select: object selection (Reichert et al. "
+            "2015), one block per object candidate the executor reports, which then grasps "
+            "and places on its own ([A,G,id], [A,P,box])."),
         log_level: str = typer.Option("warning", "--log-level", help="debug, info, warning."),
     ) -> None:
         """The whole task on this machine: executor subprocess, commander, virtual subject.
@@ -228,11 +241,11 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         from shared.logs import setup_logging
 
         setup_logging(log_level)
-        opts = DemoOptions(out=out, gaze_s=gaze_s, decoder=decoder, calibration=calibration,
-                           object_name=object_name, scenario=scenario, subject=subject,
-                           seed=seed, width=width, height=height, max_s=max_s,
-                           target_accuracy=target_accuracy)
         try:
+            opts = DemoOptions(out=out, gaze_s=gaze_s, decoder=decoder, calibration=calibration,
+                               object_name=object_name, scenario=scenario, subject=subject,
+                               seed=seed, width=width, height=height, max_s=max_s,
+                               target_accuracy=target_accuracy, mode=mode)
             summary = run_demo(opts, progress=lambda s: typer.echo(s, err=True))
         except (KeyError, ValueError, OSError, RuntimeError) as exc:
             _exit_error(str(exc))

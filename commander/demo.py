@@ -8,6 +8,11 @@ GUI (lossless video and frame log) and the session (XDF: EEG, markers,
 commands and replies, robot state) and ends when the operator has put the
 object in its box (or given up, or the time limit passed).
 
+``mode="select"`` runs the object-selection mode instead
+(:mod:`commander.select`, a :class:`~commander.operator.SelectOperator`): it
+needs an executor that reports object candidates; one without the autonomous
+mode reports none, nothing is sent and the operator reports the task failed.
+
 Without a calibration file the virtual subject is first calibrated in
 simulated time (the paper's session, a few seconds of computing), so the
 phase-locked decoders and dynamic stopping can be used; ``--decoder cca``
@@ -29,8 +34,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from commander.loop import LoopConfig, SessionResult, run_commander
-from commander.operator import SimulatedOperator, task_from_scenario
+from commander.loop import MODES, LoopConfig, SessionResult, run_commander
+from commander.operator import SelectOperator, SimulatedOperator, task_from_scenario
 
 log = logging.getLogger(__name__)
 
@@ -138,6 +143,11 @@ class DemoOptions:
     calibration_trials: int = 60
     video_fps: float = 15.0
     target_accuracy: float = 0.95
+    mode: str = "substep"  # or "select": object selection, the executor grasps on its own
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode {self.mode!r} is not one of {', '.join(MODES)}")
 
 
 def calibrate_virtual(virtual: Any, path: Path, trials: int = 60) -> Path:
@@ -217,16 +227,22 @@ def run_demo(opts: DemoOptions, progress: Any = None) -> dict[str, Any]:
         say(f"executor ready in {t_ready:.1f} s; task: {task.object_name} to the "
             f"{task.box_name} box ({task.posture.name.lower()}, grip level {task.level})")
         table = Compositor(cfg.gui).table
-        operator = SimulatedOperator(task, table)
+        operator: SimulatedOperator | SelectOperator = SelectOperator(task) \
+            if opts.mode == "select" else SimulatedOperator(task, table)
+        if opts.mode == "select":
+            say("selection mode: the executor must report object candidates (obj=); "
+                "one without the autonomous mode reports none and nothing is sent")
         loop_cfg = LoopConfig(gaze_s=opts.gaze_s)
         result = asyncio.run(run_commander(cfg, key, loop_config=loop_cfg, operator=operator,
-                                           record_dir=opts.out, max_s=opts.max_s))
+                                           record_dir=opts.out, max_s=opts.max_s,
+                                           mode=opts.mode))
     finally:
         code = ex.stop()
     return summary(result, operator, opts, t_cal, t_ready, code, opts.out / "executor.log")
 
 
-def summary(result: SessionResult, operator: SimulatedOperator, opts: DemoOptions,
+def summary(result: SessionResult, operator: SimulatedOperator | SelectOperator,
+            opts: DemoOptions,
             t_cal: float, t_ready: float, executor_code: int | None,
             executor_log: Path) -> dict[str, Any]:
     """The demo's summary as a JSON-ready dict."""
@@ -237,6 +253,7 @@ def summary(result: SessionResult, operator: SimulatedOperator, opts: DemoOption
     return {
         "success": bool(operator.success),
         "outcome": operator.outcome or (result.error or "not finished"),
+        "mode": opts.mode,
         "object": operator.task.object_name,
         "box": operator.task.box_name,
         "completion_s": round(done_at - first, 2) if operator.success else None,
@@ -266,7 +283,7 @@ def summary(result: SessionResult, operator: SimulatedOperator, opts: DemoOption
 def format_summary(s: dict[str, Any]) -> str:
     """The summary for people."""
     lines = [
-        f"task: {s['object']} to the {s['box']} box -> "
+        f"task ({s.get('mode', 'substep')} mode): {s['object']} to the {s['box']} box -> "
         f"{'SUCCESS' if s['success'] else 'FAILED'} ({s['outcome']})",
         f"completion time: {s['completion_s']} s" if s["success"] else
         f"session time: {s['session_s']} s",

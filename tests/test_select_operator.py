@@ -11,7 +11,9 @@ the selection state and the reported robot state.
 
 from __future__ import annotations
 
+import asyncio
 import random
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -37,6 +39,7 @@ from commander.loop import (
     step,
 )
 from commander.operator import SelectOperator, Task, task_from_scenario
+from executor.interface import Outcome, Robot
 from protocol.commands import AutoGrasp, AutoPlace, Posture, Stop
 from protocol.state import Marker, RobotState
 
@@ -359,3 +362,122 @@ def test_make_mode_names_the_modes():
     assert make_mode("substep").name == "substep"
     with pytest.raises(ValueError, match="mode 'teleport' is not one of substep, select"):
         make_mode("teleport")
+
+
+# -- the whole commander in the selection mode, against a live command server --------------
+
+
+
+class AutoRobot(Robot):
+    """A command-server robot with an autonomous mode: reports markers, grasps and
+    places after ``motion_s`` on a timer thread (``report=False``: a robot without it)."""
+
+    def __init__(self, motion_s: float = 0.6, report: bool = True) -> None:
+        self.double = AutoRobotDouble(dict(OBJECTS), report=report)
+        self.executed: list = []
+        self.motion_s = motion_s
+        self._lock = threading.Lock()
+        self._timer: threading.Timer | None = None
+        self._done = None
+
+    def state(self) -> RobotState:
+        with self._lock:
+            return self.double.state()
+
+    def execute(self, command, on_done):
+        with self._lock:
+            replies = self.double.submit(command)
+            refused = [r for r in replies if isinstance(r, fsm.CommandRefused)]
+            if refused:
+                return refused[0].reason
+            self.executed.append(command)
+            if isinstance(command, Stop):
+                if self._timer is not None:
+                    self._timer.cancel()
+                    self._timer = None
+                    stopped, self._done = self._done, None
+                    stopped(Outcome(False, "STOPPED"))
+                on_done(Outcome(True))
+                return None
+            self._done = on_done
+
+            def finish():
+                with self._lock:
+                    while self.double.running is not None:
+                        self.double.tick()
+                    done, self._done, self._timer = self._done, None, None
+                if done is not None:
+                    done(Outcome(True))
+            self._timer = threading.Timer(self.motion_s, finish)
+            self._timer.daemon = True
+            self._timer.start()
+            return None
+
+    def hold(self) -> None:
+        pass
+
+    def close(self) -> None:
+        if self._timer is not None:
+            self._timer.cancel()
+
+
+def _live(robot: AutoRobot, seconds: float):
+    from commander.config import CommanderConfig
+    from commander.loop import run_commander
+    from protocol.aio import start_server
+    from protocol.config import NetworkConfig
+
+    key = b"select-key-0123456789"
+
+    async def main():
+        server = await start_server(robot, "127.0.0.1", 0, NetworkConfig(), key)
+        try:
+            cfg = CommanderConfig.model_validate({
+                "executor": f"127.0.0.1:{server.address[1]}",
+                "decoder": {"method": "cca", "steps_s": [1.0]},
+                "gui": {"width": 320, "height": 180},
+            })
+            op = SelectOperator(TASK)
+            result = await run_commander(
+                cfg, key, loop_config=LoopConfig(gaze_s=1.0, motion_s=0.3), operator=op,
+                use_video=False, max_s=seconds, mode="select")
+            return op, result
+        finally:
+            server.close()
+            robot.close()
+
+    return asyncio.run(main())
+
+
+@pytest.mark.slow
+def test_the_commander_in_selection_mode_takes_the_object_to_its_box():
+    """Real sockets, client, decoder, GUI thread and virtual subject in real time."""
+    robot = AutoRobot()
+    op, result = _live(robot, 40.0)
+    assert op.success, (op.outcome, [c.command for c in result.commands])
+    assert robot.double.contents.get(KITCHEN) == [CYLINDER]
+    sent = [c.command for c in result.commands]
+    assert "[A,G,5]" in sent and sent[-1] == "[A,P,2]"
+    assert all(c.startswith(("[A,", "[S]")) for c in sent)
+
+
+def test_the_commander_in_selection_mode_sends_nothing_to_a_robot_without_markers():
+    robot = AutoRobot(report=False)
+    op, result = _live(robot, 20.0)
+    assert result.commands == [] and robot.executed == []
+    assert not op.success and "no autonomous mode" in op.outcome
+    assert isinstance(result.fsm, sel.SelectState) and result.fsm.objects is None
+    assert len(result.trials) >= 1
+
+
+def test_the_cli_takes_a_mode_and_names_a_wrong_one():
+    from typer.testing import CliRunner
+
+    from shared.cli import app
+
+    for cmd in (["commander", "--no-video", "--max-s", "0.1"], ["demo", "--out", "x"]):
+        out = CliRunner().invoke(app, [*cmd, "--mode", "teleport"])
+        assert out.exit_code == 2, out.output
+        assert "mode 'teleport' is not one of substep, select" in out.output
+    helped = CliRunner().invoke(app, ["demo", "--help"])
+    assert "--mode" in helped.output and "select" in helped.output
