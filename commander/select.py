@@ -434,16 +434,41 @@ def on_reply(state: SelectState, reply: Reply) -> Step:
     return _goto(state, _reply_target(state.screen, kind, state.holding), new)
 
 
+#: A reported marker that moved less than this (pixels, and mm on the table) since the
+#: last report keeps its old value: perception jitter must not redraw the GUI's symbol
+#: layer on every reply (a rebuild costs a display frame at 1080p).
+JITTER_PX: Final[int] = 3
+JITTER_MM: Final[int] = 5
+
+
+def _steady(old: tuple[Marker, ...] | None, new: tuple[Marker, ...] | None
+            ) -> tuple[Marker, ...] | None:
+    """``new`` with each marker that barely moved replaced by its ``old`` value."""
+    if old is None or new is None:
+        return new
+    before = {m.id: m for m in old}
+    out = []
+    for m in new:
+        o = before.get(m.id)
+        if o is not None and abs(o.u - m.u) <= JITTER_PX and abs(o.v - m.v) <= JITTER_PX \
+                and abs(o.x_mm - m.x_mm) <= JITTER_MM and abs(o.y_mm - m.y_mm) <= JITTER_MM:
+            m = o
+        out.append(m)
+    out_t = tuple(out)
+    return old if out_t == old else out_t
+
+
 def observe(state: SelectState, robot: RobotState) -> Step:
     """Take in the robot state of a reply: the markers and whether the hand holds something.
 
-    The slots follow the new lists by id.  While nothing is awaited, the screen
-    follows the hand: holding something means the boxes are offered, an empty
+    The slots follow the new lists by id; a marker that moved no more than
+    :data:`JITTER_PX` / :data:`JITTER_MM` keeps its old value.  While nothing is
+    awaited, the screen follows the hand: holding something means the boxes are offered, an empty
     hand the objects (the session may begin with an object in the hand).
     """
-    objects = robot.objects
-    boxes = None if robot.boxes is None else tuple(
-        m for m in robot.boxes if m.id <= MAX_BOX_ID)  # [A,P,n] names 1..9 only
+    objects = _steady(state.objects, robot.objects)
+    boxes = _steady(state.boxes, None if robot.boxes is None else tuple(
+        m for m in robot.boxes if m.id <= MAX_BOX_ID))  # [A,P,n] names 1..9 only
     new = replace(
         state, objects=objects, boxes=boxes, holding=robot.holding,
         object_slots=_reslot(state.object_slots, [m.id for m in objects or ()]),

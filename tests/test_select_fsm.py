@@ -314,3 +314,12 @@ def test_describe_action():
     assert sel.describe_action(NextPage()) == "next page"
     assert sel.describe_action(StopMotion()) == "stop [S]"
     assert sel.describe_action(fsm.Unassigned()) == "unassigned"
+
+
+def test_perception_jitter_does_not_change_the_state():
+    s = seen(sel.initial_state(), THREE, BOXES)
+    jittered = tuple(Marker(m.id, m.u + 2, m.v - 3, m.x_mm + 4, m.y_mm - 5) for m in THREE)
+    again = seen(s, jittered, BOXES)
+    assert again == s  # nothing to redraw
+    moved = tuple(Marker(m.id, m.u + 20, m.v, m.x_mm + 40, m.y_mm) for m in THREE)
+    assert seen(s, moved, BOXES).objects == moved
