@@ -494,3 +494,22 @@ def describe_action(action: Action) -> str:
     if isinstance(action, StopMotion):
         return "stop [S]"
     return "unassigned"
+
+
+def role_table() -> str:
+    """The block roles of every screen as a Markdown table, from :data:`ROLE_TABLE`."""
+    def label(role: Role) -> str:
+        if isinstance(role, Slot):
+            return f"candidate {role.index + 1}"
+        if isinstance(role, NextPage):
+            return "next page"
+        if isinstance(role, StopMotion):
+            return "stop `[S]`"
+        return "·"
+    cols = [(S.OBJECTS, False), (S.OBJECTS, True), (S.GRASPING, False), (S.BOXES, False),
+            (S.BOXES, True), (S.PLACING, False), (S.STOPPING, False)]
+    head = [f"{s.value}{' (paged)' if p else ''}" for s, p in cols]
+    lines = ["| block | " + " | ".join(head) + " |", "|---|" + "---|" * len(cols)]
+    for b in BLOCKS:
+        lines.append(f"| {b} | " + " | ".join(label(_role(s, p, b)) for s, p in cols) + " |")
+    return "\n".join(lines) + "\n"

@@ -323,3 +323,11 @@ def test_perception_jitter_does_not_change_the_state():
     assert again == s  # nothing to redraw
     moved = tuple(Marker(m.id, m.u + 20, m.v, m.x_mm + 40, m.y_mm) for m in THREE)
     assert seen(s, moved, BOXES).objects == moved
+
+
+def test_docs_show_the_role_table_generated_from_the_tables():
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "select.md").read_text()
+    shown = doc.split("<!-- roles:begin -->\n")[1].split("<!-- roles:end -->")[0]
+    assert shown == sel.role_table(), "docs/select.md is stale: paste select.role_table()"
