@@ -106,7 +106,7 @@ class ObjectModel:
         d_out = self._outside_xy[i, j]
         d_in = self._inside_xy[i, j]
         below = foot & (z < h)
-        res = np.where(foot, z - h, d_out)
+        res = np.where(foot, z - h, np.maximum(d_out, z - self.top))
         res = np.where(below, -np.minimum(np.minimum(d_in, h - z), np.maximum(z, 0.0)), res)
         out[g] = res
         # Off the grid: at least the distance to the grid's edge.

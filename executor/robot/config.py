@@ -109,6 +109,11 @@ class PlannerConfig(BaseModel):
         400, ge=1, le=100000,
         description="Iteration budget of the pole simulation per plan (count).",
     )
+    stall_frames: int = Field(
+        30, ge=1, le=10000,
+        description="The pole simulation ends early after this many frames in a row that "
+        "moved nothing (every candidate collided), count.",
+    )
     iterations_per_step: int = Field(
         8, ge=1, le=1000,
         description="Planner iterations run per physics step while planning (count); the "
@@ -135,7 +140,7 @@ class PlannerConfig(BaseModel):
         "table, the perceived objects and the boxes, mm.",
     )
     contact_mm: float = Field(
-        6.0, gt=0.0, le=30.0,
+        8.0, gt=0.0, le=30.0,
         description="A manipulator pole this close to the object's surface is a contact for "
         "the force-closure test, mm.",
     )
@@ -158,6 +163,12 @@ class PlannerConfig(BaseModel):
         8.0, gt=0.0, le=100.0,
         description="The approach descent stops with the fingertips this far above the "
         "table, mm.",
+    )
+    grasp_depth_mm: float = Field(
+        45.0, gt=0.0, le=200.0,
+        description="The approach lowers the fingertips this far below the object's top "
+        "(no lower than fingertip_table_mm): a tall object is taken around its upper "
+        "part, mm.",
     )
     open_margin_mm: float = Field(
         20.0, gt=0.0, le=100.0,

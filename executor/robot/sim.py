@@ -18,7 +18,7 @@ import logging
 import math
 import pkgutil
 from dataclasses import dataclass, field
-from typing import Callable, Generator
+from typing import TYPE_CHECKING, Callable, Generator
 
 import numpy as np
 import pybullet as p
@@ -44,7 +44,23 @@ from executor.robot.urdf import (
     THUMB_EFFORT,
     write_models,
 )
-from protocol.commands import AutoGrasp, AutoPlace, Command, Grasp, Posture, Release, Stop, Translate
+from executor.video.config import CameraConfig
+from protocol.commands import (
+    AutoGrasp,
+    AutoPlace,
+    Command,
+    Grasp,
+    Posture,
+    Release,
+    Stop,
+    Translate,
+)
+from protocol.state import Marker
+
+if TYPE_CHECKING:
+    from executor.perception.scanner import Scanner
+    from executor.planner.planner import GraspPlanner, Plan
+    from executor.planner.twin import PlanningTwin
 
 log = logging.getLogger(__name__)
 
@@ -64,6 +80,12 @@ REASONS: dict[str, str] = {
     "CRUSHED": "a fragile object was crushed by the grasp's force",
     "CLOSED": "the robot has been shut down",
     "STALLED": "the physics thread did not answer in time (the command may still run)",
+    "UNSUPPORTED": "the autonomous mode is switched off on this robot ([A,G]/[A,P] refused)",
+    "NO_OBJECT": "[A,G,id]: id is not in the current candidate list",
+    "NO_BOX": "[A,P,box]: the robot knows no box with that number",
+    "NOT_HOLDING": "[A,P,box]: nothing is held",
+    "PLAN_FAILED": "[A,G,id]: no force-closure grasp was found within the planning budget; "
+    "the robot did not move",
 }
 
 _AXIS = {"x": 0, "y": 1, "z": 2}
@@ -122,9 +144,14 @@ class Simulation:
         Physics, motion and grasp settings.
     scenario : Scenario, optional
         The scene; by default the file named by ``config.scenario``.
+    camera : CameraConfig, optional
+        The video camera's pose (default: the default camera); the
+        autonomous mode's perception renders from it so that the marker
+        pixels match the stream.
     """
 
-    def __init__(self, config: RobotConfig, scenario: Scenario | None = None) -> None:
+    def __init__(self, config: RobotConfig, scenario: Scenario | None = None,
+                 camera: CameraConfig | None = None) -> None:
         self.config = config
         self.scenario = scenario if scenario is not None else load_scenario(config.scenario)
         self.time = 0.0
@@ -147,6 +174,17 @@ class Simulation:
         self._last_grip_force = 0.0
         self._state_every = max(1, round(config.physics_hz / config.state_hz))
         self.laser_point: tuple[float, float, float] | None = None  # m, world
+        #: Grasp-centre orientation translates keep (xyzw): pointing down, turned
+        #: about the vertical by the last autonomous grasp.
+        self._tool_orn = np.array([0.0, 0.0, 0.0, 1.0])
+        self._grasp_z = 0.0  # grasp-centre height of the last grasp's close, m
+        self._camera = camera if camera is not None else CameraConfig()
+        self.scanner: Scanner | None = None
+        self.planner: GraspPlanner | None = None
+        self._planning_twin: PlanningTwin | None = None
+        self._scan_due: float | None = None
+        self._box_markers: tuple[Marker, ...] | None = None
+        self.last_plan: Plan | None = None
         try:
             self._build()
         except BaseException:
@@ -228,7 +266,31 @@ class Simulation:
             basePosition=[0, 0, -1],
             physicsClientId=c,
         )
+        if cfg.autonomous.enabled:
+            self._build_autonomous()
         self._update_state()
+
+    def _build_autonomous(self) -> None:
+        """Perception, the planning twin and the box markers of the autonomous mode."""
+        from executor.perception.scanner import Scanner
+        from executor.planner.planner import GraspPlanner
+        from executor.planner.twin import PlanningTwin
+
+        auto = self.config.autonomous
+        self.scanner = Scanner(self._cid, self.robot, self._camera, self.scenario.table,
+                               self.scenario.boxes, auto.perception,
+                               hardware=self._egl is not None)
+        self._planning_twin = PlanningTwin(self.config.base_mm, self.scenario.table,
+                                           self.scenario.boxes)
+        self.planner = GraspPlanner(self._planning_twin, auto.planner)
+        self._box_markers = tuple(
+            Marker(i + 1, *self.scanner.project_table_point(
+                (b.position_mm[0] / 1000, b.position_mm[1] / 1000, b.size_mm[2] / 2000)),
+                round(b.position_mm[0]), round(b.position_mm[1]))
+            for i, b in enumerate(self.scenario.boxes))
+        self.rescan()
+        # Once more when the objects have come to rest on the table.
+        self._scan_due = auto.perception.settle_s
 
     def _build_table(self, scenario: Scenario) -> None:
         c, t = self._cid, scenario.table
@@ -413,7 +475,8 @@ class Simulation:
         return np.array([0.0, -0.3, 1.9, -0.05, math.pi / 2, 0.0])
 
     def _solve_ik(self, target: NDArray[np.float64], seed: NDArray[np.float64],
-                  iterations: int = 3) -> NDArray[np.float64]:
+                  iterations: int = 3, orientation: NDArray[np.float64] | None = None
+                  ) -> NDArray[np.float64]:
         """Joint angles (6,) putting the grasp centre at ``target`` (m), pointing down.
 
         Solved on the kinematic twin, so the live arm is not disturbed.  Each
@@ -421,12 +484,13 @@ class Simulation:
         answer, which converges to far below a millimetre.
         """
         t, b = self._twin, self._twin_body
+        orn = list(self._tool_orn if orientation is None else orientation)
         q = np.asarray(seed, dtype=float)
         for _ in range(iterations):
             for i, qi in enumerate(q):
                 p.resetJointState(b, i, float(qi), physicsClientId=t)
             q = np.array(p.calculateInverseKinematics(
-                b, self._grasp_link_twin, target.tolist(), [0, 0, 0, 1],
+                b, self._grasp_link_twin, target.tolist(), orn,
                 maxNumIterations=100, residualThreshold=1e-7, physicsClientId=t))[:6]
         for i, qi in enumerate(q):
             p.resetJointState(b, i, float(qi), physicsClientId=t)
@@ -438,11 +502,18 @@ class Simulation:
         # 6 flange, 7 palm, 8 grasp centre.
         return 8
 
-    def _twin_error(self, target: NDArray[np.float64]) -> float:
-        """Position error (m) of the twin's grasp centre; inf if it is tilted > 1 deg."""
+    def _twin_error(self, target: NDArray[np.float64],
+                    orientation: NDArray[np.float64] | None = None) -> float:
+        """Position error (m) of the twin's grasp centre; inf if it is tilted > 1 deg.
+
+        The orientation is compared with ``orientation`` (default: the tool
+        orientation translates keep, pointing down, turned by the last
+        autonomous grasp's yaw).
+        """
         ls = p.getLinkState(self._twin_body, self._grasp_link_twin,
                             computeForwardKinematics=True, physicsClientId=self._twin)
-        tilt = 2 * math.acos(min(1.0, abs(ls[5][3])))
+        want = np.asarray(self._tool_orn if orientation is None else orientation)
+        tilt = 2 * math.acos(min(1.0, abs(float(np.dot(ls[5], want)))))
         if tilt > math.radians(1.0):
             return math.inf
         return float(np.linalg.norm(np.asarray(ls[4]) - target))
@@ -762,7 +833,11 @@ class Simulation:
             self.steps += 1
             self.time = self.steps * self.config.dt
             self._check_crush()
-            if self.steps % self._state_every == 0:
+            if (self._scan_due is not None and self._task is None
+                    and self.time + 1e-9 >= self._scan_due):
+                self.rescan()
+                self._update_state()
+            elif self.steps % self._state_every == 0:
                 self._update_state()
             for h in self._periodic:
                 if self.time + 1e-9 >= h.next_time:
@@ -816,9 +891,23 @@ class Simulation:
         elif isinstance(command, Release):
             task = self._release_task(command.posture)
         elif isinstance(command, (AutoGrasp, AutoPlace)):
-            # The autonomous mode (PROTOCOL.md §2.1) needs the perception and
-            # planner; a robot without them refuses, and nothing moves.
-            return "UNSUPPORTED"
+            # The autonomous mode (PROTOCOL.md §2.1); refused as a whole when
+            # it is switched off, and nothing moves on a refusal.
+            if self.scanner is None or self.planner is None:
+                return "UNSUPPORTED"
+            if isinstance(command, AutoGrasp):
+                cand = self.scanner.candidate(command.obj)
+                if cand is None:
+                    log.info("refused %s: candidates are %s", command,
+                             [c.id for c in self.scanner.candidates])
+                    return "NO_OBJECT"
+                task = self._auto_grasp_task(cand)
+            else:
+                if not 1 <= command.box <= len(self.scenario.boxes):
+                    return "NO_BOX"
+                if not self._holding:
+                    return "NOT_HOLDING"
+                task = self._auto_place_task(self.scenario.boxes[command.box - 1])
         else:  # pragma: no cover - Command is a closed union
             raise TypeError(f"not a command: {command!r}")
         self._task, self._task_done = task, done
@@ -848,6 +937,8 @@ class Simulation:
     def _finish(self, outcome: Outcome) -> None:
         done = self._task_done
         self._task, self._task_done = None, None
+        if self.scanner is not None:
+            self._scan_due = self.time + self.config.autonomous.perception.settle_s
         self._update_state()
         if done is not None:
             done(outcome)
@@ -860,6 +951,11 @@ class Simulation:
         base = np.asarray(self._state_target_mm(), dtype=float)
         target_mm = base.copy()
         target_mm[_AXIS[cmd.axis.value]] += cmd.mm
+        # a target within 1 mm of the workspace's edge (tracking error after a grasp's
+        # ascent, IK residuals) is put on the edge rather than refused
+        lo, hi = np.asarray(cfg.workspace_min_mm), np.asarray(cfg.workspace_max_mm)
+        near = (target_mm >= lo - 1.0) & (target_mm <= hi + 1.0)
+        target_mm = np.where(near, np.clip(target_mm, lo, hi), target_mm)
         where = outside_workspace(target_mm.tolist(), cfg.workspace_min_mm, cfg.workspace_max_mm)
         if where is not None:
             log.info("refused %s: %s", cmd, where)
@@ -896,7 +992,8 @@ class Simulation:
         return Outcome(True, None, f"reached within {err:.2f} mm")
 
     def _move_arm(self, start: NDArray[np.float64], target: NDArray[np.float64],
-                  duration: float) -> Generator[None, None, None]:
+                  duration: float, orientation: NDArray[np.float64] | None = None
+                  ) -> Generator[None, None, None]:
         """Track the straight line with IK every ``ik_every_steps`` steps.
 
         Between two IK solutions the joint targets are interpolated linearly
@@ -920,7 +1017,7 @@ class Simulation:
                 q_from, v_from = q_next, v_next
                 ahead = self.time - t0 + h
                 goal = line_point(start, target, ahead, duration)
-                q_next = self._solve_ik(goal, q_from, iterations=2)
+                q_next = self._solve_ik(goal, q_from, iterations=2, orientation=orientation)
                 v_next = (q_next - q_from) / h
             s = (j + 1) / every
             self._arm_target = q_from + (q_next - q_from) * s
@@ -928,15 +1025,17 @@ class Simulation:
             k += 1
             yield
 
-    def _grasp_task(self, cmd: Grasp) -> Task:
+    def _grasp_task(self, cmd: Grasp, spec: PostureSpec | None = None) -> Task:
+        """Blind grasp ``cmd``; ``spec`` replaces the posture's (the hand is then pre-shaped)."""
         cfg = self.config
-        spec = POSTURES[cmd.posture]
+        preshaped = spec is not None
+        spec = spec if spec is not None else POSTURES[cmd.posture]
         self._crushed = False
         report = GraspReport(cmd.posture, cmd.level, cfg.max_grip_force_n * cmd.force_fraction)
         self.last_grasp = report
         self._grip = cmd.level
         # 1. Pre-shape if the hand is not open in this posture already.
-        if self._posture is not cmd.posture or self._hand_mode != "shape":
+        if not preshaped and (self._posture is not cmd.posture or self._hand_mode != "shape"):
             yield from self._shape_to(self._open_shape(cmd.posture), 0.4)
         self._posture = cmd.posture
         # 2. Guarded close.
@@ -988,6 +1087,7 @@ class Simulation:
         self._grip_target = report.target_force_n
         # 4. Automatic ascent to the start height.
         here = self.grasp_centre()
+        self._grasp_z = float(here[2])
         top = np.array([here[0], here[1], cfg.start_mm[2] / 1000])
         dz = abs(top[2] - here[2]) * 1000
         if dz > 1.0:
@@ -1081,6 +1181,151 @@ class Simulation:
         self.crush_log.append((self.time, name, force))
         log.warning("%s crushed at %.1f N (strength %.1f N)", name, force, ob.spec.strength_n)
 
+    # -------------------------------------------------------------- autonomous
+
+    def rescan(self) -> None:
+        """Perceive the table now (one depth render); the candidate list is replaced."""
+        self._scan_due = None
+        if self.scanner is None:
+            return
+        extra = []
+        if self.laser_point is not None:
+            from executor.perception.segment import Shape
+
+            pose = np.eye(4)
+            pose[:3, 3] = self.laser_point
+            pose[2, 3] += 0.001
+            extra.append(Shape("sphere", (0.004,), pose))
+        self.scanner.scan(extra)
+
+    def _object_markers(self) -> tuple[Marker, ...] | None:
+        if self.scanner is None:
+            return None
+        return tuple(Marker(c.id, c.u, c.v, round(c.x_mm), round(c.y_mm))
+                     for c in self.scanner.candidates)
+
+    def all_joint_q(self) -> NDArray[np.float64]:
+        """Every movable joint of the robot (arm and hand), PyBullet's order, rad."""
+        return np.array([s[0] for s in p.getJointStates(self.robot, self._movable,
+                                                         physicsClientId=self._cid)])
+
+    def _line(self, target: NDArray[np.float64], orientation: NDArray[np.float64] | None,
+              speed_mm_s: float) -> Generator[None, None, None]:
+        """Straight-line move of the grasp centre to ``target`` (m), then settle."""
+        here = self.grasp_centre()
+        dist = float(np.linalg.norm(target - here)) * 1000
+        yield from self._move_arm(here, target, max(0.3, dist / speed_mm_s), orientation)
+        self._arm_target = self._solve_ik(target, self._arm_target, iterations=4,
+                                          orientation=orientation)
+        self._arm_velocity = np.zeros(6)
+        for _ in range(round(0.15 / self.config.dt)):
+            yield
+
+    def _auto_grasp_task(self, cand: object) -> Task:
+        """[A,G,id]: plan on the twin (the robot does not move), then execute and lift."""
+        from executor.perception.scanner import Candidate
+
+        assert isinstance(cand, Candidate) and self.planner is not None
+        assert self.scanner is not None
+        cfg, auto = self.config, self.config.autonomous.planner
+        others = [c.model for c in self.scanner.candidates if c.id != cand.id]
+        planning = self.planner.plan(cand.model, others, self.all_joint_q())
+        while True:
+            try:
+                next(planning)
+            except StopIteration as stop:
+                plan = stop.value
+                break
+            yield
+        self.last_plan = plan
+        log.info("plan for candidate %d: ok=%s %s (%d frames, %d rejected, %.2f s)", cand.id,
+                 plan.ok, plan.reason, plan.iterations, plan.rejected, plan.wall_s)
+        if not plan.ok:
+            return Outcome(False, "PLAN_FAILED", plan.reason)
+        posture = Posture.PARALLEL if plan.spread == "parallel" else Posture.THREE_FINGER
+        t = self._planning_twin
+        assert t is not None
+        final = plan.path[-1]
+        pre = plan.preshape
+        # 1. Up to a safe height, across above the object turning to the grasp yaw.
+        safe = max(float(self.grasp_centre()[2]), cfg.start_mm[2] / 1000, float(plan.above[2]))
+        here = self.grasp_centre()
+        if safe - here[2] > 0.002:
+            yield from self._line(np.array([here[0], here[1], safe]), None,
+                                  auto.travel_speed_mm_s)
+        self._posture = posture
+        hand_joints = [self._spread["f1"], self._spread["f2"]] + [
+            j for f in FINGERS for j in self._flex[f]]
+        cols = [self._col[j] for j in hand_joints]
+        self._grip = 0
+        self._grip_posture = None
+        shaping = self._shape_to(dict(zip(hand_joints, pre[cols].tolist(), strict=True)), 0.4)
+        above = np.array([plan.above[0], plan.above[1], safe])
+        mover = self._line(above, plan.orientation, auto.travel_speed_mm_s)
+        for _ in mover:
+            next(shaping, None)
+            yield
+        yield from shaping
+        self._tool_orn = np.asarray(plan.orientation, dtype=float)
+        # 2. Down to where the pole simulation started.
+        yield from self._line(plan.start, None, 0.5 * auto.travel_speed_mm_s)
+        # 3. The pole simulation's path in joint space; the hand stops short of
+        #    the planned closure by the backoff (the guarded close finishes it).
+        sign = np.sign(final[cols] - pre[cols])
+        stop_at = final[cols] - sign * auto.close_backoff_rad
+        stop_at = np.where(sign * (stop_at - pre[cols]) < 0, pre[cols], stop_at)
+        arm_cols = [self._col[j] for j in self._arm_joints]
+        for q in plan.path[1:]:
+            hand = np.where(sign > 0, np.minimum(q[cols], stop_at), np.maximum(q[cols], stop_at))
+            self._arm_target = q[arm_cols].copy()
+            self._arm_velocity = np.zeros(6)
+            self._hand_target = dict(zip(hand_joints, hand.tolist(), strict=True))
+            self._apply_hand_shape(self._hand_target)
+            for _ in range(2):
+                yield
+        for _ in range(round(0.2 / cfg.dt)):
+            yield
+        # 4. Guarded close, balanced grip, ascent: the blind grasp's steps with
+        #    the planned spread.
+        base = POSTURES[posture]
+        spec = PostureSpec(
+            spread=(float(final[self._col[self._spread["f1"]]]),
+                    float(final[self._col[self._spread["f2"]]])),
+            open_shape=base.open_shape, close_velocity=base.close_velocity,
+            torque_share=base.torque_share, grip_synergy=base.grip_synergy)
+        self._rest_target = None
+        outcome = yield from self._grasp_task(Grasp(posture, auto.grip_level), spec)
+        return Outcome(outcome.ok, outcome.reason,
+                       f"candidate {cand.id}: {outcome.detail}; plan {plan.iterations} frames, "
+                       f"closure quality {plan.closure.quality if plan.closure else 0:.3f}")
+
+    def _auto_place_task(self, box: BoxSpec) -> Task:
+        """[A,P,box]: carry above the box at a safe height, lower, open, go back up."""
+        cfg, auto = self.config, self.config.autonomous.planner
+        hang = max(self._grasp_z, 0.0)
+        floor = box.wall_mm / 1000
+        carry = min(max(cfg.start_mm[2] / 1000, box.size_mm[2] / 1000 + hang + 0.03),
+                    cfg.workspace_max_mm[2] / 1000)
+        here = self.grasp_centre()
+        if carry - here[2] > 0.002:
+            yield from self._line(np.array([here[0], here[1], carry]), None,
+                                  auto.travel_speed_mm_s)
+        x, y = (v / 1000 for v in box.position_mm)
+        yield from self._line(np.array([x, y, carry]), None, auto.travel_speed_mm_s)
+        low = max(floor + hang + auto.release_clearance_mm / 1000, cfg.workspace_min_mm[2] / 1000)
+        if low < carry:
+            yield from self._line(np.array([x, y, low]), None, 0.5 * auto.travel_speed_mm_s)
+        self._grip = 0
+        self._grip_posture = None
+        yield from self._shape_to(self._open_shape(self._posture), cfg.release_s)
+        for _ in range(round(0.2 / cfg.dt)):
+            yield
+        # Back up, turned to the default tool orientation for the Table 2 commands.
+        self._tool_orn = np.array([0.0, 0.0, 0.0, 1.0])
+        yield from self._line(np.array([x, y, carry]), self._tool_orn, auto.travel_speed_mm_s)
+        self._rest_target = self.grasp_centre() * 1000
+        return Outcome(True, None, f"released into box {box.name}")
+
     # ------------------------------------------------------------------ state
 
     def _update_state(self) -> None:
@@ -1093,6 +1338,7 @@ class Simulation:
             x_mm=float(gc[0] * 1000), y_mm=float(gc[1] * 1000), z_mm=float(gc[2] * 1000),
             posture=self._posture, grip=self._grip, holding=self._holding,
             crushed=self._crushed, busy=self._task is not None,
+            objects=self._object_markers(), boxes=self._box_markers,
         )
         self._update_laser(gc)
 
@@ -1125,6 +1371,9 @@ class Simulation:
         if self._egl is not None and self._cid >= 0 and p.isConnected(self._cid):
             p.unloadPlugin(self._egl, physicsClientId=self._cid)
             self._egl = None
+        if self._planning_twin is not None:
+            self._planning_twin.close()
+            self._planning_twin = None
         for cid in (self._twin, self._cid):
             if cid >= 0 and p.isConnected(cid):
                 p.disconnect(cid)
