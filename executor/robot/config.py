@@ -140,9 +140,10 @@ class PlannerConfig(BaseModel):
         "table, the perceived objects and the boxes, mm.",
     )
     contact_mm: float = Field(
-        8.0, gt=0.0, le=30.0,
+        12.0, gt=0.0, le=30.0,
         description="A manipulator pole this close to the object's surface is a contact for "
-        "the force-closure test, mm.",
+        "the force-closure test, mm; the guarded close of the execution closes the rest "
+        "of the gap against the real object.",
     )
     friction: float = Field(
         0.5, gt=0.0, le=3.0,
@@ -171,7 +172,7 @@ class PlannerConfig(BaseModel):
         "part, mm.",
     )
     open_margin_mm: float = Field(
-        20.0, gt=0.0, le=100.0,
+        10.0, gt=0.0, le=100.0,
         description="The pre-shape opens the fingertips this far beyond the object's "
         "half-width along the closing line, mm.",
     )

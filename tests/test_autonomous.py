@@ -1,0 +1,88 @@
+"""The autonomous mode in the simulation: [A,G,id] refusals leave the robot still,
+a planned grasp lifts the cube and [A,P,box] puts it in its box, [S] halts an
+autonomous grasp at once, and the Table 2 commands still work after it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from executor.interface import Outcome
+from executor.robot.config import RobotConfig
+from executor.robot.sim import Simulation
+from protocol.commands import AutoGrasp, AutoPlace, Axis, Stop, Translate
+
+
+def _candidate(sim: Simulation, name: str) -> int:
+    pos = sim.object_pose(name)[0] * 1000
+    return min(sim.scanner.candidates,
+               key=lambda c: np.hypot(c.x_mm - pos[0], c.y_mm - pos[1])).id
+
+
+@pytest.fixture()
+def sim():
+    s = Simulation(RobotConfig())
+    s.run_for(0.5)
+    yield s
+    s.close()
+
+
+def test_bad_ids_and_boxes_are_refused_and_nothing_moves(sim):
+    q = sim.all_joint_q()
+    ids = {c.id for c in sim.scanner.candidates}
+    missing = max(ids) + 1
+    assert sim.start(AutoGrasp(missing)) == "NO_OBJECT"
+    assert sim.start(AutoPlace(1)) == "NOT_HOLDING"
+    assert sim.start(AutoPlace(len(sim.scenario.boxes) + 1)) == "NO_BOX"
+    assert not sim.busy
+    sim.run_for(0.2)
+    assert np.allclose(sim.all_joint_q(), q, atol=2e-3)
+    assert sim.start(AutoGrasp(min(ids))) is None
+    assert sim.start(AutoGrasp(min(ids))) == "BUSY"
+    sim.start(Stop())
+
+
+def test_stop_halts_an_autonomous_grasp(sim):
+    got: list[Outcome] = []
+    assert sim.start(AutoGrasp(_candidate(sim, "cube")), got.append) is None
+    sim.run_for(1.0)  # planned; the arm is on its way
+    assert sim.busy
+    sim.start(Stop())
+    assert got and got[0].reason == "STOPPED"
+    here = sim.grasp_centre()
+    sim.run_for(0.5)
+    assert np.linalg.norm(sim.grasp_centre() - here) < 0.01
+    assert not sim.busy
+
+
+def test_cube_is_grasped_lifted_and_placed_then_table2_works(sim):
+    start_xy = sim.object_pose("cube")[0][:2]
+    got: list[Outcome] = []
+    assert sim.start(AutoGrasp(_candidate(sim, "cube")), got.append) is None
+    assert sim.run_until_idle(30.0)
+    assert got[0].ok, got[0]
+    assert sim.last_plan is not None and sim.last_plan.ok
+    assert sim.state().holding
+    assert sim.object_pose("cube")[0][2] > 0.1
+    # The held cube is no candidate (it is not on the table).
+    sim.run_for(0.5)
+    assert all(np.hypot(c.x_mm - start_xy[0] * 1000, c.y_mm - start_xy[1] * 1000) > 30
+               for c in sim.scanner.candidates)
+    box_index = [b.name for b in sim.scenario.boxes].index("toys")
+    box = sim.scenario.boxes[box_index]
+    got.clear()
+    assert sim.start(AutoPlace(box_index + 1), got.append) is None
+    assert sim.run_until_idle(30.0)
+    assert got[0].ok, got[0]
+    sim.run_for(0.5)
+    x, y, z = sim.object_pose("cube")[0] * 1000
+    assert abs(x - box.position_mm[0]) < box.size_mm[0] / 2
+    assert abs(y - box.position_mm[1]) < box.size_mm[1] / 2
+    assert z < box.size_mm[2]
+    # Table 2 still drives the same robot.
+    before = sim.grasp_centre()
+    got.clear()
+    assert sim.start(Translate(Axis.Z, -50), got.append) is None
+    sim.run_until_idle(5.0)
+    assert got[0].ok and sim.grasp_centre()[2] == pytest.approx(before[2] - 0.05, abs=0.003)

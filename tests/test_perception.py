@@ -1,0 +1,148 @@
+"""Perception without object models: every object of the default scene is found
+near its true place (ground truth from the simulation, for the test only), the
+robot and the boxes are not reported, ids survive rescans, and the pure parts
+(back-projection, self-filter, id matching, model completion) do what they say.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pybullet as p
+import pytest
+
+from executor.perception.cloud import back_project, linear_depth, project
+from executor.perception.model import build_model
+from executor.perception.segment import Shape, match_ids, robot_mask
+from executor.robot.config import RobotConfig
+from executor.robot.sim import Simulation
+
+
+def _true_centre(sim: Simulation, name: str) -> np.ndarray:
+    """Footprint centre (x, y) of an object's collision geometry, m (ground truth)."""
+    body = sim.objects[name].body
+    c = sim.client_id
+    data = p.getCollisionShapeData(body, -1, physicsClientId=c)
+    if data and data[0][2] == p.GEOM_MESH:
+        _, verts = p.getMeshData(body, -1, physicsClientId=c)
+        pos, orn = p.getBasePositionAndOrientation(body, physicsClientId=c)
+        rot = np.asarray(p.getMatrixFromQuaternion(orn)).reshape(3, 3)
+        world = np.asarray(verts) @ rot.T + pos
+        return (world[:, :2].min(axis=0) + world[:, :2].max(axis=0)) / 2
+    lo, hi = p.getAABB(body, -1, physicsClientId=c)
+    return (np.asarray(lo[:2]) + np.asarray(hi[:2])) / 2
+
+
+@pytest.fixture(scope="module")
+def scene():
+    sim = Simulation(RobotConfig())
+    sim.run_for(0.5)  # objects at rest, the settle rescan done
+    yield sim
+    sim.close()
+
+
+def test_finds_every_object_near_its_true_position(scene):
+    cands = scene.scanner.candidates
+    truth = {n: _true_centre(scene, n) for n in scene.objects}
+    assert len(cands) == len(truth), [(c.id, c.x_mm, c.y_mm) for c in cands]
+    for name, xy in truth.items():
+        err = min(np.hypot(c.x_mm - xy[0] * 1000, c.y_mm - xy[1] * 1000) for c in cands)
+        assert err < 15.0, f"{name}: nearest candidate {err:.1f} mm away"
+
+
+def test_reports_neither_robot_nor_boxes(scene):
+    gc = scene.grasp_centre() * 1000
+    base = np.asarray(scene.config.base_mm)
+    for c in scene.scanner.candidates:
+        assert np.hypot(c.x_mm - gc[0], c.y_mm - gc[1]) > 30 or c.model.top < 0.15
+        assert np.hypot(c.x_mm - base[0], c.y_mm - base[1]) > 120
+        for b in scene.scenario.boxes:
+            inside = (abs(c.x_mm - b.position_mm[0]) < b.size_mm[0] / 2
+                      and abs(c.y_mm - b.position_mm[1]) < b.size_mm[1] / 2)
+            assert not inside, f"candidate {c.id} is box {b.name}"
+    report = scene.scanner.last_report
+    assert report.robot_points > 1000 and report.fixture_points > 1000
+
+
+def test_markers_in_state_pixels_on_the_stream(scene):
+    st = scene.state()
+    assert st.objects is not None and len(st.objects) == len(scene.scanner.candidates)
+    assert st.boxes is not None and [b.id for b in st.boxes] == [1, 2, 3]
+    for m in st.objects + st.boxes:
+        assert 0 <= m.u < 640 and 0 <= m.v < 480
+
+
+def test_ids_stable_across_rescans_and_an_arm_move(scene):
+    before = {c.id: (c.x_mm, c.y_mm) for c in scene.scanner.candidates}
+    scene.teleport((0.0, 150.0, 250.0))
+    scene.rescan()
+    after = {c.id: (c.x_mm, c.y_mm) for c in scene.scanner.candidates}
+    assert set(after) == set(before)
+    # The arm over the table hides other parts of the objects; a centre may
+    # move by up to a few centimetres (the apple's by about 2), within the
+    # match radius that keeps its id.
+    for i, xy in before.items():
+        assert np.hypot(*(np.subtract(after[i], xy))) < 30.0
+
+
+def test_disabled_mode_reports_nothing_and_refuses():
+    from protocol.commands import AutoGrasp
+
+    cfg = RobotConfig(autonomous={"enabled": False})
+    with Simulation(cfg) as sim:
+        assert sim.state().objects is None and sim.state().boxes is None
+        assert sim.start(AutoGrasp(1)) == "UNSUPPORTED"
+
+
+def test_back_projection_inverts_projection():
+    view = p.computeViewMatrix([0.7, -0.4, 0.6], [0, 0, 0.1], [0, 0, 1])
+    proj = p.computeProjectionMatrixFOV(55, 4 / 3, 0.05, 6.0)
+    pts = np.array([[0.0, 0.0, 0.0], [0.1, -0.05, 0.03], [-0.2, 0.1, 0.1]])
+    uv = project(pts, view, proj, (64, 48))
+    # A synthetic depth buffer holding those points at their pixels.
+    from executor.perception.cloud import gl_matrix
+
+    clip = np.c_[pts, np.ones(3)] @ (gl_matrix(proj) @ gl_matrix(view)).T
+    d = (clip[:, 2] / clip[:, 3] + 1) / 2
+    buf = np.ones((48, 64))
+    ij = np.floor(uv).astype(int)
+    buf[ij[:, 1], ij[:, 0]] = d
+    back = back_project(buf, view, proj)[ij[:, 1], ij[:, 0]]
+    # Pixel quantisation: within a pixel's footprint (~1.5 cm at 64 px).
+    assert np.abs(back - pts).max() < 0.02
+    assert np.isnan(back_project(np.ones((4, 4)), view, proj)).all()
+    assert linear_depth(np.array([0.0]), 0.05, 6.0)[0] == pytest.approx(0.05)
+
+
+def test_robot_mask_box_and_cylinder():
+    pose = np.eye(4)
+    pose[:3, 3] = [1.0, 0, 0]
+    shapes = [Shape("box", (0.1, 0.1, 0.1), pose), Shape("cylinder", (0.2, 0.05), np.eye(4))]
+    pts = np.array([[1.0, 0, 0], [1.06, 0, 0], [0, 0.04, 0.09], [0, 0.07, 0], [0.5, 0, 0]])
+    assert robot_mask(pts, shapes, 0.0).tolist() == [True, False, True, False, False]
+    assert robot_mask(pts, shapes, 0.02).tolist() == [True, True, True, True, False]
+
+
+def test_match_ids_keeps_nearest_and_fills_free():
+    prev = {1: np.array([0.0, 0.0]), 2: np.array([0.1, 0.0])}
+    ids = match_ids(prev, [np.array([0.101, 0.0]), np.array([0.5, 0.5]), np.array([0.0, 0.01])],
+                    0.04)
+    assert ids == [2, 3, 1]
+
+
+def test_model_of_a_box_top_and_sides():
+    # The seen top and two sides of a 40 x 20 x 30 mm box at (0.1, 0.2).
+    g = np.linspace(-1, 1, 15)
+    top = np.array([[0.1 + 0.02 * a, 0.2 + 0.01 * b, 0.03] for a in g for b in g])
+    side = np.array([[0.12, 0.2 + 0.01 * b, 0.03 * (a + 1) / 2] for a in g for b in g])
+    m = build_model(np.vstack([top, side]))
+    assert np.allclose(m.centre, [0.1, 0.2], atol=0.003)
+    assert sorted(np.round(m.size * 1000)) == pytest.approx([20, 40], abs=4)
+    assert m.top == pytest.approx(0.03, abs=1e-3)
+    inside = m.signed_distance(np.array([[0.1, 0.2, 0.015]]))[0]
+    above = m.signed_distance(np.array([[0.1, 0.2, 0.05]]))[0]
+    beside = m.signed_distance(np.array([[0.1, 0.24, 0.015]]))[0]
+    assert inside < 0 and above == pytest.approx(0.02, abs=2e-3) and beside > 0.02
+    # Side poles point outward, top poles up.
+    rel = m.poles[:, :2] - m.centre
+    side_poles = m.normals[:, 2] == 0
+    assert (np.einsum("ij,ij->i", rel[side_poles], m.normals[side_poles, :2]) > 0).all()
