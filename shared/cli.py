@@ -36,6 +36,7 @@ _PARTS = [
     "commander.signal_cli",
     "commander.gui_cli",
     "commander.replay_cli",
+    "commander.experiments_cli",
 ]
 
 

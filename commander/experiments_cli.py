@@ -1,0 +1,103 @@
+"""``telegrasp bench task``: the paper's Tasks 1-4 and the whole task (Kim et al. 2023, Table 3)."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+
+def _emit(result: dict[str, Any], json_path: Path | None) -> None:
+    if json_path is not None:
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        json_path.write_text(json.dumps(result, indent=2))
+    print(json.dumps(result))
+
+
+def _table(report: dict[str, Any]) -> str:
+    from commander.taskbench import PAPER_TABLE3, TASKS
+
+    names = [n for n in ("paper", "best") if n in report]
+    head = f"{'task':8s}" + "".join(f" | {n + ' success':>14s} {n + ' time':>11s}"
+                                    for n in ["Table 3", *names])
+    lines = [head, "-" * len(head)]
+    for t in TASKS:
+        if not any(t in report[n] for n in names):
+            continue
+        row = f"{t:8s}"
+        for src in [PAPER_TABLE3, *(report[n] for n in names)]:
+            d = src.get(t, {})
+            sr, ct = d.get("success_rate"), d.get("completion_s")
+            row += f" | {'-' if sr is None else f'{100 * sr:.1f} %':>14s} " \
+                   f"{'-' if ct is None else f'{ct:.1f} s':>11s}"
+        lines.append(row)
+    return "\n".join(lines)
+
+
+def register(app: typer.Typer, bench: typer.Typer) -> None:
+    """Add ``bench task``."""
+    del app
+
+    @bench.command("task")
+    def bench_task(
+        json_path: Annotated[Path | None, typer.Option(
+            "--json", help="Also write the report here.")] = None,
+        out: Annotated[Path, typer.Option(
+            "--out", help="Folder for the calibrations, the per-run list and the plot.")] =
+            Path("bench-task"),
+        runs: Annotated[int, typer.Option(
+            "--runs", min=1, max=200, help="Runs per task and setting (run i uses virtual "
+            "subject i mod --subjects and the i-th random placement).")] = 10,
+        subjects: Annotated[int, typer.Option(
+            "--subjects", min=1, max=100, help="Virtual subjects (the paper had 10).")] = 10,
+        tasks: Annotated[str, typer.Option(
+            "--tasks", help="Comma-separated: task1, task2, task3, task4, whole.")] =
+            "task1,task2,task3,task4,whole",
+        settings: Annotated[str, typer.Option(
+            "--settings", help="Comma-separated: paper (standard CCA, 4 s) and/or best "
+            "(TDCA, dynamic stopping up to --best-gaze-s).")] = "paper,best",
+        best_gaze_s: Annotated[float, typer.Option(
+            "--best-gaze-s", min=0.5, max=8.0, help="Longest gaze window of the best "
+            "setting, s.")] = 2.0,
+        seed: Annotated[int, typer.Option("--seed", min=0, help="Placements and subjects.")] = 0,
+        verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
+    ) -> None:
+        """Tasks 1-4 and the whole task with the virtual-subject population, in simulated time.
+
+        Runs the trial loop's core, the substep FSM, the simulated operator, the
+        virtual subject with the live filters and decoder, and the executor's
+        PyBullet robot, in lockstep in simulated time; objects and boxes are
+        placed at random on the 5 cm grid.  Prints progress, a table beside the
+        paper's Table 3, then the report as JSON (keys ``paper`` and ``best``,
+        each ``{task1..task4, whole}`` of ``{runs, success_rate, completion_s}``).
+        """
+        from commander.taskbench import TASKS, default_settings
+        from commander.taskbench import bench_task as run
+
+        logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
+                            format="%(levelname)s %(name)s: %(message)s")
+        chosen = tuple(t.strip() for t in tasks.split(",") if t.strip())
+        bad = [t for t in chosen if t not in TASKS]
+        if bad or not chosen:
+            raise typer.BadParameter(f"unknown task(s) {bad}; choose from {list(TASKS)}",
+                                     param_hint="--tasks")
+        known = {s.name: s for s in default_settings(best_gaze_s)}
+        names = [s.strip() for s in settings.split(",") if s.strip()]
+        bad = [n for n in names if n not in known]
+        if bad or not names:
+            raise typer.BadParameter(f"unknown setting(s) {bad}; choose from {list(known)}",
+                                     param_hint="--settings")
+        report = run(out, runs=runs, tasks=chosen, settings=tuple(known[n] for n in names),
+                     subjects=subjects, seed=seed,
+                     progress=lambda s: typer.echo(s, err=True))
+        typer.echo(_table(report), err=True)
+        if "goal" in report:
+            g = report["goal"]
+            typer.echo(f"goal: whole task under {g['whole_under_s']} s with a higher success "
+                       f"rate than the paper's settings -> time "
+                       f"{'met' if g['time_met'] else 'NOT met'} ({g['best_whole_s']} s), "
+                       f"success {'higher' if g['success_higher'] else 'NOT higher'}", err=True)
+        _emit(report, json_path)

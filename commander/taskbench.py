@@ -1,0 +1,673 @@
+"""The paper's experiments (Kim et al. 2023 §3.2, Table 3) in simulated time.
+
+``telegrasp bench task`` runs Task 1 (2D movement), Task 2 (selection of the
+grasping posture), Task 3 (approaching and grasping), Task 4 (2D movement and
+releasing) and the whole task, each several times with the object and the box
+placed at random on the 5 cm grid, with the virtual-subject population, once
+with the paper's settings (standard CCA, fixed 4 s gaze) and once with the
+project's best decoder (TDCA with dynamic stopping).
+
+What runs is the live system's own parts, in one process and in simulated
+time so that dozens of sessions fit in minutes:
+
+- the trial loop's pure core (:func:`commander.loop.step`: announcement, gaze
+  shift, gaze window, decision, command, motion display, next trial) and the
+  substep FSM;
+- the virtual subject and its phase-locked stimulus (the GUI's flicker), the
+  signal buffer with the live filters and quality checks, and the decoder with
+  its stopping rule (:class:`commander.decoding.online.GazeDecider`);
+- the simulated operator (:class:`commander.operator.SimulatedOperator`), which
+  sees only the substep and the robot's reported state;
+- the executor's PyBullet robot (:class:`executor.robot.sim.Simulation`, the
+  same physics the executor process steps in real time), stepped in lockstep
+  with the EEG clock.
+
+What is left out: the UDP link and the video (sub-millisecond on loopback,
+measured by ``bench protocol`` and ``bench video``), and rendering the GUI (the
+stimulus generator is the GUI's luminance formula at the same refresh rate).
+The live ``telegrasp demo`` measures the same whole task over real sockets;
+the README puts both side by side.
+
+Success and completion time follow the paper's definitions (§3.2):
+
+- Task 1: the object two 5 cm moves from the start; done when the gripper is
+  over the object's centre (the laser on it); fails after ``max_trials``.
+- Task 2: over the object; one posture decision; success when the first
+  posture chosen is the task's.
+- Task 3: the posture chosen, the gripper three 5 cm descents above the grasp
+  height; descend, choose the grip force, grasp, automatic ascent; success
+  when the object is held after the ascent (no drop, not crushed).
+- Task 4: holding the object after the ascent, the box two 10 cm moves away;
+  success when the object, released, lies in the box.
+- Whole: from the gripper's origin to the release, object and box placed at
+  random; success when the object lies in its box.
+
+Completion time runs from the first trial's announcement to the end of the
+motion that completes the task, averaged over successful runs.  Success is
+judged from the physics (ground truth), not from what the operator believes.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from commander import fsm
+from commander.fsm import Substep
+from protocol.commands import Axis, Command, Grasp, Posture, Release, Translate
+
+log = logging.getLogger(__name__)
+
+TASKS = ("task1", "task2", "task3", "task4", "whole")
+
+#: The paper's Table 3 (means over ten subjects): success %, completion s.
+PAPER_TABLE3 = {
+    "task1": {"success_rate": 0.883, "completion_s": 19.8},
+    "task2": {"success_rate": 0.806, "completion_s": 5.0},
+    "task3": {"success_rate": 0.786, "completion_s": 31.5},
+    "task4": {"success_rate": 0.727, "completion_s": 37.1},
+    "whole": {"success_rate": None, "completion_s": 115.3},
+}
+
+#: Objects the runs draw from: each has a posture and level that hold it
+#: (tests/test_robot_grasp.py).  Left out: the apple (it rolls from where it is
+#: put), the lying cylinder (the envelope posture's common approach height
+#: presses it into the table) and the random shapes (no reliable substep grip).
+OBJECTS = ("standing_cylinder", "cube", "mug", "paper_cup")
+
+#: The grip the operator chooses per object in these runs, where it differs from
+#: the operator's default by shape.  The 5 cm descents from 200 mm reach 50 mm,
+#: 20 mm below the standing cylinder's grasp height; measured over nine grid
+#: placements there: envelope level 2 held 3/9, three-finger level 2 9/9.
+GRIPS = {"standing_cylinder": (Posture.THREE_FINGER, 2)}
+
+#: The trial budget of a sub-task before an attempt counts as failed.
+MAX_TRIALS = {"task1": 12, "task2": 6, "task3": 16, "task4": 12}
+
+
+@dataclass(frozen=True, slots=True)
+class Setting:
+    """A decoder setting to compare."""
+
+    name: str
+    method: str
+    steps_s: tuple[float, ...]
+    dynamic: bool
+
+    @property
+    def gaze_s(self) -> float:
+        return self.steps_s[-1]
+
+
+def default_settings(best_gaze_s: float = 2.0) -> tuple[Setting, Setting]:
+    """``paper`` (standard CCA, fixed 4 s) and ``best`` (TDCA, dynamic stopping)."""
+    from commander.demo import gaze_steps
+
+    return (Setting("paper", "cca", (4.0,), False),
+            Setting("best", "tdca", gaze_steps(best_gaze_s), True))
+
+
+def decoder_config(setting: Setting, calibration: Path | None) -> Any:
+    """The live decoder's settings for ``setting`` (the demo's target accuracy, 0.95)."""
+    from commander.decoding.config import DecoderConfig
+
+    return DecoderConfig(method=setting.method, steps_s=setting.steps_s,
+                         dynamic=setting.dynamic, target_accuracy=0.95,
+                         calibration=calibration if setting.method not in ("cca", "fbcca")
+                         else None)
+
+
+def build_subject_stopper(setting: Setting, calibration: Path | None, subject: int,
+                          seed: int = 0) -> Any:
+    """The decoder and stopping rule of ``setting`` for one virtual subject."""
+    from commander.decoding.config import build_stopper
+    from commander.eeg.config import EEGConfig
+    from commander.eeg.virtual import VirtualSource
+    from commander.signal.online import SignalBuffer
+    from commander.virtual.config import PRESETS, VirtualSubjectConfig
+
+    eeg = EEGConfig(source="virtual", virtual=VirtualSubjectConfig(subject=subject, seed=seed))
+    src = VirtualSource.from_config(eeg)
+    buffer = SignalBuffer(src.info, eeg.filters, eeg.quality)  # its output rate and montage
+    freqs = np.array(PRESETS[eeg.virtual.preset].freqs)
+    return build_stopper(decoder_config(setting, calibration), freqs, buffer.rate,
+                         src.info.ch_names)
+
+
+@dataclass(frozen=True, slots=True)
+class Placement:
+    """One run's scene: the object's and the box's centres, table frame, mm."""
+
+    object_name: str
+    object_xy: tuple[float, float]
+    box_xy: tuple[float, float]
+
+
+@dataclass
+class RunResult:
+    """One run of one task."""
+
+    task: str
+    setting: str
+    subject: int
+    placement: Placement
+    success: bool
+    completion_s: float | None
+    outcome: str
+    trials: int
+    commands: int
+    wrong_decisions: int
+    sim_s: float
+    wall_s: float
+    commands_sent: list[str] = field(default_factory=list)
+
+
+# --------------------------------------------------------------------------
+# Placements on the 5 cm grid.
+
+
+def _two_moves(step: float) -> list[tuple[float, float]]:
+    """Offsets exactly two ``step`` moves away (the paper's minimum of two commands)."""
+    out = {(2 * step * sx, 0.0) for sx in (-1, 1)} | {(0.0, 2 * step * sy) for sy in (-1, 1)}
+    out |= {(step * sx, step * sy) for sx in (-1, 1) for sy in (-1, 1)}
+    return sorted(out)
+
+
+def draw_placement(rng: np.random.Generator, scenario: Any,
+                   objects: tuple[str, ...] = OBJECTS,
+                   start_xy: tuple[float, float] = (0.0, 0.0)) -> Placement:
+    """A random object two 5 cm moves from ``start_xy``, its box two 10 cm moves from it.
+
+    Every position lies on the 5 cm grid; the box stays inside the table and
+    the arm's workspace (|x|, |y| <= 250 mm) and does not cover the start.
+    """
+    name = objects[int(rng.integers(len(objects)))]
+    obj_moves = _two_moves(50.0)
+    ox, oy = obj_moves[int(rng.integers(len(obj_moves)))]
+    ox, oy = ox + start_xy[0], oy + start_xy[1]
+    # two 10 cm moves along one axis: a diagonal placement would put the box's
+    # wall 15 mm from the object, where the open hand lands on it
+    box_moves = [(bx + ox, by + oy) for bx, by in _two_moves(100.0) if bx == 0 or by == 0
+                 if abs(bx + ox) <= 250 and abs(by + oy) <= 250
+                 and max(abs(bx + ox - start_xy[0]), abs(by + oy - start_xy[1])) >= 100]
+    bx, by = box_moves[int(rng.integers(len(box_moves)))]
+    del scenario  # the table is large enough for every offset drawn here
+    return Placement(name, (ox, oy), (bx, by))
+
+
+def placed_scene(scenario: Any, placement: Placement) -> tuple[Any, Any]:
+    """The scenario with only the placed object and its box (moved there)."""
+    obj = scenario.object(placement.object_name)
+    box = next(b for b in scenario.boxes if b.name == obj.box)
+    box = box.model_copy(update={"position_mm": tuple(placement.box_xy)})
+    obj = obj.model_copy(update={"position_mm": tuple(placement.object_xy)})
+    return scenario.model_copy(update={"objects": (obj,), "boxes": (box,)}), box
+
+
+# --------------------------------------------------------------------------
+# One session in simulated time.
+
+
+class SimulatedSession:
+    """The commander's trial loop, the virtual subject and the robot, in lockstep.
+
+    Parameters
+    ----------
+    sim : executor.robot.sim.Simulation
+        The robot and scene, already set up for the task.
+    decoder : DecoderConfig
+        The live decoder's settings (with its calibration file if it needs one).
+    virtual : VirtualSubjectConfig
+        Which virtual subject looks at the blocks.
+    operator : SimulatedOperator
+    initial : FsmState
+        Where the substep machine starts.
+    loop_config : LoopConfig
+    poll_s : float
+        The loop's period (EEG chunk and physics step), s.
+    """
+
+    def __init__(self, sim: Any, decoder: Any, virtual: Any, operator: Any,
+                 initial: fsm.FsmState, loop_config: Any, eeg: Any = None,
+                 poll_s: float = 0.05, stopper: Any = None) -> None:
+        from commander.decoding.config import build_stopper
+        from commander.decoding.online import GazeDecider
+        from commander.eeg.config import EEGConfig
+        from commander.eeg.virtual import VirtualSource
+        from commander.loop import Health, LoopState
+        from commander.signal.online import SignalBuffer
+        from commander.virtual.config import PRESETS
+
+        eeg = eeg or EEGConfig(source="virtual", virtual=virtual)
+        self.sim = sim
+        self.operator = operator
+        self.lc = loop_config
+        self.poll_s = poll_s
+        self.src = VirtualSource.from_config(eeg.model_copy(update={"virtual": virtual}))
+        self.src.chunk_s = poll_s
+        self.subject = self.src.subject
+        self.stim = self.src.stimulus
+        preset = PRESETS[virtual.preset]
+        self.freqs = np.array(preset.freqs)
+        info = self.src.info
+        self.buffer = SignalBuffer(info, eeg.filters, eeg.quality)
+        if stopper is None:
+            stopper = build_stopper(decoder, self.freqs, self.buffer.rate, info.ch_names)
+        self.decider = GazeDecider(self.buffer, stopper, latency_s=decoder.latency_s)
+        self.refresh_hz = preset.refresh_hz
+        # warm the filters up: the live loop starts trials only when the links are up
+        self.now = 0.0
+        self._feed(1.0)
+        self.t0 = self.now
+        self._sim_at = (self.sim.time, self.now)  # the physics clock follows the EEG clock
+        self.state = LoopState(fsm=initial, since=self.now)
+        self.health = Health()
+        self.done: list[tuple[Command, Any]] = []
+        self.trials = 0
+        self.wrong = 0
+        self.commands: list[str] = []
+        self.events: list[tuple[float, str, Any]] = []
+        self._intended: dict[int, int | None] = {}
+
+    def _feed(self, seconds: float) -> None:
+        end = self.now + seconds
+        while self.now < end - 1e-9:
+            chunk = self.src.read()
+            if chunk is None:
+                continue
+            self.buffer.feed(chunk)
+            self.now = float(chunk.timestamps[-1])
+
+    def _perform(self, outputs: tuple[Any, ...]) -> None:
+        from commander.loop import (
+            BeginTrial,
+            OnsetShown,
+            PrepareTrial,
+            SendCommand,
+            TrialEnded,
+            step,
+        )
+
+        queue = list(outputs)
+        while queue:
+            out = queue.pop(0)
+            if isinstance(out, PrepareTrial):
+                choice = self.operator.choose(out.fsm, self.sim.state(), self.now)
+                self._intended[out.trial] = choice
+                self.subject.look_at(None if choice is None else choice - 1, self.now)
+            elif isinstance(out, BeginTrial):
+                t = (math.floor(self.now * self.refresh_hz) + 1) / self.refresh_hz
+                target = self._intended.get(out.trial)
+                self.stim.onset(t, -1 if target is None else target - 1)
+                s = step(self.state, OnsetShown(out.trial, t), self.now, self.lc)
+                self.state = s.state
+                queue.extend(s.outputs)
+            elif isinstance(out, SendCommand):
+                cmd = out.command
+                self.commands.append(str(cmd))
+                self.events.append((self.now, "send", cmd))
+                refusal = self.sim.start(cmd, lambda o, c=cmd: self.done.append((c, o)))
+                if refusal is not None:
+                    self._reply(fsm.CommandRefused(cmd, refusal))
+            elif isinstance(out, TrialEnded):
+                self.trials += 1
+                intended = self._intended.get(out.trial)
+                if out.outcome == "block" and intended is not None and out.block != intended:
+                    self.wrong += 1
+                self.events.append((self.now, "decided", (out, intended)))
+                self.subject.look_at(None, self.now)
+                self.operator.observe(out, self.state.fsm, self.sim.state())
+
+    def _reply(self, reply: Any) -> None:
+        from commander.loop import Replied, step
+
+        self.events.append((self.now, "reply", reply))
+        s = step(self.state, Replied(reply), self.now, self.lc)
+        self.state = s.state
+        self._perform(s.outputs)
+
+    def poll(self) -> None:
+        """One period: EEG, physics, replies, the loop's tick, the decoder."""
+        from commander.decoding.base import Outcome
+        from commander.loop import Decided, Phase, Tick, step
+
+        self._feed(self.poll_s)
+        sim_t, eeg_t = self._sim_at
+        behind = (self.now - eeg_t) - (self.sim.time - sim_t)
+        if behind > 0:
+            self.sim.run_for(behind)
+        while self.done:
+            cmd, outcome = self.done.pop(0)
+            self._reply(fsm.CommandDone(cmd, outcome.ok, outcome.reason))
+        s = step(self.state, Tick(self.health), self.now, self.lc)
+        self.state = s.state
+        self._perform(s.outputs)
+        if self.state.phase is Phase.GAZE:
+            d = self.decider.decide(self.state.onset, self.now)
+            if d.outcome is not Outcome.UNDECIDED:
+                block = None if d.block is None else d.block + 1
+                s = step(self.state, Decided(self.state.trial, d.outcome.value, block, d.reason),
+                         self.now, self.lc)
+                self.state = s.state
+                self._perform(s.outputs)
+
+    @property
+    def elapsed(self) -> float:
+        return self.now - self.t0
+
+    def close(self) -> None:
+        self.src.close()
+
+
+# --------------------------------------------------------------------------
+# Set-up helpers (not timed).
+
+
+def _run(sim: Any, cmd: Command, timeout_s: float = 10.0) -> Any:
+    outcome: list[Any] = []
+    refusal = sim.start(cmd, outcome.append)
+    if refusal is not None:
+        raise RuntimeError(f"set-up command {cmd} refused: {refusal}")
+    t = 0.0
+    while not outcome and t < timeout_s:
+        sim.run_for(0.05)
+        t += 0.05
+    if not outcome:
+        raise RuntimeError(f"set-up command {cmd} did not finish in {timeout_s} s")
+    return outcome[0]
+
+
+def _moves_to(sim: Any, z_mm: float) -> None:
+    """Lower (or raise) the gripper to ``z_mm`` with real moves (50 mm at most each)."""
+    z = sim.state().z_mm
+    while abs(z_mm - z) > 1.0:
+        d = int(round(max(-50.0, min(50.0, z_mm - z))))
+        out = _run(sim, Translate(Axis.Z, d))
+        if not out.ok:
+            raise RuntimeError(f"set-up descent refused/failed: {out.reason}")
+        z = sim.state().z_mm
+
+
+def object_in_box(sim: Any, name: str, box: Any) -> bool:
+    """Ground truth: the object's centre inside the box's footprint, below its rim."""
+    pos, _ = sim.object_pose(name)
+    x, y, z = (1000 * float(v) for v in pos)
+    hx, hy = box.size_mm[0] / 2, box.size_mm[1] / 2
+    return (abs(x - box.position_mm[0]) < hx and abs(y - box.position_mm[1]) < hy
+            and z < box.size_mm[2] + 60)
+
+
+def object_held(sim: Any, name: str, start_z_mm: float) -> bool:
+    """Ground truth: the object is off the table by at least 5 cm and the hand reports it."""
+    pos, _ = sim.object_pose(name)
+    return sim.state().holding and 1000 * float(pos[2]) > start_z_mm + 50
+
+
+# --------------------------------------------------------------------------
+# One run.
+
+
+def run_task(task_name: str, setting: Setting, subject: int, placement: Placement,
+             scenario_path: Path, calibration: Path | None, seed: int = 0,
+             max_sim_s: float = 300.0, robot_config: Any = None,
+             stopper: Any = None) -> RunResult:
+    """Run ``task_name`` once for virtual subject ``subject``; see the module's docstring.
+
+    ``stopper`` is the decoder built for this subject and setting
+    (:func:`build_stopper`), to share between runs; built here when None.
+    """
+    from commander.loop import LoopConfig
+    from commander.operator import SimulatedOperator
+    from commander.virtual.config import VirtualSubjectConfig
+    from executor.robot.config import RobotConfig
+    from executor.robot.sim import Simulation
+
+    from executor.robot.scenario import load_scenario
+
+    wall0 = time.perf_counter()
+    scene, box = placed_scene(load_scenario(scenario_path), placement)
+    rc = robot_config or RobotConfig()
+    with Simulation(rc, scene) as sim:
+        task = _operator_task(scenario_path, placement, box)
+        name = placement.object_name
+        z0 = 1000 * float(sim.object_pose(name)[0][2])
+        ox, oy = placement.object_xy
+        sim.run_for(0.5)  # let the object settle
+        initial = fsm.initial_state()
+        if task_name in ("task2", "task3", "task4"):
+            sim.teleport((ox, oy, 200.0))
+            sim.run_for(0.2)
+            initial = replace(initial, substep=Substep.POSTURE)
+        if task_name in ("task3", "task4"):
+            _run(sim, Release(task.posture))
+            initial = replace(initial, substep=Substep.DESCEND, posture=task.posture)
+            if task_name == "task3":
+                _moves_to(sim, task.grasp_z + 3 * fsm.DESCEND_STEP_MM)
+        if task_name == "task4":
+            _moves_to(sim, task.grasp_z)
+            out = _run(sim, Grasp(task.posture, task.level), timeout_s=20.0)
+            if not (out.ok and object_held(sim, name, z0)):
+                raise RuntimeError(f"set-up grasp of {name} at {placement.object_xy} failed: "
+                                   f"{out.reason} {out.detail}")
+            initial = replace(initial, substep=Substep.TO_BOX)
+        operator = SimulatedOperator(task)
+        if task_name == "task4":
+            operator._grasped = True  # it saw its own grasp come up holding
+        decoder = decoder_config(setting, calibration)
+        virtual = VirtualSubjectConfig(subject=subject, seed=seed)
+        lc = LoopConfig(gaze_s=setting.gaze_s)
+        sess = SimulatedSession(sim, decoder, virtual, operator, initial, lc, stopper=stopper)
+        try:
+            success, outcome = _play(task_name, sess, task, placement, box, z0, max_sim_s)
+        finally:
+            sess.close()
+        end_t = sess.now
+        return RunResult(task_name, setting.name, subject, placement, success,
+                         round(end_t - sess.t0, 2) if success else None, outcome,
+                         sess.trials, len(sess.commands), sess.wrong, round(sess.elapsed, 2),
+                         round(time.perf_counter() - wall0, 2), list(sess.commands))
+
+
+def _operator_task(scenario_path: Path, placement: Placement, box: Any) -> Any:
+    """The operator's task: the scenario's object and box, at this run's placement."""
+    from commander.operator import task_from_scenario
+
+    posture, level = GRIPS.get(placement.object_name, (None, None))
+    base = task_from_scenario(scenario_path, placement.object_name, posture, level)
+    return replace(base, object_xy=placement.object_xy,
+                   box_xy=(float(box.position_mm[0]), float(box.position_mm[1])))
+
+
+def _play(task_name: str, sess: SimulatedSession, task: Any, placement: Placement, box: Any,
+          z0: float, max_sim_s: float) -> tuple[bool, str]:
+    """Drive the session until the task's end condition; returns (success, outcome)."""
+    sim, name = sess.sim, placement.object_name
+    budget = MAX_TRIALS.get(task_name)
+    seen = 0
+    while sess.elapsed < max_sim_s:
+        sess.poll()
+        if sim.object_crushed(name):
+            return False, f"{name} crushed"
+        new = sess.events[seen:]
+        seen = len(sess.events)
+        for _t, kind, what in new:
+            if kind == "decided" and task_name == "task2":
+                ended, _intended = what
+                if ended.outcome == "block":
+                    action = fsm.action_for(Substep.POSTURE, ended.block, fsm.BLOCK_TABLE)
+                    if not (isinstance(action, fsm.PreShape) and action.posture is task.posture):
+                        return False, f"chose block {ended.block} ({type(action).__name__})"
+            if kind != "reply" or not isinstance(what, fsm.CommandDone):
+                continue
+            cmd = what.command
+            if task_name == "task1" and isinstance(cmd, Translate):
+                s = sim.state()
+                pos, _ = sim.object_pose(name)
+                if math.hypot(s.x_mm - 1000 * pos[0], s.y_mm - 1000 * pos[1]) <= 15.0:
+                    return True, "over the object"
+            if task_name == "task2" and isinstance(cmd, Release):
+                return (cmd.posture is task.posture), f"posture {cmd.posture.name.lower()}"
+            if task_name == "task3" and isinstance(cmd, Grasp):
+                if what.ok and object_held(sim, name, z0):
+                    return True, "held after the ascent"
+                return False, f"grasp {what.reason or 'did not hold'}"
+            if task_name in ("task4", "whole") and isinstance(cmd, Release) and \
+                    sess.state.fsm.substep is Substep.TRANSLATE:
+                sim.run_for(1.0)  # let it fall
+                inside = object_in_box(sim, name, box)
+                if task_name == "task4" or inside:
+                    return inside, f"released {'in' if inside else 'outside'} the box"
+        if budget is not None and sess.trials >= budget:
+            return False, f"not done in {budget} trials"
+        if sess.operator.finished and not sess.operator.success:
+            return False, sess.operator.outcome
+    return False, f"not done in {max_sim_s:.0f} s"
+
+
+# --------------------------------------------------------------------------
+# The benchmark.
+
+
+def _summarise(runs: list[RunResult]) -> dict[str, Any]:
+    ok = [r for r in runs if r.success]
+    times = [r.completion_s for r in ok if r.completion_s is not None]
+    return {
+        "runs": len(runs),
+        "successes": len(ok),
+        "success_rate": round(len(ok) / len(runs), 3) if runs else None,
+        "completion_s": round(float(np.mean(times)), 2) if times else None,
+        "completion_sd_s": round(float(np.std(times, ddof=1)), 2) if len(times) > 1 else None,
+        "trials_mean": round(float(np.mean([r.trials for r in runs])), 2) if runs else None,
+        "wrong_decisions_mean": round(float(np.mean([r.wrong_decisions for r in runs])), 2)
+        if runs else None,
+        "failures": sorted({r.outcome for r in runs if not r.success}),
+    }
+
+
+def bench_task(out: Path, runs: int = 10, tasks: tuple[str, ...] = TASKS,
+               settings: tuple[Setting, ...] | None = None, subjects: int = 10, seed: int = 0,
+               scenario_path: Path | None = None, calibration_trials: int = 60,
+               progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Run every task ``runs`` times per setting; returns the JSON-ready report.
+
+    Run ``i`` of a task uses virtual subject ``i % subjects`` and placement
+    ``i`` of a seeded sequence; both settings see the same subjects and
+    placements, so their difference is the decoder's.  Calibrations (the
+    paper's 60-trial session, in simulated time) are written to
+    ``out/calibration-sNN.npz`` and reused.
+    """
+    from commander.demo import calibrate_virtual
+    from commander.virtual.config import VirtualSubjectConfig
+    from executor.robot.config import SCENARIO_DIR
+    from executor.robot.scenario import load_scenario
+
+    say = progress or (lambda s: None)
+    out.mkdir(parents=True, exist_ok=True)
+    scenario_path = scenario_path or SCENARIO_DIR / "default.toml"
+    scenario = load_scenario(scenario_path)
+    settings = settings or default_settings()
+    rng = np.random.default_rng(seed)
+    placements = [draw_placement(rng, scenario) for _ in range(runs)]
+    wall0 = time.perf_counter()
+    report: dict[str, Any] = {"runs_per_task": runs, "subjects": min(subjects, runs),
+                              "seed": seed, "objects": list(OBJECTS),
+                              "paper_table3": PAPER_TABLE3, "settings": {}}
+    all_runs: list[dict[str, Any]] = []
+    for setting in settings:
+        report["settings"][setting.name] = {"method": setting.method,
+                                            "steps_s": list(setting.steps_s),
+                                            "dynamic": setting.dynamic}
+        stoppers: dict[int, Any] = {}
+        per_task: dict[str, Any] = {}
+        for task_name in tasks:
+            results: list[RunResult] = []
+            for i, pl in enumerate(placements):
+                subj = i % subjects
+                cal = None
+                if setting.method not in ("cca", "fbcca"):
+                    cal = out / f"calibration-s{subj:02d}.npz"
+                    if not cal.exists():
+                        say(f"calibrating virtual subject {subj} ({calibration_trials} trials, "
+                            "simulated time)")
+                        calibrate_virtual(VirtualSubjectConfig(subject=subj, seed=seed), cal,
+                                          calibration_trials)
+                if subj not in stoppers:
+                    stoppers[subj] = build_subject_stopper(setting, cal, subj, seed)
+                try:
+                    r = run_task(task_name, setting, subj, pl, scenario_path, cal, seed=seed,
+                                 stopper=stoppers[subj])
+                except RuntimeError as e:  # a set-up that physics would not allow
+                    log.warning("%s %s run %d skipped: %s", setting.name, task_name, i, e)
+                    say(f"{setting.name} {task_name} run {i + 1}/{runs}: set-up failed ({e})")
+                    continue
+                results.append(r)
+                all_runs.append({"setting": setting.name, "task": task_name, "run": i,
+                                 "subject": subj, "object": pl.object_name,
+                                 "object_xy": list(pl.object_xy), "box_xy": list(pl.box_xy),
+                                 "success": r.success, "completion_s": r.completion_s,
+                                 "outcome": r.outcome, "trials": r.trials,
+                                 "commands": r.commands_sent,
+                                 "wrong_decisions": r.wrong_decisions, "wall_s": r.wall_s})
+                say(f"{setting.name} {task_name} run {i + 1}/{runs} (subject {subj}, "
+                    f"{pl.object_name}): {'ok' if r.success else 'FAILED'} "
+                    f"{r.completion_s if r.success else r.outcome} "
+                    f"[{r.trials} trials, {r.wrong_decisions} wrong, {r.wall_s:.1f} s wall]")
+            per_task[task_name] = _summarise(results)
+        report[setting.name] = per_task
+    if "paper" in report and "best" in report and "whole" in tasks:
+        p, b = report["paper"]["whole"], report["best"]["whole"]
+        third = PAPER_TABLE3["whole"]["completion_s"] / 3
+        report["goal"] = {
+            "whole_under_s": round(third, 2),
+            "best_whole_s": b["completion_s"],
+            "time_met": b["completion_s"] is not None and b["completion_s"] < third,
+            "success_higher": (b["success_rate"] or 0) > (p["success_rate"] or 0),
+        }
+    report["wall_s"] = round(time.perf_counter() - wall0, 1)
+    (out / "runs.json").write_text(__import__("json").dumps(all_runs, indent=1))
+    report["files"] = {"runs": str(out / "runs.json")}
+    try:
+        report["files"]["plot"] = str(plot_report(report, out / "task-bench.png"))
+    except Exception as e:  # a plot is a convenience; the numbers are the result
+        log.warning("plot not written: %s", e)
+    return report
+
+
+def plot_report(report: dict[str, Any], path: Path) -> Path:
+    """Success rate and completion time per task beside the paper's Table 3."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = [t for t in TASKS if t in report.get("paper", report.get("best", {}))]
+    names = [n for n in ("paper", "best") if n in report]
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4))
+    width = 0.8 / (len(names) + 1)
+    x = np.arange(len(tasks))
+    series = [("Kim et al. 2023 Table 3", PAPER_TABLE3)] + [(f"simulated: {n}", report[n])
+                                                             for n in names]
+    for k, (label, data) in enumerate(series):
+        sr = [100 * (data[t]["success_rate"] or 0) for t in tasks]
+        ct = [data[t]["completion_s"] or 0 for t in tasks]
+        a1.bar(x + k * width, sr, width, label=label)
+        a2.bar(x + k * width, ct, width, label=label)
+    for a, ylabel in ((a1, "success rate, %"), (a2, "completion time, s")):
+        a.set_xticks(x + width * len(names) / 2, tasks)
+        a.set_ylabel(ylabel)
+        a.grid(axis="y", alpha=0.3)
+    a1.set_ylim(0, 105)
+    a2.legend(fontsize=8)
+    fig.suptitle(f"telegrasp bench task: {report['runs_per_task']} runs per task, "
+                 f"{report['subjects']} virtual subjects")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
