@@ -86,3 +86,20 @@ def test_cube_is_grasped_lifted_and_placed_then_table2_works(sim):
     assert sim.start(Translate(Axis.Z, -50), got.append) is None
     sim.run_until_idle(5.0)
     assert got[0].ok and sim.grasp_centre()[2] == pytest.approx(before[2] - 0.05, abs=0.003)
+
+
+#: Objects of the default scene the autonomous mode grasps and places today
+#: (measured by bench_autonomous); the apple and blob_008 plan but slip out
+#: (GRASP_EMPTY), blob_012 and stick_009 find no closure (PLAN_FAILED).
+AUTONOMOUS_OK = ("cube", "standing_cylinder", "lying_cylinder", "mug", "paper_cup")
+
+
+@pytest.mark.slow
+def test_full_scene_benchmark():
+    from executor.planner.bench import bench_autonomous
+
+    result = bench_autonomous()
+    assert result["summary"]["found"] == len(result["objects"])
+    for name in AUTONOMOUS_OK:
+        row = result["objects"][name]
+        assert row["grasped"] and row["placed"], (name, row)

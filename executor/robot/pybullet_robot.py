@@ -28,6 +28,7 @@ from executor.interface import DoneCallback, Outcome, Robot, RobotState
 from executor.robot.config import RobotConfig
 from executor.robot.scenario import Scenario
 from executor.robot.sim import PeriodicFn, Simulation
+from executor.video.config import CameraConfig
 from protocol.commands import Command, Stop
 
 log = logging.getLogger(__name__)
@@ -76,12 +77,16 @@ class PyBulletRobot(Robot):
         Physics, pacing and scene settings.
     scenario : Scenario, optional
         The scene (default: ``config.scenario``).
+    camera : CameraConfig, optional
+        The video camera's pose; the autonomous mode's perception renders
+        from it so that its marker pixels match the stream.
 
     The constructor returns once the scene is built and the physics thread
     runs; a scene that cannot be built raises here.
     """
 
-    def __init__(self, config: RobotConfig, scenario: Scenario | None = None) -> None:
+    def __init__(self, config: RobotConfig, scenario: Scenario | None = None,
+                 camera: CameraConfig | None = None) -> None:
         self.config = config
         self._requests: queue.SimpleQueue[_Request] = queue.SimpleQueue()
         self._stop = threading.Event()
@@ -93,7 +98,8 @@ class PyBulletRobot(Robot):
         self._wall_start = 0.0
         ready: Future[None] = Future()
         self._thread = threading.Thread(
-            target=self._run, args=(scenario, ready), name="pybullet-physics", daemon=False
+            target=self._run, args=(scenario, ready, camera), name="pybullet-physics",
+            daemon=False
         )
         self._thread.start()
         try:
@@ -173,9 +179,10 @@ class PyBulletRobot(Robot):
 
     # ------------------------------------------------------------ physics side
 
-    def _run(self, scenario: Scenario | None, ready: Future[None]) -> None:
+    def _run(self, scenario: Scenario | None, ready: Future[None],
+             camera: CameraConfig | None = None) -> None:
         try:
-            sim = Simulation(self.config, scenario)
+            sim = Simulation(self.config, scenario, camera)
         except BaseException as exc:
             ready.set_exception(exc)
             return
