@@ -88,10 +88,18 @@ def test_cube_is_grasped_lifted_and_placed_then_table2_works(sim):
     assert got[0].ok and sim.grasp_centre()[2] == pytest.approx(before[2] - 0.05, abs=0.003)
 
 
-#: Objects of the default scene the autonomous mode grasps and places today
-#: (measured by bench_autonomous); the apple and blob_008 plan but slip out
-#: (GRASP_EMPTY), blob_012 and stick_009 find no closure (PLAN_FAILED).
-AUTONOMOUS_OK = ("cube", "standing_cylinder", "lying_cylinder", "mug", "paper_cup")
+#: Objects of the default scene the autonomous mode grasps and places there
+#: (measured by bench_autonomous).  The other three are refused PLAN_FAILED
+#: (the robot does not move): the apple is wedged against the cube (2 mm) and
+#: blob_008 (0.5 mm) and hidden behind the standing cylinder; blob_008 leans on
+#: the apple; stick_009 lies 2 mm from the toys box's wall.
+AUTONOMOUS_OK = ("cube", "standing_cylinder", "lying_cylinder", "mug", "paper_cup",
+                 "blob_012")
+
+#: Each shape alone at the table centre (boxes present): these are grasped and
+#: placed, the apple and the stick among them.
+ALONE_OK = ("cube", "standing_cylinder", "lying_cylinder", "apple", "mug", "paper_cup",
+            "stick_009")
 
 
 @pytest.mark.slow
@@ -100,6 +108,23 @@ def test_full_scene_benchmark():
 
     result = bench_autonomous()
     assert result["summary"]["found"] == len(result["objects"])
-    for name in AUTONOMOUS_OK:
-        row = result["objects"][name]
-        assert row["grasped"] and row["placed"], (name, row)
+    for name, row in result["objects"].items():
+        if name in AUTONOMOUS_OK:
+            assert row["grasped"] and row["placed"], (name, row)
+        elif not row["grasped"]:
+            # A failure is a refusal before any motion, or an empty grasp.
+            assert row["grasp_outcome"] in ("PLAN_FAILED", "GRASP_EMPTY"), (name, row)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ALONE_OK)
+def test_each_shape_alone_is_grasped_and_placed(name):
+    from executor.planner.bench import bench_autonomous
+    from executor.robot.scenario import load_scenario
+
+    cfg = RobotConfig()
+    scene = load_scenario(cfg.scenario)
+    obj = scene.object(name).model_copy(update={"position_mm": (0.0, 0.0)})
+    row = bench_autonomous(cfg, scene.model_copy(update={"objects": (obj,)}),
+                           objects=[name])["objects"][name]
+    assert row["grasped"] and row["placed"], row

@@ -164,8 +164,8 @@ class GraspPlanner:
 
     def _yaws(self, model: ObjectModel, elongated: bool) -> list[float]:
         """Hand yaws to try, the object's minor axis first, then further off it."""
-        offsets = [0, 15, -15, 30, -30] if elongated else [0, 90, 45, -45, 30, -30, 60, -60,
-                                                            15, -15, 75, -75]
+        offsets = [0, 15, -15, 30, -30, 90] if elongated else [0, 90, 45, -45, 30, -30, 60,
+                                                                -60, 15, -15, 75, -75]
         out = []
         for o in offsets:
             y = model.minor_yaw + np.radians(o)
@@ -176,8 +176,10 @@ class GraspPlanner:
                   q0: NDArray[np.float64], plan: Plan) -> NDArray[np.float64] | None:
         """Pre-position the open hand above the object and descend; the best yaw wins.
 
-        Yaws are tried in order (minor axis first); the first whose descent
-        reaches the fingertip height is taken, else the one that got lowest.
+        Yaws are tried in order (minor axis first).  A descent that reaches
+        the fingertip height with ``room_mm`` of clearance all round (room
+        for the fingers to close) is taken at once; otherwise the one that
+        got lowest, then with the most clearance, wins.
         """
         major, minor = model.size
         elongated = major / max(minor, 1e-6) > 1.4
@@ -185,17 +187,21 @@ class GraspPlanner:
         centre = np.array([model.centre[0], model.centre[1], 0.0])
         near_tops = [o.top for o in obstacles
                      if np.linalg.norm(o.centre - model.centre) < 0.2]
-        best: tuple[float, NDArray[np.float64], Plan] | None = None
+        best: tuple[tuple[float, float], NDArray[np.float64], Plan] | None = None
         reason = "no collision-free approach above the object"
+        room = self.config.room_mm / 1000
         for yaw in self._yaws(model, elongated):
             trial = Plan(spread=plan.spread)
             q, z_low = self._descend(model, centre, max([model.top, *near_tops]), yaw, q0, trial)
             if q is None:
                 reason = trial.reason or reason
                 continue
-            if best is None or trial.start[2] < best[0] - 1e-4:
-                best = (float(trial.start[2]), q, trial)
-            if trial.start[2] <= z_low + 1e-4:
+            self.twin.set_q(q)
+            clear, _ = self.twin.clearance(room)
+            score = (round(float(trial.start[2]), 4), -clear)
+            if best is None or score < best[0]:
+                best = (score, q, trial)
+            if trial.start[2] <= z_low + 1e-4 and clear >= room:
                 break
         if best is None:
             plan.reason = reason

@@ -151,7 +151,7 @@ class PlannerConfig(BaseModel):
         "pyramids), unitless; below the simulated fingers' 1.08 for margin.",
     )
     min_quality: float = Field(
-        0.005, ge=0.0, le=1.0,
+        0.05, ge=0.0, le=1.0,
         description="Force closure needs the origin at least this deep inside the grasp "
         "wrench space hull (epsilon quality, unit wrenches, torque / characteristic length).",
     )
@@ -170,6 +170,12 @@ class PlannerConfig(BaseModel):
         description="The approach lowers the fingertips this far below the object's top "
         "(no lower than fingertip_table_mm): a tall object is taken around its upper "
         "part, mm.",
+    )
+    room_mm: float = Field(
+        8.0, gt=0.0, le=100.0,
+        description="An approach whose hand keeps this clearance from everything at the "
+        "bottom of its descent (room to close the fingers) is taken without trying further "
+        "yaws, mm.",
     )
     open_margin_mm: float = Field(
         10.0, gt=0.0, le=100.0,
