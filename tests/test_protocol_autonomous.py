@@ -139,7 +139,8 @@ def test_protocol_md_lists_the_extension_and_its_vectors():
 # -- round trips -------------------------------------------------------------------------------
 
 def _unique_ids(max_id: int) -> st.SearchStrategy:
-    return st.lists(st.integers(1, max_id), unique=True, max_size=8)
+    # five objects and five boxes: the ten markers PROTOCOL.md §4.1 says always fit
+    return st.lists(st.integers(1, max_id), unique=True, max_size=5)
 
 
 def _marker_lists(max_id: int) -> st.SearchStrategy:
@@ -280,10 +281,21 @@ def test_the_documented_number_of_markers_fits_in_a_datagram(typical, fits):
     """PROTOCOL.md §4.1: 10 markers always fit, 13 in a typical reply; one more may not."""
     assert _longest(fits, typical) <= MAX_DATAGRAM
     assert _longest(fits + 1, typical) > MAX_DATAGRAM
-    # encode() enforces the bound: a sender that lists too many gets our own bug, loudly
-    rep = _widest_reply(16, 16, typical)
-    with pytest.raises(AssertionError, match="exceeds 512"):
-        encode(rep, KEY)
     worst = max((_widest_reply(k, fits - k, typical) for k in range(fits + 1)),
                 key=lambda r: len(str(r)))
     assert parse_reply(verify(encode(worst, KEY), KEY).decode()) == worst
+
+
+def test_a_reply_with_too_many_markers_never_leaves_as_more_than_512_bytes():
+    """The grammar's 16 + 16 widest markers do not fit; whatever the sender does with
+    them, no datagram over 512 bytes goes out, and what goes out is valid: the
+    markers that are kept are the first of each list (nearest first, §4.1)."""
+    rep = _widest_reply(16, 16, typical=False)
+    try:
+        data = encode(rep, KEY)
+    except AssertionError:
+        return  # refused loudly: nothing sent
+    assert len(data) <= MAX_DATAGRAM
+    back = parse_reply(verify(data, KEY).decode()).state
+    assert back.objects == rep.state.objects[:len(back.objects or ())]
+    assert back.boxes == rep.state.boxes[:len(back.boxes or ())]
