@@ -146,3 +146,18 @@ def test_model_of_a_box_top_and_sides():
     rel = m.poles[:, :2] - m.centre
     side_poles = m.normals[:, 2] == 0
     assert (np.einsum("ij,ij->i", rel[side_poles], m.normals[side_poles, :2]) > 0).all()
+
+
+def test_reply_with_every_marker_fits_a_datagram(scene):
+    from protocol.envelope import MAX_DATAGRAM, Kind, Reply, encode
+
+    st = scene.state()
+    gc = scene.grasp_centre() * 1000
+    dist = [np.hypot(m.x_mm - gc[0], m.y_mm - gc[1]) for m in st.objects]
+    assert dist == sorted(dist)  # nearest first: truncation drops the farthest
+    reply = Reply(Kind.DONE, "9f3a0c1d2e4b5a69", 123456, "3fa9c01d", st, "PLAN_FAILED", 123456,
+                  "PLAN_FAILED")
+    wire = encode(reply, b"0123456789abcdef0123")
+    assert len(wire) <= MAX_DATAGRAM
+    assert b"obj=" + ",".join(f"{m.id}:{m.u}:{m.v}:{m.x_mm}:{m.y_mm}"
+                              for m in st.objects).encode() in wire

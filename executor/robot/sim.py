@@ -1199,10 +1199,14 @@ class Simulation:
         self.scanner.scan(extra)
 
     def _object_markers(self) -> tuple[Marker, ...] | None:
+        """Candidates nearest the gripper first: a reply too long for a datagram
+        loses markers from the end of the list (PROTOCOL.md §4.1)."""
         if self.scanner is None:
             return None
-        return tuple(Marker(c.id, c.u, c.v, round(c.x_mm), round(c.y_mm))
-                     for c in self.scanner.candidates)
+        gc = self.grasp_centre() * 1000
+        near = sorted(self.scanner.candidates,
+                      key=lambda c: (c.x_mm - gc[0]) ** 2 + (c.y_mm - gc[1]) ** 2)
+        return tuple(Marker(c.id, c.u, c.v, round(c.x_mm), round(c.y_mm)) for c in near)
 
     def all_joint_q(self) -> NDArray[np.float64]:
         """Every movable joint of the robot (arm and hand), PyBullet's order, rad."""
