@@ -56,6 +56,28 @@ def test_stop_halts_an_autonomous_grasp(sim):
     assert not sim.busy
 
 
+def test_stop_during_planning_leaves_the_robot_where_it_was(sim):
+    q = sim.all_joint_q()
+    got: list[Outcome] = []
+    assert sim.start(AutoGrasp(_candidate(sim, "cube")), got.append) is None
+    sim.step(2)  # the planner has run a few frames on its twin
+    sim.start(Stop())
+    assert got and got[0].reason == "STOPPED"
+    sim.run_for(0.3)
+    assert np.allclose(sim.all_joint_q(), q, atol=2e-3)
+
+
+def test_plan_failed_moves_nothing(sim):
+    # The stick lies 2 mm from the toys box's wall: no finger fits on that side.
+    q = sim.all_joint_q()
+    got: list[Outcome] = []
+    assert sim.start(AutoGrasp(_candidate(sim, "stick_009")), got.append) is None
+    assert sim.run_until_idle(10.0)
+    assert got[0].reason == "PLAN_FAILED", got[0]
+    assert not sim.last_plan.ok and sim.last_plan.iterations > 0
+    assert np.allclose(sim.all_joint_q(), q, atol=2e-3)
+
+
 def test_cube_is_grasped_lifted_and_placed_then_table2_works(sim):
     start_xy = sim.object_pose("cube")[0][:2]
     got: list[Outcome] = []

@@ -181,7 +181,7 @@ class Scanner:
         grid_pts, render_ms = self.render_points()
         h, w = grid_pts.shape[:2]
         pts = grid_pts.reshape(-1, 3)
-        valid = np.isfinite(pts).all(axis=1)
+        valid: NDArray[np.bool_] = np.asarray(np.isfinite(pts).all(axis=1))
         pts_safe = np.where(valid[:, None], pts, 0.0)
         tx, ty = self._table_half
         above = (valid & (pts_safe[:, 2] > cfg.table_clearance_mm / 1000)

@@ -196,14 +196,14 @@ def match_ids(previous: dict[int, NDArray[np.float64]], centroids: Sequence[NDAr
             used_prev.add(pid)
     taken = set(used_prev)
     nxt = 1
-    out = []
-    for i in ids:
-        if i is None:
+    out: list[int] = []
+    for got in ids:
+        if got is None:
             while nxt in taken:
                 nxt += 1
             if nxt > max_id:
                 raise ValueError(f"more than {max_id} candidates")
-            i = nxt
-            taken.add(i)
-        out.append(i)
+            got = nxt
+            taken.add(got)
+        out.append(got)
     return out

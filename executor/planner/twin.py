@@ -186,7 +186,8 @@ class PlanningTwin:
         return np.array([s[0] for s in p.getJointStates(self.robot, self.movable,
                                                         physicsClientId=self.cid)])
 
-    def ik(self, target: NDArray[np.float64], orn: Sequence[float], q: NDArray[np.float64],
+    def ik(self, target: NDArray[np.float64], orn: Sequence[float] | NDArray[np.float64],
+           q: NDArray[np.float64],
            rounds: int = 20) -> tuple[NDArray[np.float64], float]:
         """Arm joints putting the grasp centre at ``target`` (m) with orientation ``orn``.
 
