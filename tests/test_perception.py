@@ -63,6 +63,17 @@ def test_reports_neither_robot_nor_boxes(scene):
     assert report.robot_points > 1000 and report.fixture_points > 1000
 
 
+def test_the_hand_down_at_the_table_is_not_an_object():
+    with Simulation(RobotConfig()) as sim:
+        sim.run_for(0.5)
+        count = len(sim.scanner.candidates)
+        sim.teleport((-200.0, -200.0, 35.0))  # fingertips a few mm above the table
+        sim.rescan()
+        assert len(sim.scanner.candidates) == count
+        for c in sim.scanner.candidates:
+            assert np.hypot(c.x_mm + 200, c.y_mm + 200) > 60, c
+
+
 def test_markers_in_state_pixels_on_the_stream(scene):
     st = scene.state()
     assert st.objects is not None and len(st.objects) == len(scene.scanner.candidates)
