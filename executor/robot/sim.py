@@ -1304,12 +1304,20 @@ class Simulation:
                        f"closure quality {plan.closure.quality if plan.closure else 0:.3f}")
 
     def _auto_place_task(self, box: BoxSpec) -> Task:
-        """[A,P,box]: carry above the box at a safe height, lower, open, go back up."""
+        """[A,P,box]: carry above the box at a safe height, lower, open, go back up.
+
+        The carry height keeps the held object's bottom 30 mm above the box's
+        walls and 20 mm above the tallest object the perception sees.
+        """
         cfg, auto = self.config, self.config.autonomous.planner
+        # The held object hangs about as far below the grasp centre as the
+        # grasp centre was above the table when the hand closed.
         hang = max(self._grasp_z, 0.0)
         floor = box.wall_mm / 1000
-        carry = min(max(cfg.start_mm[2] / 1000, box.size_mm[2] / 1000 + hang + 0.03),
-                    cfg.workspace_max_mm[2] / 1000)
+        tallest = max((c.model.top for c in self.scanner.candidates), default=0.0) \
+            if self.scanner is not None else 0.0
+        carry = min(max(cfg.start_mm[2] / 1000, box.size_mm[2] / 1000 + hang + 0.03,
+                        tallest + hang + 0.02), cfg.workspace_max_mm[2] / 1000)
         here = self.grasp_centre()
         if carry - here[2] > 0.002:
             yield from self._line(np.array([here[0], here[1], carry]), None,
