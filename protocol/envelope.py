@@ -23,7 +23,7 @@ import enum
 import hashlib
 import hmac
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Final, Union
 
 from protocol.commands import Posture
@@ -217,12 +217,32 @@ def verify(data: bytes, key: bytes) -> bytes | None:
 
 
 def encode(message: Message, key: bytes | None = None) -> bytes:
-    """Wire bytes of ``message``, signed when ``key`` is given."""
-    raw = str(message).encode("ascii")
-    out = sign(raw, key) if key is not None else raw
+    """Wire bytes of ``message``, signed when ``key`` is given.
+
+    A reply whose autonomous-mode markers would not fit in
+    :data:`MAX_DATAGRAM` loses markers from the end of its lists, objects
+    first (PROTOCOL.md §4.1: the executor lists the nearest first), until it
+    fits; everything else in a datagram is bounded by the grammar.
+    """
+    out = _signed(message, key)
+    while len(out) > MAX_DATAGRAM and isinstance(message, Reply):
+        s = message.state
+        if s.objects:
+            s = replace(s, objects=s.objects[:-1])
+        elif s.boxes:
+            s = replace(s, boxes=s.boxes[:-1])
+        else:
+            break
+        message = replace(message, state=s)
+        out = _signed(message, key)
     if len(out) > MAX_DATAGRAM:  # our own bug: every field is bounded
         raise AssertionError(f"datagram of {len(out)} bytes exceeds {MAX_DATAGRAM}")
     return out
+
+
+def _signed(message: Message, key: bytes | None) -> bytes:
+    raw = str(message).encode("ascii")
+    return sign(raw, key) if key is not None else raw
 
 
 def check_text(data: bytes) -> str:
