@@ -284,7 +284,8 @@ class SelectOperator(Operator):
     Wrong decisions are fixed where they can be: a wrong page is paged on
     (the pages wrap around); a grasp of the wrong object, or a place into the
     wrong box, is halted with the stop block while the robot still works on
-    it; a wrong object that ends up in the hand anyway is put away in a box
+    it (otherwise the operator looks at "go on"); a wrong object that ends up
+    in the hand anyway is put away in a box
     (the nearest one other than the task's, if there is one) and the task's
     object chosen again.  The task object released into the wrong box cannot be
     undone: that ends the task as failed, and so do ``max_attempts`` grasps of
@@ -354,14 +355,16 @@ class SelectOperator(Operator):
             return self._choose_object(state)
         if screen is select.Screen.BOXES:
             return self._choose_box(state, robot)
+        # while the robot works: "stop" when it works on the wrong thing, else "go on"
+        # (looking at nothing would let the decoder pick any block, "stop" among them)
         if screen is select.Screen.GRASPING:
             wrong = isinstance(state.awaiting, AutoGrasp) and state.awaiting.obj != self.target
-            return self._stop() if wrong else None
+            return self._stop() if wrong else select.GO_ON_BLOCK
         if screen is select.Screen.PLACING:
             carrying_task = state.held is not None and state.held == self.target
             wrong = isinstance(state.awaiting, AutoPlace) and carrying_task and \
                 state.awaiting.box != self.box
-            return self._stop() if wrong else None
+            return self._stop() if wrong else select.GO_ON_BLOCK
         return None  # stopping: wait for the robot
 
     def _stop(self) -> int:

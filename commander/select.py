@@ -28,7 +28,7 @@ Screens and blocks
 block       objects / boxes      objects / boxes      grasping,    stopping
             (up to 6)            (paged, > 6)         placing
 ==========  ===================  ===================  ===========  ===========
-1 top       candidate 1          candidate 1          ·            ·
+1 top       candidate 1          candidate 1          go on        ·
 2 left      candidate 2          candidate 2          ·            ·
 3 right     candidate 3          candidate 3          ·            ·
 4 bottom    candidate 4          candidate 4          ·            ·
@@ -41,7 +41,10 @@ substep mode; it is the last to get a candidate.  A page shows six candidates
 when they all fit, else five and "next page" (which wraps around to the
 first page).  While the robot grasps or places on its own, a trial still runs
 and the upper-right block is "stop" (``[S]``), so a wrong selection can be
-halted; after ``[S]`` nothing is offered until the robot reports the halted
+halted; the top block is "go on" (sends nothing): an operator content with the
+motion looks there, because a decoder without a reliable "no control" outcome
+decides *some* block for a gaze at nothing, and one in six of those would be
+"stop".  After ``[S]`` nothing is offered until the robot reports the halted
 motion ended.
 
 Block assignment follows the executor's ids, never positions in its list: a
@@ -80,6 +83,8 @@ from protocol.state import Marker, RobotState
 BLOCK_ORDER: Final[tuple[int, ...]] = (1, 2, 3, 4, 6, 5)
 #: The block of "next page" and "stop".
 NEXT_BLOCK: Final[int] = 5
+#: The block of "go on" while the robot works (the operator looks here to let it).
+GO_ON_BLOCK: Final[int] = 1
 #: Candidates per page when they do not all fit on one.
 PAGE_SIZE: Final[int] = len(BLOCK_ORDER) - 1
 
@@ -119,7 +124,17 @@ class StopMotion:
     """Halt the robot's autonomous motion: ``[S]``."""
 
 
-Role = Union[Slot, NextPage, StopMotion, Unassigned]
+@dataclass(frozen=True, slots=True)
+class GoOn:
+    """Let the robot's autonomous motion go on: sends nothing.
+
+    The operator content with what the robot does looks here rather than at
+    nothing: a decoder without a reliable "no control" outcome then decides
+    this block, not a random one that might be "stop".
+    """
+
+
+Role = Union[Slot, NextPage, StopMotion, GoOn, Unassigned]
 
 
 @dataclass(frozen=True, slots=True)
@@ -136,7 +151,7 @@ class PickBox:
     marker: Marker
 
 
-Action = Union[PickObject, PickBox, NextPage, StopMotion, Unassigned]
+Action = Union[PickObject, PickBox, NextPage, StopMotion, GoOn, Unassigned]
 
 _U = Unassigned()
 S = Screen
@@ -153,7 +168,7 @@ def _choosing(paged: bool) -> dict[int, Role]:
 ROLE_TABLE: Final[Mapping[tuple[Screen, bool, int], Role]] = {
     **{(s, p, b): r for s in (S.OBJECTS, S.BOXES) for p in (False, True)
        for b, r in _choosing(p).items()},
-    **{(s, p, b): (StopMotion() if b == NEXT_BLOCK else _U)
+    **{(s, p, b): (StopMotion() if b == NEXT_BLOCK else GoOn() if b == GO_ON_BLOCK else _U)
        for s in (S.GRASPING, S.PLACING) for p in (False, True) for b in BLOCKS},
     **{(S.STOPPING, p, b): _U for p in (False, True) for b in BLOCKS},
 }
@@ -493,6 +508,8 @@ def describe_action(action: Action) -> str:
         return "next page"
     if isinstance(action, StopMotion):
         return "stop [S]"
+    if isinstance(action, GoOn):
+        return "go on"
     return "unassigned"
 
 
@@ -505,6 +522,8 @@ def role_table() -> str:
             return "next page"
         if isinstance(role, StopMotion):
             return "stop `[S]`"
+        if isinstance(role, GoOn):
+            return "go on"
         return "·"
     cols = [(S.OBJECTS, False), (S.OBJECTS, True), (S.GRASPING, False), (S.BOXES, False),
             (S.BOXES, True), (S.PLACING, False), (S.STOPPING, False)]

@@ -110,7 +110,8 @@ def test_every_screen_and_block(screen, block):
             # still waiting for the halted motion's own end
             assert step.state.awaiting == s.awaiting
         else:
-            assert action == fsm.Unassigned() and step.emissions == ()
+            want = sel.GoOn() if block == sel.GO_ON_BLOCK else fsm.Unassigned()
+            assert action == want and step.emissions == ()
             assert step.state == replace(s, notice=None)
     else:  # STOPPING: nothing to do but wait
         assert action == fsm.Unassigned() and step.emissions == ()
@@ -313,6 +314,7 @@ def test_describe_action():
     assert sel.describe_action(PickBox(BOXES[1])) == "box 2 [A,P,2]"
     assert sel.describe_action(NextPage()) == "next page"
     assert sel.describe_action(StopMotion()) == "stop [S]"
+    assert sel.describe_action(sel.GoOn()) == "go on"
     assert sel.describe_action(fsm.Unassigned()) == "unassigned"
 
 

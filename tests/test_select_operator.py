@@ -132,7 +132,9 @@ class AutoRobotDouble:
 
 def play(error_rate: float, seed: int, objects=None, max_trials: int = 200, **double):
     """Operator + selection FSM + robot double; the decoder picks another block at
-    ``error_rate`` whenever the operator looks at one."""
+    ``error_rate`` whenever the operator looks at one (also at "go on" while the
+    robot works, where one error in five is a false "stop").  ``looks`` counts the
+    decisions on the choosing screens (objects, boxes)."""
     rng = random.Random(seed)
     robot = AutoRobotDouble(dict(OBJECTS if objects is None else objects), **double)
     op = SelectOperator(TASK)
@@ -152,7 +154,7 @@ def play(error_rate: float, seed: int, objects=None, max_trials: int = 200, **do
         if block is None:
             decided = None
         else:
-            looks += 1
+            looks += state.screen in (sel.Screen.OBJECTS, sel.Screen.BOXES)
             if rng.random() < error_rate:
                 decided = rng.choice([b for b in fsm.BLOCKS if b != block])
                 wrong += 1

@@ -429,10 +429,19 @@ def draw_stop(layer: Layer, b: BlockGeometry, size: int, action: select.StopMoti
     layer.text("stop [S]", (cx, cy + 0.8 * u), 0.32 * u, RED)
 
 
+def draw_go_on(layer: Layer, b: BlockGeometry, size: int, action: select.GoOn) -> None:
+    """A "play" triangle over "go on": let the robot's own motion continue."""
+    cx, cy, u = _slot(b, size)
+    layer.polygon([(cx - 0.35 * u, cy - 0.75 * u), (cx + 0.45 * u, cy - 0.3 * u),
+                   (cx - 0.35 * u, cy + 0.15 * u)], GREEN)
+    layer.text("go on", (cx, cy + 0.6 * u), 0.36 * u, GREEN)
+
+
 _DRAWERS.update({
     select.PickObject: draw_pick_object,
     select.PickBox: draw_pick_box,
     select.StopMotion: draw_stop,
+    select.GoOn: draw_go_on,
 })
 
 
