@@ -39,8 +39,7 @@ def _display_option(gui: Any, requested: str, fullscreen: bool, screen: int | No
     Headless is run_commander's own software vsync (no argument); a window is
     handed over as ``display=`` (its window opens on the display thread).
     """
-    import inspect
-
+    del run
     from commander.gui.presenters import choose_display, make_display_presenter
 
     kind, why = choose_display(requested)
@@ -49,13 +48,6 @@ def _display_option(gui: Any, requested: str, fullscreen: bool, screen: int | No
         if fullscreen or screen is not None:
             raise ValueError("--fullscreen and --screen need the window display")
         return {}
-    if "display" not in inspect.signature(run).parameters:
-        if requested == "auto":
-            log.warning("display: headless after all: the trial loop takes no display "
-                        "presenter yet (run_commander has no display argument)")
-            return {}
-        raise RuntimeError("the trial loop takes no display presenter yet (run_commander has "
-                           "no display argument): use --display headless")
     return {"display": make_display_presenter(gui, kind, fullscreen=fullscreen, screen=screen)}
 
 

@@ -375,6 +375,19 @@ class SubstepMode:
     def screen(self, state: FsmState) -> object:
         return state.substep
 
+    def costly(self, state: FsmState) -> frozenset[int]:
+        """Blocks (1..6) whose action cannot be undone now: the release over the box
+        substep (a wrong one drops the object wherever the hand is)."""
+        return costly_blocks(state, self.table)
+
+
+def costly_blocks(state: FsmState, table: BlockTable = fsm.BLOCK_TABLE) -> frozenset[int]:
+    """The substep mode's blocks whose action cannot be undone in ``state`` (1..6)."""
+    if state.substep is not Substep.TO_BOX:
+        return frozenset()
+    return frozenset(b for b in fsm.BLOCKS
+                     if isinstance(fsm.action_for(state.substep, b, table), fsm.ReleaseHeld))
+
 
 @dataclass(frozen=True)
 class SelectMode:
@@ -710,6 +723,7 @@ async def run_commander(
     clock: Callable[[], float] = time.perf_counter,
     on_status: Callable[[str | None], None] | None = None,
     mode: Mode | str = "substep",
+    display: Any = None,
 ) -> SessionResult:
     """Run the commander until ``stop`` is set, ``max_s`` has passed or the operator is done.
 
@@ -740,6 +754,11 @@ async def run_commander(
         The machine behind the blocks: ``"substep"`` (Kim et al. 2023, the
         default) or ``"select"`` (object selection, Reichert et al. 2015; the
         executor must report markers, else the GUI says so and nothing is sent).
+    display : Presenter, optional
+        The presenter that paces the display (a vsync window for a person,
+        :func:`commander.gui.presenters.make_display_presenter`); default: the
+        headless software-vsync pacer.  When it reports ``closed`` (the person
+        closed the window or pressed Escape) the session ends.
 
     Returns
     -------
@@ -841,7 +860,11 @@ async def run_commander(
             source = ReceiverSource(receiver)
 
         # GUI: software vsync, the virtual subject's eyes, the recording
-        presenters: list[Presenter] = [SoftwareVsyncPresenter(config.gui.refresh_hz, clock=clock)]
+        presenters: list[Presenter] = [
+            display if display is not None else
+            SoftwareVsyncPresenter(config.gui.refresh_hz, clock=clock)]
+        if display is not None:
+            closers.append(display.close)
         if subject is not None:
             from commander.gui.probe import ProbePresenter
 
@@ -1008,7 +1031,10 @@ async def run_commander(
             perform(s.outputs, now)
             # the gaze: ask the decoder
             if state.phase is Phase.GAZE:
-                d = decider.decide(state.onset, now)
+                costly_of = getattr(mode_, "costly", None)
+                costly = frozenset() if costly_of is None else \
+                    frozenset(b - 1 for b in costly_of(state.fsm))
+                d = decider.decide(state.onset, now, costly)
                 if d.outcome is not Outcome.UNDECIDED:
                     block = None if d.block is None else d.block + 1
                     s = step(state, Decided(state.trial, d.outcome.value, block, d.reason),
@@ -1045,6 +1071,10 @@ async def run_commander(
                 break
             if gui.error is not None:
                 raise RuntimeError(f"display loop failed: {gui.error}")
+            if getattr(presenters[0], "closed", False):
+                log.info("the display was closed: ending the session")
+                result.error = "display closed"
+                break
             await asyncio.sleep(poll_s)
         result.robot = client.core.state
         result.fsm = state.fsm

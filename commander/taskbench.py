@@ -336,7 +336,7 @@ class SimulatedSession:
     def poll(self) -> None:
         """One period: EEG, physics, replies, the loop's tick, the decoder."""
         from commander.decoding.base import Outcome
-        from commander.loop import Decided, Phase, Tick, step
+        from commander.loop import Decided, Phase, Tick, costly_blocks, step
 
         self._feed(self.poll_s)
         sim_t, eeg_t = self._sim_at
@@ -350,7 +350,8 @@ class SimulatedSession:
         self.state = s.state
         self._perform(s.outputs)
         if self.state.phase is Phase.GAZE:
-            d = self.decider.decide(self.state.onset, self.now)
+            costly = frozenset(b - 1 for b in costly_blocks(self.state.fsm))
+            d = self.decider.decide(self.state.onset, self.now, costly)
             if d.outcome is not Outcome.UNDECIDED:
                 block = None if d.block is None else d.block + 1
                 s = step(self.state, Decided(self.state.trial, d.outcome.value, block, d.reason),

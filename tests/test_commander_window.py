@@ -141,8 +141,6 @@ def test_the_commander_cli_hands_the_window_over_only_where_it_can(
 
     def with_hook(display=None) -> None: ...  # noqa: ANN001
 
-    def without_hook() -> None: ...
-
     cfg = GuiConfig(width=320, height=180)
     with caplog.at_level(logging.INFO, logger="commander.cli"):
         got = _display_option(cfg, "window", False, None, with_hook)
@@ -150,7 +148,58 @@ def test_the_commander_cli_hands_the_window_over_only_where_it_can(
     got["display"].close()
     assert "display: window (--display window (SDL_VIDEODRIVER=dummy))" in caplog.text
     assert _display_option(cfg, "headless", False, None, with_hook) == {}
-    with pytest.raises(RuntimeError, match="no display argument"):
-        _display_option(cfg, "window", False, None, without_hook)
     with pytest.raises(ValueError, match="need the window"):
         _display_option(cfg, "headless", False, 1, with_hook)
+
+
+@pytest.mark.filterwarnings("ignore:no fast renderer")
+def test_the_commander_paces_its_gui_with_the_window_and_ends_when_it_is_closed(
+        dummy_video: None) -> None:
+    """run_commander(display=window): the window presents every frame of a live
+    session (commands reach a real command server) and closing it ends the session."""
+    import asyncio
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from robot_double import RecordingRobot
+
+    from commander.config import CommanderConfig
+    from commander.gui.window import WindowPresenter
+    from commander.loop import LoopConfig, run_commander
+    from protocol.aio import start_server
+    from protocol.config import NetworkConfig
+
+    key = b"0123456789abcdef0123"
+    win = make_display_presenter(GuiConfig(width=320, height=180), "window")
+    assert isinstance(win, WindowPresenter)
+    shown: list[float] = []
+    present = win.present
+
+    def counting(frame, t, n):  # type: ignore[no-untyped-def]
+        shown.append(t)
+        if len(shown) >= 64 * 3:  # about 3 s in: the person closes the window
+            win._closed = True
+        return present(frame, t, n)
+
+    win.present = counting  # type: ignore[method-assign]
+
+    async def main():  # type: ignore[no-untyped-def]
+        robot = RecordingRobot()
+        server = await start_server(robot, "127.0.0.1", 0, NetworkConfig(), key)
+        try:
+            cfg = CommanderConfig.model_validate({
+                "executor": f"127.0.0.1:{server.address[1]}",
+                "decoder": {"method": "cca", "steps_s": [1.0]},
+                "gui": {"width": 320, "height": 180}})
+            return await run_commander(cfg, key, loop_config=LoopConfig(gaze_s=1.0),
+                                       use_video=False, max_s=20.0, display=win)
+        finally:
+            server.close()
+            robot.close()
+
+    t0 = time.perf_counter()
+    result = asyncio.run(main())
+    assert result.error == "display closed"
+    assert time.perf_counter() - t0 < 15.0  # it did not run to max_s
+    assert len(shown) >= 64 * 3 and result.frames >= 64 * 3 - 2
+    assert result.trials  # the loop ran trials behind the window

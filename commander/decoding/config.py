@@ -33,6 +33,11 @@ class DecoderConfig(BaseModel):
     target_accuracy: float = Field(
         0.9, gt=0, le=1, description="Accuracy early decisions must have had in calibration."
     )
+    costly_accuracy: float | None = Field(
+        0.99, gt=0, le=1, description="Accuracy a decision for a block whose action cannot "
+        "be undone (release over no box) must have had in calibration; below it the gaze "
+        "goes on, or nothing is sent at the longest window.  None: like any block."
+    )
     rest_pass: float | None = Field(
         None, gt=0, lt=1, description="No control: fraction of rest windows allowed to pass as "
         "a block (needs rest trials in calibration; None = always choose a block)."
@@ -81,6 +86,7 @@ def build_stopper(config: DecoderConfig, freqs: np.ndarray, rate: float,
     dec = make_decoder(config.method, freqs, rate, **kw)
     steps = config.steps_s
     margins = tuple(np.inf for _ in steps)
+    strict: tuple[float, ...] | None = None
     c = None
     if config.calibration is None:
         if dec.calibrated:
@@ -114,6 +120,14 @@ def build_stopper(config: DecoderConfig, freqs: np.ndarray, rate: float,
             else:
                 scores = [dec.score(X[:, :, :int(round(s * rate))]) for s in steps]
             margins = learn_margins(scores, c.y, config.target_accuracy)
+            if config.costly_accuracy is not None:
+                strict = learn_margins(scores, c.y, max(config.costly_accuracy,
+                                                        config.target_accuracy))
+                if not np.isfinite(strict[-1]):
+                    # at the longest window a costly block must at least be as sure as
+                    # an early decision; if even that was never reached, as any block
+                    last = learn_margins(scores[-1:], c.y, config.target_accuracy)[0]
+                    strict = (*strict[:-1], last if np.isfinite(last) else 0.0)
     no_control = None
     if config.rest_pass is not None:
         if c is None or len(c.X_rest) == 0:
@@ -122,4 +136,4 @@ def build_stopper(config: DecoderConfig, freqs: np.ndarray, rate: float,
         n = int(round(steps[-1] * rate))
         no_control = learn_no_control(dec.score(c.X_rest[:, :, :n].astype(np.float64)),
                                       config.rest_pass)
-    return DynamicStopper(dec, StoppingRule(steps, margins, no_control))
+    return DynamicStopper(dec, StoppingRule(steps, margins, no_control, strict))

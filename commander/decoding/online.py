@@ -34,7 +34,7 @@ class GazeDecider:
         self.latency_s = float(latency_s)
         self.stall_s = float(stall_s)
 
-    def decide(self, onset: float, now: float) -> Decision:
+    def decide(self, onset: float, now: float, costly: frozenset[int] = frozenset()) -> Decision:
         """Decision for the gaze that began at ``onset`` (EEG clock), asked at ``now``.
 
         Returns ``UNDECIDED`` until the stopper is sure or the maximum window has passed;
@@ -59,4 +59,4 @@ class GazeDecider:
         if not self.buffer.last_report.ok:
             return Decision(Outcome.SIGNAL_BAD, None, np.zeros(0), 0.0, length,
                             str(self.buffer.last_report))
-        return self.stopper.decide(win.astype(np.float64))
+        return self.stopper.decide(win.astype(np.float64), costly)

@@ -35,11 +35,17 @@ class StoppingRule:
     steps_s : (n_steps,) window lengths in seconds, increasing
     margins : (n_steps,) margin thresholds (inf = never stop at that step)
     no_control : top-score threshold at the last step (None = always choose a block)
+    strict_margins : (n_steps,) thresholds for *costly* blocks (None = as any block):
+        a block whose action cannot be undone (releasing the object over no
+        box) must reach these, learned at a higher target accuracy; below them
+        the stopper keeps gazing, and at the last step decides "no control"
+        rather than risk it.
     """
 
     steps_s: tuple[float, ...]
     margins: tuple[float, ...]
     no_control: float | None = None
+    strict_margins: tuple[float, ...] | None = None
 
 
 def learn_margins(scores_by_step: Sequence[np.ndarray], y: np.ndarray,
@@ -85,6 +91,8 @@ class DynamicStopper:
     def __init__(self, decoder: Decoder, rule: StoppingRule) -> None:
         if len(rule.steps_s) != len(rule.margins) or not rule.steps_s:
             raise ValueError("rule needs one margin per step and at least one step")
+        if rule.strict_margins is not None and len(rule.strict_margins) != len(rule.steps_s):
+            raise ValueError("rule needs one strict margin per step")
         self.decoder = decoder
         self.rule = rule
         self._n = [int(round(s * decoder.rate)) for s in rule.steps_s]
@@ -93,12 +101,14 @@ class DynamicStopper:
     def max_s(self) -> float:
         return self.rule.steps_s[-1]
 
-    def decide(self, window: np.ndarray) -> Decision:
+    def decide(self, window: np.ndarray, costly: frozenset[int] = frozenset()) -> Decision:
         """Decision from the samples since the onset.
 
         Parameters
         ----------
         window : (n_channels, n_samples) filtered samples from the gaze onset on
+        costly : class indices whose action cannot be undone in this trial; with
+            ``rule.strict_margins`` they must reach the stricter threshold
 
         Returns
         -------
@@ -119,6 +129,13 @@ class DynamicStopper:
         m = float(margin(s))
         top = int(np.argmax(s))
         step_s = self.rule.steps_s[last]
+        strict = self.rule.strict_margins
+        if top in costly and strict is not None and m < strict[last]:
+            if last == len(self._n) - 1:
+                return Decision(Outcome.NO_CONTROL, None, s, m, step_s,
+                                "a costly block below its stricter margin: nothing sent")
+            return Decision(Outcome.UNDECIDED, None, s, m, step_s,
+                            "a costly block below its stricter margin")
         if last == len(self._n) - 1:
             if self.rule.no_control is not None and s[top] < self.rule.no_control:
                 return Decision(Outcome.NO_CONTROL, None, s, m, step_s,
