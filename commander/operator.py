@@ -277,7 +277,8 @@ class SelectOperator(Operator):
 
     A person recognises the task's object in the video: here, the candidate
     whose reported table position is nearest the object's place in the
-    scenario, and likewise the box.  The operator sees the GUI (the screen, the
+    scenario, and likewise the box; once found, the object is followed by its
+    id (also when a failed or halted grasp moved it).  The operator sees the GUI (the screen, the
     blocks' badges and the marks beside the objects: the selection state) and
     the robot's reported state, nothing else.
 
@@ -394,6 +395,11 @@ class SelectOperator(Operator):
             self._end(False, f"gave up after {self.attempts} grasps of "
                       f"{self.task.object_name}")
             return None
+        ids = {m.id for m in state.objects}
+        if self.target is not None and self.target in ids:
+            # a person keeps track of the object once found, also after a failed or
+            # halted grasp moved it (the executor's ids name the same object, §4.1)
+            return self._find(state, self.target)
         marker, dist = _nearest(state.objects, self.task.object_xy)
         if dist > self.recognise_mm:
             self._end(False, f"{self.task.object_name} is not among the candidates "

@@ -483,3 +483,19 @@ def test_the_cli_takes_a_mode_and_names_a_wrong_one():
         assert "mode 'teleport' is not one of substep, select" in out.output
     helped = CliRunner().invoke(app, ["demo", "--help"])
     assert "--mode" in helped.output and "select" in helped.output
+
+
+def test_the_operator_follows_its_object_by_id_after_it_moved():
+    """A halted place dropped the cylinder 10 cm from its place: the person still
+    knows it (same id); an unknown object that far away is not taken for it."""
+    op = SelectOperator(TASK)
+    s = sel.observe(sel.initial_state(), AutoRobotDouble(dict(OBJECTS)).state()).state
+    first = op.choose(s, RobotState())
+    assert sel.action_for(s, first).marker.id == CYLINDER
+    moved = dict(OBJECTS)
+    moved[CYLINDER] = (200, 0)
+    s2 = sel.observe(s, AutoRobotDouble(moved).state()).state
+    block = op.choose(s2, RobotState())
+    assert sel.action_for(s2, block).marker.id == CYLINDER and not op.finished
+    fresh = SelectOperator(TASK)
+    assert fresh.choose(s2, RobotState()) is None and "not among" in fresh.outcome
