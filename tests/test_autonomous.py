@@ -110,6 +110,24 @@ def test_cube_is_grasped_lifted_and_placed_then_table2_works(sim):
     assert got[0].ok and sim.grasp_centre()[2] == pytest.approx(before[2] - 0.05, abs=0.003)
 
 
+def test_grasp_while_holding_is_refused_and_the_object_stays_held(sim):
+    got: list[Outcome] = []
+    assert sim.start(AutoGrasp(_candidate(sim, "cube")), got.append) is None
+    assert sim.run_until_idle(30.0)
+    assert got[0].ok, got[0]
+    sim.run_for(0.5)  # rescanned: the other objects are candidates
+    assert sim.state().holding
+    z = sim.object_pose("cube")[0][2]
+    q = sim.all_joint_q()
+    other = _candidate(sim, "mug")
+    assert sim.start(AutoGrasp(other)) == "HOLDING"
+    assert not sim.busy
+    sim.run_for(0.5)
+    assert sim.state().holding
+    assert sim.object_pose("cube")[0][2] == pytest.approx(z, abs=0.002)
+    assert np.allclose(sim.all_joint_q(), q, atol=2e-3)
+
+
 #: Objects of the default scene the autonomous mode grasps and places there
 #: (measured by bench_autonomous).  The other three are refused PLAN_FAILED
 #: (the robot does not move): the apple is wedged against the cube (2 mm) and

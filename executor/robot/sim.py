@@ -84,6 +84,7 @@ REASONS: dict[str, str] = {
     "NO_OBJECT": "[A,G,id]: id is not in the current candidate list",
     "NO_BOX": "[A,P,box]: the robot knows no box with that number",
     "NOT_HOLDING": "[A,P,box]: nothing is held",
+    "HOLDING": "[A,G,id]: the hand holds an object: place it first ([A,P,box]) or release it",
     "PLAN_FAILED": "[A,G,id]: no force-closure grasp was found within the planning budget; "
     "the robot did not move",
 }
@@ -896,6 +897,10 @@ class Simulation:
             if self.scanner is None or self.planner is None:
                 return "UNSUPPORTED"
             if isinstance(command, AutoGrasp):
+                # The grasp opens the hand to its pre-shape: refuse rather
+                # than drop what the hand holds.
+                if self._holding:
+                    return "HOLDING"
                 cand = self.scanner.candidate(command.obj)
                 if cand is None:
                     log.info("refused %s: candidates are %s", command,
