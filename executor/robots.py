@@ -13,7 +13,9 @@ if TYPE_CHECKING:
 def _pybullet(config: ExecutorConfig) -> Robot:
     from executor.robot.pybullet_robot import PyBulletRobot
 
-    return PyBulletRobot(config.robot)
+    # The perception renders from the video camera's pose, so that its
+    # marker pixels land on the objects in the stream.
+    return PyBulletRobot(config.robot, camera=config.camera)
 
 
 #: name -> factory taking the ExecutorConfig

@@ -172,3 +172,21 @@ def test_reply_with_every_marker_fits_a_datagram(scene):
     assert len(wire) <= MAX_DATAGRAM
     assert b"obj=" + ",".join(f"{m.id}:{m.u}:{m.v}:{m.x_mm}:{m.y_mm}"
                               for m in st.objects).encode() in wire
+
+
+def test_the_executor_camera_config_reaches_the_scanner():
+    # The runner builds its robot with create_robot: the perception must render
+    # from the same (here non-default) camera as the video stream.
+    from executor.config import ExecutorConfig
+    from executor.robots import create_robot
+    from executor.video.config import CameraConfig
+
+    camera = CameraConfig(eye=(0.6, 0.45, 0.7), target=(0.0, 0.05, 0.1), fov_deg=50.0)
+    config = ExecutorConfig(camera=camera, video_enabled=False,
+                            robot=RobotConfig(realtime=False))
+    robot = create_robot(config)
+    try:
+        seen = robot.call(lambda sim: sim.scanner.camera)  # type: ignore[attr-defined]
+    finally:
+        robot.close()
+    assert seen == camera
