@@ -78,6 +78,9 @@ def test_markers_in_state_pixels_on_the_stream(scene):
     st = scene.state()
     assert st.objects is not None and len(st.objects) == len(scene.scanner.candidates)
     assert st.boxes is not None and [b.id for b in st.boxes] == [1, 2, 3]
+    # Box ids follow the scenario's box order (PROTOCOL.md §2.1).
+    assert [(b.x_mm, b.y_mm) for b in st.boxes] == [
+        tuple(round(v) for v in b.position_mm) for b in scene.scenario.boxes]
     for m in st.objects + st.boxes:
         assert 0 <= m.u < 640 and 0 <= m.v < 480
 
