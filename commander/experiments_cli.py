@@ -38,8 +38,9 @@ def _table(report: dict[str, Any]) -> str:
 
 
 def register(app: typer.Typer, bench: typer.Typer) -> None:
-    """Add ``bench task``."""
+    """Add ``bench task`` and ``bench select``."""
     del app
+    register_select(bench)
 
     @bench.command("task")
     def bench_task(
@@ -100,4 +101,71 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                        f"rate than the paper's settings -> time "
                        f"{'met' if g['time_met'] else 'NOT met'} ({g['best_whole_s']} s), "
                        f"success {'higher' if g['success_higher'] else 'NOT higher'}", err=True)
+        _emit(report, json_path)
+
+
+def register_select(bench: typer.Typer) -> None:
+    """Add ``bench select``."""
+
+    @bench.command("select")
+    def bench_select(
+        json_path: Annotated[Path | None, typer.Option(
+            "--json", help="Also write the report here.")] = None,
+        out: Annotated[Path, typer.Option(
+            "--out", help="Folder for the calibrations and the per-run list.")] =
+            Path("bench-select"),
+        runs: Annotated[int, typer.Option(
+            "--runs", min=1, max=50, help="Runs per object (virtual subjects 0..N-1).")] = 3,
+        objects: Annotated[str | None, typer.Option(
+            "--objects", help="Comma-separated object names (default: every object of the "
+            "scenario that has a box).")] = None,
+        setting: Annotated[str, typer.Option(
+            "--setting", help="best (TDCA, dynamic stopping) or paper (standard CCA, 4 s).")] =
+            "best",
+        substep: Annotated[bool, typer.Option(
+            "--substep/--no-substep", help="Also run the substep mode's whole task for the "
+            "same objects and boxes.")] = True,
+        seed: Annotated[int, typer.Option("--seed", min=0)] = 0,
+        verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
+    ) -> None:
+        """Object selection + autonomous grasp and place, beside the substep mode, in simulated time.
+
+        For each object of the default scene (all objects on the table) and each
+        virtual subject: select the object by SSVEP, the executor perceives it and
+        plans the grasp with the point-pole planner, select its box, it carries the
+        object there.  Prints progress, then JSON (``selection_accuracy``,
+        ``selection_s``, ``planning_s``, ``grasp_success_rate``,
+        ``select_grasp_place_s``, ``success_rate``, ``substep``, ``per_object``).
+        """
+        from commander.selectbench import bench_select as run
+        from commander.taskbench import default_settings
+        from executor.robot.config import SCENARIO_DIR
+        from executor.robot.scenario import load_scenario
+
+        logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
+                            format="%(levelname)s %(name)s: %(message)s")
+        known = {s.name: s for s in default_settings()}
+        if setting not in known:
+            raise typer.BadParameter(f"unknown setting {setting!r}; choose from {list(known)}",
+                                     param_hint="--setting")
+        names = None
+        if objects:
+            names = tuple(n.strip() for n in objects.split(",") if n.strip())
+            sc = load_scenario(SCENARIO_DIR / "default.toml")
+            have = {o.name for o in sc.objects if o.box is not None}
+            bad = [n for n in names if n not in have]
+            if bad:
+                raise typer.BadParameter(f"unknown object(s) {bad}; the scene has "
+                                         f"{sorted(have)}", param_hint="--objects")
+        report = run(out, runs=runs, objects=names, setting=known[setting], seed=seed,
+                     substep=substep, progress=lambda s: typer.echo(s, err=True))
+        typer.echo(f"selection mode: success {report['success_rate']}, "
+                   f"{report['select_grasp_place_s']} s select-grasp-place, selection "
+                   f"accuracy {report['selection_accuracy']} in {report['selection_s']} s, "
+                   f"planning {report['planning_s']} s (max {report['planning_s_max']}), "
+                   f"grasp success {report['grasp_success_rate']}", err=True)
+        if report["substep"]:
+            s = report["substep"]
+            typer.echo(f"substep mode, same objects: success {s['success_rate']}, "
+                       f"{s['completion_s']} s", err=True)
         _emit(report, json_path)

@@ -416,6 +416,14 @@ class SelectMode:
         return (state.screen, state.page, state.object_slots if state.screen is
                 select.Screen.OBJECTS else state.box_slots)
 
+    def costly(self, state: select.SelectState) -> frozenset[int]:
+        """The box blocks on the boxes screen: the object put into a wrong box stays there
+        (a stop comes too late more often than not: a place takes 5-8 s, a trial 3-4 s)."""
+        if state.screen is not select.Screen.BOXES:
+            return frozenset()
+        return frozenset(b for b in fsm.BLOCKS
+                         if isinstance(select.action_for(state, b), select.PickBox))
+
 
 MODES: dict[str, Callable[[BlockTable], Mode]] = {
     "substep": lambda table: SubstepMode(table),

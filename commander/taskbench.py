@@ -232,11 +232,16 @@ class SimulatedSession:
     loop_config : LoopConfig
     poll_s : float
         The loop's period (EEG chunk and physics step), s.
+    stopper : DynamicStopper, optional
+        The decoder, built once per subject (else from ``decoder``).
+    mode : commander.loop.Mode, optional
+        The machine behind the blocks (default: the substep mode); ``initial``
+        is that mode's state.
     """
 
     def __init__(self, sim: Any, decoder: Any, virtual: Any, operator: Any,
-                 initial: fsm.FsmState, loop_config: Any, eeg: Any = None,
-                 poll_s: float = 0.05, stopper: Any = None) -> None:
+                 initial: Any, loop_config: Any, eeg: Any = None,
+                 poll_s: float = 0.05, stopper: Any = None, mode: Any = None) -> None:
         from commander.decoding.config import build_stopper
         from commander.decoding.online import GazeDecider
         from commander.eeg.config import EEGConfig
@@ -267,6 +272,9 @@ class SimulatedSession:
         self._feed(1.0)
         self.t0 = self.now
         self._sim_at = (self.sim.time, self.now)  # the physics clock follows the EEG clock
+        from commander.loop import SubstepMode
+
+        self.mode = mode or SubstepMode()
         self.state = LoopState(fsm=initial, since=self.now)
         self.health = Health()
         self.done: list[tuple[Command, Any]] = []
@@ -306,7 +314,8 @@ class SimulatedSession:
                 t = (math.floor(self.now * self.refresh_hz) + 1) / self.refresh_hz
                 target = self._intended.get(out.trial)
                 self.stim.onset(t, -1 if target is None else target - 1)
-                s = step(self.state, OnsetShown(out.trial, t), self.now, self.lc)
+                s = step(self.state, OnsetShown(out.trial, t), self.now, self.lc,
+                         mode=self.mode)
                 self.state = s.state
                 queue.extend(s.outputs)
             elif isinstance(out, SendCommand):
@@ -329,14 +338,15 @@ class SimulatedSession:
         from commander.loop import Replied, step
 
         self.events.append((self.now, "reply", reply))
-        s = step(self.state, Replied(reply), self.now, self.lc)
+        s = step(self.state, Replied(reply, self.sim.state()), self.now, self.lc,
+                 mode=self.mode)
         self.state = s.state
         self._perform(s.outputs)
 
     def poll(self) -> None:
         """One period: EEG, physics, replies, the loop's tick, the decoder."""
         from commander.decoding.base import Outcome
-        from commander.loop import Decided, Phase, Tick, costly_blocks, step
+        from commander.loop import Decided, Phase, Tick, step
 
         self._feed(self.poll_s)
         sim_t, eeg_t = self._sim_at
@@ -346,16 +356,19 @@ class SimulatedSession:
         while self.done:
             cmd, outcome = self.done.pop(0)
             self._reply(fsm.CommandDone(cmd, outcome.ok, outcome.reason))
-        s = step(self.state, Tick(self.health), self.now, self.lc)
+        s = step(self.state, Tick(self.health, self.sim.state()), self.now, self.lc,
+                 mode=self.mode)
         self.state = s.state
         self._perform(s.outputs)
         if self.state.phase is Phase.GAZE:
-            costly = frozenset(b - 1 for b in costly_blocks(self.state.fsm))
+            costly_of = getattr(self.mode, "costly", None)
+            costly = frozenset() if costly_of is None else \
+                frozenset(b - 1 for b in costly_of(self.state.fsm))
             d = self.decider.decide(self.state.onset, self.now, costly)
             if d.outcome is not Outcome.UNDECIDED:
                 block = None if d.block is None else d.block + 1
                 s = step(self.state, Decided(self.state.trial, d.outcome.value, block, d.reason),
-                         self.now, self.lc)
+                         self.now, self.lc, mode=self.mode)
                 self.state = s.state
                 self._perform(s.outputs)
 

@@ -102,3 +102,21 @@ def test_build_stopper_learns_strict_margins_from_the_calibration(tmp_path):
     for a, b in zip(strict[:-1], on.rule.margins[:-1], strict=True):
         assert a >= b or not np.isfinite(b)
     assert np.isfinite(strict[-1])  # a costly block can always be chosen at the end
+
+
+def test_in_the_selection_mode_the_box_blocks_are_costly():
+    from commander import select
+    from commander.loop import SelectMode
+    from protocol.state import Marker, RobotState
+
+    mode = SelectMode()
+    st = mode.initial_state()
+    robot = RobotState(objects=(Marker(1, 100, 100, 0, 0),),
+                       boxes=(Marker(1, 300, 100, 200, 200), Marker(2, 400, 100, 200, -200)))
+    st = mode.observe(st, robot).state
+    assert st.screen is select.Screen.OBJECTS and mode.costly(st) == frozenset()
+    st = select.SelectState(**{**{f: getattr(st, f) for f in st.__dataclass_fields__},
+                               "screen": select.Screen.BOXES})
+    blocks = mode.costly(st)
+    assert len(blocks) == 2
+    assert all(isinstance(select.action_for(st, b), select.PickBox) for b in blocks)
