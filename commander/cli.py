@@ -32,14 +32,13 @@ def _exit_error(msg: str) -> None:
     raise typer.Exit(2)
 
 
-def _display_option(gui: Any, requested: str, fullscreen: bool, screen: int | None,
-                    run: Any) -> dict[str, Any]:
+def _display_option(gui: Any, requested: str, fullscreen: bool,
+                    screen: int | None) -> dict[str, Any]:
     """``run_commander``'s display argument for ``--display`` (logged: which and why).
 
     Headless is run_commander's own software vsync (no argument); a window is
     handed over as ``display=`` (its window opens on the display thread).
     """
-    del run
     from commander.gui.presenters import choose_display, make_display_presenter
 
     kind, why = choose_display(requested)
@@ -156,7 +155,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                 SimulatedOperator(task, Compositor(cfg.gui).table)
         shown: dict[str, Any] = {}
         try:
-            shown = _display_option(cfg.gui, display, fullscreen, screen, run_commander)
+            shown = _display_option(cfg.gui, display, fullscreen, screen)
         except (ValueError, RuntimeError) as exc:
             _exit_error(str(exc))
             return

@@ -1,4 +1,9 @@
-"""``telegrasp bench task``: the paper's Tasks 1-4 and the whole task (Kim et al. 2023, Table 3)."""
+"""The experiments, in simulated time.
+
+``telegrasp bench task``: the paper's Tasks 1-4 and the whole task (Kim et al.
+2023, Table 3).  ``telegrasp bench select``: the object-selection mode
+(Reichert et al. 2015) beside the substep mode.
+"""
 
 from __future__ import annotations
 
@@ -63,8 +68,10 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         best_gaze_s: Annotated[float, typer.Option(
             "--best-gaze-s", min=0.5, max=8.0, help="Longest gaze window of the best "
             "setting, s.")] = 2.0,
-        seed: Annotated[int, typer.Option("--seed", min=0, help="Placements and subjects.")] = 0,
-        verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
+        seed: Annotated[int, typer.Option(
+            "--seed", min=0, help="Seed of the placements and of the virtual subjects.")] = 0,
+        verbose: Annotated[bool, typer.Option(
+            "--verbose", "-v", help="Log the loop's and the robot's progress.")] = False,
     ) -> None:
         """Tasks 1-4 and the whole task with the virtual-subject population, in simulated time.
 
@@ -125,10 +132,13 @@ def register_select(bench: typer.Typer) -> None:
         substep: Annotated[bool, typer.Option(
             "--substep/--no-substep", help="Also run the substep mode's whole task for the "
             "same objects and boxes.")] = True,
-        seed: Annotated[int, typer.Option("--seed", min=0)] = 0,
-        verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
+        seed: Annotated[int, typer.Option(
+            "--seed", min=0, help="Seed of the virtual subjects.")] = 0,
+        verbose: Annotated[bool, typer.Option(
+            "--verbose", "-v", help="Log the loop's, the planner's and the robot's "
+            "progress.")] = False,
     ) -> None:
-        """Object selection + autonomous grasp and place, beside the substep mode, in simulated time.
+        """Object selection, autonomous grasp and place, beside the substep mode (simulated time).
 
         For each object of the default scene (all objects on the table) and each
         virtual subject: select the object by SSVEP, the executor perceives it and

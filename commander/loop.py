@@ -349,6 +349,9 @@ class Mode(Protocol):
     def screen(self, state: Any) -> object:
         """What the blocks mean now: a decision applies only to the screen it was made on."""
 
+    def costly(self, state: Any) -> frozenset[int]:
+        """Blocks (1..6) whose action cannot be undone now: they need a surer decision."""
+
 
 @dataclass(frozen=True)
 class SubstepMode:
@@ -413,6 +416,9 @@ class SelectMode:
                                                           select.Screen.PLACING)
 
     def screen(self, state: select.SelectState) -> object:
+        if state.screen not in (select.Screen.OBJECTS, select.Screen.BOXES):
+            # stop and go on keep their blocks while the robot works, whatever the markers
+            return state.screen
         return (state.screen, state.page, state.object_slots if state.screen is
                 select.Screen.OBJECTS else state.box_slots)
 
@@ -1039,9 +1045,7 @@ async def run_commander(
             perform(s.outputs, now)
             # the gaze: ask the decoder
             if state.phase is Phase.GAZE:
-                costly_of = getattr(mode_, "costly", None)
-                costly = frozenset() if costly_of is None else \
-                    frozenset(b - 1 for b in costly_of(state.fsm))
+                costly = frozenset(b - 1 for b in mode_.costly(state.fsm))
                 d = decider.decide(state.onset, now, costly)
                 if d.outcome is not Outcome.UNDECIDED:
                     block = None if d.block is None else d.block + 1

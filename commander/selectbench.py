@@ -20,7 +20,11 @@ Reported (JSON, last line):
 - ``grasp_success_rate``: autonomous grasps aimed at the task's object that
   lifted it (ground truth from the physics);
 - ``select_grasp_place_s``: mean time from the first trial to the object at
-  rest in its box, over successful runs (simulated s); ``success_rate``;
+  rest in its box, over successful runs (simulated s, with the planner's wall
+  time on this machine counted as time the robot stands still, as it does in
+  the live executor, whose physics thread runs the planner; the perception's
+  scans, 130-300 ms after each motion while the robot is at rest, are not
+  counted); ``success_rate``;
 - ``substep``: the substep mode's ``success_rate`` and ``completion_s`` for
   the same objects; ``per_object``: both modes per object.
 
@@ -120,7 +124,7 @@ def run_select(object_name: str, setting: tb.Setting, subject: int, scenario_pat
                             run.lifted_grasps += int(bool(what.ok) and _lifted(sim, object_name,
                                                                                z0))
                     if isinstance(cmd, AutoPlace) and what.ok:
-                        sim.run_for(0.5)
+                        sess.run_physics_ahead(0.5)
                         if tb.object_in_box(sim, object_name, box):
                             run.success, run.outcome = True, f"in the {box.name} box"
                             run.completion_s = round(sess.elapsed, 2)
@@ -188,7 +192,7 @@ def bench_select(out: Path, runs: int = 3, objects: tuple[str, ...] | None = Non
             return
         cal = None
         if setting.method not in ("cca", "fbcca"):
-            cal = out / f"calibration-s{subj:02d}.npz"
+            cal = out / f"calibration-seed{seed}-s{subj:02d}.npz"
             if not cal.exists():
                 say(f"calibrating virtual subject {subj} ({calibration_trials} trials, "
                     "simulated time)")

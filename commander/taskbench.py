@@ -68,7 +68,7 @@ log = logging.getLogger(__name__)
 TASKS = ("task1", "task2", "task3", "task4", "whole")
 
 #: The paper's Table 3 (means over ten subjects): success %, completion s.
-PAPER_TABLE3 = {
+PAPER_TABLE3: dict[str, dict[str, float | None]] = {
     "task1": {"success_rate": 0.883, "completion_s": 19.8},
     "task2": {"success_rate": 0.806, "completion_s": 5.0},
     "task3": {"success_rate": 0.786, "completion_s": 31.5},
@@ -258,6 +258,8 @@ class SimulatedSession:
         self.src = VirtualSource.from_config(eeg.model_copy(update={"virtual": virtual}))
         self.src.chunk_s = poll_s
         self.subject = self.src.subject
+        if self.src.stimulus is None:
+            raise ValueError("the virtual source needs its stimulus generator")
         self.stim = self.src.stimulus
         preset = PRESETS[virtual.preset]
         self.freqs = np.array(preset.freqs)
@@ -272,6 +274,8 @@ class SimulatedSession:
         self._feed(1.0)
         self.t0 = self.now
         self._sim_at = (self.sim.time, self.now)  # the physics clock follows the EEG clock
+        self._plan = getattr(self.sim, "last_plan", None)
+        self.planning_hold_s = 0.0
         from commander.loop import SubstepMode
 
         self.mode = mode or SubstepMode()
@@ -349,6 +353,13 @@ class SimulatedSession:
         from commander.loop import Decided, Phase, Tick, step
 
         self._feed(self.poll_s)
+        plan = getattr(self.sim, "last_plan", None)
+        if plan is not None and plan is not self._plan:
+            # the live executor plans on its physics thread: the robot stands still for
+            # the planner's wall time while the operator's clock runs on
+            self._plan = plan
+            self.planning_hold_s += float(plan.wall_s)
+            self._sim_at = (self._sim_at[0], self._sim_at[1] + float(plan.wall_s))
         sim_t, eeg_t = self._sim_at
         behind = (self.now - eeg_t) - (self.sim.time - sim_t)
         if behind > 0:
@@ -361,9 +372,7 @@ class SimulatedSession:
         self.state = s.state
         self._perform(s.outputs)
         if self.state.phase is Phase.GAZE:
-            costly_of = getattr(self.mode, "costly", None)
-            costly = frozenset() if costly_of is None else \
-                frozenset(b - 1 for b in costly_of(self.state.fsm))
+            costly = frozenset(b - 1 for b in self.mode.costly(self.state.fsm))
             d = self.decider.decide(self.state.onset, self.now, costly)
             if d.outcome is not Outcome.UNDECIDED:
                 block = None if d.block is None else d.block + 1
@@ -371,6 +380,14 @@ class SimulatedSession:
                          self.now, self.lc, mode=self.mode)
                 self.state = s.state
                 self._perform(s.outputs)
+
+    def run_physics_ahead(self, seconds: float) -> None:
+        """Step the physics ``seconds`` ahead of the EEG clock (a ground-truth check:
+        an object let go comes to rest) and keep the lockstep from then on."""
+        t = self.sim.time
+        self.sim.run_for(seconds)
+        sim_t, eeg_t = self._sim_at
+        self._sim_at = (sim_t + (self.sim.time - t), eeg_t)
 
     @property
     def elapsed(self) -> float:
@@ -410,12 +427,13 @@ def _moves_to(sim: Any, z_mm: float) -> None:
 
 
 def object_in_box(sim: Any, name: str, box: Any) -> bool:
-    """Ground truth: the object's centre inside the box's footprint, below its rim."""
+    """Ground truth: the object's centre inside the box's footprint, and low (within 60 mm
+    above the rim: a tall object stands in the box with its centre above the rim)."""
     pos, _ = sim.object_pose(name)
     x, y, z = (1000 * float(v) for v in pos)
     hx, hy = box.size_mm[0] / 2, box.size_mm[1] / 2
-    return (abs(x - box.position_mm[0]) < hx and abs(y - box.position_mm[1]) < hy
-            and z < box.size_mm[2] + 60)
+    return bool(abs(x - box.position_mm[0]) < hx and abs(y - box.position_mm[1]) < hy
+                and z < box.size_mm[2] + 60)
 
 
 def object_held(sim: Any, name: str, start_z_mm: float) -> bool:
@@ -441,13 +459,14 @@ def run_task(task_name: str, setting: Setting, subject: int, placement: Placemen
     from commander.operator import SimulatedOperator
     from commander.virtual.config import VirtualSubjectConfig
     from executor.robot.config import RobotConfig
-    from executor.robot.sim import Simulation
-
     from executor.robot.scenario import load_scenario
+    from executor.robot.sim import Simulation
 
     wall0 = time.perf_counter()
     scene, box = placed_scene(load_scenario(scenario_path), placement)
-    rc = robot_config or RobotConfig()
+    # the substep mode needs no perception: switched off, the physics is the same and the
+    # scans after each motion cost no wall time
+    rc = robot_config or RobotConfig(autonomous={"enabled": False})
     with Simulation(rc, scene) as sim:
         task = _operator_task(scenario_path, placement, box)
         name = placement.object_name
@@ -534,7 +553,7 @@ def _play(task_name: str, sess: SimulatedSession, task: Any, placement: Placemen
                 return False, f"grasp {what.reason or 'did not hold'}"
             if task_name in ("task4", "whole") and isinstance(cmd, Release) and \
                     sess.state.fsm.substep is Substep.TRANSLATE:
-                sim.run_for(1.0)  # let it fall
+                sess.run_physics_ahead(1.0)  # let it come to rest
                 inside = object_in_box(sim, name, box)
                 if task_name == "task4" or inside:
                     return inside, f"released {'in' if inside else 'outside'} the box"
@@ -575,7 +594,7 @@ def bench_task(out: Path, runs: int = 10, tasks: tuple[str, ...] = TASKS,
     ``i`` of a seeded sequence; both settings see the same subjects and
     placements, so their difference is the decoder's.  Calibrations (the
     paper's 60-trial session, in simulated time) are written to
-    ``out/calibration-sNN.npz`` and reused.
+    ``out/calibration-seedS-sNN.npz`` and reused.
     """
     from commander.demo import calibrate_virtual
     from commander.virtual.config import VirtualSubjectConfig
@@ -606,7 +625,7 @@ def bench_task(out: Path, runs: int = 10, tasks: tuple[str, ...] = TASKS,
                 subj = i % subjects
                 cal = None
                 if setting.method not in ("cca", "fbcca"):
-                    cal = out / f"calibration-s{subj:02d}.npz"
+                    cal = out / f"calibration-seed{seed}-s{subj:02d}.npz"
                     if not cal.exists():
                         say(f"calibrating virtual subject {subj} ({calibration_trials} trials, "
                             "simulated time)")
@@ -637,7 +656,7 @@ def bench_task(out: Path, runs: int = 10, tasks: tuple[str, ...] = TASKS,
         report[setting.name] = per_task
     if "paper" in report and "best" in report and "whole" in tasks:
         p, b = report["paper"]["whole"], report["best"]["whole"]
-        third = PAPER_TABLE3["whole"]["completion_s"] / 3
+        third = float(PAPER_TABLE3["whole"]["completion_s"] or 0.0) / 3
         report["goal"] = {
             "whole_under_s": round(third, 2),
             "best_whole_s": b["completion_s"],

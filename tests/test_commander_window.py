@@ -139,17 +139,15 @@ def test_the_commander_cli_hands_the_window_over_only_where_it_can(
     from commander.cli import _display_option
     from commander.gui.window import WindowPresenter
 
-    def with_hook(display=None) -> None: ...  # noqa: ANN001
-
     cfg = GuiConfig(width=320, height=180)
     with caplog.at_level(logging.INFO, logger="commander.cli"):
-        got = _display_option(cfg, "window", False, None, with_hook)
+        got = _display_option(cfg, "window", False, None)
     assert isinstance(got["display"], WindowPresenter) and got["display"].screen is None
     got["display"].close()
     assert "display: window (--display window (SDL_VIDEODRIVER=dummy))" in caplog.text
-    assert _display_option(cfg, "headless", False, None, with_hook) == {}
+    assert _display_option(cfg, "headless", False, None) == {}
     with pytest.raises(ValueError, match="need the window"):
-        _display_option(cfg, "headless", False, 1, with_hook)
+        _display_option(cfg, "headless", False, 1)
 
 
 @pytest.mark.filterwarnings("ignore:no fast renderer")

@@ -35,8 +35,11 @@ class DecoderConfig(BaseModel):
     )
     costly_accuracy: float | None = Field(
         0.99, gt=0, le=1, description="Accuracy a decision for a block whose action cannot "
-        "be undone (release over no box) must have had in calibration; below it the gaze "
-        "goes on, or nothing is sent at the longest window.  None: like any block."
+        "be undone (the release over the box substep, a box choice in the selection mode) "
+        "must have had in calibration; below it the gaze goes on, and at the longest window "
+        "nothing is sent unless the block reaches the ordinary early-decision margin (or, "
+        "if calibration never reached that, it is decided as any block).  None: like any "
+        "block."
     )
     rest_pass: float | None = Field(
         None, gt=0, lt=1, description="No control: fraction of rest windows allowed to pass as "
