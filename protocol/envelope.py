@@ -22,12 +22,15 @@ from __future__ import annotations
 import enum
 import hashlib
 import hmac
+import logging
 import re
 from dataclasses import dataclass, field, replace
 from typing import Final, Union
 
 from protocol.commands import Posture
 from protocol.state import Marker, RobotState
+
+_log = logging.getLogger(__name__)
 
 VERSION: Final[str] = "TG1"
 MAX_DATAGRAM: Final[int] = 512
@@ -224,6 +227,8 @@ def encode(message: Message, key: bytes | None = None) -> bytes:
     first (PROTOCOL.md §4.1: the executor lists the nearest first), until it
     fits; everything else in a datagram is bounded by the grammar.
     """
+    if isinstance(message, Reply) and (message.state.objects or message.state.boxes):
+        message = _within_grammar(message)
     out = _signed(message, key)
     while len(out) > MAX_DATAGRAM and isinstance(message, Reply):
         s = message.state
@@ -238,6 +243,39 @@ def encode(message: Message, key: bytes | None = None) -> bytes:
     if len(out) > MAX_DATAGRAM:  # our own bug: every field is bounded
         raise AssertionError(f"datagram of {len(out)} bytes exceeds {MAX_DATAGRAM}")
     return out
+
+
+#: Most markers one ``obj=`` or ``box=`` token may carry (the grammar's bound).
+MAX_MARKERS: Final[int] = 16
+
+
+def _marker_ok(m: Marker) -> bool:
+    return (1 <= m.id <= 99 and 0 <= m.u <= 9999 and 0 <= m.v <= 9999
+            and -9999 <= m.x_mm <= 9999 and -9999 <= m.y_mm <= 9999)
+
+
+def _keep(markers: tuple[Marker, ...] | None) -> tuple[Marker, ...] | None:
+    if markers is None:
+        return None
+    out: list[Marker] = []
+    seen: set[int] = set()
+    for m in markers:
+        if _marker_ok(m) and m.id not in seen and len(out) < MAX_MARKERS:
+            out.append(m)
+            seen.add(m.id)
+    if len(out) != len(markers):
+        _log.warning("left %d marker(s) out of a reply: outside the grammar (id 1..99, "
+                     "pixels 0..9999, mm within +-9999, unique ids, at most %d)",
+                     len(markers) - len(out), MAX_MARKERS)
+    return tuple(out)
+
+
+def _within_grammar(reply: Reply) -> Reply:
+    """The reply with only the markers the grammar can carry (a marker off the frame,
+    say, would make every reply unparseable for the commander)."""
+    s = reply.state
+    kept = replace(s, objects=_keep(s.objects), boxes=_keep(s.boxes))
+    return reply if kept == s else replace(reply, state=kept)
 
 
 def _signed(message: Message, key: bytes | None) -> bytes:

@@ -299,3 +299,22 @@ def test_a_reply_with_too_many_markers_never_leaves_as_more_than_512_bytes():
     back = parse_reply(verify(data, KEY).decode()).state
     assert back.objects == rep.state.objects[:len(back.objects or ())]
     assert back.boxes == rep.state.boxes[:len(back.boxes or ())]
+
+
+@pytest.mark.parametrize("bad", [
+    Marker(1, -5, 100, 0, 0),  # left of the frame (a camera that sees a box off-screen)
+    Marker(1, 100, 100, 10000, 0),  # beyond the mm field
+    Marker(100, 100, 100, 0, 0),  # an id [A,G,n] cannot name
+])
+def test_markers_outside_the_grammar_are_left_out_not_sent(bad):
+    good = Marker(2, 320, 240, 100, 0)
+    rep = Reply(Kind.HBA, SID, None, "3fa9c01d", RobotState(objects=(bad, good), boxes=(bad,)))
+    back = parse_reply(check_text(encode(rep)))  # the commander can still read the reply
+    assert back.state.objects == (good,) and back.state.boxes == ()
+
+
+def test_more_markers_than_the_grammar_allows_are_capped():
+    many = tuple(Marker(i, 10, 10, 0, 0) for i in range(1, 21))
+    rep = Reply(Kind.HBA, SID, None, "3fa9c01d", RobotState(boxes=many))
+    back = parse_reply(check_text(encode(rep)))
+    assert back.state.boxes == many[:16]
