@@ -436,10 +436,20 @@ class Simulation:
         if position is None:
             pos = np.asarray(obj.position_mm, dtype=float) / 1000
             if len(pos) == 2:
+                # Set down so the lowest point touches the table (0.5 mm gap).
                 lo, _ = p.getAABB(body, -1, physicsClientId=c)
                 base, _ = p.getBasePositionAndOrientation(body, physicsClientId=c)
-                # Set down so the lowest point touches the table (0.5 mm gap).
                 pos = np.array([pos[0], pos[1], base[2] - lo[2] + 0.0005])
+                p.resetBasePositionAndOrientation(body, pos.tolist(), orn, physicsClientId=c)
+                # The bounding box of a turned mesh is its own box turned, which
+                # reaches lower than the mesh: set down by it alone, a blob would
+                # drop by centimetres at start.
+                shapes = p.getCollisionShapeData(body, -1, physicsClientId=c)
+                if any(sh[2] == p.GEOM_MESH for sh in shapes):
+                    gaps = [pt[8] for pt in p.getClosestPoints(body, self.table, 0.5,
+                                                               physicsClientId=c)]
+                    if gaps:
+                        pos[2] -= min(gaps) - 0.0005
             position = pos
         p.resetBasePositionAndOrientation(body, position.tolist(), orn, physicsClientId=c)
         return body
