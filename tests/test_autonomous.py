@@ -10,6 +10,7 @@ import pytest
 
 from executor.interface import Outcome
 from executor.robot.config import RobotConfig
+from executor.robot.scenario import load_scenario
 from executor.robot.sim import Simulation
 from protocol.commands import AutoGrasp, AutoPlace, Axis, Stop, Translate
 
@@ -67,15 +68,23 @@ def test_stop_during_planning_leaves_the_robot_where_it_was(sim):
     assert np.allclose(sim.all_joint_q(), q, atol=2e-3)
 
 
-def test_plan_failed_moves_nothing(sim):
-    # The stick lies 2 mm from the toys box's wall: no finger fits on that side.
-    q = sim.all_joint_q()
-    got: list[Outcome] = []
-    assert sim.start(AutoGrasp(_candidate(sim, "stick_009")), got.append) is None
-    assert sim.run_until_idle(10.0)
-    assert got[0].reason == "PLAN_FAILED", got[0]
-    assert not sim.last_plan.ok and sim.last_plan.iterations > 0
-    assert np.allclose(sim.all_joint_q(), q, atol=2e-3)
+def test_plan_failed_moves_nothing():
+    # The stick moved to 4.5 mm from the toys box's wall: no finger fits on
+    # that side, so no force-closure grasp exists.
+    cfg = RobotConfig()
+    scene = load_scenario(cfg.scenario)
+    stick = scene.object("stick_009").model_copy(update={"position_mm": (-100.0, 100.0)})
+    scene = scene.model_copy(update={"objects": tuple(
+        stick if o.name == stick.name else o for o in scene.objects)})
+    with Simulation(cfg, scene) as sim:
+        sim.run_for(0.5)
+        q = sim.all_joint_q()
+        got: list[Outcome] = []
+        assert sim.start(AutoGrasp(_candidate(sim, "stick_009")), got.append) is None
+        assert sim.run_until_idle(10.0)
+        assert got[0].reason == "PLAN_FAILED", got[0]
+        assert not sim.last_plan.ok and sim.last_plan.iterations > 0
+        assert np.allclose(sim.all_joint_q(), q, atol=2e-3)
 
 
 def test_cube_is_grasped_lifted_and_placed_then_table2_works(sim):
@@ -129,17 +138,14 @@ def test_grasp_while_holding_is_refused_and_the_object_stays_held(sim):
 
 
 #: Objects of the default scene the autonomous mode grasps and places there
-#: (measured by bench_autonomous).  The other three are refused PLAN_FAILED
-#: (the robot does not move): the apple is wedged against the cube (2 mm) and
-#: blob_008 (0.5 mm) and hidden behind the standing cylinder; blob_008 leans on
-#: the apple; stick_009 lies 2 mm from the toys box's wall.
-AUTONOMOUS_OK = ("cube", "standing_cylinder", "lying_cylinder", "mug", "paper_cup",
-                 "blob_012")
+#: (measured by bench_autonomous): all nine, each resting at least 20 mm from
+#: its neighbours and the box walls.
+AUTONOMOUS_OK = ("cube", "standing_cylinder", "lying_cylinder", "apple", "mug", "paper_cup",
+                 "blob_008", "blob_012", "stick_009")
 
-#: Each shape alone at the table centre (boxes present): these are grasped and
-#: placed, the apple and the stick among them.
-ALONE_OK = ("cube", "standing_cylinder", "lying_cylinder", "apple", "mug", "paper_cup",
-            "stick_009")
+#: Each shape alone at the table centre (boxes present): all are grasped and
+#: placed there too.
+ALONE_OK = AUTONOMOUS_OK
 
 
 @pytest.mark.slow
@@ -160,7 +166,6 @@ def test_full_scene_benchmark():
 @pytest.mark.parametrize("name", ALONE_OK)
 def test_each_shape_alone_is_grasped_and_placed(name):
     from executor.planner.bench import bench_autonomous
-    from executor.robot.scenario import load_scenario
 
     cfg = RobotConfig()
     scene = load_scenario(cfg.scenario)

@@ -83,3 +83,34 @@ def test_config_rejects_missing_scenario_and_bad_workspace(tmp_path: Path):
 def test_every_config_field_is_documented():
     for name, field in RobotConfig.model_fields.items():
         assert field.description, name
+
+
+def test_default_objects_rest_where_put_with_room_around_them():
+    # Each object stays where the scenario puts it (a mesh is set down on the
+    # table, not dropped from its bounding box) and keeps 20 mm to its
+    # neighbours and the box walls, so the autonomous grasp has room.
+    import numpy as np
+    import pybullet as p
+
+    from executor.robot.sim import Simulation
+
+    cfg = RobotConfig()
+    cfg = cfg.model_copy(update={"autonomous": cfg.autonomous.model_copy(
+        update={"enabled": False})})
+    with Simulation(cfg) as sim:
+        c = sim.client_id
+        bodies = {n: ob.body for n, ob in sim.objects.items()}
+        start = {n: np.array(p.getBasePositionAndOrientation(b, physicsClientId=c)[0])
+                 for n, b in bodies.items()}
+        sim.run_for(3.0)
+        others = {**bodies, **{f"box {n}": b for n, b in sim.boxes.items()}}
+        for name, body in bodies.items():
+            pos = np.array(p.getBasePositionAndOrientation(body, physicsClientId=c)[0])
+            assert np.linalg.norm(pos - start[name]) < 0.002, (name, (pos - start[name]) * 1000)
+            for other, ob in others.items():
+                if other == name:
+                    continue
+                gap = min((pt[8] for pt in p.getClosestPoints(body, ob, 0.02,
+                                                              physicsClientId=c)),
+                          default=0.02)
+                assert gap >= 0.02, f"{name} is {gap * 1000:.1f} mm from {other}"
