@@ -69,8 +69,10 @@ PeriodicFn = Callable[[int, float], None]
 
 #: Reason codes this robot puts in refusals and outcomes (PROTOCOL.md's table).
 REASONS: dict[str, str] = {
-    "WORKSPACE": "translate target outside the configured workspace box; arm not moved",
-    "IK_MISS": "inverse kinematics cannot reach the target within tolerance; arm not moved",
+    "WORKSPACE": "translate target, [A,G] candidate or [A,P] box outside the configured "
+    "workspace box; arm not moved",
+    "IK_MISS": "inverse kinematics cannot reach the target within tolerance; arm not moved "
+    "(an autonomous motion: held where it was when the next point was out of reach)",
     "BUSY": "a motion is already running; send [S] first or wait for its completion",
     "STOPPED": "the motion was halted by a stop command",
     "WATCHDOG": "the motion was halted by the command-link watchdog (hold)",
@@ -85,8 +87,9 @@ REASONS: dict[str, str] = {
     "NO_BOX": "[A,P,box]: the robot knows no box with that number",
     "NOT_HOLDING": "[A,P,box]: nothing is held",
     "HOLDING": "[A,G,id]: the hand holds an object: place it first ([A,P,box]) or release it",
-    "PLAN_FAILED": "[A,G,id]: no force-closure grasp was found within the planning budget; "
-    "the robot did not move",
+    "PLAN_FAILED": "[A,G,id]: no force-closure grasp was found within the planning budget, "
+    "or the planned grasp would take the grasp centre outside the workspace; the robot "
+    "did not move",
 }
 
 _AXIS = {"x": 0, "y": 1, "z": 2}
@@ -94,6 +97,15 @@ _AXIS = {"x": 0, "y": 1, "z": 2}
 #: static bodies by default).
 _ROBOT_GROUP = 0x40
 _LASER_RGBA = (1.0, 0.05, 0.05, 1.0)
+
+
+class _TaskAbort(Exception):
+    """A task ends itself before a motion would go wrong: hold, end with ``reason``."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+        self.detail = detail
 
 
 @dataclass(slots=True)
@@ -284,11 +296,14 @@ class Simulation:
         self._planning_twin = PlanningTwin(self.config.base_mm, self.scenario.table,
                                            self.scenario.boxes)
         self.planner = GraspPlanner(self._planning_twin, auto.planner)
+        # A box outside the workspace cannot be named ([A,P] is refused
+        # WORKSPACE): it is left out; the others keep their fixed numbers.
         self._box_markers = tuple(
             Marker(i + 1, *self.scanner.project_table_point(
                 (b.position_mm[0] / 1000, b.position_mm[1] / 1000, b.size_mm[2] / 2000)),
                 round(b.position_mm[0]), round(b.position_mm[1]))
-            for i, b in enumerate(self.scenario.boxes))
+            for i, b in enumerate(self.scenario.boxes)
+            if self._outside_xy(*b.position_mm[:2]) is None)
         self.rescan()
         # Once more when the objects have come to rest on the table.
         self._scan_due = auto.perception.settle_s
@@ -840,6 +855,11 @@ class Simulation:
                     next(self._task)
                 except StopIteration as stop:
                     self._finish(stop.value)
+                except _TaskAbort as abort:
+                    # The task has ended itself (the generator is finished).
+                    log.warning("command ended %s: %s", abort.reason, abort.detail)
+                    self._freeze()
+                    self._finish(Outcome(False, abort.reason, abort.detail))
             p.stepSimulation(physicsClientId=self._cid)
             self.steps += 1
             self.time = self.steps * self.config.dt
@@ -916,13 +936,22 @@ class Simulation:
                     log.info("refused %s: candidates are %s", command,
                              [c.id for c in self.scanner.candidates])
                     return "NO_OBJECT"
+                where = self._outside_xy(cand.x_mm, cand.y_mm)
+                if where is not None:
+                    log.info("refused %s: candidate centre %s", command, where)
+                    return "WORKSPACE"
                 task = self._auto_grasp_task(cand)
             else:
                 if not 1 <= command.box <= len(self.scenario.boxes):
                     return "NO_BOX"
+                box = self.scenario.boxes[command.box - 1]
+                where = self._outside_xy(*box.position_mm[:2])
+                if where is not None:
+                    log.info("refused %s: box %s centre %s", command, box.name, where)
+                    return "WORKSPACE"
                 if not self._holding:
                     return "NOT_HOLDING"
-                task = self._auto_place_task(self.scenario.boxes[command.box - 1])
+                task = self._auto_place_task(box)
         else:  # pragma: no cover - Command is a closed union
             raise TypeError(f"not a command: {command!r}")
         self._task, self._task_done = task, done
@@ -931,6 +960,13 @@ class Simulation:
 
     def halt(self, reason: str, detail: str) -> None:
         """Stop motion at once and keep the grip; the running command ends with ``reason``."""
+        self._freeze()
+        if self._task is not None:
+            self._task.close()
+            self._finish(Outcome(False, reason, detail))
+
+    def _freeze(self) -> None:
+        """Hold the arm and the open or closing hand where they are; a grip keeps gripping."""
         self._arm_target = self.arm_q()
         self._arm_velocity = np.zeros(6)
         if self._hand_mode == "close":
@@ -945,9 +981,6 @@ class Simulation:
             self._hand_target = dict(zip(joints, self._hand_joint_q(joints), strict=False))
             self._apply_hand_shape(self._hand_target)
         # "grip" keeps balancing: the object stays held.
-        if self._task is not None:
-            self._task.close()
-            self._finish(Outcome(False, reason, detail))
 
     def _finish(self, outcome: Outcome) -> None:
         done = self._task_done
@@ -1007,8 +1040,8 @@ class Simulation:
         return Outcome(True, None, f"reached within {err:.2f} mm")
 
     def _move_arm(self, start: NDArray[np.float64], target: NDArray[np.float64],
-                  duration: float, orientation: NDArray[np.float64] | None = None
-                  ) -> Generator[None, None, None]:
+                  duration: float, orientation: NDArray[np.float64] | None = None,
+                  guard: bool = False) -> Generator[None, None, None]:
         """Track the straight line with IK every ``ik_every_steps`` steps.
 
         Between two IK solutions the joint targets are interpolated linearly
@@ -1017,6 +1050,10 @@ class Simulation:
         wait: the hand's speed becomes a sawtooth with peaks at about 4 times
         the mean, and a held object feels accelerations of several g at 60 Hz,
         which a moderate grip cannot hold (objects slid out during the ascent).
+
+        With ``guard``, a point of the line that inverse kinematics misses by
+        more than ``ik_tolerance_mm`` (after a second, longer solve) raises
+        :class:`_TaskAbort` ``IK_MISS`` before the arm is sent toward it.
         """
         cfg = self.config
         t0 = self.time
@@ -1033,6 +1070,13 @@ class Simulation:
                 ahead = self.time - t0 + h
                 goal = line_point(start, target, ahead, duration)
                 q_next = self._solve_ik(goal, q_from, iterations=2, orientation=orientation)
+                if guard and self._twin_error(goal, orientation) * 1000 > cfg.ik_tolerance_mm:
+                    q_next = self._solve_ik(goal, q_from, iterations=8, orientation=orientation)
+                    err = self._twin_error(goal, orientation) * 1000
+                    if err > cfg.ik_tolerance_mm:
+                        raise _TaskAbort("IK_MISS", f"{np.round(goal * 1000, 1).tolist()} mm "
+                                         f"on the way is not reachable (IK residual "
+                                         f"{err:.1f} mm); held there")
                 v_next = (q_next - q_from) / h
             s = (j + 1) / every
             self._arm_target = q_from + (q_next - q_from) * s
@@ -1213,13 +1257,24 @@ class Simulation:
             extra.append(Shape("sphere", (0.004,), pose))
         self.scanner.scan(extra)
 
+    def _outside_xy(self, x_mm: float, y_mm: float) -> str | None:
+        """``None`` when (x, y) mm lies inside the workspace's footprint, else where not."""
+        lo, hi = self.config.workspace_min_mm, self.config.workspace_max_mm
+        return outside_workspace((x_mm, y_mm, lo[2]), lo, hi)
+
     def _object_markers(self) -> tuple[Marker, ...] | None:
         """Candidates nearest the gripper first: a reply too long for a datagram
-        loses markers from the end of the list (PROTOCOL.md §4.1)."""
+        loses markers from the end of the list (PROTOCOL.md §4.1).
+
+        Candidates whose centre lies outside the workspace are not reported
+        (an ``[A,G]`` of one is refused ``WORKSPACE``); they stay obstacles
+        for the planner.
+        """
         if self.scanner is None:
             return None
         gc = self.grasp_centre() * 1000
-        near = sorted(self.scanner.candidates,
+        near = sorted((c for c in self.scanner.candidates
+                       if self._outside_xy(c.x_mm, c.y_mm) is None),
                       key=lambda c: (c.x_mm - gc[0]) ** 2 + (c.y_mm - gc[1]) ** 2)
         return tuple(Marker(c.id, c.u, c.v, round(c.x_mm), round(c.y_mm)) for c in near)
 
@@ -1230,15 +1285,64 @@ class Simulation:
 
     def _line(self, target: NDArray[np.float64], orientation: NDArray[np.float64] | None,
               speed_mm_s: float) -> Generator[None, None, None]:
-        """Straight-line move of the grasp centre to ``target`` (m), then settle."""
+        """Straight-line move of the grasp centre to ``target`` (m), then settle.
+
+        Raises
+        ------
+        _TaskAbort
+            ``IK_MISS`` when inverse kinematics misses ``target`` (checked
+            before the move: the arm does not start) or a point on the way
+            (the arm is held where it is) by more than ``ik_tolerance_mm``.
+        """
+        tol = self.config.ik_tolerance_mm
+        self._solve_ik(target, self._arm_target, iterations=6, orientation=orientation)
+        err = self._twin_error(target, orientation) * 1000
+        if err > tol:
+            raise _TaskAbort("IK_MISS", f"{np.round(target * 1000, 1).tolist()} mm is not "
+                             f"reachable (IK residual {err:.1f} mm); the arm did not start")
         here = self.grasp_centre()
         dist = float(np.linalg.norm(target - here)) * 1000
-        yield from self._move_arm(here, target, max(0.3, dist / speed_mm_s), orientation)
+        yield from self._move_arm(here, target, max(0.3, dist / speed_mm_s), orientation,
+                                  guard=True)
         self._arm_target = self._solve_ik(target, self._arm_target, iterations=4,
                                           orientation=orientation)
+        err = self._twin_error(target, orientation) * 1000
+        if err > tol:
+            raise _TaskAbort("IK_MISS", f"{np.round(target * 1000, 1).tolist()} mm is not "
+                             f"reachable (IK residual {err:.1f} mm)")
         self._arm_velocity = np.zeros(6)
         for _ in range(round(0.15 / self.config.dt)):
             yield
+
+    def _plan_outside(self, plan: Plan, safe: float) -> str | None:
+        """``None`` when every point the planned grasp takes the grasp centre to
+        lies in the workspace, else which one does not.
+
+        The points: up to the safe height ``safe`` (m) where the hand is, across
+        above the object, the approach's end, every posture of the pole
+        simulation's path (forward kinematics on the planning twin) and the
+        lift to the start height.
+        """
+        cfg = self.config
+        t = self._planning_twin
+        assert t is not None
+        here = self.grasp_centre()
+        points: list[tuple[str, NDArray[np.float64]]] = [
+            ("up", np.array([here[0], here[1], safe])),
+            ("above", np.array([plan.above[0], plan.above[1], safe])),
+            ("approach", np.asarray(plan.start, dtype=float)),
+        ]
+        for k, q in enumerate(plan.path):
+            t.set_q(q)
+            points.append((f"path frame {k}", t.grasp_pose()[0]))
+        final = points[-1][1]
+        points.append(("lift", np.array([final[0], final[1], cfg.start_mm[2] / 1000])))
+        for name, pt in points:
+            where = outside_workspace((pt * 1000).tolist(), cfg.workspace_min_mm,
+                                      cfg.workspace_max_mm)
+            if where is not None:
+                return f"{name} at {np.round(pt * 1000, 1).tolist()} mm: {where}"
+        return None
 
     def _auto_grasp_task(self, cand: object) -> Task:
         """[A,G,id]: plan on the twin (the robot does not move), then execute and lift."""
@@ -1261,13 +1365,18 @@ class Simulation:
                  plan.ok, plan.reason, plan.iterations, plan.rejected, plan.wall_s)
         if not plan.ok:
             return Outcome(False, "PLAN_FAILED", plan.reason)
+        safe = max(float(self.grasp_centre()[2]), cfg.start_mm[2] / 1000, float(plan.above[2]))
+        # The workspace is a hard limit: a grasp that would leave it is not
+        # started (else every Table 2 translate after it is refused).
+        where = self._plan_outside(plan, safe)
+        if where is not None:
+            log.info("plan for candidate %d leaves the workspace: %s", cand.id, where)
+            return Outcome(False, "PLAN_FAILED", f"the planned grasp leaves the workspace: "
+                           f"{where}")
         posture = Posture.PARALLEL if plan.spread == "parallel" else Posture.THREE_FINGER
-        t = self._planning_twin
-        assert t is not None
         final = plan.path[-1]
         pre = plan.preshape
         # 1. Up to a safe height, across above the object turning to the grasp yaw.
-        safe = max(float(self.grasp_centre()[2]), cfg.start_mm[2] / 1000, float(plan.above[2]))
         here = self.grasp_centre()
         if safe - here[2] > 0.002:
             yield from self._line(np.array([here[0], here[1], safe]), None,
