@@ -18,7 +18,8 @@ tables are the whole behaviour:
 * :data:`REPLY_TABLE` maps ``(screen, reply kind, holding)`` to the screen
   after the executor answered the awaited command (whether the hand holds an
   object decides where the operator goes on: a grasp halted after the lift
-  still holds it).
+  still holds it; a grasp's ``DONE ok`` always holds, a place's never does,
+  whatever the reported flag says in that moment).
 
 A key missing from either table raises :class:`SelectTableError`.
 
@@ -440,13 +441,22 @@ def on_reply(state: SelectState, reply: Reply) -> Step:
         return Step(replace(state, notice=notice), ())
     new = replace(state, awaiting=None, notice=notice)
     cmd = reply.command
+    # A completed grasp holds its object and a completed place let it go
+    # (PROTOCOL.md §2.1: DONE ok means exactly that); the reported flag, read
+    # from finger contacts, can lag the completion by a moment, and trusting it
+    # sent the operator back to the objects with the object in the hand.
+    holding = state.holding
+    if kind is ReplyKind.DONE and isinstance(cmd, AutoGrasp):
+        holding = True
+    elif kind is ReplyKind.DONE and isinstance(cmd, AutoPlace):
+        holding = False
     if isinstance(cmd, AutoGrasp):
-        new = replace(new, held=cmd.obj if state.holding else None)
-    elif isinstance(cmd, AutoPlace) and kind is ReplyKind.DONE and not state.holding:
+        new = replace(new, held=cmd.obj if holding else None)
+    elif isinstance(cmd, AutoPlace) and kind is ReplyKind.DONE and not holding:
         new = replace(new, last_placed=(state.held, cmd.box), held=None)
-    if not state.holding:
+    if not holding:
         new = replace(new, held=None)
-    return _goto(state, _reply_target(state.screen, kind, state.holding), new)
+    return _goto(state, _reply_target(state.screen, kind, holding), new)
 
 
 #: A reported marker that moved less than this (pixels, and mm on the table) since the

@@ -150,13 +150,25 @@ def test_every_screen_and_reply(screen, reply, holding):
         assert step.emissions == ()
         assert step.state == replace(s, notice=step.state.notice)
         return
+    # a completed grasp holds, a completed place does not, whatever the (possibly
+    # lagging) reported flag says; otherwise the flag decides
+    if reply == "done":
+        holding = isinstance(cmd, AutoGrasp)
     target = Screen.BOXES if holding else Screen.OBJECTS
     assert step.state.screen is target and step.state.awaiting is None
     assert step.emissions == ((ScreenChanged(screen, target),) if target is not screen else ())
     if isinstance(cmd, AutoGrasp):
         assert step.state.held == (cmd.obj if holding else None)
-    if isinstance(cmd, AutoPlace) and reply == "done" and not holding:
+    if isinstance(cmd, AutoPlace) and reply == "done":
         assert step.state.last_placed == (s.held, cmd.box)
+
+
+def test_a_completed_grasp_goes_to_the_boxes_even_if_the_hold_flag_lags():
+    """Seen in bench select: the DONE of [A,G,7] carried hold=0 for a moment; the
+    operator was sent back to the objects and chose the object in the hand again."""
+    s = screen_state(Screen.GRASPING, holding=False)
+    step = sel.on_reply(s, CommandDone(s.awaiting, ok=True))
+    assert step.state.screen is Screen.BOXES and step.state.held == s.awaiting.obj
 
 
 def test_reply_to_the_stop_itself_changes_nothing_but_the_notice():
