@@ -13,9 +13,11 @@ if TYPE_CHECKING:
 def _pybullet(config: ExecutorConfig) -> Robot:
     from executor.robot.pybullet_robot import PyBulletRobot
 
-    # The perception renders from the video camera's pose, so that its
-    # marker pixels land on the objects in the stream.
-    return PyBulletRobot(config.robot, camera=config.camera)
+    # The perception renders from the video camera's pose and projects its
+    # marker pixels into the stream's frame, so that they land on the objects
+    # in the stream.
+    return PyBulletRobot(config.robot, camera=config.camera,
+                         stream_size=(config.video.width, config.video.height))
 
 
 #: name -> factory taking the ExecutorConfig

@@ -193,3 +193,90 @@ def test_the_executor_camera_config_reaches_the_scanner():
     finally:
         robot.close()
     assert seen == camera
+
+
+def _marker_hits(sim: Simulation, size: tuple[int, int]) -> dict[str, tuple[int, int, bool]]:
+    """Per object marker: its stream pixel and whether the stream shows that object there.
+
+    The stream is the video camera's render scaled to ``size``; the object
+    under a pixel comes from a segmentation render of the same camera (ground
+    truth, for the test only), the marker's object is the one whose true
+    centre is nearest the marker's table position.
+    """
+    cam = sim.scanner.camera
+    c = sim.client_id
+    rw, rh = cam.render_width, cam.render_height
+    view = p.computeViewMatrix(list(cam.eye), list(cam.target), list(cam.up),
+                               physicsClientId=c)
+    proj = p.computeProjectionMatrixFOV(cam.fov_deg, rw / rh, cam.near_m, cam.far_m,
+                                        physicsClientId=c)
+    seg = np.asarray(p.getCameraImage(rw, rh, view, proj, renderer=p.ER_TINY_RENDERER,
+                                      physicsClientId=c)[4]).reshape(rh, rw)
+    truth = {n: _true_centre(sim, n) * 1000 for n in sim.objects}
+    out = {}
+    for m in sim.state().objects:
+        name = min(truth, key=lambda n: np.hypot(*(truth[n] - (m.x_mm, m.y_mm))))
+        shown = seg[int(m.v * rh / size[1]), int(m.u * rw / size[0])]
+        out[name] = (m.u, m.v, bool(shown == sim.objects[name].body))
+    return out
+
+
+def _assert_markers_on_objects(hits: dict[str, tuple[int, int, bool]],
+                               size: tuple[int, int]) -> None:
+    assert len(hits) == 9, hits
+    assert all(0 <= u < size[0] and 0 <= v < size[1] for u, v, _ in hits.values())
+    assert max(u for u, _, _ in hits.values()) > 640  # beyond a 640 x 480 frame
+    assert all(hit for _, _, hit in hits.values()), hits
+
+
+def test_markers_land_on_their_objects_in_a_1280x720_stream():
+    # The executor config's stream size reaches the perception through
+    # create_robot: marker pixels are in that frame, on their objects.
+    from executor.config import ExecutorConfig
+    from executor.robots import create_robot
+    from executor.video.config import VideoConfig
+
+    config = ExecutorConfig(video=VideoConfig(width=1280, height=720), video_enabled=False,
+                            robot=RobotConfig(realtime=False))
+    robot = create_robot(config)
+    try:
+        def look(sim: Simulation) -> dict[str, tuple[int, int, bool]]:
+            sim.run_for(0.5)
+            return _marker_hits(sim, (1280, 720))
+
+        hits = robot.call(look, timeout_s=30.0)  # type: ignore[attr-defined]
+    finally:
+        robot.close()
+    _assert_markers_on_objects(hits, (1280, 720))
+
+
+def test_markers_follow_a_wide_camera_render():
+    # The camera renders 16:9 (the depth render stays 4:3): marker pixels use
+    # the video's own projection.
+    from executor.video.config import CameraConfig
+
+    camera = CameraConfig(render_width=640, render_height=360)
+    with Simulation(RobotConfig(), camera=camera, stream_size=(1280, 720)) as sim:
+        sim.run_for(0.5)
+        hits = _marker_hits(sim, (1280, 720))
+        assert all(0 <= b.u < 1280 and 0 <= b.v < 720 for b in sim.state().boxes)
+    _assert_markers_on_objects(hits, (1280, 720))
+
+
+def test_markers_off_the_frame_or_beyond_the_mm_field_are_not_produced():
+    from pydantic import ValidationError
+
+    from executor.robot.config import PerceptionConfig
+
+    cfg = RobotConfig(workspace_min_mm=(-20000.0, -20000.0, 20.0),
+                      workspace_max_mm=(20000.0, 20000.0, 420.0),
+                      autonomous={"enabled": False})
+    with Simulation(cfg, stream_size=(1280, 720)) as sim:
+        assert sim._marker(1, 1279, 719, 0.0, 0.0) is not None
+        assert sim._marker(1, 1280, 10, 0.0, 0.0) is None
+        assert sim._marker(1, 10, 720, 0.0, 0.0) is None
+        assert sim._marker(1, -1, 10, 0.0, 0.0) is None
+        far = sim._marker(1, 10, 10, 12345.6, -10000.4)
+        assert far is not None and (far.x_mm, far.y_mm) == (9999, -9999)
+    with pytest.raises(ValidationError):
+        PerceptionConfig(max_candidates=17)

@@ -103,7 +103,10 @@ class Scanner:
     config : PerceptionConfig
         Resolution, thresholds and margins.
     stream_size : (int, int)
-        (width, height) of the video stream the marker pixels refer to.
+        (width, height) of the video stream the marker pixels refer to.  The
+        stream is the camera's render (``camera.render_width`` x
+        ``render_height``) scaled to this size, so pixels are projected with
+        the render's aspect ratio and scaled to the stream.
     hardware : bool
         Render with the EGL plugin (loaded on ``client``), else TinyRenderer.
     """
@@ -119,6 +122,11 @@ class Scanner:
                                          list(camera.up), physicsClientId=client)
         self._proj = p.computeProjectionMatrixFOV(camera.fov_deg, w / h, camera.near_m,
                                                   camera.far_m, physicsClientId=client)
+        # The video's own projection: its render's aspect may differ from the
+        # depth render's, and the stream frame is that render scaled.
+        self._stream_proj = p.computeProjectionMatrixFOV(
+            camera.fov_deg, camera.render_width / camera.render_height, camera.near_m,
+            camera.far_m, physicsClientId=client)
         self._renderer = p.ER_BULLET_HARDWARE_OPENGL if hardware else p.ER_TINY_RENDERER
         self._fixtures = [(b.position_mm[0] / 1000, b.position_mm[1] / 1000,
                            b.size_mm[0] / 1000, b.size_mm[1] / 1000) for b in boxes]
@@ -218,7 +226,7 @@ class Scanner:
         out = []
         for cid, (cloud, model) in zip(ids, found, strict=True):
             centre3 = np.array([[model.centre[0], model.centre[1], model.top / 2]])
-            u, v = project(centre3, self._view, self._proj, self.stream_size)[0]
+            u, v = project(centre3, self._view, self._stream_proj, self.stream_size)[0]
             out.append(Candidate(cid, int(round(u)), int(round(v)),
                                  float(model.centre[0] * 1000), float(model.centre[1] * 1000),
                                  cloud, model))
@@ -290,6 +298,6 @@ class Scanner:
 
     def project_table_point(self, xyz: Sequence[float]) -> tuple[int, int]:
         """Stream pixel (u, v) of a world point, m."""
-        u, v = project(np.asarray([xyz], dtype=float), self._view, self._proj,
+        u, v = project(np.asarray([xyz], dtype=float), self._view, self._stream_proj,
                        self.stream_size)[0]
         return int(round(u)), int(round(v))

@@ -81,8 +81,10 @@ class PerceptionConfig(BaseModel):
         description="A candidate keeps its id across scans if its centre moved less, mm.",
     )
     max_candidates: int = Field(
-        9, ge=1, le=99,
-        description="Most candidates reported (the reply stays under 600 bytes at 9), count.",
+        9, ge=1, le=16,
+        description="Most candidates a scan keeps and reports, count (the protocol lists at "
+        "most 16 markers; the limit on what is sent is the 512-byte datagram: a reply that "
+        "would not fit drops the markers farthest from the gripper).",
     )
     settle_s: float = Field(
         0.3, ge=0.0, le=5.0,

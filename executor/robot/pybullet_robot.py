@@ -80,13 +80,16 @@ class PyBulletRobot(Robot):
     camera : CameraConfig, optional
         The video camera's pose; the autonomous mode's perception renders
         from it so that its marker pixels match the stream.
+    stream_size : (int, int)
+        (width, height) of the video stream the marker pixels refer to.
 
     The constructor returns once the scene is built and the physics thread
     runs; a scene that cannot be built raises here.
     """
 
     def __init__(self, config: RobotConfig, scenario: Scenario | None = None,
-                 camera: CameraConfig | None = None) -> None:
+                 camera: CameraConfig | None = None,
+                 stream_size: tuple[int, int] = (640, 480)) -> None:
         self.config = config
         self._requests: queue.SimpleQueue[_Request] = queue.SimpleQueue()
         self._stop = threading.Event()
@@ -98,7 +101,8 @@ class PyBulletRobot(Robot):
         self._wall_start = 0.0
         ready: Future[None] = Future()
         self._thread = threading.Thread(
-            target=self._run, args=(scenario, ready, camera), name="pybullet-physics",
+            target=self._run, args=(scenario, ready, camera, stream_size),
+            name="pybullet-physics",
             daemon=False
         )
         self._thread.start()
@@ -180,9 +184,10 @@ class PyBulletRobot(Robot):
     # ------------------------------------------------------------ physics side
 
     def _run(self, scenario: Scenario | None, ready: Future[None],
-             camera: CameraConfig | None = None) -> None:
+             camera: CameraConfig | None = None,
+             stream_size: tuple[int, int] = (640, 480)) -> None:
         try:
-            sim = Simulation(self.config, scenario, camera)
+            sim = Simulation(self.config, scenario, camera, stream_size)
         except BaseException as exc:
             ready.set_exception(exc)
             return

@@ -161,10 +161,14 @@ class Simulation:
         The video camera's pose (default: the default camera); the
         autonomous mode's perception renders from it so that the marker
         pixels match the stream.
+    stream_size : (int, int)
+        (width, height) of the video stream the marker pixels refer to
+        (the executor's ``video.width`` x ``video.height``).
     """
 
     def __init__(self, config: RobotConfig, scenario: Scenario | None = None,
-                 camera: CameraConfig | None = None) -> None:
+                 camera: CameraConfig | None = None,
+                 stream_size: tuple[int, int] = (640, 480)) -> None:
         self.config = config
         self.scenario = scenario if scenario is not None else load_scenario(config.scenario)
         self.time = 0.0
@@ -192,6 +196,7 @@ class Simulation:
         self._tool_orn = np.array([0.0, 0.0, 0.0, 1.0])
         self._grasp_z = 0.0  # grasp-centre height of the last grasp's close, m
         self._camera = camera if camera is not None else CameraConfig()
+        self._stream_size = stream_size
         self.scanner: Scanner | None = None
         self.planner: GraspPlanner | None = None
         self._planning_twin: PlanningTwin | None = None
@@ -292,18 +297,22 @@ class Simulation:
         auto = self.config.autonomous
         self.scanner = Scanner(self._cid, self.robot, self._camera, self.scenario.table,
                                self.scenario.boxes, auto.perception,
+                               stream_size=self._stream_size,
                                hardware=self._egl is not None)
         self._planning_twin = PlanningTwin(self.config.base_mm, self.scenario.table,
                                            self.scenario.boxes)
         self.planner = GraspPlanner(self._planning_twin, auto.planner)
         # A box outside the workspace cannot be named ([A,P] is refused
-        # WORKSPACE): it is left out; the others keep their fixed numbers.
-        self._box_markers = tuple(
-            Marker(i + 1, *self.scanner.project_table_point(
-                (b.position_mm[0] / 1000, b.position_mm[1] / 1000, b.size_mm[2] / 2000)),
-                round(b.position_mm[0]), round(b.position_mm[1]))
-            for i, b in enumerate(self.scenario.boxes)
-            if self._outside_xy(*b.position_mm[:2]) is None)
+        # WORKSPACE) and one off the frame cannot be seen: left out; the
+        # others keep their fixed numbers.
+        boxes = []
+        for i, b in enumerate(self.scenario.boxes):
+            u, v = self.scanner.project_table_point(
+                (b.position_mm[0] / 1000, b.position_mm[1] / 1000, b.size_mm[2] / 2000))
+            marker = self._marker(i + 1, u, v, b.position_mm[0], b.position_mm[1])
+            if marker is not None:
+                boxes.append(marker)
+        self._box_markers = tuple(boxes)
         self.rescan()
         # Once more when the objects have come to rest on the table.
         self._scan_due = auto.perception.settle_s
@@ -1273,10 +1282,24 @@ class Simulation:
         if self.scanner is None:
             return None
         gc = self.grasp_centre() * 1000
-        near = sorted((c for c in self.scanner.candidates
-                       if self._outside_xy(c.x_mm, c.y_mm) is None),
+        near = sorted(self.scanner.candidates,
                       key=lambda c: (c.x_mm - gc[0]) ** 2 + (c.y_mm - gc[1]) ** 2)
-        return tuple(Marker(c.id, c.u, c.v, round(c.x_mm), round(c.y_mm)) for c in near)
+        markers = (self._marker(c.id, c.u, c.v, c.x_mm, c.y_mm) for c in near)
+        return tuple(m for m in markers if m is not None)
+
+    def _marker(self, mid: int, u: int, v: int, x_mm: float, y_mm: float) -> Marker | None:
+        """The marker of something at (x, y) mm seen at pixel (u, v); ``None`` when it
+        lies outside the workspace's x/y or its pixel outside the stream frame.
+
+        Positions are clamped to the protocol's +-9999 mm (PROTOCOL.md §4.1).
+        """
+        width, height = self._stream_size
+        if self._outside_xy(x_mm, y_mm) is not None:
+            return None
+        if not (0 <= u < width and 0 <= v < height):
+            return None
+        return Marker(mid, u, v, max(-9999, min(9999, round(x_mm))),
+                      max(-9999, min(9999, round(y_mm))))
 
     def all_joint_q(self) -> NDArray[np.float64]:
         """Every movable joint of the robot (arm and hand), PyBullet's order, rad."""
