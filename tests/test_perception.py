@@ -143,6 +143,47 @@ def test_match_ids_keeps_nearest_and_fills_free():
     assert ids == [2, 3, 1]
 
 
+def test_match_ids_new_ids_avoid_every_previous_id():
+    # Id 1's object went away (grasped); a new object must not take its
+    # number in the next scan, or an [A,G,1] from the last reply would grasp it.
+    prev = {1: np.array([0.0, 0.0]), 2: np.array([0.1, 0.0])}
+    assert match_ids(prev, [np.array([0.1, 0.0]), np.array([0.3, 0.3])], 0.04) == [2, 3]
+    # Only when every other id is in use are ids of vanished objects reused.
+    prev = {i: np.array([0.1 * i, 0.0]) for i in range(1, 4)}
+    assert match_ids(prev, [np.array([0.2, 0.0]), np.array([5.0, 5.0]), np.array([6.0, 6.0])],
+                     0.04, max_id=4) == [2, 4, 1]
+    with pytest.raises(ValueError):
+        match_ids(prev, [np.array([5.0, 5.0])] * 4, 0.04, max_id=3)
+
+
+def test_a_vanished_objects_id_is_not_given_to_another_in_the_next_scan():
+    with Simulation(RobotConfig()) as sim:
+        sim.run_for(0.5)
+        by_name = {}
+        for name in ("cube", "standing_cylinder"):
+            xy = _true_centre(sim, name) * 1000
+            by_name[name] = min(sim.scanner.candidates,
+                                key=lambda c: np.hypot(c.x_mm - xy[0], c.y_mm - xy[1])).id
+        before = {c.id for c in sim.scanner.candidates}
+        c = sim.client_id
+        # The cube goes (into the fruit box, which the perception masks) and
+        # the cylinder moves farther than the match radius: a new candidate.
+        fruit = sim.scenario.boxes[0].position_mm
+        p.resetBasePositionAndOrientation(sim.objects["cube"].body,
+                                          [fruit[0] / 1000, fruit[1] / 1000, 0.04],
+                                          [0, 0, 0, 1], physicsClientId=c)
+        pos, orn = p.getBasePositionAndOrientation(sim.objects["standing_cylinder"].body,
+                                                   physicsClientId=c)
+        p.resetBasePositionAndOrientation(sim.objects["standing_cylinder"].body,
+                                          [0.15, -0.06, pos[2]], orn, physicsClientId=c)
+        sim.rescan()
+        after = {c.id: (c.x_mm, c.y_mm) for c in sim.scanner.candidates}
+        assert len(after) == len(before) - 1
+        new = [i for i, xy in after.items() if np.hypot(xy[0] - 150, xy[1] + 60) < 20]
+        assert len(new) == 1 and new[0] not in before, (new, before)
+        assert by_name["cube"] not in after
+
+
 def test_model_of_a_box_top_and_sides():
     # The seen top and two sides of a 40 x 20 x 30 mm box at (0.1, 0.2).
     g = np.linspace(-1, 1, 15)

@@ -162,10 +162,13 @@ def match_ids(previous: dict[int, NDArray[np.float64]], centroids: Sequence[NDAr
     """Ids for new centroids that keep the ids of the previous scan.
 
     Pairs are taken greedily, nearest first, within ``radius``; the rest get
-    the smallest ids not in use (neither kept now nor held by a previous
-    candidate that is still unmatched, so an object hidden for one scan keeps
-    its number free only while it is gone; a re-appearing object gets a new
-    number if its old one was taken).
+    the smallest ids that no previous candidate held (kept now or not): the
+    id of an object that went away (grasped, hidden) is not given to another
+    object in the very next scan, so a command naming it from the last
+    reply cannot reach a different object.  Only when those run out are the
+    ids of unmatched previous candidates reused (smallest first).  An object
+    hidden for one scan keeps its number free only while it is gone; a
+    re-appearing object gets a new number if its old one was taken.
 
     Parameters
     ----------
@@ -194,16 +197,16 @@ def match_ids(previous: dict[int, NDArray[np.float64]], centroids: Sequence[NDAr
         if ids[i] is None and pid not in used_prev:
             ids[i] = pid
             used_prev.add(pid)
-    taken = set(used_prev)
-    nxt = 1
+    held = set(previous) | used_prev
+    fresh = (i for i in range(1, max_id + 1) if i not in held)
+    retired = (i for i in sorted(set(previous) - used_prev) if i <= max_id)
     out: list[int] = []
     for got in ids:
         if got is None:
-            while nxt in taken:
-                nxt += 1
-            if nxt > max_id:
+            got = next(fresh, None)
+            if got is None:
+                got = next(retired, None)
+            if got is None:
                 raise ValueError(f"more than {max_id} candidates")
-            got = nxt
-            taken.add(got)
         out.append(got)
     return out
