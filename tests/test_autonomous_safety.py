@@ -3,16 +3,22 @@ one Table 2 translates are refused against) and the inverse kinematics'
 tolerance.  A candidate or a box outside the workspace is refused WORKSPACE
 with nothing moved, a planned grasp that would take the grasp centre outside
 ends PLAN_FAILED before any motion, and a straight-line move whose target
-inverse kinematics misses stops with IK_MISS instead of driving on.
+inverse kinematics misses stops with IK_MISS instead of driving on.  A bug
+inside a command (the planner, a task's body) or a scan does not end the
+physics thread: the command ends INTERNAL with the robot held, a failed scan
+keeps the previous candidates.
 """
 
 from __future__ import annotations
+
+import queue
 
 import numpy as np
 import pytest
 
 from executor.interface import Outcome
 from executor.robot.config import RobotConfig
+from executor.robot.pybullet_robot import PyBulletRobot
 from executor.robot.scenario import BoxSpec, Scenario, load_scenario
 from executor.robot.sim import Simulation
 from protocol.commands import AutoGrasp, AutoPlace, Axis, Translate
@@ -136,3 +142,96 @@ def test_a_line_point_out_of_reach_stops_the_move_there():
         assert abort.value.reason == "IK_MISS"
         # Stopped at the edge of the reach (about 450-500 mm), not driven on.
         assert 0.3 < sim.grasp_centre()[0] < 0.55
+
+
+def test_a_planner_failure_ends_internal_and_the_robot_keeps_working():
+    robot = PyBulletRobot(RobotConfig(realtime=False))
+    try:
+        def setup(sim: Simulation) -> tuple[int, np.ndarray]:
+            sim.run_for(0.5)
+
+            def broken(*_args: object, **_kw: object):
+                yield
+                raise RuntimeError("planner bug")
+
+            sim.planner.plan = broken  # type: ignore[method-assign]
+            return _cube_id(sim), sim.arm_q()
+
+        cid, q = robot.call(setup)  # type: ignore[misc]
+        got: queue.Queue[Outcome] = queue.Queue()
+        assert robot.execute(AutoGrasp(cid), got.put) is None
+        outcome = got.get(timeout=30)
+        assert outcome.reason == "INTERNAL" and "planner bug" in outcome.detail, outcome
+        assert np.allclose(robot.call(lambda sim: sim.arm_q()), q, atol=2e-3)
+        # The physics thread still runs: a Table 2 translate works.
+        assert robot.execute(Translate(Axis.Z, -20), got.put) is None
+        assert got.get(timeout=30).ok
+        assert not robot.state().busy
+    finally:
+        robot.close()
+
+
+def test_a_failure_while_placing_keeps_the_object_held(monkeypatch):
+    cfg = RobotConfig()
+    with Simulation(cfg, _scene(cfg, (0.0, 0.0))) as sim:
+        sim.run_for(0.5)
+        _grasp_cube(sim)
+
+        moving = sim._move_arm
+
+        def broken(*args: object, **kw: object):
+            for k, _ in enumerate(moving(*args, **kw)):
+                if k == 150:
+                    raise RuntimeError("motion bug")
+                yield
+
+        # Fails in the middle of the carry across to the box.
+        monkeypatch.setattr(sim, "_move_arm", broken)
+        start = sim.grasp_centre()
+        got: list[Outcome] = []
+        assert sim.start(AutoPlace(1), got.append) is None
+        assert sim.run_until_idle(30.0)
+        assert got[0].reason == "INTERNAL" and "motion bug" in got[0].detail, got[0]
+        failed_at = sim.grasp_centre()
+        assert np.linalg.norm(failed_at[:2] - start[:2]) > 0.05  # it was carrying across
+        # Braked to rest (not stopped dead, which shook the cube loose), then held.
+        sim.run_for(0.3)
+        here = sim.grasp_centre()
+        assert np.linalg.norm(here - failed_at) < 0.025
+        sim.run_for(1.0)
+        assert np.linalg.norm(sim.grasp_centre() - here) < 0.003
+        assert sim.state().holding
+        cube = sim.object_pose("cube")[0]
+        assert np.linalg.norm(cube[:2] - here[:2]) < 0.03 and cube[2] > 0.05
+        monkeypatch.undo()  # the bug is gone: the arm moves again
+        got.clear()
+        assert sim.start(Translate(Axis.Z, 20), got.append) is None
+        assert sim.run_until_idle(5.0)
+        assert got[0].ok, got[0]
+        # From where it came to rest, not back to where the place began.
+        assert np.linalg.norm(sim.grasp_centre()[:2] - here[:2]) < 0.003
+        assert sim.object_pose("cube")[0][2] == pytest.approx(cube[2] + 0.02, abs=0.005)
+
+
+def test_a_failed_scan_keeps_the_previous_candidates(monkeypatch):
+    with Simulation(RobotConfig()) as sim:
+        sim.run_for(0.5)
+        before = [(c.id, c.x_mm, c.y_mm) for c in sim.scanner.candidates]
+        markers = sim.state().objects
+        assert before and markers
+
+        def broken(*_args: object, **_kw: object) -> None:
+            raise RuntimeError("render bug")
+
+        monkeypatch.setattr(sim.scanner, "scan", broken)
+        got: list[Outcome] = []
+        assert sim.start(Translate(Axis.Z, 20), got.append) is None
+        assert sim.run_until_idle(5.0)
+        sim.run_for(0.5)  # the rescan after the motion runs (and fails) here
+        assert sim.scan_failures == 1
+        assert [(c.id, c.x_mm, c.y_mm) for c in sim.scanner.candidates] == before
+        assert {m.id for m in sim.state().objects} == {m.id for m in markers}
+        got.clear()
+        assert sim.start(Translate(Axis.Z, -20), got.append) is None
+        assert sim.run_until_idle(5.0)
+        assert got[0].ok

@@ -72,7 +72,7 @@ REASONS: dict[str, str] = {
     "WORKSPACE": "translate target, [A,G] candidate or [A,P] box outside the configured "
     "workspace box; arm not moved",
     "IK_MISS": "inverse kinematics cannot reach the target within tolerance; arm not moved "
-    "(an autonomous motion: held where it was when the next point was out of reach)",
+    "(an autonomous motion: braked to rest and held when a point was out of reach)",
     "BUSY": "a motion is already running; send [S] first or wait for its completion",
     "STOPPED": "the motion was halted by a stop command",
     "WATCHDOG": "the motion was halted by the command-link watchdog (hold)",
@@ -87,12 +87,16 @@ REASONS: dict[str, str] = {
     "NO_BOX": "[A,P,box]: the robot knows no box with that number",
     "NOT_HOLDING": "[A,P,box]: nothing is held",
     "HOLDING": "[A,G,id]: the hand holds an object: place it first ([A,P,box]) or release it",
+    "INTERNAL": "the robot failed inside the running command (logged with its traceback); "
+    "the arm and the grip were held where they were",
     "PLAN_FAILED": "[A,G,id]: no force-closure grasp was found within the planning budget, "
     "or the planned grasp would take the grasp centre outside the workspace; the robot "
     "did not move",
 }
 
 _AXIS = {"x": 0, "y": 1, "z": 2}
+#: Time over which a failed task's motion is braked to rest, s.
+_BRAKE_S = 0.1
 #: Collision group bit of the robot's links (Bullet uses 1 for dynamic and 2 for
 #: static bodies by default).
 _ROBOT_GROUP = 0x40
@@ -188,6 +192,8 @@ class Simulation:
         self._state = RobotState()
         self._force_windows: dict[str, ForceWindow] = {}
         self._rest_target: NDArray[np.float64] | None = None
+        #: Braked stop after a failed task: (arm q, arm joint velocity, start time).
+        self._brake: tuple[NDArray[np.float64], NDArray[np.float64], float] | None = None
         self._last_grip_force = 0.0
         self._state_every = max(1, round(config.physics_hz / config.state_hz))
         self.laser_point: tuple[float, float, float] | None = None  # m, world
@@ -201,6 +207,7 @@ class Simulation:
         self.planner: GraspPlanner | None = None
         self._planning_twin: PlanningTwin | None = None
         self._scan_due: float | None = None
+        self.scan_failures = 0  # scans that raised (the previous candidates were kept)
         self._box_markers: tuple[Marker, ...] | None = None
         self.last_plan: Plan | None = None
         try:
@@ -638,6 +645,7 @@ class Simulation:
             p.resetJointState(self.robot, j, float(qi), 0.0, physicsClientId=self._cid)
         self._arm_target = np.asarray(q, dtype=float).copy()
         self._arm_velocity = np.zeros(6)
+        self._brake = None
         self._rest_target = None
 
     def teleport(self, position_mm: tuple[float, float, float]) -> None:
@@ -851,9 +859,17 @@ class Simulation:
         """A command is running."""
         return self._task is not None
 
+    def _hold_after_failure(self) -> None:
+        """A task ended itself or failed: brake the arm to rest, keep the grip; the next
+        translate measures from where the arm comes to rest."""
+        self._freeze(brake=True)
+        self._rest_target = None
+
     def step(self, n: int = 1) -> None:
         """Advance ``n`` physics steps (controllers, physics, task, hooks)."""
         for _ in range(n):
+            if self._brake is not None:
+                self._brake_tick()
             self._apply_arm()
             if self._hand_mode == "grip":
                 # The balancing law runs whenever the hand grips, with or
@@ -867,8 +883,14 @@ class Simulation:
                 except _TaskAbort as abort:
                     # The task has ended itself (the generator is finished).
                     log.warning("command ended %s: %s", abort.reason, abort.detail)
-                    self._freeze()
+                    self._hold_after_failure()
                     self._finish(Outcome(False, abort.reason, abort.detail))
+                except Exception as exc:
+                    # A bug in a task (the planner runs inside one) must not
+                    # end the physics thread: hold, keep the grip, report it.
+                    log.exception("command failed inside the robot; holding")
+                    self._hold_after_failure()
+                    self._finish(Outcome(False, "INTERNAL", f"{type(exc).__name__}: {exc}"))
             p.stepSimulation(physicsClientId=self._cid)
             self.steps += 1
             self.time = self.steps * self.config.dt
@@ -963,6 +985,7 @@ class Simulation:
                 task = self._auto_place_task(box)
         else:  # pragma: no cover - Command is a closed union
             raise TypeError(f"not a command: {command!r}")
+        self._brake = None
         self._task, self._task_done = task, done
         self._update_state()
         return None
@@ -974,10 +997,27 @@ class Simulation:
             self._task.close()
             self._finish(Outcome(False, reason, detail))
 
-    def _freeze(self) -> None:
-        """Hold the arm and the open or closing hand where they are; a grip keeps gripping."""
-        self._arm_target = self.arm_q()
-        self._arm_velocity = np.zeros(6)
+    def _freeze(self, brake: bool = False) -> None:
+        """Hold the arm and the open or closing hand where they are; a grip keeps gripping.
+
+        With ``brake`` the arm is not stopped dead but slowed to rest from its
+        current joint velocities over ``_BRAKE_S`` (a linear ramp; about
+        19 mm at the autonomous mode's peak speed of 375 mm/s): a dead stop
+        at full carry speed shook the cube out of the level-1 grip.
+        """
+        self._brake = None
+        if brake:
+            q = self.arm_q()
+            states = p.getJointStates(self.robot, self._arm_joints, physicsClientId=self._cid)
+            self._brake = (q, np.array([st[1] for st in states]), self.time)
+            self._brake_tick()
+        else:
+            self._arm_target = self.arm_q()
+            self._arm_velocity = np.zeros(6)
+        if self._hand_mode == "grip" and self._grip_posture is None:
+            # Between a grip and a release (a task failed there): hold the
+            # fingers where they are.
+            self._hand_mode = "close"
         if self._hand_mode == "close":
             # Mid-close: freeze the fingers where they are.
             joints = [self._spread["f1"], self._spread["f2"]] + [
@@ -990,6 +1030,16 @@ class Simulation:
             self._hand_target = dict(zip(joints, self._hand_joint_q(joints), strict=False))
             self._apply_hand_shape(self._hand_target)
         # "grip" keeps balancing: the object stays held.
+
+    def _brake_tick(self) -> None:
+        """Arm targets of the braked stop (see :meth:`_freeze`) at the current time."""
+        assert self._brake is not None
+        q0, v0, t0 = self._brake
+        tau = min(self.time - t0, _BRAKE_S)
+        self._arm_target = q0 + v0 * (tau - tau * tau / (2 * _BRAKE_S))
+        self._arm_velocity = v0 * (1.0 - tau / _BRAKE_S)
+        if tau >= _BRAKE_S:
+            self._brake = None
 
     def _finish(self, outcome: Outcome) -> None:
         done = self._task_done
@@ -1252,7 +1302,11 @@ class Simulation:
     # -------------------------------------------------------------- autonomous
 
     def rescan(self) -> None:
-        """Perceive the table now (one depth render); the candidate list is replaced."""
+        """Perceive the table now (one depth render); the candidate list is replaced.
+
+        A scan that fails is logged with its traceback and counted
+        (``scan_failures``); the previous candidates stay.
+        """
         self._scan_due = None
         if self.scanner is None:
             return
@@ -1264,7 +1318,12 @@ class Simulation:
             pose[:3, 3] = self.laser_point
             pose[2, 3] += 0.001
             extra.append(Shape("sphere", (0.004,), pose))
-        self.scanner.scan(extra)
+        try:
+            self.scanner.scan(extra)
+        except Exception:
+            self.scan_failures += 1
+            log.exception("scan failed (%d times); keeping the previous %d candidates",
+                          self.scan_failures, len(self.scanner.candidates))
 
     def _outside_xy(self, x_mm: float, y_mm: float) -> str | None:
         """``None`` when (x, y) mm lies inside the workspace's footprint, else where not."""
