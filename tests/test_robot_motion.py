@@ -172,3 +172,25 @@ def test_a_failing_hook_does_not_stop_the_simulation(sim, caplog):
     assert sim.run_until_idle(2.0)
     assert sim.state().x_mm == pytest.approx(50, abs=2)
     assert "camera broke" in caplog.text
+
+
+def test_a_translate_after_a_stop_starts_from_where_the_arm_stopped():
+    from executor.robot.config import RobotConfig
+    from executor.robot.scenario import Scenario
+    from executor.robot.sim import Simulation
+    from protocol.commands import Axis, Stop, Translate
+
+    with Simulation(RobotConfig(), Scenario()) as sim:
+        sim.run_for(0.3)
+        x0 = sim.state().x_mm
+        assert sim.start(Translate(Axis.X, 100)) is None
+        sim.run_for(0.35)  # part of the way
+        sim.start(Stop())
+        sim.run_for(0.3)
+        stopped = sim.state()
+        assert x0 + 10 < stopped.x_mm < x0 + 90
+        assert sim.start(Translate(Axis.Z, 10)) is None
+        assert sim.run_until_idle(5.0)
+        after = sim.state()
+        assert abs(after.x_mm - stopped.x_mm) < 2.0  # not back to the old rest point
+        assert abs(after.z_mm - (stopped.z_mm + 10)) < 2.0

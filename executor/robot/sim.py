@@ -991,8 +991,14 @@ class Simulation:
         return None
 
     def halt(self, reason: str, detail: str) -> None:
-        """Stop motion at once and keep the grip; the running command ends with ``reason``."""
+        """Stop motion at once and keep the grip; the running command ends with ``reason``.
+
+        The next translate measures from where the arm stopped, not from the
+        target the halted motion was heading for (which made a [z,+10] after a
+        halted [x,+100] jump back along x).
+        """
         self._freeze()
+        self._rest_target = None
         if self._task is not None:
             self._task.close()
             self._finish(Outcome(False, reason, detail))
