@@ -172,8 +172,6 @@ def bench_select(out: Path, runs: int = 3, objects: tuple[str, ...] | None = Non
                  calibration_trials: int = 60,
                  progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Every object ``runs`` times (virtual subjects 0..runs-1) in both modes."""
-    from commander.demo import calibrate_virtual
-    from commander.virtual.config import VirtualSubjectConfig
     from executor.robot.config import SCENARIO_DIR
     from executor.robot.scenario import load_scenario
 
@@ -183,23 +181,8 @@ def bench_select(out: Path, runs: int = 3, objects: tuple[str, ...] | None = Non
     scenario = load_scenario(scenario_path)
     setting = setting or tb.default_settings()[1]
     names = objects or tuple(o.name for o in scenario.objects if o.box is not None)
-    stoppers: dict[int, Any] = {}
-    cals: dict[int, Path | None] = {}
+    decoders = tb.SubjectDecoders(out, setting, seed, calibration_trials, say)
     wall0 = time.perf_counter()
-
-    def prepare(subj: int) -> None:
-        if subj in stoppers:
-            return
-        cal = None
-        if setting.method not in ("cca", "fbcca"):
-            cal = out / f"calibration-seed{seed}-s{subj:02d}.npz"
-            if not cal.exists():
-                say(f"calibrating virtual subject {subj} ({calibration_trials} trials, "
-                    "simulated time)")
-                calibrate_virtual(VirtualSubjectConfig(subject=subj, seed=seed), cal,
-                                  calibration_trials)
-        cals[subj] = cal
-        stoppers[subj] = tb.build_subject_stopper(setting, cal, subj, seed)
 
     per_object: dict[str, Any] = {}
     sel_runs: list[SelectRun] = []
@@ -211,9 +194,8 @@ def bench_select(out: Path, runs: int = 3, objects: tuple[str, ...] | None = Non
         mine: list[SelectRun] = []
         theirs: list[tb.RunResult] = []
         for subj in range(runs):
-            prepare(subj)
-            r = run_select(name, setting, subj, scenario_path, cals[subj], stoppers[subj],
-                           seed=seed)
+            cal, stopper = decoders.get(subj)
+            r = run_select(name, setting, subj, scenario_path, cal, stopper, seed=seed)
             mine.append(r)
             rows.append({"mode": "select", "object": name, "subject": subj,
                          "success": r.success, "completion_s": r.completion_s,
@@ -227,8 +209,8 @@ def bench_select(out: Path, runs: int = 3, objects: tuple[str, ...] | None = Non
                 pl = tb.Placement(name, (float(spec.position_mm[0]), float(spec.position_mm[1])),
                                   (float(box.position_mm[0]), float(box.position_mm[1])))
                 try:
-                    s = tb.run_task("whole", setting, subj, pl, scenario_path, cals[subj],
-                                    seed=seed, stopper=stoppers[subj])
+                    s = tb.run_task("whole", setting, subj, pl, scenario_path, cal,
+                                    seed=seed, stopper=stopper)
                 except RuntimeError as e:
                     say(f"substep {name} (subject {subj}): set-up failed ({e})")
                     continue

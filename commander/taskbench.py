@@ -141,6 +141,38 @@ def build_subject_stopper(setting: Setting, calibration: Path | None, subject: i
                          src.info.ch_names)
 
 
+class SubjectDecoders:
+    """Per virtual subject: the calibration file (the paper's session, in simulated
+    time, written once to ``out/calibration-seedS-sNN.npz``) and the decoder built
+    from it, for one setting; shared by every run of that subject."""
+
+    def __init__(self, out: Path, setting: Setting, seed: int = 0,
+                 calibration_trials: int = 60,
+                 progress: Callable[[str], None] | None = None) -> None:
+        self.out, self.setting, self.seed = out, setting, seed
+        self.calibration_trials = calibration_trials
+        self.say = progress or (lambda s: None)
+        self._got: dict[int, tuple[Path | None, Any]] = {}
+
+    def get(self, subject: int) -> tuple[Path | None, Any]:
+        """``(calibration file or None, stopper)`` of ``subject``."""
+        if subject not in self._got:
+            from commander.demo import calibrate_virtual
+            from commander.virtual.config import VirtualSubjectConfig
+
+            cal = None
+            if self.setting.method not in ("cca", "fbcca"):
+                cal = self.out / f"calibration-seed{self.seed}-s{subject:02d}.npz"
+                if not cal.exists():
+                    self.say(f"calibrating virtual subject {subject} "
+                             f"({self.calibration_trials} trials, simulated time)")
+                    calibrate_virtual(VirtualSubjectConfig(subject=subject, seed=self.seed),
+                                      cal, self.calibration_trials)
+            self._got[subject] = (cal, build_subject_stopper(self.setting, cal, subject,
+                                                             self.seed))
+        return self._got[subject]
+
+
 @dataclass(frozen=True, slots=True)
 class Placement:
     """One run's scene: the object's and the box's centres, table frame, mm."""
@@ -596,8 +628,6 @@ def bench_task(out: Path, runs: int = 10, tasks: tuple[str, ...] = TASKS,
     paper's 60-trial session, in simulated time) are written to
     ``out/calibration-seedS-sNN.npz`` and reused.
     """
-    from commander.demo import calibrate_virtual
-    from commander.virtual.config import VirtualSubjectConfig
     from executor.robot.config import SCENARIO_DIR
     from executor.robot.scenario import load_scenario
 
@@ -617,25 +647,16 @@ def bench_task(out: Path, runs: int = 10, tasks: tuple[str, ...] = TASKS,
         report["settings"][setting.name] = {"method": setting.method,
                                             "steps_s": list(setting.steps_s),
                                             "dynamic": setting.dynamic}
-        stoppers: dict[int, Any] = {}
+        decoders = SubjectDecoders(out, setting, seed, calibration_trials, say)
         per_task: dict[str, Any] = {}
         for task_name in tasks:
             results: list[RunResult] = []
             for i, pl in enumerate(placements):
                 subj = i % subjects
-                cal = None
-                if setting.method not in ("cca", "fbcca"):
-                    cal = out / f"calibration-seed{seed}-s{subj:02d}.npz"
-                    if not cal.exists():
-                        say(f"calibrating virtual subject {subj} ({calibration_trials} trials, "
-                            "simulated time)")
-                        calibrate_virtual(VirtualSubjectConfig(subject=subj, seed=seed), cal,
-                                          calibration_trials)
-                if subj not in stoppers:
-                    stoppers[subj] = build_subject_stopper(setting, cal, subj, seed)
+                cal, stopper = decoders.get(subj)
                 try:
                     r = run_task(task_name, setting, subj, pl, scenario_path, cal, seed=seed,
-                                 stopper=stoppers[subj])
+                                 stopper=stopper)
                 except RuntimeError as e:  # a set-up that physics would not allow
                     log.warning("%s %s run %d skipped: %s", setting.name, task_name, i, e)
                     say(f"{setting.name} {task_name} run {i + 1}/{runs}: set-up failed ({e})")
