@@ -7,19 +7,13 @@
 
 from __future__ import annotations
 
-import json
 import logging
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
 
-
-def _emit(result: dict[str, Any], json_path: Path | None) -> None:
-    if json_path is not None:
-        json_path.parent.mkdir(parents=True, exist_ok=True)
-        json_path.write_text(json.dumps(result, indent=2))
-    print(json.dumps(result))
+from shared.report import emit_json
 
 
 def _table(report: dict[str, Any]) -> str:
@@ -108,7 +102,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                        f"rate than the paper's settings -> time "
                        f"{'met' if g['time_met'] else 'NOT met'} ({g['best_whole_s']} s), "
                        f"success {'higher' if g['success_higher'] else 'NOT higher'}", err=True)
-        _emit(report, json_path)
+        emit_json(report, json_path)
 
 
 def register_select(bench: typer.Typer) -> None:
@@ -178,4 +172,4 @@ def register_select(bench: typer.Typer) -> None:
             s = report["substep"]
             typer.echo(f"substep mode, same objects: success {s['success_rate']}, "
                        f"{s['completion_s']} s", err=True)
-        _emit(report, json_path)
+        emit_json(report, json_path)

@@ -11,6 +11,8 @@ from typing import Any
 
 import typer
 
+from shared.report import emit_json
+
 log = logging.getLogger(__name__)
 
 
@@ -281,7 +283,4 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         result["machine"] = platform.machine()
         result["load"] = (result["deadline"]["1920x1080"]["video_load"]
                           + " + commander.virtual subject (probe, 250 Hz EEG)")
-        line = json.dumps(result)
-        if json_path is not None:
-            json_path.write_text(line + "\n", encoding="utf-8")
-        typer.echo(line)
+        emit_json(result, json_path)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import logging
 import sys
 import time
@@ -12,15 +11,9 @@ from typing import Annotated, Any, Callable
 import numpy as np
 import typer
 
+from shared.report import emit_json
+
 log = logging.getLogger(__name__)
-
-
-def _emit(result: dict[str, Any], json_path: Path | None) -> None:
-    text = json.dumps(result)
-    if json_path is not None:
-        json_path.parent.mkdir(parents=True, exist_ok=True)
-        json_path.write_text(json.dumps(result, indent=2))
-    print(text)
 
 
 def register(app: typer.Typer, bench: typer.Typer) -> None:
@@ -102,7 +95,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             if "accuracy" in v:
                 print(f"{d:13s} dynamic stopping: {100 * v['accuracy']:5.1f}% in "
                       f"{v['mean_window_s']:.2f} s on average, {v['itr_bpm']:.1f} bits/min")
-        _emit(result, json_out)
+        emit_json(result, json_out)
 
     @app.command("simulate-dataset")
     def simulate_dataset(

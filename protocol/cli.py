@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import asyncio
-import json
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import typer
 
 from shared.config import ConfigError, load_config, parse_host_port
+from shared.report import emit_json
 
 if TYPE_CHECKING:
     from protocol.aio import CommandClient
@@ -137,11 +137,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         total = commands * (1 if target else 2)
         with tqdm(total=total, desc="round trips", unit="cmd", leave=False) as bar:
             result = pb.run(commands, target, key, progress=bar.update)
-        text = json.dumps(result)
-        if json_path is not None:
-            json_path.write_text(text + "\n")
         typer.echo(
             f"command -> ack over loopback: p50 {result['rtt_ms']['p50']} ms, "
             f"p99 {result['rtt_ms']['p99']} ms; parse {result['parse_per_s']}/s"
         )
-        typer.echo(text)
+        emit_json(result, json_path)

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-import json
 import logging
 import sys
 from pathlib import Path
 from typing import Annotated
 
 import typer
+
+from shared.report import emit_json
 
 
 def register(app: typer.Typer, bench: typer.Typer) -> None:
@@ -67,7 +68,4 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             f"({result['realtime']['camera']}); cup {result['cup']}",
             err=True,
         )
-        text = json.dumps(result)
-        if json_path is not None:
-            json_path.write_text(text + "\n")
-        typer.echo(text)
+        emit_json(result, json_path)

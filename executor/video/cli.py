@@ -11,6 +11,8 @@ from typing import Annotated
 
 import typer
 
+from shared.report import emit_json
+
 
 def _size(text: str) -> tuple[int, int]:
     try:
@@ -86,10 +88,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             f"join {result['join_ms']} ms, recovery {result['recovery_ms']} ms, "
             f"lost {result['frames_lost']}, corrupt shown {result['corrupt_frames_shown']}"
         )
-        text = json.dumps(result)
-        if json_path is not None:
-            json_path.write_text(json.dumps(result, indent=2) + "\n")
-        typer.echo(text)
+        emit_json(result, json_path)
 
     @app.command("video-view")
     def video_view(
