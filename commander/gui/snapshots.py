@@ -52,19 +52,20 @@ def snapshot_path(out_dir: Path, substep: Substep) -> Path:
     return Path(out_dir) / f"substep_{substep.value}.png"
 
 
+def _write_png(path: Path, img: np.ndarray) -> Path:
+    """Write RGB ``img`` as a PNG at ``path``; raise :class:`OSError` if it cannot."""
+    if not cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR),
+                       [cv2.IMWRITE_PNG_COMPRESSION, 9]):
+        raise OSError(f"cannot write {path}")
+    return path
+
+
 def write_snapshots(out_dir: Path, width: int, height: int) -> list[Path]:
     """Write one PNG per substep into ``out_dir``; returns the paths."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    paths = []
-    for substep in Substep:
-        img = render_snapshot(substep, width, height)
-        path = snapshot_path(out_dir, substep)
-        if not cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR),
-                           [cv2.IMWRITE_PNG_COMPRESSION, 9]):
-            raise OSError(f"cannot write {path}")
-        paths.append(path)
-    return paths
+    return [_write_png(snapshot_path(out_dir, substep), render_snapshot(substep, width, height))
+            for substep in Substep]
 
 
 # --------------------------------------------------------------------------
@@ -149,15 +150,9 @@ def write_select_snapshots(out_dir: Path, width: int, height: int) -> list[Path]
     """Write one PNG per selection screen into ``out_dir``; returns the paths."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    paths = []
-    for screen in SELECT_SCREENS:
-        img = render_select_snapshot(screen, width, height)
-        path = select_snapshot_path(out_dir, screen)
-        if not cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR),
-                           [cv2.IMWRITE_PNG_COMPRESSION, 9]):
-            raise OSError(f"cannot write {path}")
-        paths.append(path)
-    return paths
+    return [_write_png(select_snapshot_path(out_dir, screen),
+                       render_select_snapshot(screen, width, height))
+            for screen in SELECT_SCREENS]
 
 
 if __name__ == "__main__":
