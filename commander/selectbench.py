@@ -232,7 +232,7 @@ def bench_select(out: Path, runs: int = 3, objects: tuple[str, ...] | None = Non
                        if aimed else None,
                        "planning_s": _mean([p for r in mine for p in r.planning_s]),
                        "failures": sorted({r.outcome for r in mine if not r.success})},
-            "substep": tb._summarise(theirs) if theirs else None,
+            "substep": tb.summarise(theirs) if theirs else None,
         }
     decided = sum(r.decided for r in sel_runs)
     plans = [p for r in sel_runs for p in r.planning_s]
@@ -252,7 +252,7 @@ def bench_select(out: Path, runs: int = 3, objects: tuple[str, ...] | None = Non
         "select_grasp_place_s": _mean(ok),
         "success_rate": round(len(ok) / len(sel_runs), 3) if sel_runs else None,
         "trials_mean": _mean([float(r.trials) for r in sel_runs]),
-        "substep": tb._summarise(sub_runs) if sub_runs else None,
+        "substep": tb.summarise(sub_runs) if sub_runs else None,
         "per_object": per_object,
     }
     report["wall_s"] = round(time.perf_counter() - wall0, 1)

@@ -60,7 +60,24 @@ from typing import Any
 import numpy as np
 
 from commander import fsm
+from commander.decoding.base import Outcome
 from commander.fsm import Substep
+from commander.loop import (
+    BeginTrial,
+    Decided,
+    Health,
+    LoopConfig,
+    LoopState,
+    OnsetShown,
+    Phase,
+    PrepareTrial,
+    Replied,
+    SendCommand,
+    SubstepMode,
+    Tick,
+    TrialEnded,
+    step,
+)
 from protocol.commands import Axis, Command, Grasp, Posture, Release, Translate
 
 log = logging.getLogger(__name__)
@@ -212,8 +229,7 @@ def _two_moves(step: float) -> list[tuple[float, float]]:
     return sorted(out)
 
 
-def draw_placement(rng: np.random.Generator, scenario: Any,
-                   objects: tuple[str, ...] = OBJECTS,
+def draw_placement(rng: np.random.Generator, objects: tuple[str, ...] = OBJECTS,
                    start_xy: tuple[float, float] = (0.0, 0.0)) -> Placement:
     """A random object two 5 cm moves from ``start_xy``, its box two 10 cm moves from it.
 
@@ -230,7 +246,6 @@ def draw_placement(rng: np.random.Generator, scenario: Any,
                  if abs(bx + ox) <= 250 and abs(by + oy) <= 250
                  and max(abs(bx + ox - start_xy[0]), abs(by + oy - start_xy[1])) >= 100]
     bx, by = box_moves[int(rng.integers(len(box_moves)))]
-    del scenario  # the table is large enough for every offset drawn here
     return Placement(name, (ox, oy), (bx, by))
 
 
@@ -278,7 +293,6 @@ class SimulatedSession:
         from commander.decoding.online import GazeDecider
         from commander.eeg.config import EEGConfig
         from commander.eeg.virtual import VirtualSource
-        from commander.loop import Health, LoopState
         from commander.signal.online import SignalBuffer
         from commander.virtual.config import PRESETS
 
@@ -308,8 +322,6 @@ class SimulatedSession:
         self._sim_at = (self.sim.time, self.now)  # the physics clock follows the EEG clock
         self._plan = getattr(self.sim, "last_plan", None)
         self.planning_hold_s = 0.0
-        from commander.loop import SubstepMode
-
         self.mode = mode or SubstepMode()
         self.state = LoopState(fsm=initial, since=self.now)
         self.health = Health()
@@ -330,15 +342,6 @@ class SimulatedSession:
             self.now = float(chunk.timestamps[-1])
 
     def _perform(self, outputs: tuple[Any, ...]) -> None:
-        from commander.loop import (
-            BeginTrial,
-            OnsetShown,
-            PrepareTrial,
-            SendCommand,
-            TrialEnded,
-            step,
-        )
-
         queue = list(outputs)
         while queue:
             out = queue.pop(0)
@@ -371,8 +374,6 @@ class SimulatedSession:
                 self.operator.observe(out, self.state.fsm, self.sim.state())
 
     def _reply(self, reply: Any) -> None:
-        from commander.loop import Replied, step
-
         self.events.append((self.now, "reply", reply))
         s = step(self.state, Replied(reply, self.sim.state()), self.now, self.lc,
                  mode=self.mode)
@@ -381,9 +382,6 @@ class SimulatedSession:
 
     def poll(self) -> None:
         """One period: EEG, physics, replies, the loop's tick, the decoder."""
-        from commander.decoding.base import Outcome
-        from commander.loop import Decided, Phase, Tick, step
-
         self._feed(self.poll_s)
         plan = getattr(self.sim, "last_plan", None)
         if plan is not None and plan is not self._plan:
@@ -487,7 +485,6 @@ def run_task(task_name: str, setting: Setting, subject: int, placement: Placemen
     ``stopper`` is the decoder built for this subject and setting
     (:func:`build_stopper`), to share between runs; built here when None.
     """
-    from commander.loop import LoopConfig
     from commander.operator import SimulatedOperator
     from commander.virtual.config import VirtualSubjectConfig
     from executor.robot.config import RobotConfig
@@ -600,7 +597,7 @@ def _play(task_name: str, sess: SimulatedSession, task: Any, placement: Placemen
 # The benchmark.
 
 
-def _summarise(runs: list[RunResult]) -> dict[str, Any]:
+def summarise(runs: list[RunResult]) -> dict[str, Any]:
     ok = [r for r in runs if r.success]
     times = [r.completion_s for r in ok if r.completion_s is not None]
     return {
@@ -634,10 +631,10 @@ def bench_task(out: Path, runs: int = 10, tasks: tuple[str, ...] = TASKS,
     say = progress or (lambda s: None)
     out.mkdir(parents=True, exist_ok=True)
     scenario_path = scenario_path or SCENARIO_DIR / "default.toml"
-    scenario = load_scenario(scenario_path)
+    load_scenario(scenario_path)  # a bad file is refused before any calibration runs
     settings = settings or default_settings()
     rng = np.random.default_rng(seed)
-    placements = [draw_placement(rng, scenario) for _ in range(runs)]
+    placements = [draw_placement(rng) for _ in range(runs)]
     wall0 = time.perf_counter()
     report: dict[str, Any] = {"runs_per_task": runs, "subjects": min(subjects, runs),
                               "seed": seed, "objects": list(OBJECTS),
@@ -673,7 +670,7 @@ def bench_task(out: Path, runs: int = 10, tasks: tuple[str, ...] = TASKS,
                     f"{pl.object_name}): {'ok' if r.success else 'FAILED'} "
                     f"{r.completion_s if r.success else r.outcome} "
                     f"[{r.trials} trials, {r.wrong_decisions} wrong, {r.wall_s:.1f} s wall]")
-            per_task[task_name] = _summarise(results)
+            per_task[task_name] = summarise(results)
         report[setting.name] = per_task
     if "paper" in report and "best" in report and "whole" in tasks:
         p, b = report["paper"]["whole"], report["best"]["whole"]

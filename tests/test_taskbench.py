@@ -24,10 +24,9 @@ PAPER, BEST = tb.default_settings()
 
 
 def test_placements_are_two_moves_away_on_the_grid_and_the_box_is_reachable():
-    sc = load_scenario(SCENARIO)
     rng = np.random.default_rng(3)
     for _ in range(200):
-        pl = tb.draw_placement(rng, sc)
+        pl = tb.draw_placement(rng)
         ox, oy = pl.object_xy
         bx, by = pl.box_xy
         assert ox % 50 == 0 and oy % 50 == 0 and bx % 50 == 0 and by % 50 == 0
