@@ -173,3 +173,21 @@ def test_each_shape_alone_is_grasped_and_placed(name):
     row = bench_autonomous(cfg, scene.model_copy(update={"objects": (obj,)}),
                            objects=[name])["objects"][name]
     assert row["grasped"] and row["placed"], row
+
+
+def test_bench_planner_cli_prints_the_per_object_json(tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from shared.cli import app
+
+    res = CliRunner().invoke(app, ["bench", "planner", "--objects", "cube",
+                                   "--json", str(tmp_path / "p.json")])
+    assert res.exit_code == 0, res.output
+    report = json.loads(res.stdout.strip().splitlines()[-1])
+    assert report == json.loads((tmp_path / "p.json").read_text())
+    row = report["objects"]["cube"]
+    assert row["grasped"] and row["placed"] and row["planning_s"] > 0
+    bad = CliRunner().invoke(app, ["bench", "planner", "--objects", "teapot"])
+    assert bad.exit_code == 2 and "teapot" in bad.output

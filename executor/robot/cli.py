@@ -1,4 +1,4 @@
-"""``telegrasp bench robot``: the simulated robot's benchmark."""
+"""``telegrasp bench robot`` and ``bench planner``: the simulated robot's benchmarks."""
 
 from __future__ import annotations
 
@@ -13,7 +13,40 @@ from shared.report import emit_json
 
 
 def register(app: typer.Typer, bench: typer.Typer) -> None:
-    """Add ``bench robot`` to the CLI."""
+    """Add ``bench robot`` and ``bench planner`` to the CLI."""
+
+    @bench.command("planner")
+    def bench_planner(
+        json_path: Annotated[Path | None, typer.Option(
+            "--json", help="Also write the JSON result to this file.")] = None,
+        objects: Annotated[str | None, typer.Option(
+            "--objects", help="Comma-separated object names (default: all of the scene).")] =
+            None,
+        scenario: Annotated[Path | None, typer.Option(
+            "--scenario",
+            help="Scenario TOML (default: configs/scenarios/default.toml).")] = None,
+    ) -> None:
+        """The autonomous mode alone, per object, in simulated time: perceive, plan
+        (point-pole planner, wall time), grasp, lift and place into the object's box;
+        judged against the physics.  No EEG: ``bench select`` adds the operator.
+        """
+        from executor.planner.bench import bench_autonomous
+        from executor.robot.scenario import ScenarioError, load_scenario
+
+        scene = None
+        try:
+            if scenario is not None:
+                scene = load_scenario(scenario)
+            names = [n.strip() for n in objects.split(",") if n.strip()] if objects else None
+            result = bench_autonomous(scenario=scene, objects=names)
+        except (ScenarioError, KeyError, ValueError) as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2) from exc
+        s = result["summary"]
+        typer.echo(f"{s['objects']} objects: found {s['found']}, grasped {s['grasped']}, "
+                   f"placed {s['placed']}; planning median {s['planning_s_median']} s, "
+                   f"max {s['planning_s_max']} s", err=True)
+        emit_json(result, json_path)
 
     @bench.command("robot")
     def bench_robot(
