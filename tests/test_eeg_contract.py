@@ -196,29 +196,39 @@ def test_npz_replay_refuses_wrong_layout(tmp_path) -> None:
         NpzReplay(bad)
 
 
+def _push_lsl(outlet, n: int = 10) -> None:
+    """Push ``n`` samples of two channels at 100 Hz, stamped up to now."""
+    from commander.eeg.base import make_chunk
+    from commander.eeg.lsl import local_clock
+
+    t = local_clock()
+    outlet.push(make_chunk(np.ones((2, n)) * 1e-6, t - np.arange(n)[::-1] / 100.0))
+
+
+def _read_pushed(src, outlet, tries: int) -> object:
+    """Push and read until the source delivers a chunk (None if it never does)."""
+    got = None
+    for _ in range(tries):
+        _push_lsl(outlet)
+        got = src.read(timeout=0.2) or got
+        if got is not None:
+            break
+    return got
+
+
 def test_lsl_watchdog_reconnects_to_restarted_sender() -> None:
     pytest.importorskip("pylsl")
-    from commander.eeg.base import SourceInfo, make_chunk
-    from commander.eeg.lsl import LSLOutlet, LSLSource, local_clock
+    from commander.eeg.base import SourceInfo
+    from commander.eeg.lsl import LSLOutlet, LSLSource
 
     name = f"test-{uuid.uuid4().hex[:8]}"
     info = SourceInfo(name, ("Oz", "O1"), 100.0)
-
-    def push(outlet: LSLOutlet, n: int = 10) -> None:
-        t = local_clock()
-        outlet.push(make_chunk(np.ones((2, n)) * 1e-6, t - np.arange(n)[::-1] / 100.0))
 
     first = LSLOutlet(info, source_id=name + "-a")
     src = LSLSource(name=name, resolve_timeout_s=10.0, no_data_timeout_s=0.3)
     src.open()
     try:
-        got = None
-        for _ in range(20):
-            push(first)
-            got = src.read(timeout=0.2) or got
-            if got is not None:
-                break
-        assert got is not None
+        assert _read_pushed(src, first, 20) is not None
         first.close()
         del first
         second = LSLOutlet(info, source_id=name + "-b")  # restarted with a new id
@@ -226,13 +236,7 @@ def test_lsl_watchdog_reconnects_to_restarted_sender() -> None:
         while src.reconnects == 0 and time.monotonic() < deadline:
             src.read(timeout=0.2)
         assert src.reconnects >= 1 and src.info.source_id == name + "-b"
-        got = None
-        for _ in range(30):
-            push(second)
-            got = src.read(timeout=0.2)
-            if got is not None:
-                break
-        assert got is not None
+        assert _read_pushed(src, second, 30) is not None
         second.close()
     finally:
         src.close()
@@ -242,27 +246,17 @@ def test_lsl_reconnect_to_a_reordered_montage_is_refused() -> None:
     # Only the channel count and rate were compared after a reconnect, so a sender that came
     # back with O1 and Oz swapped was decoded through the filters calibrated for Oz, O1.
     pytest.importorskip("pylsl")
-    from commander.eeg.base import SourceInfo, make_chunk
-    from commander.eeg.lsl import LSLOutlet, LSLSource, local_clock
+    from commander.eeg.base import SourceInfo
+    from commander.eeg.lsl import LSLOutlet, LSLSource
 
     name = f"test-{uuid.uuid4().hex[:8]}"
-
-    def push(outlet: LSLOutlet, n: int = 10) -> None:
-        t = local_clock()
-        outlet.push(make_chunk(np.ones((2, n)) * 1e-6, t - np.arange(n)[::-1] / 100.0))
 
     first = LSLOutlet(SourceInfo(name, ("Oz", "O1"), 100.0), source_id=name + "-a")
     src = LSLSource(name=name, resolve_timeout_s=10.0, no_data_timeout_s=0.3)
     src.open()
     second = None
     try:
-        got = None
-        for _ in range(20):
-            push(first)
-            got = src.read(timeout=0.2) or got
-            if got is not None:
-                break
-        assert got is not None
+        assert _read_pushed(src, first, 20) is not None
         first.close()
         del first
         second = LSLOutlet(SourceInfo(name, ("O1", "Oz"), 100.0), source_id=name + "-b")
