@@ -828,7 +828,8 @@ async def run_commander(
         closers.append(src.close)
         subject = getattr(src, "subject", None)
         buffer = SignalBuffer(src.info, config.eeg.filters, config.eeg.quality,
-                              expected_channels=config.eeg.expected_channels)
+                              expected_channels=config.eeg.expected_channels,
+                              expected_rate=config.eeg.expected_rate_hz)
         stopper = build_stopper(config.decoder, freqs, buffer.rate, src.info.ch_names)
         decider = GazeDecider(buffer, stopper, latency_s=config.decoder.latency_s)
 

@@ -88,14 +88,25 @@ def replay(
     filters: FilterConfig | None = None,
     quality: QualityConfig | None = None,
     chunk_s: float = 0.04,
+    chunk_samples: int | None = None,
 ) -> list[Trial]:
     """Decide every recorded trial of ``path`` again with ``decoder``.
+
+    The samples go through the live path (:class:`SignalBuffer`, :class:`GazeDecider`)
+    in chunks, each trial asked for a decision after every chunk as the live loop does;
+    decisions and refusals do not depend on the chunk size.
 
     Parameters
     ----------
     freqs : (n_blocks,) float
         The blocks' flicker frequencies, Hz, in block order.
+    chunk_s : float
+        Chunk length, s (rounded to whole samples, at least one).
+    chunk_samples : int, optional
+        Chunk length in samples; overrides ``chunk_s``.
     """
+    if chunk_samples is not None and chunk_samples < 1:
+        raise ValueError(f"chunk_samples must be at least 1, got {chunk_samples}")
     info, data, ts, markers = load_session(path)
     onsets: dict[int, tuple[float, str, Optional[int]]] = {}
     recorded: dict[int, tuple[str, Optional[int]]] = {}
@@ -111,7 +122,7 @@ def replay(
     decider = GazeDecider(buffer, stopper, latency_s=decoder.latency_s)
     pending = sorted((t, n) for n, (t, _, _) in onsets.items())
     results: dict[int, Trial] = {}
-    step = max(1, int(round(chunk_s * info.rate)))
+    step = chunk_samples if chunk_samples is not None else max(1, int(round(chunk_s * info.rate)))
     for start in range(0, data.shape[1], step):
         chunk = Chunk(data[:, start : start + step], ts[start : start + step])
         buffer.feed(chunk)

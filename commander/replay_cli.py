@@ -33,6 +33,13 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         json_path: Optional[Path] = typer.Option(
             None, "--json", help="Also write the result here."
         ),
+        chunk_samples: Optional[int] = typer.Option(
+            None,
+            "--chunk-samples",
+            min=1,
+            help="Feed the EEG through the live path in chunks of this many samples "
+            "(default: eeg.replay.chunk_s of the config, 0.04 s, as the live sources deliver).",
+        ),
     ) -> None:
         """Run a decoder over a recording's EEG, trial by trial; compare with the live decisions.
 
@@ -58,7 +65,15 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                 steps_s=steps if dynamic else (gaze_s,),
             )
             freqs = np.array([b.freq_hz for b in cfg.gui.blocks.block])
-            trials = replay(path, dec, freqs, cfg.eeg.filters, cfg.eeg.quality)
+            trials = replay(
+                path,
+                dec,
+                freqs,
+                cfg.eeg.filters,
+                cfg.eeg.quality,
+                chunk_s=cfg.eeg.replay.chunk_s,
+                chunk_samples=chunk_samples,
+            )
         except (ConfigError, ReplayError, ValueError, OSError) as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(2) from None

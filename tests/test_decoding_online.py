@@ -83,8 +83,8 @@ def test_stopped_source_gives_signal_bad() -> None:
 
 
 def test_samples_not_there_yet_are_undecided_not_signal_bad() -> None:
-    # A sender whose clock runs 0.4 % slow (249 Hz for a nominal 250 Hz): the span since the
-    # onset holds a sample less than nominal, and the decider called that "signal bad".
+    # A sender whose clock runs 2 % slow (245 Hz for a nominal 250 Hz): the span since the
+    # onset holds fewer samples than nominal, and the decider called that "signal bad".
     from commander.eeg.base import SourceInfo
 
     buf = SignalBuffer(SourceInfo("amp", ("Oz", "O1", "O2"), 250.0), FilterConfig(),
@@ -95,7 +95,7 @@ def test_samples_not_there_yet_are_undecided_not_signal_bad() -> None:
     rng = np.random.default_rng(0)
     outcomes = []
     for i in range(0, 1000, 25):
-        ts = (i + np.arange(25)) / 249.0
+        ts = (i + np.arange(25)) / 245.0
         buf.feed(make_chunk(rng.standard_normal((3, 25)) * 1e-5, ts))
         d = decider.decide(0.5, float(ts[-1]))
         outcomes.append((d.outcome, d.reason))

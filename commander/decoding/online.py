@@ -49,14 +49,13 @@ class GazeDecider:
                                 f"no samples for {now - self.buffer.latest:.1f} s: the "
                                 "source has stopped")
             return Decision(Outcome.UNDECIDED, None, np.zeros(0), 0.0, 0.0, "waiting for samples")
-        length = min(have, self.stopper.max_s)
+        # exactly the samples the stopper decodes (its longest step that fits), so the
+        # buffer judges those and nothing that happened to arrive in the same chunk
+        length = max(s for s in self.stopper.rule.steps_s if s <= have)
         win = self.buffer.window(start, length)
         if isinstance(win, BadWindow):
             # samples still to come (e.g. a sender clock slightly slower than nominal) are
             # not bad signal: wait for them
             outcome = Outcome.UNDECIDED if win.pending else Outcome.SIGNAL_BAD
             return Decision(outcome, None, np.zeros(0), 0.0, length, win.reason)
-        if not self.buffer.last_report.ok:
-            return Decision(Outcome.SIGNAL_BAD, None, np.zeros(0), 0.0, length,
-                            str(self.buffer.last_report))
         return self.stopper.decide(win.astype(np.float64), costly)

@@ -48,6 +48,11 @@ class QualityConfig(BaseModel):
     flat_ptp_v: float = Field(
         1e-7, ge=0, description="A channel whose peak-to-peak is below this is flat, volts."
     )
+    flat_run_s: float = Field(
+        0.1, gt=0, description="A channel that stays within flat_ptp_v for this long anywhere "
+        "in a window (a dropout, a lead off and back) makes the window bad; where such a stretch "
+        "ends, the filters restart, seconds."
+    )
     saturation_v: float = Field(
         0.4, gt=0, description="A sample at or beyond this magnitude is saturated, volts."
     )
@@ -62,10 +67,12 @@ class QualityConfig(BaseModel):
         0.05, gt=0, lt=1, description="Allowed relative deviation of the measured rate (0..1)."
     )
     rate_span_s: float = Field(
-        2.0, gt=0, description="The rate is measured over at least this much of the stream, "
+        2.0, gt=0, description="A window's rate is measured over at least this much of the "
+        "gap-free stream up to its end where there is that much (else over the window), "
         "seconds (chunk timestamps jitter; a short span would raise false alarms)."
     )
     settle_s: float = Field(
-        2.0, ge=0, description="After the filters restart (a gap or a bad chunk), windows that "
-        "overlap this much of the stream are refused while the 0.5 Hz high-pass settles, seconds."
+        2.0, ge=0, description="After the filters restart (a gap, a bad sample, the end of a "
+        "flat stretch), windows that overlap this much of the stream are refused while the "
+        "0.5 Hz high-pass settles, seconds."
     )
