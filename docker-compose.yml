@@ -3,12 +3,17 @@
 # recording land in ./runs on the host.
 #
 #   docker compose up --build            # or: docker-compose up --build
-#   ffplay tcp://127.0.0.1:47801          # watch the robot's camera from the host
+#   # watch the robot's camera from the host: the video is keyed like the commands, so
+#   # video-view authenticates (same TELEGRASP_KEY) and re-serves it plain on loopback
+#   telegrasp video-view 127.0.0.1:47801 --serve 127.0.0.1:47811 &
+#   ffplay tcp://127.0.0.1:47811
 #
 # The command link is authenticated with TELEGRASP_KEY (a fixed demo default on
-# this private network; set your own for anything else).
+# this private network; set your own for anything else, e.g. from
+# `openssl rand -base64 32`: a key needs at least 16 distinct bytes). The executor
+# binds 0.0.0.0 inside its container, which it does only with a key.
 x-key: &key
-  TELEGRASP_KEY: ${TELEGRASP_KEY:-local-compose-demo-key-change-me}
+  TELEGRASP_KEY: ${TELEGRASP_KEY:-local-compose-demo-key-change-me-0123456789}
 
 services:
   executor:

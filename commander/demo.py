@@ -210,7 +210,8 @@ def run_demo(opts: DemoOptions, progress: Any = None) -> dict[str, Any]:
     for old in ("session.xdf", "gui.mkv", "gui.framelog.csv"):
         (opts.out / old).unlink(missing_ok=True)
     port = free_port_pair()
-    key = secrets.token_hex(16).encode()
+    # base64, not hex: a key needs 16 distinct bytes, and 32 hex digits rarely have them
+    key = secrets.token_urlsafe(32).encode()
     cfg = load_config(CommanderConfig, "commander", overrides={
         "executor": f"127.0.0.1:{port}",
         "eeg": {"source": "virtual", "virtual": {"subject": opts.subject, "seed": opts.seed}},

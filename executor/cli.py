@@ -39,6 +39,12 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             None, "--key-file", help="File with the pre-shared HMAC key (or set TELEGRASP_KEY)."
         ),
         log_level: str = typer.Option("info", "--log-level", help="debug, info, warning or error."),
+        insecure_no_key: bool = typer.Option(
+            False,
+            "--insecure-no-key",
+            help="Serve beyond loopback without a key: anyone who can reach the ports can move "
+            "the robot and watch its camera. An isolated test network only.",
+        ),
     ) -> None:
         """Run the executor: PyBullet robot, UDP command server and camera stream.
 
@@ -68,7 +74,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             loop = asyncio.get_running_loop()
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.add_signal_handler(sig, stop.set)
-            await run_executor(cfg, key, stop)
+            await run_executor(cfg, key, stop, insecure_no_key=insecure_no_key)
 
         try:
             asyncio.run(main())

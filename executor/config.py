@@ -18,7 +18,8 @@ class ExecutorConfig(BaseModel):
     bind: str = Field(
         f"127.0.0.1:{DEFAULT_PORT}",
         description="UDP HOST:PORT of the command server. Loopback by default; another "
-        "address without a key is allowed but warned about.",
+        "address (this one or the video server's) needs a key (network.key_file or "
+        "TELEGRASP_KEY), or `telegrasp executor --insecure-no-key`.",
     )
     backend: str = Field("pybullet", description="Robot backend (registry executor.robots).")
     video_enabled: bool = Field(

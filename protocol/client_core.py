@@ -12,6 +12,12 @@ answers carry the robot state, and the last completed command, so a lost
 ``DONE`` is recovered.  No valid reply for ``lost_after_s`` reports the
 executor lost; the next valid reply reports it back.
 
+A reply is valid only when it answers something this session sent and still
+waits for (PROTOCOL.md §6): a heartbeat sent within ``lost_after_s`` and not
+answered yet, the command in flight, or a command awaiting its ``DONE``.  A
+recorded reply replayed by someone on the network answers none of these, so
+it can neither keep a dead executor looking alive nor fake a restart.
+
 The asyncio shell calls :meth:`ClientCore.poll` at :meth:`ClientCore.next_timer`
 and after every :meth:`receive` / :meth:`submit`.
 """
@@ -19,9 +25,9 @@ and after every :meth:`receive` / :meth:`submit`.
 from __future__ import annotations
 
 import secrets
-from collections import deque
-from dataclasses import dataclass, field
-from typing import Union
+from collections import OrderedDict, deque
+from dataclasses import dataclass, field, replace
+from typing import Final, Union
 
 from protocol.commands import Command, Stop
 from protocol.envelope import (
@@ -102,6 +108,9 @@ class StateUpdate:
 
 Event = Union[Acked, Refused, Completed, Lost, ExecutorLost, ExecutorBack, StateUpdate]
 
+#: Most heartbeats waiting for an answer at once (a bound on memory whatever the timings).
+MAX_OUTSTANDING_HEARTBEATS: Final[int] = 256
+
 
 @dataclass
 class _InFlight:
@@ -151,6 +160,8 @@ class ClientCore:
         self._last_rx: float | None = None
         self._started = self.now
         self._next_hb = self.now
+        # heartbeats sent and not answered yet: seq -> when sent
+        self._hb_out: OrderedDict[int, float] = OrderedDict()
 
     # -- API ----------------------------------------------------------------------
     def submit(self, command: Command, now: float) -> tuple[int, list[Event]]:
@@ -207,8 +218,19 @@ class ClientCore:
         if reply.sid != self.sid:
             self.counters.inc("dropped_foreign")
             return []
+        alive_at = self._answers(reply, now)
+        if alive_at is None:
+            self.counters.inc("dropped_unsolicited")
+            return []
         events: list[Event] = []
         restarted = self.epoch not in ("0", reply.epoch)
+        s = reply.state
+        if s.objects is None and s.boxes is None and self.state is not None and not restarted:
+            # a refusal or a first-contact answer leaves the markers out to stay
+            # small; the executor's last report of them still stands
+            reply = replace(reply, state=replace(
+                s, objects=self.state.objects, boxes=self.state.boxes
+            ))
         if reply.epoch != self.epoch:
             if restarted:
                 # the executor restarted: motions it was running are gone
@@ -218,7 +240,7 @@ class ClientCore:
                 )
                 self._awaiting_done.clear()
             self.epoch = reply.epoch
-        self._last_rx = now
+        self._last_rx = alive_at if self._last_rx is None else max(self._last_rx, alive_at)
         self.state = reply.state
         if self.lost:
             self.lost = False
@@ -253,6 +275,12 @@ class ClientCore:
             self._hb_seq += 1
             out.append(encode(Request(Kind.HB, self.sid, self._hb_seq, self.epoch), self.key))
             self._next_hb = now + self.heartbeat_s
+            self._hb_out[self._hb_seq] = now
+            while self._hb_out and (
+                len(self._hb_out) > MAX_OUTSTANDING_HEARTBEATS
+                or now - next(iter(self._hb_out.values())) > self.lost_after_s
+            ):
+                self._hb_out.popitem(last=False)
         self.counters.inc("sent", len(out))
         return out, events
 
@@ -271,6 +299,27 @@ class ClientCore:
         return min(times)
 
     # -- internals ----------------------------------------------------------------
+    def _answers(self, reply: Reply, now: float) -> float | None:
+        """When the executor was last known alive, if ``reply`` answers something this
+        session sent and still waits for; ``None`` when it answers nothing.
+
+        For a heartbeat answer that is when the heartbeat was sent, not ``now``:
+        an answer held back on the way (and released after the executor died)
+        then buys no more than the answer's own heartbeat did.
+        """
+        if reply.seq is None:
+            return None
+        if reply.kind is Kind.HBA:
+            sent = self._hb_out.pop(reply.seq, None)  # each heartbeat is answered once
+            return sent if sent is not None and now - sent <= self.lost_after_s else None
+        if reply.kind is Kind.DONE:
+            return now if reply.seq in self._awaiting_done else None
+        flight = self._in_flight
+        if flight is None or reply.seq != flight.seq:
+            self.counters.inc("late_replies")
+            return None
+        return now if now - flight.first_sent <= self.command_deadline_s else None
+
     def _encode_command(self, flight: _InFlight) -> bytes:
         return encode(
             Request(Kind.CMD, self.sid, flight.seq, self.epoch, str(flight.command)), self.key
@@ -288,7 +337,7 @@ class ClientCore:
                 return []
             ok = reply.result == "ok"
             return [Completed(reply.seq, command, ok, None if ok else reply.result, reply.state)]
-        if flight is None or reply.seq != flight.seq:
+        if flight is None or reply.seq != flight.seq:  # _answers() let only the flight's through
             self.counters.inc("late_replies")
             return []
         if reply.kind is Kind.NAK and reply.result == "EPOCH" and flight.epoch_retries < 3:

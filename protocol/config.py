@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import secrets
+import stat
 from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -11,6 +13,44 @@ KEY_ENV = "TELEGRASP_KEY"
 
 #: The executor's default UDP command port; video is served on the next port.
 DEFAULT_PORT = 47800
+
+#: A key must hold at least this many different byte values (and as many bytes).
+MIN_DISTINCT_KEY_BYTES = 16
+
+#: How to set a key, for error messages.
+KEY_HOWTO = (
+    "create one with `umask 077; openssl rand -base64 32 > FILE` (or chmod 600 FILE) and "
+    f"pass --key-file FILE, set network.key_file, or set {KEY_ENV}, on both hosts"
+)
+
+
+def generate_key() -> bytes:
+    """A fresh random key that passes :meth:`NetworkConfig.load_key`'s rules.
+
+    256 bits of URL-safe base64 (printable ASCII, so it also travels in an
+    environment variable); drawn again in the (astronomically rare) case of
+    fewer than :data:`MIN_DISTINCT_KEY_BYTES` distinct characters.
+    """
+    while True:
+        key = secrets.token_urlsafe(32).encode("ascii")
+        if len(set(key)) >= MIN_DISTINCT_KEY_BYTES:
+            return key
+
+
+def _distinct_bytes(key: bytes) -> tuple[int, str]:
+    """Different byte values in ``key`` and what was counted; a hex-encoded key counts
+    those of the bytes it encodes.
+
+    ``openssl rand -hex 32`` is a common way to make a key, and its text has at
+    most 16 different digits whatever its randomness; the 32 bytes it encodes
+    have about 30.  The text itself stays the HMAC key either way.
+    """
+    if len(key) >= 2 * MIN_DISTINCT_KEY_BYTES and len(key) % 2 == 0:
+        try:
+            return len(set(bytes.fromhex(key.decode("ascii")))), "hex key decodes to what"
+        except (UnicodeDecodeError, ValueError):
+            pass
+    return len(set(key)), "key"
 
 
 class NetworkConfig(BaseModel):
@@ -24,8 +64,9 @@ class NetworkConfig(BaseModel):
 
     key_file: Path | None = Field(
         None,
-        description="File holding the pre-shared HMAC-SHA256 key (at least 16 bytes; "
-        "surrounding whitespace ignored). Overrides TELEGRASP_KEY.",
+        description="File holding the pre-shared HMAC-SHA256 key (at least 16 distinct "
+        "bytes; surrounding whitespace ignored); readable by its owner only (mode 0600 or "
+        "0400), like an ssh private key. Overrides TELEGRASP_KEY.",
     )
     heartbeat_s: float = Field(0.2, gt=0, le=5, description="Commander heartbeat interval, s.")
     watchdog_s: float = Field(
@@ -53,7 +94,12 @@ class NetworkConfig(BaseModel):
         1.0, gt=0, le=60, description="Report the executor lost after no reply for this long, s."
     )
     max_sessions: int = Field(
-        1024, ge=1, le=1_000_000, description="Sender sessions the executor remembers (LRU), count."
+        1024,
+        ge=1,
+        le=1_000_000,
+        description="Sender sessions the executor keeps in full (LRU); with a key, 16 times as "
+        "many more keep their sequence high-water marks, and beyond that new sessions are "
+        "refused (TOO_MANY_SESSIONS) so no old command can be replayed, count.",
     )
 
     @model_validator(mode="after")
@@ -70,19 +116,39 @@ class NetworkConfig(BaseModel):
         Raises
         ------
         ValueError
-            When the key file cannot be read or the key is shorter than 16 bytes.
+            When the key file cannot be read or group/other may access it, or
+            the key has fewer than 16 distinct bytes; the message is one line
+            that says what to do.
         """
         if self.key_file is not None:
+            path = self.key_file
+            source = f"network.key_file {path}"
             try:
-                key = self.key_file.read_bytes().strip()
+                mode = stat.S_IMODE(path.stat().st_mode)
+                key = path.read_bytes().strip()
             except OSError as exc:
-                raise ValueError(f"network.key_file {self.key_file}: {exc.strerror}") from None
-            source = f"network.key_file {self.key_file}"
+                raise ValueError(f"{source}: {exc.strerror}") from None
+            if os.name == "posix" and mode & 0o077:
+                # as ssh does with a private key: whoever can read it can move the robot
+                raise ValueError(
+                    f"{source}: permissions {mode:04o} let group/other access the key; "
+                    f"run chmod 600 {path}"
+                )
         elif os.environ.get(KEY_ENV):
             key = os.environ[KEY_ENV].strip().encode()
             source = KEY_ENV
         else:
             return None
-        if len(key) < 16:
-            raise ValueError(f"{source}: key is {len(key)} bytes; at least 16 are required")
+        if len(key) < MIN_DISTINCT_KEY_BYTES:
+            raise ValueError(
+                f"{source}: key is {len(key)} bytes; at least {MIN_DISTINCT_KEY_BYTES} are "
+                f"required ({KEY_HOWTO})"
+            )
+        distinct, what = _distinct_bytes(key)
+        if distinct < MIN_DISTINCT_KEY_BYTES:
+            # a placeholder or a pattern ("aaaa...", "0101..."), not a secret
+            raise ValueError(
+                f"{source}: {what} has only {distinct} distinct bytes; at least "
+                f"{MIN_DISTINCT_KEY_BYTES} are required ({KEY_HOWTO})"
+            )
         return key

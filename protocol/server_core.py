@@ -12,15 +12,26 @@ The asyncio shell (:mod:`protocol.aio`) feeds every datagram to
 Per-session sequence rule (PROTOCOL.md §5): a sequence number above the
 session's last one is new and is executed; equal to it is a duplicate and gets
 the cached reply again, byte for byte, without moving the robot; below it is
-stale and refused.  Sessions live in an LRU table of ``max_sessions``.
+stale and refused.
+
+Replay (PROTOCOL.md §3, §7): only a datagram that can be executed (validly
+signed and naming this run's epoch when a key is set, and fresh) creates or
+refreshes a session; a first contact or a datagram of another run is answered
+without leaving state behind.  Sessions live in an LRU table of
+``max_sessions``; with a key, one pushed out of it leaves its high-water marks
+in a second bounded table, and when that is full too a new session is refused
+rather than an old one forgotten, so no recorded command of this run can ever
+run again.  Answers to datagrams that executed nothing carry no markers and
+are paid for by what such datagrams brought in (:data:`ALLOWANCE_BYTES` and
+:data:`REFILL_BYTES_PER_S` on top), so the executor is no reflector.
 """
 
 from __future__ import annotations
 
 import secrets
 from collections import OrderedDict
-from dataclasses import dataclass, field
-from typing import Union
+from dataclasses import dataclass, field, replace
+from typing import Final, Union
 
 from protocol.commands import BodyError, Command, parse_body
 from protocol.envelope import (
@@ -66,11 +77,20 @@ class Execute:
 
 Decision = Union[Drop, Send, Execute]
 
+#: Bytes of answers to datagrams that executed nothing the executor may send
+#: beyond what such datagrams brought in (the first contacts of a few
+#: commanders, a person typing at an unkeyed executor).
+ALLOWANCE_BYTES: Final[int] = 4096
+#: ... and the rate at which that allowance comes back, bytes per second.
+REFILL_BYTES_PER_S: Final[float] = 512.0
+#: Sessions whose high-water marks are kept, per ``max_sessions``, by default.
+MARKS_PER_SESSION: Final[int] = 16
 
-@dataclass
+
+@dataclass(slots=True)
 class _Session:
     last_seq: int = 0
-    last_reply: bytes = b""
+    last_reply: bytes = b""  # b"" once the session has left the LRU table
     last_hb: int = 0
     done_seq: int = 0
     done_result: str = "-"
@@ -86,31 +106,43 @@ class ServerCore:
         Pre-shared HMAC key; when set, unsigned or badly signed datagrams are
         dropped and counted, and commands must carry this executor's epoch.
     max_sessions : int
-        Sessions remembered (least recently used are forgotten first).
+        Sessions kept in full (sequence state and cached reply), least
+        recently used leaving first.  Without a key, one that leaves is
+        forgotten (anyone can forge a datagram then, so remembering buys
+        nothing); with a key, its high-water marks stay in a second table.
     watchdog_s : float
         Seconds without a valid datagram after which :meth:`watchdog_due`
         fires once.
     epoch : str
         This executor run's id (8 hex digits), random by default.
+    max_marks : int or None
+        With a key: sessions whose high-water marks are kept after they left
+        the first table (default ``MARKS_PER_SESSION * max_sessions``); when
+        both are full, new sessions are refused with ``TOO_MANY_SESSIONS``.
     """
 
     key: bytes | None = None
     max_sessions: int = 1024
     watchdog_s: float = 1.0
     epoch: str = field(default_factory=lambda: secrets.token_hex(4))
+    max_marks: int | None = None
     counters: Counters = field(default_factory=Counters)
     _sessions: OrderedDict[str, _Session] = field(default_factory=OrderedDict)
+    _marks: dict[str, _Session] = field(default_factory=dict)
     _last_valid: float | None = None
     _watchdog_fired: bool = True  # nothing to hold before the first datagram
+    _credit: float = ALLOWANCE_BYTES
+    _credit_at: float | None = None
 
     # -- receiving ------------------------------------------------------------------
     def receive(self, data: bytes, now: float, state: RobotState) -> Decision:
         """Decide what to do with one datagram (see module docstring)."""
         self.counters.inc("received")
+        size = len(data)
         try:
             text = check_text(data)
         except WireError as exc:
-            return self._refuse_unparsed(exc, state)
+            return self._refuse_unparsed(exc, size, now, state)
         if self.key is not None:
             signed = verify(text.encode("ascii"), self.key)
             if signed is None:
@@ -123,52 +155,91 @@ class ServerCore:
             text = signed.decode("ascii")
         elif split_mac(text.encode("ascii"))[1] is not None and not is_bare(text):
             return self._refuse_unparsed(
-                WireError("NO_KEY", "datagram is signed but this executor has no key"), state
+                WireError("NO_KEY", "datagram is signed but this executor has no key"),
+                size,
+                now,
+                state,
             )
         if is_bare(text):
-            return self._bare(text, now, state)
+            return self._bare(text, size, now, state)
         try:
             request = parse_request(text)
         except WireError as exc:
-            return self._refuse_unparsed(exc, state)
+            return self._refuse_unparsed(exc, size, now, state)
+        if self.key is not None and request.epoch != self.epoch:
+            return self._other_epoch(request, size, now, state)
         if request.kind is Kind.HB:
-            return self._heartbeat(request, now, state)
-        return self._command(request, now, state)
+            return self._heartbeat(request, size, now, state)
+        return self._command(request, size, now, state)
 
-    def _bare(self, text: str, now: float, state: RobotState) -> Decision:
+    def _bare(self, text: str, size: int, now: float, state: RobotState) -> Decision:
         if self.key is not None:  # unreachable: a bare body has no valid tag
             self.counters.inc("dropped")
             return Drop("AUTH_REQUIRED")
         try:
             command = parse_body(text)
         except BodyError as exc:
-            return self._send(Reply(Kind.NAK, BARE, None, self.epoch, state, exc.code), exc.code)
+            reply = Reply(Kind.NAK, BARE, None, self.epoch, state, exc.code)
+            return self._stateless(reply, size, now, exc.code)
         self._mark_valid(now)
         self.counters.inc("dispatched")
         return Execute(BARE, None, command)
 
-    def _heartbeat(self, request: Request, now: float, state: RobotState) -> Decision:
-        session = self._session(request.sid)
-        if request.seq <= session.last_hb:
+    def _other_epoch(self, request: Request, size: int, now: float, state: RobotState) -> Decision:
+        # A first contact (ep=0), a commander that has not heard from this run
+        # yet, or a datagram recorded in an earlier run and replayed: nothing
+        # in it can be executed, so it creates no session, refreshes none and
+        # feeds no watchdog (every past commander's first heartbeat is validly
+        # signed with ep=0 forever).  The answer tells this run's epoch; a
+        # heartbeat's answer keeps the markers, since a commander that just
+        # arrived (or whose executor restarted) builds its screen from it and
+        # would take their absence for an executor without perception.  The
+        # credit bounds what replays of it can draw all the same.
+        if request.kind is Kind.HB:
+            self.counters.inc("other_epoch_heartbeats")
+            hba = Reply(Kind.HBA, request.sid, request.seq, self.epoch, state)
+            return self._stateless(hba, size, now, keep_markers=True)
+        reply = Reply(Kind.NAK, request.sid, request.seq, self.epoch, state, "EPOCH")
+        return self._stateless(reply, size, now, "EPOCH")
+
+    def _heartbeat(self, request: Request, size: int, now: float, state: RobotState) -> Decision:
+        session = self._peek(request.sid)
+        if session is not None and request.seq <= session.last_hb:
             self.counters.inc("stale_heartbeats")
             return Drop("STALE")
+        session = self._admit(request.sid, session)
+        if session is None:
+            self.counters.inc("dropped")
+            self.counters.inc("dropped_TOO_MANY_SESSIONS")
+            return Drop("TOO_MANY_SESSIONS")
         session.last_hb = request.seq
-        # With a key, only a heartbeat naming this run's epoch keeps the robot
-        # going: one recorded from an earlier run is answered (so a commander
-        # learns the epoch) but feeds no watchdog.
-        if self.key is None or request.epoch == self.epoch:
-            self._mark_valid(now)
+        self._mark_valid(now)
         return self._send(self._reply(Kind.HBA, request, state, None, session))
 
-    def _command(self, request: Request, now: float, state: RobotState) -> Decision:
-        session = self._session(request.sid)
-        if self.key is not None and request.epoch != self.epoch:
-            return self._send(self._reply(Kind.NAK, request, state, "EPOCH", session), "EPOCH")
-        if request.seq == session.last_seq:
+    def _command(self, request: Request, size: int, now: float, state: RobotState) -> Decision:
+        session = self._peek(request.sid)
+        if session is not None and request.seq == session.last_seq:
             self.counters.inc("duplicates")
-            return Send(session.last_reply)
-        if request.seq < session.last_seq:
-            return self._send(self._reply(Kind.NAK, request, state, "STALE", session), "STALE")
+            if not session.last_reply:
+                # no reply to repeat: the verdict is not in yet, or the session
+                # left the LRU table and its cached reply with it
+                return Drop("DUPLICATE")
+            return self._paid(session.last_reply, size, now, None, "DUPLICATE")
+        if session is not None and request.seq < session.last_seq:
+            if self.key is not None:
+                # a replay of this run, or a retransmission nobody waits for
+                # any more: an answer would only serve a reflector
+                self.counters.inc("dropped")
+                self.counters.inc("dropped_STALE")
+                return Drop("STALE")
+            stale = self._reply(Kind.NAK, request, state, "STALE", session)
+            return self._stateless(stale, size, now, "STALE")
+        session = self._admit(request.sid, session)
+        if session is None:
+            full = Reply(
+                Kind.NAK, request.sid, request.seq, self.epoch, state, "TOO_MANY_SESSIONS"
+            )
+            return self._stateless(full, size, now, "TOO_MANY_SESSIONS")
         self._mark_valid(now)
         assert request.body is not None
         session.last_seq = request.seq
@@ -179,8 +250,10 @@ class ServerCore:
             session.last_reply = reply
             self._count_refusal(exc.code)
             return Send(reply, exc.code)
-        # The shell calls executed() before it reads the next datagram, so
-        # last_reply is set before any duplicate of this request can arrive.
+        # The robot's verdict comes later (executed() caches its reply): until
+        # then a duplicate of this request is dropped, not answered with the
+        # previous command's reply.
+        session.last_reply = b""
         self.counters.inc("dispatched")
         return Execute(request.sid, request.seq, command)
 
@@ -242,15 +315,44 @@ class ServerCore:
         self._last_valid = now
         self._watchdog_fired = False
 
-    def _session(self, sid: str) -> _Session:
+    def _peek(self, sid: str) -> _Session | None:
+        """The session's state, wherever it is kept, without refreshing it."""
         session = self._sessions.get(sid)
-        if session is None:
-            session = self._sessions[sid] = _Session()
-            if len(self._sessions) > self.max_sessions:
-                self._sessions.popitem(last=False)
-                self.counters.inc("sessions_forgotten")
-        else:
+        return session if session is not None else self._marks.get(sid)
+
+    def _admit(self, sid: str, session: _Session | None) -> _Session | None:
+        """The session of an executable datagram, refreshed (made most recently used).
+
+        ``None`` when a key is set and both tables are full: the new session is
+        refused, since making room would forget the high-water marks that stop
+        an old session's recorded commands from running again.
+        """
+        if session is not None and sid in self._sessions:
             self._sessions.move_to_end(sid)
+            return session
+        marks = self.max_marks if self.max_marks is not None else (
+            MARKS_PER_SESSION * self.max_sessions
+        )
+        if session is not None:
+            del self._marks[sid]  # back into the first table; this frees a mark
+        elif (
+            self.key is not None
+            and len(self._sessions) >= self.max_sessions
+            and len(self._marks) >= marks
+        ):
+            self.counters.inc("sessions_refused")
+            return None
+        else:
+            session = _Session()
+        while len(self._sessions) >= self.max_sessions:
+            old_sid, old = self._sessions.popitem(last=False)
+            if self.key is None:
+                self.counters.inc("sessions_forgotten")
+                continue
+            old.last_reply = b""
+            self._marks[old_sid] = old
+            self.counters.inc("sessions_retired")
+        self._sessions[sid] = session
         return session
 
     def _reply(
@@ -272,7 +374,45 @@ class ServerCore:
             self._count_refusal(reason)
         return Send(encode(reply, self.key), reason)
 
-    def _refuse_unparsed(self, exc: WireError, state: RobotState) -> Decision:
+    def _stateless(
+        self,
+        reply: Reply,
+        size: int,
+        now: float,
+        reason: str | None = None,
+        *,
+        keep_markers: bool = False,
+    ) -> Decision:
+        """Answer a datagram that executed nothing, within the budget: a refusal without
+        markers (they are most of a reply's bytes and say nothing a refusal needs)."""
+        if reason is not None:
+            self._count_refusal(reason)
+        if not keep_markers:
+            reply = replace(reply, state=replace(reply.state, objects=None, boxes=None))
+        return self._paid(encode(reply, self.key), size, now, reason, reason or "UNANSWERED")
+
+    def _paid(
+        self, data: bytes, size: int, now: float, reason: str | None, dropped: str
+    ) -> Decision:
+        """``Send(data)`` when datagrams that executed nothing have paid for it, else a drop.
+
+        Each such datagram credits its own size; the allowance caps the credit
+        and refills slowly, so whatever the mix of replays, the bytes sent back
+        stay within the bytes received plus the allowance and its refill.
+        """
+        if self._credit_at is not None:
+            self._credit += max(0.0, now - self._credit_at) * REFILL_BYTES_PER_S
+        self._credit_at = now
+        self._credit = min(float(ALLOWANCE_BYTES), self._credit + size)
+        if len(data) > self._credit:
+            self.counters.inc("unanswered")
+            return Drop(dropped)
+        self._credit -= len(data)
+        return Send(data, reason)
+
+    def _refuse_unparsed(
+        self, exc: WireError, size: int, now: float, state: RobotState
+    ) -> Decision:
         if self.key is not None:
             # unauthenticated garbage: answering would only help a prober
             self.counters.inc("dropped")
@@ -280,7 +420,7 @@ class ServerCore:
             return Drop(exc.code)
         sid = exc.sid or BARE
         reply = Reply(Kind.NAK, sid, exc.seq, self.epoch, state, exc.code)
-        return self._send(reply, exc.code)
+        return self._stateless(reply, size, now, exc.code)
 
     def _count_refusal(self, code: str) -> None:
         self.counters.inc("refused")

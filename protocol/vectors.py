@@ -46,11 +46,17 @@ def render() -> str:
     return "\n".join(lines)
 
 
-def main() -> None:
+def write_section(rendered: str, begin: str = BEGIN, end: str = END) -> None:
+    """Put ``rendered`` (which starts with ``begin`` and ends with ``end``) in PROTOCOL.md
+    in place of the section between those markers."""
     path = HERE / "PROTOCOL.md"
     text = path.read_text()
-    start, end = text.index(BEGIN), text.index(END) + len(END)
-    path.write_text(text[:start] + render() + text[end:])
+    start, stop = text.index(begin), text.index(end) + len(end)
+    path.write_text(text[:start] + rendered + text[stop:])
+
+
+def main() -> None:
+    write_section(render())
 
 
 if __name__ == "__main__":

@@ -58,6 +58,7 @@ def live_executor(tmp_path):
     """A real `telegrasp executor` process (PyBullet robot, no video) with a key."""
     key = tmp_path / "key"
     key.write_text("cli-test-key-0123456789")
+    key.chmod(0o600)
     port = _free_udp_port()
     proc = subprocess.Popen(
         [*CLI, "executor", "--bind", f"127.0.0.1:{port}", "--no-video", "--key-file", str(key)],
@@ -93,7 +94,8 @@ def test_send_drives_live_executor(live_executor):
     assert "[O,T,y,-50]: done; at (50.0, -50.0, 200.0)" in out.stdout
     # the wrong key gets no answer and does not move the robot
     bad = key.parent / "bad"
-    bad.write_text("not-the-key-at-all-000")
+    bad.write_text("not-the-key-at-all-0123456789")
+    bad.chmod(0o600)
     out = _run("send", f"127.0.0.1:{port}", "[O,T,x,-50]", "--key-file", str(bad))
     assert out.returncode == 3
     out = _run("send", f"127.0.0.1:{port}", "[S]", "--key-file", str(key))

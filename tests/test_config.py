@@ -91,13 +91,15 @@ def test_key_rules(tmp_path, monkeypatch):
     assert NetworkConfig().load_key() is None
     short = tmp_path / "short.key"
     short.write_text("abc")
+    short.chmod(0o600)
     with pytest.raises(ValueError, match="at least 16"):
         NetworkConfig(key_file=short).load_key()
     good = tmp_path / "good.key"
     good.write_text("0123456789abcdef0123\n")
+    good.chmod(0o600)  # the owner's only, like an ssh key (tests/test_keys.py)
     assert NetworkConfig(key_file=good).load_key() == b"0123456789abcdef0123"
-    monkeypatch.setenv("TELEGRASP_KEY", "from-the-environment-0")
-    assert NetworkConfig().load_key() == b"from-the-environment-0"
+    monkeypatch.setenv("TELEGRASP_KEY", "from-the-environment-0123456789")
+    assert NetworkConfig().load_key() == b"from-the-environment-0123456789"
 
 
 @pytest.mark.parametrize(
