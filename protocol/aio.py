@@ -7,32 +7,83 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import itertools
 import logging
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Callable
 
 from protocol.client_core import Acked, ClientCore, Completed, Event, Lost, Refused
 from protocol.commands import Command
 from protocol.config import NetworkConfig
+from protocol.envelope import BARE
+from protocol.ratelimit import RateLimiter
 from protocol.server_core import Drop, Execute, Send, ServerCore
 
 if TYPE_CHECKING:
-    from executor.interface import Outcome, Robot
+    from executor.interface import Outcome, Robot, Ticket
 
 log = logging.getLogger(__name__)
 Addr = Any  # (host, port) for IPv4, (host, port, flow, scope) for IPv6
 
 
-class CommandServer(asyncio.DatagramProtocol):
-    """The executor's UDP endpoint: datagrams to :class:`ServerCore`, commands to the robot."""
+#: How long the server waits for the robot's verdict on a command before it
+#: refuses it ``STALLED`` (the robot then never runs it), s.  The PyBullet robot
+#: answers within a physics step (about 4 ms); this stays well inside the
+#: commander's 1 s command deadline, so that the commander hears the refusal
+#: rather than giving up on its own.
+VERDICT_TIMEOUT_S = 0.5
+#: Refusal and drop log lines per reason and second; the others are counted
+#: and summarised in one line (the protocol counters count every datagram).
+LOG_BURST = 5
 
-    def __init__(self, core: ServerCore, robot: Robot, loop: asyncio.AbstractEventLoop):
+
+@dataclass
+class _Pending:
+    """A command handed to the robot whose verdict has not been answered yet."""
+
+    sid: str
+    seq: int | None
+    command: Command
+    addr: Addr
+    ticket: Ticket | None = None
+    timer: asyncio.TimerHandle | None = None
+
+
+class CommandServer(asyncio.DatagramProtocol):
+    """The executor's UDP endpoint: datagrams to :class:`ServerCore`, commands to the robot.
+
+    The event loop never waits for the robot: a command goes to
+    :meth:`Robot.submit <executor.interface.Robot.submit>` and its verdict is
+    answered when it comes back, while heartbeats keep being answered and the
+    watchdog keeps watching.  A verdict that does not come within
+    ``verdict_timeout_s`` is answered ``STALLED`` by cancelling the command's
+    ticket, which the robot then never runs; a newer command of the same
+    session, a watchdog hold and the server's own close cancel a pending
+    command the same way (``STALE``, ``WATCHDOG``, ``CLOSED``).  A refusal is
+    final.
+    """
+
+    def __init__(
+        self,
+        core: ServerCore,
+        robot: Robot,
+        loop: asyncio.AbstractEventLoop,
+        verdict_timeout_s: float = VERDICT_TIMEOUT_S,
+        clock: Callable[[], float] = time.monotonic,
+    ):
         self.core = core
         self.robot = robot
         self.loop = loop
+        self.verdict_timeout_s = verdict_timeout_s
+        self.clock = clock
         self.transport: asyncio.DatagramTransport | None = None
         self._watchdog: asyncio.Task[None] | None = None
+        self._pending: dict[int, _Pending] = {}
+        self._tokens = itertools.count()
+        self._limiter = RateLimiter(burst=LOG_BURST, window_s=1.0)
+        self._levels: dict[str, int] = {}
+        self._log_timer: asyncio.TimerHandle | None = None
 
     # asyncio.DatagramProtocol ----------------------------------------------------
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
@@ -42,6 +93,12 @@ class CommandServer(asyncio.DatagramProtocol):
     def connection_lost(self, exc: Exception | None) -> None:
         if self._watchdog is not None:
             self._watchdog.cancel()
+        if self._log_timer is not None:
+            self._log_timer.cancel()
+            self._log_timer = None
+        self._flush_log(float("inf"))
+        # nobody can be answered any more: nothing still waiting may run later
+        self._cancel_pending("CLOSED")
 
     def error_received(self, exc: Exception) -> None:
         # ICMP port-unreachable from a vanished commander, say: keep serving
@@ -49,52 +106,131 @@ class CommandServer(asyncio.DatagramProtocol):
 
     def datagram_received(self, data: bytes, addr: Addr) -> None:
         try:
-            decision = self.core.receive(data, time.monotonic(), self.robot.state())
+            decision = self.core.receive(data, self.clock(), self.robot.state())
             if isinstance(decision, Send):
                 if decision.reason:
-                    log.info("refused %s from %s: %s", _preview(data), addr[0], decision.reason)
+                    self._log(logging.INFO, f"refused {decision.reason}",
+                              "refused %s from %s: %s", _preview(data), addr[0], decision.reason)
                 self._send(decision.data, addr)
             elif isinstance(decision, Execute):
                 self._execute(decision, addr)
             elif isinstance(decision, Drop):
-                log.debug("dropped datagram from %s: %s", addr[0], decision.reason)
+                self._log(logging.DEBUG, f"dropped {decision.reason}",
+                          "dropped datagram from %s: %s", addr[0], decision.reason)
         except Exception:  # a bug must not take the server down
             log.exception("error handling datagram from %s", addr)
 
     # internals -------------------------------------------------------------------
     def _execute(self, decision: Execute, addr: Addr) -> None:
         sid, seq, command = decision.sid, decision.seq, decision.command
+        if sid != BARE:
+            # The session has moved on (its commander gave up on the older
+            # command, or a stop superseded it): the older one never starts.
+            for pending in list(self._pending.values()):
+                if pending.sid == sid and pending.ticket is not None:
+                    pending.ticket.cancel("STALE")
+        token = next(self._tokens)
+        pending = self._pending[token] = _Pending(sid, seq, command, addr)
+
+        def on_verdict(refusal: str | None) -> None:
+            self._threadsafe(self._verdict, token, refusal)
 
         def on_done(outcome: Outcome) -> None:
-            self.loop.call_soon_threadsafe(self._completed, sid, seq, addr, outcome)
+            self._threadsafe(self._completed, sid, seq, addr, outcome)
 
         try:
-            refusal = self.robot.execute(command, on_done)
+            ticket = self.robot.submit(command, on_verdict, on_done)
         except Exception:
             log.exception("robot failed on %s", command)
-            refusal = "ROBOT_ERROR"
+            self._verdict(token, "ROBOT_ERROR")
+            return
+        pending.ticket = ticket
+        if not ticket.decided:
+            pending.timer = self.loop.call_later(self.verdict_timeout_s, self._overdue, token)
+
+    def _verdict(self, token: int, refusal: str | None) -> None:
+        pending = self._pending.pop(token, None)
+        if pending is None:
+            return
+        if pending.timer is not None:
+            pending.timer.cancel()
+        sid, seq, command = pending.sid, pending.seq, pending.command
         if refusal is None:
             log.info("executing %s (session %s seq %s)", command, sid, seq)
         else:
-            log.info("robot refused %s: %s", command, refusal)
-        self._send(self.core.executed(sid, seq, refusal, self.robot.state()), addr)
+            self._log(logging.INFO, f"robot refused {refusal}",
+                      "robot refused %s: %s", command, refusal)
+        self._send(self.core.executed(sid, seq, refusal, self.robot.state()), pending.addr)
+
+    def _overdue(self, token: int) -> None:
+        pending = self._pending.get(token)
+        if pending is None or pending.ticket is None:
+            return
+        if pending.ticket.cancel("STALLED"):
+            self._log(logging.ERROR, "stalled",
+                      "the robot gave no verdict on %s within %.1f s: refused STALLED, "
+                      "it will not run", pending.command, self.verdict_timeout_s)
+        # else the robot took it up just now: its own verdict is on its way
+
+    def _cancel_pending(self, reason: str) -> None:
+        for pending in list(self._pending.values()):
+            if pending.ticket is not None:
+                pending.ticket.cancel(reason)
 
     def _completed(self, sid: str, seq: int | None, addr: Addr, outcome: Outcome) -> None:
         log.info("done seq %s: %s %s", seq, "ok" if outcome.ok else outcome.reason, outcome.detail)
         data = self.core.completed(sid, seq, outcome.ok, outcome.reason, self.robot.state())
         self._send(data, addr)
 
+    def _threadsafe(self, fn: Callable[..., None], *args: Any) -> None:
+        try:
+            self.loop.call_soon_threadsafe(fn, *args)
+        except RuntimeError:  # the loop is closed: nobody is left to answer
+            pass
+
     def _send(self, data: bytes, addr: Addr) -> None:
         if self.transport is not None and not self.transport.is_closing():
             self.transport.sendto(data, addr)
+
+    def _log(self, level: int, key: str, msg: str, *args: object) -> None:
+        """A refusal or drop line, at most ``LOG_BURST`` a second per ``key``."""
+        if not log.isEnabledFor(level):
+            return
+        now = self.clock()
+        self._flush_log(now)
+        self._levels.setdefault(key, level)
+        if self._limiter.allow(key, now):
+            log.log(level, msg, *args)
+            return
+        self.core.counters.inc("log_suppressed")
+        if self._log_timer is None:
+            due = self._limiter.next_expiry()
+            if due is not None:
+                self._log_timer = self.loop.call_later(max(0.0, due - now), self._on_log_timer)
+
+    def _on_log_timer(self) -> None:
+        self._log_timer = None
+        now = self.clock()
+        self._flush_log(now)
+        due = self._limiter.next_expiry()
+        if due is not None:
+            self._log_timer = self.loop.call_later(max(0.0, due - now), self._on_log_timer)
+
+    def _flush_log(self, now: float) -> None:
+        for key, n in self._limiter.expired(now):
+            log.log(self._levels.get(key, logging.INFO),
+                    "%d more '%s' lines not logged in the last %.0f s (the counters count them)",
+                    n, key, self._limiter.window_s)
 
     async def _watch(self) -> None:
         while True:
             due = self.core.next_watchdog()
             # nothing to watch until a datagram arrives: look again in 50 ms
-            await asyncio.sleep(0.05 if due is None else max(0.0, due - time.monotonic()))
-            if self.core.watchdog_due(time.monotonic()):
+            await asyncio.sleep(0.05 if due is None else max(0.0, due - self.clock()))
+            if self.core.watchdog_due(self.clock()):
                 log.warning("no datagram for %.2f s: holding the robot", self.core.watchdog_s)
+                # what waits for a verdict would otherwise start after the hold
+                self._cancel_pending("WATCHDOG")
                 try:
                     self.robot.hold()
                 except Exception:
@@ -122,13 +258,18 @@ class ServerHandle:
 
 
 async def start_server(
-    robot: Robot, host: str, port: int, network: NetworkConfig, key: bytes | None = None
+    robot: Robot,
+    host: str,
+    port: int,
+    network: NetworkConfig,
+    key: bytes | None = None,
+    verdict_timeout_s: float = VERDICT_TIMEOUT_S,
 ) -> ServerHandle:
     """Bind the executor's UDP command server (``port`` 0 picks a free one)."""
     loop = asyncio.get_running_loop()
     core = ServerCore(key=key, max_sessions=network.max_sessions, watchdog_s=network.watchdog_s)
     transport, protocol = await loop.create_datagram_endpoint(
-        lambda: CommandServer(core, robot, loop), local_addr=(host, port)
+        lambda: CommandServer(core, robot, loop, verdict_timeout_s), local_addr=(host, port)
     )
     return ServerHandle(transport, protocol)
 

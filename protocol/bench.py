@@ -16,7 +16,7 @@ import platform
 import time
 from typing import Any, Callable
 
-from executor.interface import DoneCallback, Outcome, Robot, RobotState
+from executor.interface import DoneCallback, ImmediateRobot, Outcome, RobotState
 from protocol.aio import CommandClient, start_server
 from protocol.client_core import Acked
 from protocol.commands import Axis, Command, Stop, Translate
@@ -27,18 +27,24 @@ from protocol.server_core import ServerCore
 BENCH_KEY = b"telegrasp-bench-key-not-secret!!"
 
 
-class InstantRobot(Robot):
+class InstantRobot(ImmediateRobot):
     """Accepts every command and reports it done at once (the benchmark's robot)."""
 
     def __init__(self) -> None:
         self._state = RobotState()
+        self._closed = False
 
     def state(self) -> RobotState:
         return self._state
 
-    def execute(self, command: Command, on_done: DoneCallback) -> str | None:
+    def start(self, command: Command, on_done: DoneCallback) -> str | None:
+        if self._closed:
+            return "CLOSED"
         on_done(Outcome(True))
         return None
+
+    def close(self) -> None:
+        self._closed = True
 
     def hold(self) -> None:
         pass

@@ -39,7 +39,7 @@ from commander.loop import (
     step,
 )
 from commander.operator import SelectOperator, Task, task_from_scenario
-from executor.interface import Outcome, Robot
+from executor.interface import ImmediateRobot, Outcome
 from protocol.commands import AutoGrasp, AutoPlace, Posture, Stop
 from protocol.state import Marker, RobotState
 
@@ -370,7 +370,7 @@ def test_make_mode_names_the_modes():
 
 
 
-class AutoRobot(Robot):
+class AutoRobot(ImmediateRobot):
     """A command-server robot with an autonomous mode: reports markers, grasps and
     places after ``motion_s`` on a timer thread (``report=False``: a robot without it)."""
 
@@ -381,13 +381,16 @@ class AutoRobot(Robot):
         self._lock = threading.Lock()
         self._timer: threading.Timer | None = None
         self._done = None
+        self._closed = False
 
     def state(self) -> RobotState:
         with self._lock:
             return self.double.state()
 
-    def execute(self, command, on_done):
+    def start(self, command, on_done):
         with self._lock:
+            if self._closed:
+                return "CLOSED"
             replies = self.double.submit(command)
             refused = [r for r in replies if isinstance(r, fsm.CommandRefused)]
             if refused:
@@ -416,11 +419,22 @@ class AutoRobot(Robot):
             return None
 
     def hold(self) -> None:
-        pass
+        with self._lock:  # halts what runs, as a stop would, and ends it WATCHDOG
+            if self._timer is None:
+                return
+            self._timer.cancel()
+            self.double.submit(Stop())
+            done, self._done, self._timer = self._done, None, None
+        done(Outcome(False, "WATCHDOG"))
 
     def close(self) -> None:
-        if self._timer is not None:
-            self._timer.cancel()
+        with self._lock:
+            self._closed = True
+            if self._timer is not None:
+                self._timer.cancel()
+            done, self._done, self._timer = self._done, None, None
+        if done is not None:  # an accepted motion always ends, here with CLOSED
+            done(Outcome(False, "CLOSED"))
 
 
 def _live(robot: AutoRobot, seconds: float):

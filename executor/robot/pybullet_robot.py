@@ -6,11 +6,15 @@ loop, steps the simulation at ``physics_hz`` paced against the wall clock, and
 publishes a :class:`~executor.interface.RobotState` snapshot that ``state()``
 returns without locking (replacing a reference is atomic in CPython).
 
-``execute`` needs an answer (accepted or a refusal code) before it returns, and
-the answer depends on inverse kinematics, which is PyBullet work: the request
-goes through the queue and the caller waits for the physics thread's reply,
-normally within one physics step (about 4 ms).  ``Stop`` and ``hold`` do not
-wait: they are queued ahead of nothing and take effect at the next step.
+A command's verdict (accepted or a refusal code) depends on inverse
+kinematics, which is PyBullet work, so ``submit`` queues the command's
+:class:`~executor.interface.Ticket` and returns at once; the physics thread
+decides it, normally within one physics step (about 4 ms), and only if it can
+claim it: a ticket the server cancelled meanwhile (its verdict overdue, a
+watchdog hold, a stop) is skipped, so a command refused while the physics
+thread was stalled never runs when it comes back.  ``Stop`` needs no answer
+from the physics: it is accepted at once, cancels what is still pending, and
+takes effect at the next step, as ``hold`` does.
 """
 
 from __future__ import annotations
@@ -20,11 +24,18 @@ import queue
 import threading
 import time
 from concurrent.futures import Future
-from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import dataclass
 from typing import Callable, Union
 
-from executor.interface import DoneCallback, Outcome, Robot, RobotState
+from executor.interface import (
+    DoneCallback,
+    Outcome,
+    Robot,
+    RobotState,
+    Ticket,
+    TicketState,
+    VerdictCallback,
+)
 from executor.robot.config import RobotConfig
 from executor.robot.scenario import Scenario
 from executor.robot.sim import PeriodicFn, Simulation
@@ -33,7 +44,7 @@ from protocol.commands import Command, Stop
 
 log = logging.getLogger(__name__)
 
-#: Longest wait of ``execute`` for the physics thread's verdict, s.
+#: Longest wait of ``add_periodic`` and ``call`` for the physics thread, s.
 ANSWER_TIMEOUT_S = 2.0
 #: When the physics thread falls this far behind the wall clock it stops
 #: trying to catch up (no burst of steps after a stall), s.
@@ -42,9 +53,7 @@ MAX_LAG_S = 0.1
 
 @dataclass(frozen=True, slots=True)
 class _Execute:
-    command: Command
-    on_done: DoneCallback
-    answer: Future[str | None]
+    ticket: Ticket
 
 
 @dataclass(frozen=True, slots=True)
@@ -93,6 +102,12 @@ class PyBulletRobot(Robot):
         self.config = config
         self._requests: queue.SimpleQueue[_Request] = queue.SimpleQueue()
         self._stop = threading.Event()
+        # Tickets queued but not yet taken up, for a stop or a hold to cancel.
+        # The lock also orders submit() against the physics thread's last drain,
+        # so that no ticket is queued after it and left without a verdict.
+        self._lock = threading.Lock()
+        self._pending: list[Ticket] = []
+        self._closed = False
         # Set when a request is queued: the physics thread, sleeping until its
         # next step, wakes and answers at once instead of at the next step.
         self._wake = threading.Event()
@@ -123,28 +138,44 @@ class PyBulletRobot(Robot):
         """Simulated seconds since start (as of the last snapshot)."""
         return self._sim_time
 
-    def execute(self, command: Command, on_done: DoneCallback) -> str | None:
-        """Start ``command``; ``None`` if accepted, else a reason code (see ``REASONS``)."""
-        if not self._thread.is_alive():
-            return "CLOSED"
-        answer: Future[str | None] = Future()
-        self._requests.put(_Execute(command, on_done, answer))
+    def submit(self, command: Command, on_verdict: VerdictCallback,
+               on_done: DoneCallback) -> Ticket:
+        """Queue ``command`` for the physics thread; its verdict comes through ``on_verdict``.
+
+        Refusal codes: see ``REASONS``; ``CLOSED`` once the robot is closing.
+        """
+        ticket = Ticket(command, on_verdict, on_done)
+        with self._lock:
+            if self._closed or self._stop.is_set():
+                ticket.refuse("CLOSED")
+                return ticket
+            if isinstance(command, Stop):
+                # always accepted; halts at the next physics step, and nothing
+                # queued before it may start after it
+                self._cancel_pending("STOPPED")
+                ticket.claim()
+                ticket.accept()
+            else:
+                self._pending.append(ticket)
+            self._requests.put(_Execute(ticket))
         self._wake.set()
-        if isinstance(command, Stop):
-            return None  # always accepted; takes effect at the next physics step
-        try:
-            return answer.result(timeout=ANSWER_TIMEOUT_S)
-        except FutureTimeout:
-            # The request stays queued and may still run; its on_done will
-            # then be called.  Saying BUSY would be wrong, so report the stall.
-            log.error("physics thread did not answer %s within %.1f s", command,
-                      ANSWER_TIMEOUT_S)
-            return "STALLED"
+        return ticket
 
     def hold(self) -> None:
-        """Halt motion at once, keep the grip (the command-link watchdog)."""
-        self._requests.put(_Hold())
+        """Halt motion at once, keep the grip (the command-link watchdog).
+
+        Commands still waiting for the physics thread are cancelled ``WATCHDOG``.
+        """
+        with self._lock:
+            self._cancel_pending("WATCHDOG")
+            self._requests.put(_Hold())
         self._wake.set()
+
+    def _cancel_pending(self, reason: str) -> None:
+        # with self._lock held
+        for ticket in self._pending:
+            ticket.cancel(reason)
+        self._pending.clear()
 
     def add_periodic(self, hz: float, fn: PeriodicFn) -> None:
         """Run ``fn(client_id, sim_time)`` on the physics thread every ``1/hz`` s sim time.
@@ -211,6 +242,8 @@ class PyBulletRobot(Robot):
             log.exception("physics thread failed")
             raise
         finally:
+            with self._lock:
+                self._closed = True
             self._drain(sim, refuse=True)
             sim.close()
             self._state = sim.state()
@@ -240,6 +273,34 @@ class PyBulletRobot(Robot):
 
         return done
 
+    def _decide(self, sim: Simulation, ticket: Ticket, refuse: bool) -> None:
+        """Decide one queued ticket on the physics thread (skipped if it was cancelled)."""
+        with self._lock:
+            if ticket in self._pending:
+                self._pending.remove(ticket)
+        # a close that came while the thread was busy: nothing new starts now
+        if refuse or self._stop.is_set():
+            if ticket.state is TicketState.RUNNING:  # an accepted stop
+                ticket.finish(Outcome(True, None, "stopped (robot closing)"))
+            else:
+                ticket.refuse("CLOSED")
+            return
+
+        def start(command: Command, on_done: DoneCallback) -> str | None:
+            verdict = sim.start(command, self._publishing(sim, on_done))
+            # published before the verdict, so that its reply carries the new state
+            self._state = sim.state()
+            return verdict
+
+        if ticket.state is not TicketState.RUNNING:
+            ticket.run(start)
+            return
+        try:  # a stop, accepted in submit()
+            start(ticket.command, ticket.finish)
+        except Exception as exc:  # a bug must not kill the physics thread
+            log.exception("%s failed", ticket.command)
+            ticket.finish(Outcome(False, "INTERNAL", f"stop failed: {exc}"))
+
     def _drain(self, sim: Simulation, refuse: bool = False) -> None:
         while True:
             try:
@@ -247,19 +308,7 @@ class PyBulletRobot(Robot):
             except queue.Empty:
                 return
             if isinstance(req, _Execute):
-                if refuse:
-                    req.answer.set_result("CLOSED")
-                    if isinstance(req.command, Stop):
-                        req.on_done(Outcome(True, None, "stopped (robot closing)"))
-                    continue
-                try:
-                    verdict = sim.start(req.command, self._publishing(sim, req.on_done))
-                except Exception as exc:  # a bug must not kill the physics thread
-                    log.exception("command %s failed to start", req.command)
-                    req.answer.set_exception(exc)
-                    continue
-                self._state = sim.state()
-                req.answer.set_result(verdict)
+                self._decide(sim, req.ticket, refuse)
             elif isinstance(req, _Hold):
                 if not refuse:
                     sim.halt("WATCHDOG", "command link silent")

@@ -81,7 +81,8 @@ REASONS: dict[str, str] = {
     "GRASP_EMPTY": "the grasp ended (after the ascent) with nothing held",
     "CRUSHED": "a fragile object was crushed by the grasp's force",
     "CLOSED": "the robot has been shut down",
-    "STALLED": "the physics thread did not answer in time (the command may still run)",
+    "STALLED": "the physics thread did not answer in time; the command was cancelled and "
+    "never runs",
     "UNSUPPORTED": "the autonomous mode is switched off on this robot ([A,G]/[A,P] refused)",
     "NO_OBJECT": "[A,G,id]: id is not in the current candidate list",
     "NO_BOX": "[A,P,box]: the robot knows no box with that number",
