@@ -39,8 +39,16 @@ def _open_live_source(executor: str, video: str | None, wait_s: float) -> Any:
     except ImportError as exc:  # the video part is not installed
         log.warning("no video receiver (%s); using the test pattern", exc)
         return None
+    from protocol.config import NetworkConfig
+    from protocol.video_auth import Role
+
+    try:
+        key = NetworkConfig().load_key()  # a keyed executor's video needs its key (TELEGRASP_KEY)
+    except ValueError as exc:
+        log.warning("no live video (%s); using the test pattern", exc)
+        return None
     cfg = VideoReceiverConfig(url=video)
-    receiver = VideoReceiver(cfg, address=cfg.resolve(executor))
+    receiver = VideoReceiver(cfg, address=cfg.resolve(executor), key=key, role=Role.VIEWER)
     receiver.start()
     deadline = time.monotonic() + wait_s
     while time.monotonic() < deadline:

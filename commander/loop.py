@@ -869,7 +869,9 @@ async def run_commander(
             from commander.gui.sources import ReceiverSource
             from commander.video.receiver import VideoReceiver
 
-            receiver = VideoReceiver(config.video, config.video.resolve(config.executor))
+            receiver = VideoReceiver(
+                config.video, config.video.resolve(config.executor), key=key
+            )
             receiver.start()
             closers.append(receiver.close)
             source = ReceiverSource(receiver)

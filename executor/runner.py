@@ -104,7 +104,7 @@ async def run_executor(
             from executor.video.pipeline import VideoPipeline
 
             pipeline = VideoPipeline(
-                config.video, config.camera, bind=config.video.resolve_bind(config.bind)
+                config.video, config.camera, bind=config.video.resolve_bind(config.bind), key=key
             )
             pipeline.start()
             pipeline.attach(robot)  # type: ignore[arg-type]  # PyBulletRobot hosts periodic hooks

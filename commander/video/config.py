@@ -39,6 +39,13 @@ class VideoReceiverConfig(BaseModel):
     connect_timeout_s: float = Field(
         1.0, gt=0, le=60, description="Give up one connection attempt after this long, s."
     )
+    hello_timeout_s: float = Field(
+        2.0,
+        gt=0,
+        le=60,
+        description="With a key: give up a connection whose video hello (PROTOCOL.md §10) "
+        "has not completed within this long, s.",
+    )
     silence_reconnect_s: float = Field(
         2.0,
         gt=0,

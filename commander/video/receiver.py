@@ -19,6 +19,12 @@ unwrapped against the local clock.  Latency = local wall-clock time when the
 frame is decoded − capture time, so across hosts it is only as good as the two
 clocks' synchronisation (NTP/PTP); on one host it is exact.
 
+Authentication: with the pre-shared key, every connection first passes the
+video hello of PROTOCOL.md §10 (:mod:`protocol.video_auth`) before a byte is
+decoded; the executor proves the key too, so video from anyone else is never
+shown.  The commander's receiver identifies as ``commander`` and always gets a
+place at the executor; other tools say ``viewer``.
+
 Faults: when the executor goes away or restarts the receiver reconnects every
 ``reconnect_s`` (and logs that it keeps trying); after connections that end
 without a frame (a server that refuses by hanging up) the wait doubles up to
@@ -31,6 +37,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
 import select
 import socket
 import threading
@@ -46,6 +53,7 @@ from commander.video.config import VideoReceiverConfig
 from commander.video.gate import FrameGate
 from commander.video.stamp import Stamp, find_stamp, is_irap
 from commander.video.ts import AccessUnit, Gap, TsDemuxer
+from protocol.video_auth import NONCE_BYTES, ClientHandshake, Role, VideoAuthError
 
 log = logging.getLogger(__name__)
 
@@ -65,6 +73,14 @@ def unwrap_pts(pts: int, now: float) -> float:
 
 #: While catching up, a decoded frame waits at most this long for a newer one, s.
 CATCH_UP_MAX_S = 0.05
+
+#: Why a hello failed, by :class:`VideoAuthError` code, as the receiver reports it.
+HELLO_ERRORS = {
+    "PLAIN": "the executor sent the stream without a video hello: it has no key and this "
+    "receiver has one (configure the same key on both, or none)",
+    "AUTH": "the executor failed to prove the key (a different key, or not the executor)",
+    "FULL": "the executor has no free viewer place (video.max_viewers)",
+}
 
 
 def _readable(sock: socket.socket) -> bool:
@@ -209,6 +225,12 @@ class VideoReceiver:
         ``config.resolve(executor)`` to derive it from the command address).
     clock, wall_clock : callable
         Monotonic clock (staleness, retries) and wall clock (latency), s.
+    key : bytes, optional
+        The pre-shared key: pass the video hello with it on every connection
+        (the executor must have the same key).  None: expect a plain stream.
+    role : Role
+        Who this receiver says it is in the hello: ``COMMANDER`` (the
+        commander's own video, always given a place) or ``VIEWER``.
     """
 
     def __init__(
@@ -217,6 +239,8 @@ class VideoReceiver:
         address: tuple[str, int] | None = None,
         clock: Callable[[], float] = time.monotonic,
         wall_clock: Callable[[], float] = time.time,
+        key: bytes | None = None,
+        role: Role = Role.COMMANDER,
     ) -> None:
         if address is None:
             if config.url is None:
@@ -224,6 +248,8 @@ class VideoReceiver:
             address = config.resolve("0.0.0.0:0")
         self.config = config
         self.host, self.port = address
+        self._key = key
+        self._role = role
         self._clock = clock
         self._wall = wall_clock
         self._lock = threading.Lock()
@@ -240,6 +266,7 @@ class VideoReceiver:
             tuple[asyncio.AbstractEventLoop, asyncio.Future[DecodedFrame | None], int]
         ] = []
         self._listeners: list[Callable[[DecodedFrame], None]] = []
+        self._stream_listeners: list[Callable[[bytes, bool], None]] = []
         self._latency: deque[float] = deque(maxlen=config.latency_window)
         self._decode: deque[float] = deque(maxlen=config.latency_window)
         self._connected = False
@@ -316,6 +343,12 @@ class VideoReceiver:
     def add_listener(self, fn: Callable[[DecodedFrame], None]) -> None:
         """Call ``fn(frame)`` on the receiver thread for every shown frame (keep it quick)."""
         self._listeners.append(fn)
+
+    def add_stream_listener(self, fn: Callable[[bytes, bool], None]) -> None:
+        """Call ``fn(ts_bytes, fresh)`` on the receiver thread with every block of stream
+        bytes as received (after the hello); ``fresh`` is True on the first block of
+        each connection.  Call before :meth:`start`; keep it quick."""
+        self._stream_listeners.append(fn)
 
     async def next_frame(self, after: int = 0, timeout: float | None = None) -> DecodedFrame | None:
         """Wait for a frame newer than index ``after``; None on timeout or after :meth:`close`.
@@ -469,23 +502,45 @@ class VideoReceiver:
         last_bytes = self._clock()
         why = "closed"
         try:
+            early = b""
+            if self._key is not None:
+                hello = self._hello(sock, self._key)
+                if isinstance(hello, str):
+                    return hello
+                early = hello
+            fresh = True
             while not self._stop.is_set():
-                try:
-                    data = sock.recv(self.config.recv_bytes)
-                except TimeoutError:
-                    if self._clock() - last_bytes > self.config.silence_reconnect_s:
-                        why = f"no data for {self.config.silence_reconnect_s:g} s"
+                if early:
+                    data, early = early, b""
+                else:
+                    try:
+                        data = sock.recv(self.config.recv_bytes)
+                    except TimeoutError:
+                        if self._clock() - last_bytes > self.config.silence_reconnect_s:
+                            why = f"no data for {self.config.silence_reconnect_s:g} s"
+                            break
+                        continue
+                    except OSError as exc:
+                        why = f"receive error: {exc.strerror or exc}"
                         break
-                    continue
-                except OSError as exc:
-                    why = f"receive error: {exc.strerror or exc}"
-                    break
                 if not data:
                     why = "executor closed the connection"
+                    break
+                if fresh and self._key is None and data.startswith(b"TGV"):
+                    why = (
+                        "the executor's stream needs the key (it opens with the video hello; "
+                        "set TELEGRASP_KEY or network.key_file as on the executor)"
+                    )
                     break
                 last_bytes = self._clock()
                 with self._lock:
                     self._bytes += len(data)
+                for fn in self._stream_listeners:
+                    try:
+                        fn(data, fresh)
+                    except Exception:
+                        log.exception("video stream listener %r failed", fn)
+                fresh = False
                 for event in demux.feed(data):
                     decoder = self._handle(event, decoder)
                 # Behind (a GOP replayed on joining, a burst after a stall): decode
@@ -503,6 +558,36 @@ class VideoReceiver:
             with self._lock:
                 self._connected = False
         return why
+
+    def _hello(self, sock: socket.socket, key: bytes) -> bytes | str:
+        """The video hello on a new connection: the stream's first bytes, or why it failed."""
+        hello = ClientHandshake(key, os.urandom(NONCE_BYTES), self._role)
+        deadline = self._clock() + self.config.hello_timeout_s
+        while not self._stop.is_set():
+            if self._clock() > deadline:
+                return f"no video hello from the executor within {self.config.hello_timeout_s:g} s"
+            try:
+                data = sock.recv(4096)
+            except TimeoutError:
+                continue
+            except OSError as exc:
+                return f"receive error in the video hello: {exc.strerror or exc}"
+            if not data:
+                return "the executor closed the connection in the video hello (a different key?)"
+            try:
+                out = hello.receive(data)
+                if out is None:
+                    continue
+                to_send, rest = out
+                if to_send:
+                    sock.sendall(to_send)
+            except VideoAuthError as exc:
+                return HELLO_ERRORS.get(exc.code, f"bad video hello from the executor: {exc}")
+            except OSError as exc:
+                return f"send error in the video hello: {exc.strerror or exc}"
+            if hello.done:
+                return rest
+        return "closed"
 
     def _handle(self, event: object, decoder: av.CodecContext | None) -> av.CodecContext | None:
         if isinstance(event, Gap):

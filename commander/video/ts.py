@@ -17,6 +17,13 @@ What it checks, so damage is never handed on as a good frame:
 
 Damage inside an access unit marks that unit ``damaged``; damage between units
 (lost packets, resync, payload with no PES start) is a :class:`Gap` event.
+
+What it holds is bounded, whatever the sender does: one access unit of at most
+``max_unit_bytes`` (:data:`MAX_UNIT_BYTES`, 4 MiB: a 640 x 480 HEVC keyframe
+is tens of kB) plus less than one TS packet.  A PES that grows past the bound
+(an unbounded PES followed by continuation packets for ever) is dropped with
+one :class:`Gap`, and its remaining packets are skipped silently until the
+next PES starts; the receiver's gate then waits for the next keyframe.
 """
 
 from __future__ import annotations
@@ -28,6 +35,8 @@ PACKET = 188
 SYNC = 0x47
 PID_PAT = 0x0000
 STREAM_TYPE_HEVC = 0x24
+#: Largest access unit (PES) reassembled; a bigger one is dropped, bytes.
+MAX_UNIT_BYTES = 4 << 20
 
 
 def _crc32_table() -> list[int]:
@@ -41,6 +50,10 @@ def _crc32_table() -> list[int]:
 
 
 _CRC_TABLE = _crc32_table()
+
+
+def _size(n: int) -> str:
+    return f"{n / (1 << 20):g} MiB" if n % (1 << 20) == 0 else f"{n} bytes"
 
 
 def crc32_mpeg2(data: bytes) -> int:
@@ -99,24 +112,39 @@ class TsDemuxer:
 
     It follows the first program of the PAT and the first HEVC stream of its
     PMT (a new PAT/PMT version, as after an executor restart, is followed).
+
+    Parameters
+    ----------
+    max_unit_bytes : int
+        Largest PES reassembled; a bigger one is dropped (see the module notes).
     """
 
-    def __init__(self) -> None:
+    def __init__(self, max_unit_bytes: int = MAX_UNIT_BYTES) -> None:
+        if max_unit_bytes < PACKET:
+            raise ValueError(f"max_unit_bytes must be at least {PACKET}, got {max_unit_bytes}")
+        self.max_unit_bytes = max_unit_bytes
         self._buf = bytearray()
         self._cc: dict[int, int] = {}
         self._sections: dict[int, bytearray] = {}
         self.pmt_pid: int | None = None
         self.video_pid: int | None = None
         self._pes: _Pes | None = None
+        self._skipping = False  # inside a PES dropped for its size
         self.packets = 0
         self.resyncs = 0
         self.cc_errors = 0
         self.transport_errors = 0
         self.bad_sections = 0
+        self.oversized = 0
 
     def reset(self) -> None:
         """Forget everything (a new connection starts a new stream)."""
-        self.__init__()  # type: ignore[misc]
+        self.__init__(self.max_unit_bytes)  # type: ignore[misc]
+
+    @property
+    def buffered_bytes(self) -> int:
+        """Bytes held now: the unit being reassembled and a partial packet."""
+        return len(self._buf) + (0 if self._pes is None else len(self._pes.raw))
 
     def flush(self) -> list[Event]:
         """The stream ended: an access unit still being reassembled is a gap."""
@@ -274,10 +302,23 @@ class TsDemuxer:
                 if unit is not None:
                     out.append(unit)
             self._pes = _Pes(random_access)
+            self._skipping = False
         elif self._pes is None:
-            out.append(Gap("video payload without a PES start"))
+            if not self._skipping:  # the rest of a dropped unit was reported already
+                out.append(Gap("video payload without a PES start"))
             return
         pes = self._pes
+        if len(pes.raw) + len(payload) > self.max_unit_bytes:
+            self._pes = None
+            self._skipping = True
+            self.oversized += 1
+            out.append(
+                Gap(
+                    f"access unit over {_size(self.max_unit_bytes)}; dropped, "
+                    "waiting for the next keyframe"
+                )
+            )
+            return
         pes.raw += payload
         total = self._expected_total(pes.raw)
         if total is not None and len(pes.raw) >= total:
@@ -323,3 +364,80 @@ class TsDemuxer:
             damaged=damaged,
             random_access=pes.random_access,
         )
+
+
+class TsSegmenter:
+    """Cuts a TS byte stream into pieces that say where a new viewer may start.
+
+    For re-serving a received stream (``telegrasp video-view --serve``): the
+    fan-out that sends it on starts each new viewer at a piece marked as a
+    start, which is a PAT packet whose first following PES start carries the
+    random-access indicator, i.e. the tables and a keyframe, as the executor
+    writes them.  Pure: bytes in, ``(piece, start)`` pairs of whole packets out.
+    """
+
+    #: Packets a piece that begins with a PAT may wait for its PES start before it
+    #: is let go unmarked (the executor's tables are 2 or 3 packets).
+    HOLD_PACKETS = 64
+
+    def __init__(self) -> None:
+        self._buf = bytearray()
+        self._held: bytearray | None = None
+
+    def reset(self) -> None:
+        """A new connection: drop the partial packet and any held piece."""
+        self._buf.clear()
+        self._held = None
+
+    def feed(self, data: bytes) -> list[tuple[bytes, bool]]:
+        """Consume bytes (any split); returns the pieces they complete, in order."""
+        self._buf += data
+        buf = self._buf
+        out: list[tuple[bytes, bool]] = []
+        plain = bytearray()
+        i = 0
+        while len(buf) - i >= PACKET:
+            if buf[i] != SYNC:
+                j = buf.find(SYNC, i + 1)
+                i = len(buf) if j < 0 else j  # the viewer's demuxer resynchronises too
+                continue
+            pkt = bytes(buf[i : i + PACKET])
+            i += PACKET
+            pid = ((pkt[1] & 0x1F) << 8) | pkt[2]
+            pusi = bool(pkt[1] & 0x40)
+            if pid == PID_PAT and pusi:
+                if plain:
+                    out.append((bytes(plain), False))
+                    plain = bytearray()
+                if self._held is not None:
+                    out.append((bytes(self._held), False))
+                self._held = bytearray(pkt)
+                continue
+            if self._held is None:
+                plain += pkt
+                continue
+            self._held += pkt
+            start, random_access = self._pes_start(pkt) if pusi else (False, False)
+            if start or len(self._held) >= self.HOLD_PACKETS * PACKET:
+                out.append((bytes(self._held), start and random_access))
+                self._held = None
+        del buf[:i]
+        if plain:
+            out.append((bytes(plain), False))
+        return out
+
+    @staticmethod
+    def _pes_start(pkt: bytes) -> tuple[bool, bool]:
+        """(payload begins a PES, random_access_indicator) of one packet with PUSI set."""
+        afc = (pkt[3] >> 4) & 0x3
+        offset = 4
+        random_access = False
+        if afc & 0x2:
+            af_len = pkt[4]
+            if af_len > 183:
+                return False, False
+            random_access = af_len > 0 and bool(pkt[5] & 0x40)
+            offset = 5 + af_len
+        if not afc & 0x1:
+            return False, False
+        return pkt[offset : offset + 3] == b"\x00\x00\x01", random_access

@@ -7,11 +7,15 @@ import logging
 import sys
 import time
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from shared.report import emit_json
+
+if TYPE_CHECKING:
+    from commander.video.receiver import VideoReceiver
+    from executor.video.server import TsServer
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -102,19 +106,69 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         every: Annotated[
             float, typer.Option("--every", min=0.1, help="Print stats this often, s.")
         ] = 1.0,
+        serve: Annotated[
+            str | None,
+            typer.Option(
+                "--serve",
+                help="Also re-serve the received stream, plain MPEG-TS with no hello, on this "
+                "loopback HOST:PORT (e.g. 127.0.0.1:47811), for ffplay tcp://HOST:PORT.",
+            ),
+        ] = None,
+        key_file: Annotated[
+            Path | None,
+            typer.Option(
+                "--key-file",
+                help="Pre-shared key file, when the executor has one (or TELEGRASP_KEY).",
+            ),
+        ] = None,
     ) -> None:
-        """Receive an executor's video stream and print the receiver's stats as JSON lines."""
+        """Receive an executor's video stream and print the receiver's stats as JSON lines.
+
+        With a key (--key-file or TELEGRASP_KEY) it passes the video hello as a viewer.
+        --serve hands the stream on to standard tools that cannot authenticate.
+        """
         import logging
 
         from commander.video.config import VideoReceiverConfig
         from commander.video.receiver import VideoReceiver
+        from protocol.config import NetworkConfig
+        from protocol.video_auth import Role
+        from shared.config import format_host_port, is_loopback, parse_host_port
 
         logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
         try:
             cfg = VideoReceiverConfig(url=address)
         except ValueError as exc:
             raise typer.BadParameter(str(exc)) from None
-        rx = VideoReceiver(cfg)
+
+        def fail(message: str) -> typer.Exit:
+            typer.echo(f"error: {message}", err=True)
+            return typer.Exit(2)
+
+        try:
+            key = NetworkConfig(key_file=key_file).load_key()
+        except ValueError as exc:
+            raise fail(str(exc)) from None
+        try:
+            relay_at = None if serve is None else parse_host_port(serve)
+        except ValueError as exc:
+            raise fail(f"--serve {serve}: {exc}") from None
+        if relay_at is not None and not is_loopback(relay_at[0]):
+            raise fail(
+                f"--serve {serve}: the re-served stream has no authentication, so it is "
+                "offered on a loopback address only (127.0.0.1 or ::1)"
+            )
+        rx = VideoReceiver(cfg, key=key, role=Role.VIEWER)
+        relay = None
+        if relay_at is not None:
+            try:
+                relay = _relay(rx, relay_at)
+            except OSError as exc:
+                raise fail(f"--serve {serve}: {exc.strerror or exc}") from None
+            typer.echo(
+                f"re-serving the stream as plain MPEG-TS on tcp://{format_host_port(*relay.address)}",
+                err=True,
+            )
         rx.start()
         end = time.monotonic() + seconds if seconds else float("inf")
         try:
@@ -125,3 +179,26 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             pass
         finally:
             rx.close()
+            if relay is not None:
+                relay.close()
+
+
+def _relay(rx: VideoReceiver, at: tuple[str, int]) -> TsServer:
+    """A plain TS server on ``at`` fed with the stream bytes ``rx`` receives (started)."""
+    from commander.video.ts import TsSegmenter
+    from executor.video.config import VideoConfig
+    from executor.video.server import TsServer
+
+    # Without a hello and on loopback: what ffplay and ffprobe read.
+    server = TsServer(VideoConfig(), at[0], at[1])
+    segmenter = TsSegmenter()
+
+    def on_bytes(data: bytes, fresh: bool) -> None:
+        if fresh:
+            segmenter.reset()
+        for piece, start in segmenter.feed(data):
+            server.publish(piece, start)
+
+    rx.add_stream_listener(on_bytes)
+    server.start()
+    return server

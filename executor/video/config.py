@@ -119,7 +119,26 @@ class VideoConfig(BaseModel):
         "(on/off).",
     )
     max_viewers: int = Field(
-        32, ge=1, le=1024, description="Most simultaneous TCP viewers; more are refused, count."
+        32,
+        ge=1,
+        le=1024,
+        description="Most simultaneous TCP viewers; with a key only authenticated ones count, "
+        "and the commander's own receiver always gets a place (an ordinary viewer is dropped "
+        "for it); more are refused, count.",
+    )
+    hello_timeout_s: float = Field(
+        2.0,
+        gt=0,
+        le=60,
+        description="With a key: a connection that has not authenticated (PROTOCOL.md §10) "
+        "within this long is closed, s.",
+    )
+    max_pending: int = Field(
+        64,
+        ge=1,
+        le=4096,
+        description="With a key: most connections still in the hello; a new one beyond "
+        "this closes the oldest of them, so silent connections cannot lock viewers out, count.",
     )
     viewer_queue_bytes: int = Field(
         1 << 20,

@@ -2,7 +2,9 @@
 
 Usage from the executor process::
 
-    pipeline = VideoPipeline(video_cfg, camera_cfg, bind=video_cfg.resolve_bind(cfg.bind))
+    pipeline = VideoPipeline(
+        video_cfg, camera_cfg, bind=video_cfg.resolve_bind(cfg.bind), key=key
+    )
     pipeline.start()
     pipeline.attach(simulation)     # renders on the physics thread at video_cfg.fps
     ...
@@ -60,13 +62,16 @@ class _InProcess:
         video: VideoConfig,
         bind: tuple[str, int] | None,
         encoder_factory: Callable[[VideoConfig], HevcTsEncoder],
+        key: bytes | None = None,
     ) -> None:
         self.encoder = EncoderThread(video, encoder_factory=encoder_factory)
         self.server: TsServer | None = None
         self.rtsp: RtspPusher | None = None
         self.video = video
         if bind is not None:
-            self.server = TsServer(video, bind[0], bind[1], on_join=self.encoder.request_keyframe)
+            self.server = TsServer(
+                video, bind[0], bind[1], on_join=self.encoder.request_keyframe, key=key
+            )
             self.encoder.add_sink(self.server)
         if video.rtsp_url is not None:
             self.rtsp = RtspPusher(video, on_need_key=self.encoder.request_keyframe)
@@ -127,6 +132,9 @@ class VideoPipeline:
     encoder_factory : callable
         Builds the encoder (the benchmark wraps it to record what it encodes);
         picklable when ``video.encoder_process`` is on.
+    key : bytes, optional
+        The command link's pre-shared key: TCP viewers must authenticate with
+        it (PROTOCOL.md §10); None serves the plain stream to anyone.
     """
 
     def __init__(
@@ -136,6 +144,7 @@ class VideoPipeline:
         bind: tuple[str, int] | None,
         wall_clock: Callable[[], float] = time.time,
         encoder_factory: Callable[[VideoConfig], HevcTsEncoder] = HevcTsEncoder,
+        key: bytes | None = None,
     ) -> None:
         if bind is None and video.rtsp_url is None:
             raise ValueError("video needs a TCP bind address or an rtsp_url (or both)")
@@ -143,9 +152,9 @@ class VideoPipeline:
         self.camera_config = camera
         self._wall = wall_clock
         self._backend: Any = (
-            EncoderProcess(video, bind, encoder_factory)
+            EncoderProcess(video, bind, encoder_factory, key=key)
             if video.encoder_process
-            else _InProcess(video, bind, encoder_factory)
+            else _InProcess(video, bind, encoder_factory, key=key)
         )
         self._camera: Camera | None = None
         self._render_ms: deque[float] = deque(maxlen=1000)

@@ -12,12 +12,24 @@ keyframe follows anyway, as DESIGN §2 asks).
 accepts viewers, writes with non-blocking sockets, and reads (and discards)
 whatever viewers send, so garbage, silence and vanishing peers cost nothing.
 The encoder thread only appends to a queue and wakes the I/O thread.
+
+With a key, every connection first goes through the video hello of
+PROTOCOL.md §10 (:mod:`protocol.video_auth`): it is *pending* until it has
+answered the challenge, gets no byte of the stream meanwhile, and is closed at
+once on a wrong answer or after ``hello_timeout_s`` of silence.  Pending
+connections are bounded on their own (``max_pending``, the oldest closed for a
+new one) and never hold one of the ``max_viewers`` places, which only
+authenticated viewers take; a viewer that authenticates as the commander
+always gets one (the longest-connected ordinary viewer is dropped for it).
+Without a key there is no hello: the stream starts at the first byte, as
+``ffplay tcp://...`` expects.
 """
 
 from __future__ import annotations
 
 import errno
 import logging
+import os
 import selectors
 import socket
 import threading
@@ -28,6 +40,7 @@ from typing import Callable
 
 from executor.video.config import VideoConfig
 from executor.video.encoder import EncodedFrame
+from protocol.video_auth import NONCE_BYTES, Admitted, Role, ServerHandshake, Status, VideoAuthError
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +58,31 @@ INBOX_FRAMES = 90
 #: Pause after an unexpected error in the I/O loop, so a persistent one cannot spin, s.
 ERROR_PAUSE_S = 0.05
 
+#: Most bytes read at once from a connection still in the hello (its line is < 160).
+HELLO_READ = 512
+
+#: The role of every viewer of a server without a key (there is no hello to tell).
+UNKEYED = "viewer"
+
+
+class _LogLimiter:
+    """At most one log line per ``every_s``; counts the ones held back."""
+
+    def __init__(self, every_s: float) -> None:
+        self.every_s = every_s
+        self._next = float("-inf")
+        self._held = 0
+
+    def ready(self, now: float) -> str | None:
+        """None to stay quiet now; else a suffix naming the lines held back (maybe "")."""
+        if now < self._next:
+            self._held += 1
+            return None
+        more = f" ({self._held} more since the last warning)" if self._held else ""
+        self._held = 0
+        self._next = now + self.every_s
+        return more
+
 
 @dataclass
 class _Viewer:
@@ -52,6 +90,7 @@ class _Viewer:
 
     name: str
     joined_at: float
+    role: str = UNKEYED
     live: bool = False  # has received the start of a keyframe
     queue: deque[tuple[memoryview, float]] = field(default_factory=deque)
     queued_bytes: int = 0
@@ -92,10 +131,18 @@ class Fanout:
     def __contains__(self, viewer: int) -> bool:
         return viewer in self._viewers
 
-    def add(self, viewer: int, name: str, now: float) -> None:
-        """A viewer connected: it gets the current GOP at once, or waits for a keyframe."""
-        v = _Viewer(name, now)
+    def add(
+        self, viewer: int, name: str, now: float, role: str = UNKEYED, preamble: bytes = b""
+    ) -> None:
+        """A viewer connected: it gets the current GOP at once, or waits for a keyframe.
+
+        ``preamble`` (the hello's answer) goes out before any stream byte.
+        """
+        v = _Viewer(name, now, role)
         self._viewers[viewer] = v
+        if preamble:
+            v.queue.append((memoryview(preamble), now))
+            v.queued_bytes += len(preamble)
         # Only a GOP that fits comfortably in the viewer's queue is replayed.
         if self._gop and self._gop_bytes <= self.max_queue_bytes // 2:
             v.live = True
@@ -107,6 +154,19 @@ class Fanout:
     def remove(self, viewer: int) -> _Viewer | None:
         """Forget a viewer (closed or dropped); returns its state."""
         return self._viewers.pop(viewer, None)
+
+    def victim(self) -> int | None:
+        """Whom to drop so the commander gets a place: the longest-connected ordinary
+        viewer; with only commanders, the oldest of them (most likely a stale
+        connection of a commander that has since reconnected); None when empty."""
+        commander = Role.COMMANDER.value
+        for pool in (
+            [(v.joined_at, vid) for vid, v in self._viewers.items() if v.role != commander],
+            [(v.joined_at, vid) for vid, v in self._viewers.items()],
+        ):
+            if pool:
+                return min(pool)[1]
+        return None
 
     def publish(self, chunk: bytes, key: bool, now: float) -> list[Drop]:
         """Queue one frame's TS chunk for every live viewer.
@@ -172,6 +232,7 @@ class ServerStats:
 
     address: tuple[str, int]
     viewers: int
+    pending: int
     accepted: int
     refused: int
     dropped_slow: int
@@ -180,6 +241,20 @@ class ServerStats:
     bytes_sent: int
     inbox_dropped: int
     io_errors: int
+    hello_failed: int
+    hello_timeouts: int
+    pending_evicted: int
+    evicted_for_commander: int
+
+
+@dataclass
+class _Pending:
+    """A connection still in the video hello."""
+
+    sock: socket.socket
+    name: str
+    hello: ServerHandshake
+    deadline: float
 
 
 class TsServer:
@@ -192,10 +267,13 @@ class TsServer:
     host, port : str, int
         Where to listen (port 0: any free port; see :attr:`address`).
     on_join : callable, optional
-        Called (on the I/O thread) when a viewer connects; the pipeline asks
-        the encoder for a keyframe here.
+        Called (on the I/O thread) when a viewer connects (with a key: once it
+        has authenticated); the pipeline asks the encoder for a keyframe here.
     clock : callable
         Monotonic clock, s.
+    key : bytes, optional
+        The pre-shared key of the command link: every viewer must pass the
+        video hello with it first (PROTOCOL.md §10).  None: no hello.
     """
 
     def __init__(
@@ -205,10 +283,12 @@ class TsServer:
         port: int,
         on_join: Callable[[], None] | None = None,
         clock: Callable[[], float] = time.monotonic,
+        key: bytes | None = None,
     ) -> None:
         self.config = config
         self._on_join = on_join
         self._clock = clock
+        self._key = key
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         self._listener = socket.socket(family, socket.SOCK_STREAM)
         # A restarted executor must get its port back at once, not after TIME_WAIT.
@@ -227,13 +307,14 @@ class TsServer:
                 raise OSError(
                     exc.errno, f"video server cannot listen on {host}:{port}: {exc.strerror}"
                 ) from None
-        self._listener.listen(16)
+        self._listener.listen(64)
         self._listener.setblocking(False)
         self.address: tuple[str, int] = self._listener.getsockname()[:2]
         self._fanout = Fanout(
             config.viewer_queue_bytes, config.viewer_max_lag_s, gop_cache=config.gop_cache
         )
         self._socks: dict[int, socket.socket] = {}
+        self._pending: dict[int, _Pending] = {}  # oldest first
         self._inbox: deque[tuple[bytes, bool]] = deque()
         self._lock = threading.Lock()
         self._wake_r, self._wake_w = socket.socketpair()
@@ -252,12 +333,16 @@ class TsServer:
                 "bytes_sent",
                 "inbox_dropped",
                 "io_errors",
+                "hello_failed",
+                "hello_timeouts",
+                "pending_evicted",
+                "evicted_for_commander",
             ),
             0,
         )
         self._n_viewers = 0
-        self._refusals_unlogged = 0
-        self._next_refusal_log = float("-inf")
+        self._refusal_log = _LogLimiter(REFUSAL_LOG_EVERY_S)
+        self._hello_log = _LogLimiter(REFUSAL_LOG_EVERY_S)
         self._thread: threading.Thread | None = None
 
     # -- encoder side (any thread) -------------------------------------------------
@@ -295,7 +380,11 @@ class TsServer:
         self._sel.register(self._wake_r, selectors.EVENT_READ, "wake")
         self._thread = threading.Thread(target=self._run, name="video-server", daemon=True)
         self._thread.start()
-        log.info("video: serving MPEG-TS on tcp://%s:%d", *self.address)
+        log.info(
+            "video: serving MPEG-TS on tcp://%s:%d (%s)",
+            *self.address,
+            "viewers authenticate with the key" if self._key else "no key: no hello",
+        )
 
     def close(self) -> None:
         """Stop serving and close every socket."""
@@ -309,13 +398,20 @@ class TsServer:
             self._thread = None
         for fd in list(self._socks):
             self._close_viewer(fd, None)
+        for fd in list(self._pending):
+            self._close_pending(fd)
         self._sel.close()
         for s in (self._listener, self._wake_r, self._wake_w):
             s.close()
 
     def stats(self) -> ServerStats:
         """A snapshot of the counters."""
-        return ServerStats(address=self.address, viewers=self._n_viewers, **self._counts)
+        return ServerStats(
+            address=self.address,
+            viewers=self._n_viewers,
+            pending=len(self._pending),
+            **self._counts,
+        )
 
     # -- I/O thread ----------------------------------------------------------------
 
@@ -338,6 +434,8 @@ class TsServer:
                 self._accept()
             elif tag == "wake":
                 self._drain_wake()
+            elif tag == "pending":
+                self._read_pending(key.fd)
             else:
                 fd = key.fd
                 if events & selectors.EVENT_READ:
@@ -345,8 +443,10 @@ class TsServer:
                 if fd in self._socks and events & selectors.EVENT_WRITE:
                     self._flush(fd)
         self._deliver()
-        for drop in self._fanout.check(self._clock()):
+        now = self._clock()
+        for drop in self._fanout.check(now):
             self._drop(drop)
+        self._expire_pending(now)
 
     def _drain_wake(self) -> None:
         try:
@@ -365,44 +465,141 @@ class TsServer:
                 log.warning("video: accept failed: %s", exc)
                 return
             name = f"{addr[0]}:{addr[1]}"
+            sock.setblocking(False)
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            if self._key is not None:
+                self._start_hello(sock, name)
+                continue
             if len(self._fanout) >= self.config.max_viewers:
                 self._counts["refused"] += 1
                 sock.close()
                 self._log_refusal(name)
                 continue
-            sock.setblocking(False)
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.config.viewer_sndbuf_bytes)
-            fd = sock.fileno()
-            self._socks[fd] = sock
-            self._fanout.add(fd, name, self._clock())
-            self._n_viewers = len(self._fanout)
-            self._sel.register(sock, selectors.EVENT_READ, "viewer")
-            self._counts["accepted"] += 1
+            self._start_viewer(sock, name, UNKEYED, b"")
+
+    def _start_viewer(self, sock: socket.socket, name: str, role: str, preamble: bytes) -> None:
+        """Serve the stream on ``sock`` from now on (``preamble`` first)."""
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.config.viewer_sndbuf_bytes)
+        fd = sock.fileno()
+        self._socks[fd] = sock
+        self._fanout.add(fd, name, self._clock(), role, preamble)
+        self._n_viewers = len(self._fanout)
+        self._sel.register(sock, selectors.EVENT_READ, "viewer")
+        self._counts["accepted"] += 1
+        if self._key is None:
             log.info("video: viewer %s connected (%d now)", name, self._n_viewers)
-            self._flush(fd)  # the cached GOP, if any
-            if self._on_join is not None:
-                self._on_join()
+        else:
+            log.info("video: %s %s authenticated (%d viewers now)", role, name, self._n_viewers)
+        self._flush(fd)  # the answer and the cached GOP, if any
+        if self._on_join is not None:
+            self._on_join()
 
     def _log_refusal(self, name: str) -> None:
         """Warn about a refused viewer, at most once per ``REFUSAL_LOG_EVERY_S``."""
-        now = self._clock()
-        if now < self._next_refusal_log:
-            self._refusals_unlogged += 1
+        more = self._refusal_log.ready(self._clock())
+        if more is not None:
+            log.warning(
+                "video: refusing viewer %s: %d viewers already (max_viewers)%s",
+                name,
+                len(self._fanout),
+                more.replace(" more ", " more refused "),
+            )
+
+    # -- the video hello (with a key) ------------------------------------------------
+
+    def _start_hello(self, sock: socket.socket, name: str) -> None:
+        """Send the challenge; the connection is pending until it answers."""
+        assert self._key is not None
+        while len(self._pending) >= self.config.max_pending:
+            # The oldest has had the longest to answer; a flood of silent connections
+            # must not keep every newcomer (the commander among them) out.
+            self._counts["pending_evicted"] += 1
+            self._close_pending(next(iter(self._pending)))
+        hello = ServerHandshake(self._key, os.urandom(NONCE_BYTES))
+        try:
+            sent = sock.send(hello.hello)
+        except OSError:
+            sent = -1
+        if sent != len(hello.hello):  # 50 bytes into an empty send buffer: the peer is gone
+            self._counts["hello_failed"] += 1
+            sock.close()
             return
-        more = (
-            f" ({self._refusals_unlogged} more refused since the last warning)"
-            if self._refusals_unlogged
-            else ""
+        fd = sock.fileno()
+        self._pending[fd] = _Pending(sock, name, hello, self._clock() + self.config.hello_timeout_s)
+        self._sel.register(sock, selectors.EVENT_READ, "pending")
+
+    def _read_pending(self, fd: int) -> None:
+        p = self._pending.get(fd)
+        if p is None:
+            return
+        try:
+            data = p.sock.recv(HELLO_READ)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError as exc:
+            data, why = b"", f"read error: {exc.strerror}"
+        else:
+            why = "closed during the hello"
+        try:
+            if not data:
+                raise VideoAuthError("CLOSED", why)
+            admitted = p.hello.receive(data)
+        except VideoAuthError as exc:
+            self._counts["hello_failed"] += 1
+            self._close_pending(fd)
+            more = self._hello_log.ready(self._clock())
+            if more is not None:
+                log.warning("video: dropped %s in the hello: %s%s", p.name, exc, more)
+            return
+        if admitted is not None:
+            self._admit(fd, p, admitted)
+
+    def _admit(self, fd: int, p: _Pending, admitted: Admitted) -> None:
+        """The connection proved the key: give it a place (or say FULL)."""
+        del self._pending[fd]
+        self._sel.unregister(p.sock)
+        if len(self._fanout) >= self.config.max_viewers:
+            victim = self._fanout.victim() if admitted.role is Role.COMMANDER else None
+            if victim is None:
+                self._counts["refused"] += 1
+                try:
+                    p.sock.send(p.hello.answer(admitted, Status.FULL))
+                except OSError:
+                    pass
+                p.sock.close()
+                self._log_refusal(p.name)
+                return
+            self._counts["evicted_for_commander"] += 1
+            self._close_viewer(victim, "dropped to make room for the commander")
+        self._counts["garbage_bytes"] += len(admitted.rest)
+        self._start_viewer(
+            p.sock, p.name, admitted.role.value, p.hello.answer(admitted, Status.OK)
         )
-        log.warning(
-            "video: refusing viewer %s: %d viewers already (max_viewers)%s",
-            name,
-            len(self._fanout),
-            more,
-        )
-        self._refusals_unlogged = 0
-        self._next_refusal_log = now + REFUSAL_LOG_EVERY_S
+
+    def _expire_pending(self, now: float) -> None:
+        for fd, p in list(self._pending.items()):
+            if now < p.deadline:
+                break  # oldest first: the rest are younger
+            self._counts["hello_timeouts"] += 1
+            self._close_pending(fd)
+            more = self._hello_log.ready(now)
+            if more is not None:
+                log.warning(
+                    "video: dropped %s: no answer to the hello within %g s%s",
+                    p.name,
+                    self.config.hello_timeout_s,
+                    more,
+                )
+
+    def _close_pending(self, fd: int) -> None:
+        p = self._pending.pop(fd, None)
+        if p is None:
+            return
+        try:
+            self._sel.unregister(p.sock)
+        except (KeyError, ValueError):
+            pass
+        p.sock.close()
 
     def _read(self, fd: int) -> None:
         sock = self._socks[fd]

@@ -66,8 +66,9 @@ def _child(
     wants: Any,
     encoder_factory: Callable[[VideoConfig], HevcTsEncoder],
     log_level: int,
+    key: bytes | None = None,
 ) -> None:
-    """Child process entry point (spawn)."""
+    """Child process entry point (spawn); ``key`` comes over the spawn pipe, never argv."""
     # Ctrl-C reaches the whole process group; the parent shuts the child down
     # in order (closing the pipes), so the child itself ignores SIGINT.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -81,7 +82,9 @@ def _child(
     torn = 0
     try:
         if bind is not None:
-            server = TsServer(config, bind[0], bind[1], on_join=encoder.request_keyframe)
+            server = TsServer(
+                config, bind[0], bind[1], on_join=encoder.request_keyframe, key=key
+            )
             encoder.add_sink(server)
         if config.rtsp_url is not None:
             rtsp = RtspPusher(config, on_need_key=encoder.request_keyframe)
@@ -214,6 +217,8 @@ class EncoderProcess:
     encoder_factory : callable
         Builds the encoder in the child; must be picklable (a top-level class,
         or a ``functools.partial`` of one).
+    key : bytes, optional
+        The pre-shared key viewers must authenticate with (PROTOCOL.md §10).
     """
 
     def __init__(
@@ -221,8 +226,10 @@ class EncoderProcess:
         config: VideoConfig,
         bind: tuple[str, int] | None,
         encoder_factory: Callable[[VideoConfig], HevcTsEncoder] = HevcTsEncoder,
+        key: bytes | None = None,
     ) -> None:
         self.config = config
+        self._key = key
         self._bind = bind
         self._factory = encoder_factory
         self._size = _HEADER + config.width * config.height * 3
@@ -257,6 +264,7 @@ class EncoderProcess:
                 wants,
                 self._factory,
                 logging.getLogger().getEffectiveLevel(),
+                self._key,
             ),
             name="video-encoder",
             daemon=True,
