@@ -1077,7 +1077,10 @@ async def run_commander(
                     on_status(status)
             if state.phase is not Phase.STARTING:
                 video_status = source.status() if source is not None else None
-                scene = Scene(state.fsm, trial_view(state, now, lc), status or video_status)
+                failing = rec.failure if rec is not None else None  # the session goes on
+                shown = "\n".join(line for line in (
+                    status or video_status, failing and f"recording failed: {failing}") if line)
+                scene = Scene(state.fsm, trial_view(state, now, lc), shown or None)
                 if scene != last_scene:
                     gui.set_scene(scene)
                     last_scene = scene

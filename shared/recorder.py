@@ -5,8 +5,18 @@ onsets, decisions), commands and replies, and robot state to one ``.xdf``
 file, the ecosystem's open format (pyxdf, EEGLAB, MNE, LabRecorder read it).
 Samples are buffered and written at least every ``flush_s`` seconds, each
 batch as one ``write`` of whole chunks followed by ``fsync``, so a killed
-process loses at most the last ``flush_s`` of data and never leaves a chunk
-half written; pyxdf reads such a file (stream footers are simply missing).
+process loses at most the last ``flush_s`` of data; pyxdf reads such a file
+(stream footers are simply missing).
+
+A write that fails (a full disk, a file size limit, a filesystem remounted
+read-only, an I/O error) may have put part of its batch on disk: the file is
+cut back to the end of the last complete batch before anything else is
+written, so it stays readable up to there and a later write never follows a
+half chunk (pyxdf would read garbage from it on).  The batch stays in memory,
+bounded by ``max_pending_bytes`` (the oldest samples of the largest stream go
+first, so markers outlive EEG), and is written when the disk takes it again.
+The failure is logged once and readable as :attr:`SessionRecorder.failure`,
+for a status line.
 
 The chunk encoders (:func:`chunk`, :func:`samples_chunk`, ...) are pure
 functions of their arguments; :class:`SessionRecorder` adds the file, a lock
@@ -15,6 +25,7 @@ functions of their arguments; :class:`SessionRecorder` adds the file, a lock
 
 from __future__ import annotations
 
+import logging
 import os
 import socket
 import struct
@@ -35,6 +46,15 @@ BOUNDARY_UUID = bytes(
 )
 Format = Literal["float32", "double64", "int32", "string"]
 _DTYPES = {"float32": "<f4", "double64": "<f8", "int32": "<i4"}
+
+log = logging.getLogger(__name__)
+
+#: Default bound on samples held in memory while the disk refuses writes (about an
+#: hour of 9-channel EEG at 250 Hz).
+MAX_PENDING_BYTES = 64 * 2**20
+#: While writes fail, the flush timer retries this often at most, s (a retry
+#: encodes everything pending again).
+RETRY_S = 2.0
 
 
 def varlen(n: int) -> bytes:
@@ -127,6 +147,9 @@ class _Stream:
     info: StreamInfo
     pending_t: list[np.ndarray] = field(default_factory=list)
     pending_v: list[object] = field(default_factory=list)
+    pending_bytes: list[int] = field(default_factory=list)  # estimated, per pending block
+    pending_total: int = 0
+    # of what is on disk, for the footer
     first: Optional[float] = None
     last: Optional[float] = None
     count: int = 0
@@ -145,6 +168,14 @@ class SessionRecorder:
         Longest time pushed data waits in memory, s.
     clock : callable
         The session clock (seconds); timestamps pushed must use the same one.
+    max_pending_bytes : int
+        Most bytes of samples kept in memory while writes fail; beyond it the
+        oldest samples of the largest stream are dropped (and counted).
+
+    Raises
+    ------
+    OSError
+        When the file cannot be created or its header not written.
     """
 
     def __init__(
@@ -153,29 +184,62 @@ class SessionRecorder:
         session_id: str = "",
         flush_s: float = 1.0,
         clock: Callable[[], float] = time.monotonic,
+        max_pending_bytes: int = MAX_PENDING_BYTES,
     ) -> None:
         if flush_s <= 0:
             raise ValueError(f"flush_s must be > 0, got {flush_s}")
+        if max_pending_bytes <= 0:
+            raise ValueError(f"max_pending_bytes must be > 0, got {max_pending_bytes}")
         self.path = Path(path)
         self.session_id = session_id
         self.flush_s = flush_s
+        self.max_pending_bytes = max_pending_bytes
         self._clock = clock
         self._lock = threading.Lock()
         self._streams: list[_Stream] = []
+        self._headers: list[bytes] = []  # stream headers not on disk yet
+        self._pending_bytes = 0
         self._closed = False
+        self._end = 0  # the file is whole up to here: the end of the last complete write
+        self._dirty = False  # bytes of a failed write may lie beyond _end
+        self._error: Optional[str] = None  # why writes fail now
+        self._dropped = 0
+        self._drop_reason = ""
         self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
         stamp = time.strftime("%Y-%m-%dT%H:%M:%S%z")
         header = (
             f'<?xml version="1.0"?><info><version>1.0</version><datetime>{stamp}</datetime></info>'
         )
-        self._write(b"XDF:" + chunk(FILE_HEADER, header.encode()))
+        try:
+            self._commit(b"XDF:" + chunk(FILE_HEADER, header.encode()))
+        except OSError as exc:
+            os.close(self._fd)
+            self.path.unlink(missing_ok=True)
+            raise OSError(exc.errno, f"cannot write the recording {self.path}: "
+                          f"{exc.strerror or exc}") from exc
         self._last_flush = clock()
         self._timer_stop = threading.Event()
         self._timer = threading.Thread(target=self._flush_loop, name="xdf-flush", daemon=True)
         self._timer.start()
 
+    @property
+    def failure(self) -> Optional[str]:
+        """Why the recording is failing or incomplete, for a status line; None when all is well.
+
+        Set while writes fail (the reason, e.g. "No space left on device"); it
+        stays set once samples had to be dropped, since the file then lacks them.
+        """
+        error = self._error
+        if self._dropped:
+            lost = f"{self._dropped} samples dropped"
+            return f"{error} ({lost})" if error else f"{lost} ({self._drop_reason})"
+        return error
+
     def add_stream(self, info: StreamInfo) -> int:
-        """Declare a stream; returns its id for :meth:`push`. Its header is written at once."""
+        """Declare a stream; returns its id for :meth:`push`.
+
+        Its header is written at once (or, while the disk refuses, with the next batch).
+        """
         if info.labels and len(info.labels) != info.channel_count:
             raise ValueError(
                 f"{info.name}: {len(info.labels)} labels for {info.channel_count} channels"
@@ -185,7 +249,8 @@ class SessionRecorder:
             sid = len(self._streams) + 1
             self._streams.append(_Stream(info))
             xml = info.header_xml(self.session_id, self._clock()).encode("utf-8")
-            self._write(chunk(STREAM_HEADER, struct.pack("<I", sid) + xml))
+            self._headers.append(chunk(STREAM_HEADER, struct.pack("<I", sid) + xml))
+            self._flush_locked()
         return sid
 
     def push(
@@ -224,32 +289,51 @@ class SessionRecorder:
                 v = arr
             if len(ts) == 0:
                 return
+            if s.info.channel_format == "string":
+                size = sum(9 + sum(len(str(x)) + 5 for x in row) for row in rows)
+            else:
+                size = len(ts) * (9 + 8 * s.info.channel_count)
             s.pending_t.append(ts)
             s.pending_v.append(v)
-            s.first = float(ts[0]) if s.first is None else s.first
-            s.last = float(ts[-1])
-            s.count += len(ts)
+            s.pending_bytes.append(size)
+            s.pending_total += size
+            self._pending_bytes += size
+            if self._pending_bytes > self.max_pending_bytes:
+                self._drop_oldest()
 
     def marker(self, stream_id: int, text: str, timestamp: float) -> None:
         """Push one string sample (a marker, a command, a reply)."""
         self.push(stream_id, [[text]], [timestamp])
 
-    def flush(self) -> None:
-        """Write everything pending as whole chunks, in one write, then fsync."""
+    def flush(self) -> bool:
+        """Write everything pending as whole chunks, in one write, then fsync.
+
+        Returns True when nothing is left pending.  A failed write is not
+        raised: it is undone, logged (once until writes work again) and shown
+        by :attr:`failure`, and the data stays pending for the next flush.
+        """
         with self._lock:
             if self._closed:
-                return
-            self._flush_locked()
+                return True
+            return self._flush_locked()
 
     def close(self) -> None:
-        """Flush, write stream footers and close the file (idempotent)."""
+        """Flush, write stream footers and close the file (idempotent).
+
+        On a disk that still refuses writes the file ends at its last complete
+        chunk; what could not be written is logged as lost.
+        """
         self._timer_stop.set()
         if self._timer.is_alive() and threading.current_thread() is not self._timer:
             self._timer.join(5)
         with self._lock:
             if self._closed:
                 return
-            self._flush_locked()
+            if not self._flush_locked():
+                self._lose_pending()
+                os.close(self._fd)
+                self._closed = True
+                return
             footers = []
             for sid, s in enumerate(self._streams, 1):
                 xml = (
@@ -259,8 +343,12 @@ class SessionRecorder:
                     f"<sample_count>{s.count}</sample_count></info>"
                 )
                 footers.append(chunk(STREAM_FOOTER, struct.pack("<I", sid) + xml.encode()))
-            self._write(b"".join(footers))
-            os.fsync(self._fd)
+            try:
+                self._commit(b"".join(footers))
+            except OSError as exc:
+                # footers are optional in XDF: the file reads without them
+                self._failed(exc)
+                log.warning("recording %s: stream footers not written", self.path)
             os.close(self._fd)
             self._closed = True
 
@@ -271,8 +359,8 @@ class SessionRecorder:
         self.close()
 
     # internals -------------------------------------------------------------------
-    def _flush_locked(self) -> None:
-        parts = []
+    def _flush_locked(self) -> bool:
+        parts = list(self._headers)
         for sid, s in enumerate(self._streams, 1):
             if not s.pending_t:
                 continue
@@ -283,31 +371,112 @@ class SessionRecorder:
             else:
                 vals = np.concatenate(s.pending_v)  # type: ignore[arg-type]
                 parts.append(samples_chunk(sid, s.info.channel_format, ts, vals))
+        ok = True
         if parts:
-            parts.append(chunk(BOUNDARY, BOUNDARY_UUID))
-            self._write(b"".join(parts))  # raises on a full disk: pending data stays queued
-            os.fsync(self._fd)
-            for s in self._streams:
-                s.pending_t.clear()
-                s.pending_v.clear()
+            if len(parts) > len(self._headers):
+                parts.append(chunk(BOUNDARY, BOUNDARY_UUID))
+            try:
+                self._commit(b"".join(parts))
+            except OSError as exc:
+                self._failed(exc)
+                ok = False
+            else:
+                self._written()
         self._last_flush = self._clock()
+        return ok
+
+    def _written(self) -> None:
+        """(lock held) Everything pending is on disk now."""
+        self._headers.clear()
+        for s in self._streams:
+            if s.pending_t:
+                s.first = float(s.pending_t[0][0]) if s.first is None else s.first
+                s.last = float(s.pending_t[-1][-1])
+                s.count += sum(len(t) for t in s.pending_t)
+            s.pending_t.clear()
+            s.pending_v.clear()
+            s.pending_bytes.clear()
+            s.pending_total = 0
+        self._pending_bytes = 0
+        if self._error is not None:
+            log.warning("recording %s: writing again (%s before)", self.path, self._error)
+            self._error = None
+
+    def _failed(self, exc: OSError) -> None:
+        """(lock held) A write failed and was undone: say so once per outage."""
+        reason = exc.strerror or str(exc)
+        if self._error is None:
+            log.error("recording %s: write failed (%s); the file ends at its last complete "
+                      "chunk, new data waits in memory (up to %d MiB) and is retried",
+                      self.path, reason, self.max_pending_bytes // 2**20)
+        self._error = reason
+
+    def _drop_oldest(self) -> None:
+        """(lock held) Drop the oldest pending blocks of the largest streams until under bound."""
+        dropped = 0
+        while self._pending_bytes > self.max_pending_bytes:
+            s = max(self._streams, key=lambda st: st.pending_total)
+            if sum(len(st.pending_t) for st in self._streams) <= 1:
+                break  # one block above the bound on its own: it goes with the next write
+            dropped += len(s.pending_t.pop(0))
+            s.pending_v.pop(0)
+            size = s.pending_bytes.pop(0)
+            s.pending_total -= size
+            self._pending_bytes -= size
+        if dropped:
+            if not self._dropped:
+                log.error("recording %s: over %d MiB waiting for the disk; dropping the "
+                          "oldest samples", self.path, self.max_pending_bytes // 2**20)
+            self._dropped += dropped
+            self._drop_reason = self._error or "the disk did not keep up"
+
+    def _lose_pending(self) -> None:
+        """(lock held) At close on a refusing disk: count what stays unwritten."""
+        lost = sum(len(t) for s in self._streams for t in s.pending_t)
+        log.error("recording %s: %d samples lost (%s); the file ends at its last complete chunk",
+                  self.path, lost, self._error)
 
     def _flush_loop(self) -> None:
         while not self._timer_stop.wait(self.flush_s / 2):
-            try:
-                with self._lock:
-                    if self._closed:
-                        return
-                    if self._clock() - self._last_flush >= self.flush_s / 2:
-                        self._flush_locked()
-            except OSError:  # disk full, say: keep the data in memory and try again
-                continue
+            with self._lock:
+                if self._closed:
+                    return
+                wait = self.flush_s / 2 if self._error is None else max(self.flush_s, RETRY_S)
+                if self._clock() - self._last_flush >= wait:
+                    self._flush_locked()
 
-    def _write(self, data: bytes) -> None:
-        view = memoryview(data)
-        while view:
-            n = os.write(self._fd, view)
-            view = view[n:]
+    def _commit(self, data: bytes) -> None:
+        """Append ``data`` at the end of the last complete write and fsync, or undo it.
+
+        Raises
+        ------
+        OSError
+            When the write (or fsync) failed.  The file is cut back to the last
+            complete write; when even that fails, it is cut back before the next
+            try, so nothing is ever written after part of a chunk.
+        """
+        try:
+            if self._dirty:
+                os.ftruncate(self._fd, self._end)
+                self._dirty = False
+            view = memoryview(data)
+            at = self._end
+            self._dirty = True
+            while view:
+                # at an explicit offset: a short write moved no file position to undo
+                n = os.pwrite(self._fd, view, at)
+                at += n
+                view = view[n:]
+            os.fsync(self._fd)
+        except OSError:
+            try:
+                os.ftruncate(self._fd, self._end)
+                self._dirty = False
+            except OSError:
+                pass
+            raise
+        self._end = at
+        self._dirty = False
 
     def _check_open(self) -> None:
         if self._closed:

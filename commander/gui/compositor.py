@@ -365,7 +365,7 @@ class Compositor:
                      outline=False)
         # Notices (refusals, failures) and link status, lower left.
         mode_status = select.status(state) if isinstance(state, select.SelectState) else None
-        lines = [s for s in (status, mode_status, state.notice) if s]
+        lines = [ln for s in (status, mode_status, state.notice) if s for ln in s.splitlines()]
         for k, s in enumerate(lines):
             put_text(img, s, None, 0.028 * lay.height, ink(RED), ink,
                      left=(int(0.02 * lay.width), int(lay.height * (0.96 - 0.045 * k))))
