@@ -6,7 +6,14 @@ and, in this process, the commander with a virtual subject whose gaze a
 :class:`~commander.operator.SimulatedOperator` directs.  The run records the
 GUI (lossless video and frame log) and the session (XDF: EEG, markers,
 commands and replies, robot state) and ends when the operator has put the
-object in its box (or given up, or the time limit passed).
+object in its box (or given up, or the time limit passed, or the executor
+died: then at once, with its exit status as the reason).
+
+The executor and the processes it starts never outlive the demo: on Linux
+the kernel kills the executor when the demo dies, however it dies (even
+SIGKILL), and its encoder process ends when its pipe from the executor
+closes; all of them run in a process group of their own, which the demo
+clears when it stops the executor.
 
 ``mode="select"`` runs the object-selection mode instead
 (:mod:`commander.select`, a :class:`~commander.operator.SelectOperator`): it
@@ -22,6 +29,7 @@ needs no calibration.
 from __future__ import annotations
 
 import asyncio
+import ctypes
 import logging
 import os
 import secrets
@@ -32,7 +40,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from commander.loop import MODES, LoopConfig, SessionResult, run_commander
 from commander.operator import SelectOperator, SimulatedOperator, task_from_scenario
@@ -41,6 +49,37 @@ log = logging.getLogger(__name__)
 
 #: Decoders that need no calibration file.
 UNCALIBRATED = ("cca", "fbcca")
+#: How often the demo checks that its executor still runs, s.
+WATCH_S = 0.2
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+
+def exit_description(code: int) -> str:
+    """A child's exit status for people: ``signal 9`` or ``exit code 3`` (Popen's returncode)."""
+    return f"signal {-code}" if code < 0 else f"exit code {code}"
+
+
+def _die_with_parent() -> Callable[[], None] | None:
+    """A ``preexec_fn`` that has the kernel SIGKILL the child when this process dies (Linux).
+
+    PR_SET_PDEATHSIG fires when the *thread* that forked the child ends, so the
+    child must be started from a thread that outlives it (run_demo waits for it).
+    Returns None where prctl is not available.
+    """
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        prctl = ctypes.CDLL(None, use_errno=True).prctl  # resolved here, not after the fork
+    except (OSError, AttributeError):
+        return None
+    parent = os.getpid()
+
+    def preexec() -> None:
+        prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+        if os.getppid() != parent:  # the parent died before prctl took effect
+            os.kill(os.getpid(), signal.SIGKILL)
+
+    return preexec
 
 
 def free_port_pair(host: str = "127.0.0.1", tries: int = 50) -> int:
@@ -62,6 +101,10 @@ def free_port_pair(host: str = "127.0.0.1", tries: int = 50) -> int:
 
 class ExecutorProcess:
     """``telegrasp executor`` in a child process, its log in a file.
+
+    It is killed by the kernel if this process dies, and runs in a process
+    group of its own (a Ctrl-C in the terminal reaches the demo only, which
+    stops it in order; :meth:`stop` clears the group).
 
     Parameters
     ----------
@@ -87,7 +130,8 @@ class ExecutorProcess:
         child_env = {**os.environ, **(env or {}), "TELEGRASP_KEY": key.decode()}
         self._log = open(log_path, "wb")  # noqa: SIM115 - closed in stop()
         self.proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT,
-                                     env=child_env)
+                                     env=child_env, process_group=0,
+                                     preexec_fn=_die_with_parent())
 
     def wait_ready(self, timeout_s: float = 90.0) -> float:
         """Block until the executor logs that it listens; returns the seconds it took.
@@ -109,8 +153,13 @@ class ExecutorProcess:
         raise RuntimeError(f"executor not ready after {timeout_s} s:\n"
                            + self.log_path.read_text(errors="replace")[-2000:])
 
-    def stop(self, timeout_s: float = 20.0) -> int | None:
-        """Ask it to stop (SIGINT, as Ctrl-C), kill it if it does not; returns its exit code."""
+    def stop(self, timeout_s: float = 20.0, group_grace_s: float = 2.0) -> int | None:
+        """Ask it to stop (SIGINT, as Ctrl-C), kill it if it does not; returns its exit code.
+
+        Whatever of its process group is still there ``group_grace_s`` later (the
+        encoder process of an executor that was killed, say) is killed, so no
+        port stays taken.
+        """
         try:
             if self.proc.poll() is None:
                 self.proc.send_signal(signal.SIGINT)
@@ -120,9 +169,32 @@ class ExecutorProcess:
                     log.warning("executor did not stop in %s s: killing it", timeout_s)
                     self.proc.kill()
                     self.proc.wait()
+            self._clear_group(group_grace_s)
             return self.proc.returncode
         finally:
             self._log.close()
+
+    def _clear_group(self, grace_s: float) -> None:
+        # The grace lets the executor's children end on their own first (the
+        # resource tracker then still frees the shared memory of a killed executor).
+        deadline = time.monotonic() + grace_s
+        try:
+            while True:
+                os.killpg(self.proc.pid, 0)  # raises once the group is empty
+                if time.monotonic() > deadline:
+                    log.warning("executor's processes left after it stopped: killing them")
+                    os.killpg(self.proc.pid, signal.SIGKILL)
+                    return
+                time.sleep(0.05)
+        except (ProcessLookupError, PermissionError):
+            pass
+
+    async def watch(self, stop: asyncio.Event) -> str:
+        """Wait until the executor exits, then set ``stop``; returns why ("executor exited ...")."""
+        while self.proc.poll() is None:
+            await asyncio.sleep(WATCH_S)
+        stop.set()
+        return f"executor exited ({exit_description(self.proc.returncode)})"
 
 
 @dataclass
@@ -234,26 +306,47 @@ def run_demo(opts: DemoOptions, progress: Any = None) -> dict[str, Any]:
             say("selection mode: the executor must report object candidates (obj=); "
                 "one without the autonomous mode reports none and nothing is sent")
         loop_cfg = LoopConfig(gaze_s=opts.gaze_s)
-        result = asyncio.run(run_commander(cfg, key, loop_config=loop_cfg, operator=operator,
-                                           record_dir=opts.out, max_s=opts.max_s,
-                                           mode=opts.mode))
+
+        async def watch(stop: asyncio.Event) -> str:
+            why = await ex.watch(stop)
+            say(f"{why}: ending the session")
+            return why
+
+        async def session() -> tuple[SessionResult, str | None]:
+            # a dead executor ends the session now, not after max_s of "executor lost"
+            stop = asyncio.Event()
+            watcher = asyncio.ensure_future(watch(stop))
+            try:
+                res = await run_commander(cfg, key, loop_config=loop_cfg, operator=operator,
+                                          record_dir=opts.out, stop=stop, max_s=opts.max_s,
+                                          mode=opts.mode)
+            finally:
+                if not watcher.done():
+                    watcher.cancel()
+            died = watcher.result() if watcher.done() and not watcher.cancelled() else None
+            return res, died
+
+        result, died = asyncio.run(session())
+        if died is not None:
+            result.error = died
     finally:
         code = ex.stop()
-    return summary(result, operator, opts, t_cal, t_ready, code, opts.out / "executor.log")
+    return summary(result, operator, opts, t_cal, t_ready, code, opts.out / "executor.log",
+                   failure=died)
 
 
 def summary(result: SessionResult, operator: SimulatedOperator | SelectOperator,
             opts: DemoOptions,
             t_cal: float, t_ready: float, executor_code: int | None,
-            executor_log: Path) -> dict[str, Any]:
-    """The demo's summary as a JSON-ready dict."""
+            executor_log: Path, failure: str | None = None) -> dict[str, Any]:
+    """The demo's summary as a JSON-ready dict; ``failure`` (the executor died) overrides."""
     trials = result.trials
     first = min((t.onset for t in trials), default=result.started)
     done_at = max((c.t_done or c.t for c in result.commands), default=result.ended)
     decided = [t for t in trials if t.outcome == "block"]
     return {
-        "success": bool(operator.success),
-        "outcome": operator.outcome or (result.error or "not finished"),
+        "success": bool(operator.success) and failure is None,
+        "outcome": failure or operator.outcome or (result.error or "not finished"),
         "mode": opts.mode,
         "object": operator.task.object_name,
         "box": operator.task.box_name,
