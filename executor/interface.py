@@ -210,13 +210,29 @@ class Ticket:
         ``start`` returns ``None`` (started) or a refusal code; an exception is
         logged and refuses the ticket ``ROBOT_ERROR``.
         """
-        if not self.claim():
-            return
+        if self.claim():
+            self.decide(start)
+
+    def decide(self, start: StartFn) -> None:
+        """:meth:`run` for a ticket the caller has claimed already.
+
+        A robot that keeps its own list of waiting tickets claims one in the
+        same locked step that takes it off the list, so that a stop or a hold
+        never finds a ticket that is neither waiting nor claimed.
+        """
+        if self._state is not TicketState.STARTING:
+            raise RuntimeError(f"decide() of a {self._state.value} ticket")
         try:
             refusal = start(self.command, self.finish)
         except Exception:
             log.exception("robot failed to start %s", self.command)
             refusal = "ROBOT_ERROR"
+        except BaseException:
+            # A thread dying (SystemExit, KeyboardInterrupt, ...) still gives a
+            # verdict: a claimed ticket left without one is waited for forever.
+            log.exception("robot failed to start %s", self.command)
+            self.refuse("ROBOT_ERROR")
+            raise
         if refusal is None:
             self.accept()
         else:
@@ -273,8 +289,9 @@ class Robot(abc.ABC):
         For scripts, benchmarks and tests; the command server never calls it,
         since it blocks the calling thread.  A verdict not given within
         ``timeout_s`` cancels the ticket and returns ``STALLED``: the command
-        then never runs.  (If the robot had already taken it up, its verdict
-        is on its way and is waited for instead.)
+        then never runs.  If the robot had already taken it up, its verdict is
+        on its way and is waited for another ``timeout_s``; when even that
+        passes, the robot is held and :class:`TimeoutError` is raised.
         """
         given = threading.Event()
         verdicts: list[str | None] = []
@@ -286,7 +303,12 @@ class Robot(abc.ABC):
         ticket = self.submit(command, on_verdict, on_done)
         if not given.wait(timeout_s):
             ticket.cancel("STALLED")
-            given.wait()
+            if not given.wait(timeout_s):
+                log.error("the robot took up %s but gave no verdict within %.1f s: holding it",
+                          command, 2 * timeout_s)
+                self.hold()
+                raise TimeoutError(f"the robot gave no verdict on {command} "
+                                   f"within {2 * timeout_s:.1f} s; it is held")
         return verdicts[0]
 
 

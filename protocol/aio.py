@@ -33,6 +33,11 @@ Addr = Any  # (host, port) for IPv4, (host, port, flow, scope) for IPv6
 #: commander's 1 s command deadline, so that the commander hears the refusal
 #: rather than giving up on its own.
 VERDICT_TIMEOUT_S = 0.5
+#: When that cancel comes too late (the robot had just taken the command up and
+#: is starting it), how much longer the server waits for the verdict before it
+#: holds the robot, s: with the verdict timeout, the commander's 1 s command
+#: deadline, after which nobody waits for the answer of a motion.
+HOLD_AFTER_S = 0.5
 #: Refusal and drop log lines per reason and second; the others are counted
 #: and summarised in one line (the protocol counters count every datagram).
 LOG_BURST = 5
@@ -48,6 +53,7 @@ class _Pending:
     addr: Addr
     ticket: Ticket | None = None
     timer: asyncio.TimerHandle | None = None
+    held: bool = False  # the robot was held for want of this verdict
 
 
 class CommandServer(asyncio.DatagramProtocol):
@@ -61,7 +67,10 @@ class CommandServer(asyncio.DatagramProtocol):
     ticket, which the robot then never runs; a newer command of the same
     session, a watchdog hold and the server's own close cancel a pending
     command the same way (``STALE``, ``WATCHDOG``, ``CLOSED``).  A refusal is
-    final.
+    final.  A robot that has taken the command up already cannot be cancelled;
+    when its verdict is still missing ``hold_after_s`` later, the server holds
+    the robot, and again when that verdict turns out an ``ACK``, so that
+    nothing moves for long without an answered verdict.
     """
 
     def __init__(
@@ -71,11 +80,13 @@ class CommandServer(asyncio.DatagramProtocol):
         loop: asyncio.AbstractEventLoop,
         verdict_timeout_s: float = VERDICT_TIMEOUT_S,
         clock: Callable[[], float] = time.monotonic,
+        hold_after_s: float = HOLD_AFTER_S,
     ):
         self.core = core
         self.robot = robot
         self.loop = loop
         self.verdict_timeout_s = verdict_timeout_s
+        self.hold_after_s = hold_after_s
         self.clock = clock
         self.transport: asyncio.DatagramTransport | None = None
         self._watchdog: asyncio.Task[None] | None = None
@@ -155,7 +166,13 @@ class CommandServer(asyncio.DatagramProtocol):
         if pending.timer is not None:
             pending.timer.cancel()
         sid, seq, command = pending.sid, pending.seq, pending.command
-        if refusal is None:
+        if refusal is None and pending.held:
+            # Started after the hold that its missing verdict caused: the
+            # commander has given up on it by now, so nobody watches it move.
+            log.error("the robot started %s after it was held for want of a verdict: "
+                      "holding it again", command)
+            self._hold()
+        elif refusal is None:
             log.info("executing %s (session %s seq %s)", command, sid, seq)
         else:
             self._log(logging.INFO, f"robot refused {refusal}",
@@ -170,7 +187,20 @@ class CommandServer(asyncio.DatagramProtocol):
             self._log(logging.ERROR, "stalled",
                       "the robot gave no verdict on %s within %.1f s: refused STALLED, "
                       "it will not run", pending.command, self.verdict_timeout_s)
-        # else the robot took it up just now: its own verdict is on its way
+            return
+        # The robot took it up just now and is starting it: its own verdict is
+        # on its way, but a robot stuck in that start must not stay unanswered.
+        pending.timer = self.loop.call_later(self.hold_after_s, self._unanswered, token)
+
+    def _unanswered(self, token: int) -> None:
+        pending = self._pending.get(token)
+        if pending is None or pending.ticket is None or pending.ticket.decided:
+            return  # answered, or the verdict is on its way to this loop
+        self._log(logging.ERROR, "no verdict",
+                  "the robot took up %s but gave no verdict within %.1f s: holding it",
+                  pending.command, self.verdict_timeout_s + self.hold_after_s)
+        pending.held = True
+        self._hold()
 
     def _cancel_pending(self, reason: str) -> None:
         for pending in list(self._pending.values()):
@@ -231,10 +261,13 @@ class CommandServer(asyncio.DatagramProtocol):
                 log.warning("no datagram for %.2f s: holding the robot", self.core.watchdog_s)
                 # what waits for a verdict would otherwise start after the hold
                 self._cancel_pending("WATCHDOG")
-                try:
-                    self.robot.hold()
-                except Exception:
-                    log.exception("robot hold failed")
+                self._hold()
+
+    def _hold(self) -> None:
+        try:
+            self.robot.hold()
+        except Exception:
+            log.exception("robot hold failed")
 
 
 @dataclass

@@ -260,7 +260,13 @@ class ServerCore:
     # -- after the robot ----------------------------------------------------------
     def executed(self, sid: str, seq: int | None, refusal: str | None, state: RobotState) -> bytes:
         """The reply to a command the robot accepted (``refusal`` None) or refused."""
-        session = self._sessions.get(sid) if sid != BARE else None
+        # The session may have left the LRU table while the verdict was pending:
+        # its marks still hold last_seq, and the reply is cached there too, since
+        # its commander still retransmits the command and waits for exactly this
+        # answer.  That costs one reply (some 400 bytes) in the few marks whose
+        # session was retired in the milliseconds a verdict is pending; the next
+        # command of the session, or its next retirement, replaces it.
+        session = self._peek(sid) if sid != BARE else None
         kind = Kind.ACK if refusal is None else Kind.NAK
         if refusal is not None:
             self._count_refusal(refusal)
@@ -284,7 +290,7 @@ class ServerCore:
     ) -> bytes:
         """The ``DONE`` datagram for a finished motion; records it for ``done=``."""
         result = "ok" if ok else (reason or "FAILED")
-        session = self._sessions.get(sid) if sid != BARE else None
+        session = self._peek(sid) if sid != BARE else None  # retired ones too
         if session is not None and seq is not None and seq >= session.done_seq:
             session.done_seq, session.done_result = seq, result
         done_seq, done_result = (session.done_seq, session.done_result) if session else (0, "-")

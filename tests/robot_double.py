@@ -3,7 +3,9 @@
 - :class:`RecordingRobot` decides every command at once, on the caller's thread.
 - :class:`ThreadedRobot` decides them later, on its own worker thread, as the
   PyBullet robot does on its physics thread; :meth:`ThreadedRobot.stall` holds
-  that thread, so a test can keep a verdict pending as long as it likes.
+  that thread, so a test can keep a verdict pending as long as it likes, and
+  :meth:`ThreadedRobot.stall_start` holds it inside the start of a command it
+  has already taken up (claimed), as a physics thread slow in ``sim.start`` does.
 """
 
 from __future__ import annotations
@@ -125,6 +127,7 @@ class ThreadedRobot(Robot):
         self._lock = threading.Lock()
         self._pending: list[Ticket] = []
         self._closed = False
+        self._start_gate: tuple[threading.Event, threading.Event] | None = None
         self._thread = threading.Thread(target=self._work, name="robot-double-worker")
         self._thread.start()
 
@@ -171,6 +174,24 @@ class ThreadedRobot(Robot):
         finally:
             release.set()
 
+    @contextlib.contextmanager
+    def stall_start(self, timeout_s: float = 30.0) -> Iterator[threading.Event]:
+        """Inside the ``with`` block, the worker claims the next command and then waits
+        inside its start; the event it yields is set once the worker is in there."""
+        inside, release = threading.Event(), threading.Event()
+        self._start_gate = (inside, release)
+        try:
+            yield inside
+        finally:
+            release.set()
+
+    def _start(self, command: Command, on_done: DoneCallback) -> str | None:
+        gate, self._start_gate = self._start_gate, None
+        if gate is not None:
+            gate[0].set()
+            gate[1].wait(30.0)
+        return self.inner.start(command, on_done)
+
     def settle(self, timeout_s: float = 5.0) -> None:
         """Wait until the worker has decided everything queued so far."""
         done = threading.Event()
@@ -200,7 +221,11 @@ class ThreadedRobot(Robot):
             with self._lock:
                 if item in self._pending:
                     self._pending.remove(item)
-            item.run(self.inner.start)
+                # claimed as it leaves the list, as the PyBullet robot does: a
+                # stop or a hold finds every ticket either waiting or claimed
+                claimed = item.claim()
+            if claimed:
+                item.decide(self._start)
 
 
 class _Stall:

@@ -106,10 +106,12 @@ async def test_heartbeats_are_answered_while_the_physics_stalls(pybullet_robot):
 async def test_an_accepted_command_is_not_refused_after_the_fact(pybullet_robot):
     """A stall shorter than the verdict timeout delays the ACK; it does not refuse."""
     robot = pybullet_robot
-    server = await start_server(robot, "127.0.0.1", 0, NET)
+    # a stall of 0.5 s against a verdict timeout of 5 s: a loaded machine that
+    # takes a few seconds longer still cannot turn the delayed ACK into STALLED
+    server = await start_server(robot, "127.0.0.1", 0, NET, verdict_timeout_s=5.0)
     client = await CommandClient.connect(*server.address, NET)
     try:
-        stalled = await _stall(robot, 0.2)
+        stalled = await _stall(robot, 0.5)
         ev = await asyncio.wait_for(client.request(Translate(Axis.Y, -30), until_done=True), 10)
         assert isinstance(ev, Completed) and ev.ok, ev
         await asyncio.wait_for(stalled, 30)

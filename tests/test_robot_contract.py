@@ -71,6 +71,8 @@ class Backend:
     lasts: bool  # a motion takes time (a stop or a hold can end it)
     ran: Callable[[Robot, Command], bool] | None  # did the command run? None: cannot tell
     stall: Callable[[Robot], ContextManager[None]] | None = None  # keeps verdicts pending
+    #: returns once the deciding thread has dealt with everything submitted before
+    drain: Callable[[Robot], None] | None = None
 
 
 def _ran_recorded(robot: Robot, command: Command) -> bool:
@@ -109,6 +111,11 @@ def _stall_physics(robot: Robot) -> Iterator[None]:
         thread.join()
 
 
+def _drain_physics(robot: Robot) -> None:
+    # a call queues behind every ticket submitted before it, in order
+    robot.call(lambda _sim: None, WAIT_S)  # type: ignore[attr-defined]
+
+
 def _auto_robot() -> Robot:
     from test_select_operator import AutoRobot
 
@@ -119,7 +126,8 @@ MOVE = Translate(Axis.X, 30)
 FAR = Translate(Axis.Y, -100)
 
 BACKENDS = {
-    "pybullet": Backend(_pybullet, MOVE, AutoGrasp(99), True, _ran_pybullet, _stall_physics),
+    "pybullet": Backend(_pybullet, MOVE, AutoGrasp(99), True, _ran_pybullet, _stall_physics,
+                        _drain_physics),
     "instant": Backend(InstantRobot, MOVE, None, False, None),
     "recording": Backend(
         lambda: RecordingRobot(0.3, refuse=lambda c: "WORKSPACE" if c == FAR else None),
@@ -129,6 +137,7 @@ BACKENDS = {
     "threaded": Backend(
         lambda: ThreadedRobot(0.3, refuse=lambda c: "WORKSPACE" if c == FAR else None),
         MOVE, FAR, True, _ran_recorded, lambda robot: robot.stall(),  # type: ignore[attr-defined]
+        lambda robot: robot.settle(WAIT_S),  # type: ignore[attr-defined]
     ),
     "auto": Backend(_auto_robot, AutoGrasp(3), AutoGrasp(42), True, _ran_recorded),
 }
@@ -162,6 +171,18 @@ def _stall(b: Backend, robot: Robot) -> ContextManager[None]:
     return b.stall(robot)
 
 
+def _settle(b: Backend, robot: Robot, seconds: float = SETTLE_S) -> None:
+    """Wait until a command that was going to run late has run, if it ever would.
+
+    A sleep alone catches only a late start within the sleep: first the
+    deciding thread deals with everything submitted so far (a ticket it was
+    going to start is started by then), then the sleep lets that motion show.
+    """
+    if b.drain is not None:
+        b.drain(robot)
+    time.sleep(seconds)
+
+
 def test_every_registered_backend_runs_the_suite():
     from executor.robots import BACKENDS as REGISTERED
 
@@ -178,7 +199,7 @@ def test_an_accepted_command_has_one_verdict_then_one_completion(backend):
     ticket, got = _submit(robot, b.move)
     assert got.verdict() is None
     assert got.outcome().ok
-    time.sleep(0.2)  # nothing more comes
+    _settle(b, robot, 0.2)  # nothing more comes
     assert [name for name, _ in got.calls] == ["verdict", "done"]
     assert ticket.state is TicketState.ENDED
     if b.ran is not None:
@@ -190,7 +211,7 @@ def test_a_refused_command_never_runs(refusing):
     assert b.refused is not None
     _, got = _submit(robot, b.refused)
     assert isinstance(got.verdict(), str)
-    time.sleep(SETTLE_S)
+    _settle(b, robot)
     assert got.verdicts == [got.verdicts[0]] and got.outcomes == []
     if b.ran is not None:
         assert not b.ran(robot, b.refused)
@@ -222,7 +243,7 @@ def test_a_cancelled_command_never_runs(stallable):
         ticket, got = _submit(robot, b.move)
         assert ticket.cancel("STALLED")
         assert got.verdicts == ["STALLED"]
-    time.sleep(SETTLE_S)
+    _settle(b, robot)
     assert got.verdicts == ["STALLED"] and got.outcomes == []
     assert not ticket.cancel("STALLED")
     if b.ran is not None:
@@ -261,7 +282,7 @@ def test_a_stop_or_a_hold_cancels_what_is_pending(stallable, halt):
         else:
             robot.hold()
         assert got.verdicts == ["STOPPED" if halt == "stop" else "WATCHDOG"]
-    time.sleep(SETTLE_S)
+    _settle(b, robot)
     assert got.outcomes == [] and ticket.state is TicketState.CANCELLED
     if b.ran is not None:
         assert not b.ran(robot, b.move)
@@ -313,7 +334,7 @@ def test_the_blocking_execute_refuses_stalled_and_the_command_never_runs(stallab
     got = Listener()
     with _stall(b, robot):
         assert robot.execute(b.move, got.on_done, timeout_s=0.2) == "STALLED"
-    time.sleep(SETTLE_S)
+    _settle(b, robot)
     assert got.outcomes == []
     if b.ran is not None:
         assert not b.ran(robot, b.move)

@@ -278,8 +278,13 @@ class PyBulletRobot(Robot):
         with self._lock:
             if ticket in self._pending:
                 self._pending.remove(ticket)
-        # a close that came while the thread was busy: nothing new starts now
-        if refuse or self._stop.is_set():
+            # a close that came while the thread was busy: nothing new starts now
+            closing = refuse or self._stop.is_set()
+            # Claimed in the same locked step that takes it off the list: a stop
+            # or a hold either still finds it there and cancels it, or comes
+            # after the claim and halts its motion; none can slip in between.
+            claimed = not closing and ticket.claim()
+        if closing:
             if ticket.state is TicketState.RUNNING:  # an accepted stop
                 ticket.finish(Outcome(True, None, "stopped (robot closing)"))
             else:
@@ -292,9 +297,11 @@ class PyBulletRobot(Robot):
             self._state = sim.state()
             return verdict
 
-        if ticket.state is not TicketState.RUNNING:
-            ticket.run(start)
+        if claimed:
+            ticket.decide(start)
             return
+        if ticket.state is not TicketState.RUNNING:
+            return  # cancelled while it waited
         try:  # a stop, accepted in submit()
             start(ticket.command, ticket.finish)
         except Exception as exc:  # a bug must not kill the physics thread
