@@ -117,7 +117,7 @@ class CommandServer(asyncio.DatagramProtocol):
 
     def datagram_received(self, data: bytes, addr: Addr) -> None:
         try:
-            decision = self.core.receive(data, self.clock(), self.robot.state())
+            decision = self.core.receive(data, self.clock(), self.robot.state(), addr[0])
             if isinstance(decision, Send):
                 if decision.reason:
                     self._log(logging.INFO, f"refused {decision.reason}",

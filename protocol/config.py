@@ -37,20 +37,24 @@ def generate_key() -> bytes:
             return key
 
 
-def _distinct_bytes(key: bytes) -> tuple[int, str]:
-    """Different byte values in ``key`` and what was counted; a hex-encoded key counts
-    those of the bytes it encodes.
+def _distinct_bytes(key: bytes) -> tuple[int, int, str]:
+    """Different byte values in ``key``, how many it needs, and what was counted.
 
-    ``openssl rand -hex 32`` is a common way to make a key, and its text has at
-    most 16 different digits whatever its randomness; the 32 bytes it encodes
-    have about 30.  The text itself stays the HMAC key either way.
+    A key of 32 or more hex digits is judged by the bytes it encodes: its text
+    has at most 16 different digits however random it is.  Random bytes repeat
+    by chance (16 random bytes hold about 15.5 different values), so a hex key
+    needs half its bytes different, and at most 16: ``openssl rand -hex 16``
+    always passes and ``0101...`` never does.  The text stays the HMAC key.
     """
     if len(key) >= 2 * MIN_DISTINCT_KEY_BYTES and len(key) % 2 == 0:
         try:
-            return len(set(bytes.fromhex(key.decode("ascii")))), "hex key decodes to what"
+            raw = bytes.fromhex(key.decode("ascii"))
         except (UnicodeDecodeError, ValueError):
             pass
-    return len(set(key)), "key"
+        else:
+            need = min(MIN_DISTINCT_KEY_BYTES, len(raw) // 2)
+            return len(set(raw)), need, "hex key decodes to what"
+    return len(set(key)), MIN_DISTINCT_KEY_BYTES, "key"
 
 
 class NetworkConfig(BaseModel):
@@ -144,11 +148,11 @@ class NetworkConfig(BaseModel):
                 f"{source}: key is {len(key)} bytes; at least {MIN_DISTINCT_KEY_BYTES} are "
                 f"required ({KEY_HOWTO})"
             )
-        distinct, what = _distinct_bytes(key)
-        if distinct < MIN_DISTINCT_KEY_BYTES:
+        distinct, need, what = _distinct_bytes(key)
+        if distinct < need:
             # a placeholder or a pattern ("aaaa...", "0101..."), not a secret
             raise ValueError(
                 f"{source}: {what} has only {distinct} distinct bytes; at least "
-                f"{MIN_DISTINCT_KEY_BYTES} are required ({KEY_HOWTO})"
+                f"{need} are required ({KEY_HOWTO})"
             )
         return key

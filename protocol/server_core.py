@@ -31,7 +31,7 @@ from __future__ import annotations
 import secrets
 from collections import OrderedDict
 from dataclasses import dataclass, field, replace
-from typing import Final, Union
+from typing import Final, Hashable, Union
 
 from protocol.commands import BodyError, Command, parse_body
 from protocol.envelope import (
@@ -83,8 +83,39 @@ Decision = Union[Drop, Send, Execute]
 ALLOWANCE_BYTES: Final[int] = 4096
 #: ... and the rate at which that allowance comes back, bytes per second.
 REFILL_BYTES_PER_S: Final[float] = 512.0
+#: Of that allowance, what one source (address) may draw beyond what it sent.
+SOURCE_ALLOWANCE_BYTES: Final[int] = 1024
+#: Sources whose reply budget is remembered (least recently heard forgotten first).
+MAX_SOURCES: Final[int] = 1024
 #: Sessions whose high-water marks are kept, per ``max_sessions``, by default.
 MARKS_PER_SESSION: Final[int] = 16
+
+
+@dataclass(frozen=True, slots=True)
+class _Arrival:
+    """What the reply budget needs to know of a datagram."""
+
+    size: int
+    source: Hashable
+
+
+@dataclass(slots=True)
+class _Bucket:
+    """Bytes of answers a sender has paid for: capped at ``allowance``, refilled over time."""
+
+    allowance: float
+    credit: float = -1.0
+    at: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.credit < 0:
+            self.credit = self.allowance
+
+    def fill(self, size: int, now: float) -> None:
+        if self.at is not None:
+            self.credit += max(0.0, now - self.at) * REFILL_BYTES_PER_S
+        self.at = now
+        self.credit = min(self.allowance, self.credit + size)
 
 
 @dataclass(slots=True)
@@ -94,6 +125,7 @@ class _Session:
     last_hb: int = 0
     done_seq: int = 0
     done_result: str = "-"
+    source: Hashable = None  # where the last command came from
 
 
 @dataclass
@@ -131,18 +163,25 @@ class ServerCore:
     _marks: dict[str, _Session] = field(default_factory=dict)
     _last_valid: float | None = None
     _watchdog_fired: bool = True  # nothing to hold before the first datagram
-    _credit: float = ALLOWANCE_BYTES
-    _credit_at: float | None = None
+    _budget: _Bucket = field(default_factory=lambda: _Bucket(ALLOWANCE_BYTES))
+    _budgets: OrderedDict[Hashable, _Bucket] = field(default_factory=OrderedDict)
 
     # -- receiving ------------------------------------------------------------------
-    def receive(self, data: bytes, now: float, state: RobotState) -> Decision:
-        """Decide what to do with one datagram (see module docstring)."""
+    def receive(
+        self, data: bytes, now: float, state: RobotState, source: Hashable = None
+    ) -> Decision:
+        """Decide what to do with one datagram (see module docstring).
+
+        ``source`` names the sender (its address, say) for the reply budget:
+        answers to datagrams that executed nothing are paid per source, so a
+        flood from one address cannot starve another's first contact.
+        """
         self.counters.inc("received")
-        size = len(data)
+        arrival = _Arrival(len(data), source)
         try:
             text = check_text(data)
         except WireError as exc:
-            return self._refuse_unparsed(exc, size, now, state)
+            return self._refuse_unparsed(exc, arrival, now, state)
         if self.key is not None:
             signed = verify(text.encode("ascii"), self.key)
             if signed is None:
@@ -156,23 +195,23 @@ class ServerCore:
         elif split_mac(text.encode("ascii"))[1] is not None and not is_bare(text):
             return self._refuse_unparsed(
                 WireError("NO_KEY", "datagram is signed but this executor has no key"),
-                size,
+                arrival,
                 now,
                 state,
             )
         if is_bare(text):
-            return self._bare(text, size, now, state)
+            return self._bare(text, arrival, now, state)
         try:
             request = parse_request(text)
         except WireError as exc:
-            return self._refuse_unparsed(exc, size, now, state)
+            return self._refuse_unparsed(exc, arrival, now, state)
         if self.key is not None and request.epoch != self.epoch:
-            return self._other_epoch(request, size, now, state)
+            return self._other_epoch(request, arrival, now, state)
         if request.kind is Kind.HB:
-            return self._heartbeat(request, size, now, state)
-        return self._command(request, size, now, state)
+            return self._heartbeat(request, arrival, now, state)
+        return self._command(request, arrival, now, state)
 
-    def _bare(self, text: str, size: int, now: float, state: RobotState) -> Decision:
+    def _bare(self, text: str, arrival: _Arrival, now: float, state: RobotState) -> Decision:
         if self.key is not None:  # unreachable: a bare body has no valid tag
             self.counters.inc("dropped")
             return Drop("AUTH_REQUIRED")
@@ -180,12 +219,14 @@ class ServerCore:
             command = parse_body(text)
         except BodyError as exc:
             reply = Reply(Kind.NAK, BARE, None, self.epoch, state, exc.code)
-            return self._stateless(reply, size, now, exc.code)
+            return self._stateless(reply, arrival, now, exc.code)
         self._mark_valid(now)
         self.counters.inc("dispatched")
         return Execute(BARE, None, command)
 
-    def _other_epoch(self, request: Request, size: int, now: float, state: RobotState) -> Decision:
+    def _other_epoch(
+        self, request: Request, arrival: _Arrival, now: float, state: RobotState
+    ) -> Decision:
         # A first contact (ep=0), a commander that has not heard from this run
         # yet, or a datagram recorded in an earlier run and replayed: nothing
         # in it can be executed, so it creates no session, refreshes none and
@@ -198,11 +239,13 @@ class ServerCore:
         if request.kind is Kind.HB:
             self.counters.inc("other_epoch_heartbeats")
             hba = Reply(Kind.HBA, request.sid, request.seq, self.epoch, state)
-            return self._stateless(hba, size, now, keep_markers=True)
+            return self._stateless(hba, arrival, now, keep_markers=True)
         reply = Reply(Kind.NAK, request.sid, request.seq, self.epoch, state, "EPOCH")
-        return self._stateless(reply, size, now, "EPOCH")
+        return self._stateless(reply, arrival, now, "EPOCH")
 
-    def _heartbeat(self, request: Request, size: int, now: float, state: RobotState) -> Decision:
+    def _heartbeat(
+        self, request: Request, arrival: _Arrival, now: float, state: RobotState
+    ) -> Decision:
         session = self._peek(request.sid)
         if session is not None and request.seq <= session.last_hb:
             self.counters.inc("stale_heartbeats")
@@ -216,7 +259,9 @@ class ServerCore:
         self._mark_valid(now)
         return self._send(self._reply(Kind.HBA, request, state, None, session))
 
-    def _command(self, request: Request, size: int, now: float, state: RobotState) -> Decision:
+    def _command(
+        self, request: Request, arrival: _Arrival, now: float, state: RobotState
+    ) -> Decision:
         session = self._peek(request.sid)
         if session is not None and request.seq == session.last_seq:
             self.counters.inc("duplicates")
@@ -224,7 +269,16 @@ class ServerCore:
                 # no reply to repeat: the verdict is not in yet, or the session
                 # left the LRU table and its cached reply with it
                 return Drop("DUPLICATE")
-            return self._paid(session.last_reply, size, now, None, "DUPLICATE")
+            if arrival.source is not None and arrival.source == session.source:
+                # the commander's retransmission (its ACK was lost): answered
+                # whatever floods arrive from elsewhere, or it would give up on
+                # a command that ran.  One who forges its address only sends it
+                # its own cached reply.
+                self.counters.inc("duplicates_answered")
+                return Send(session.last_reply)
+            # from another address: a replay, or a commander whose address
+            # changed; within the budget like any datagram that executes nothing
+            return self._paid(session.last_reply, arrival, now, None, "DUPLICATE")
         if session is not None and request.seq < session.last_seq:
             if self.key is not None:
                 # a replay of this run, or a retransmission nobody waits for
@@ -233,16 +287,17 @@ class ServerCore:
                 self.counters.inc("dropped_STALE")
                 return Drop("STALE")
             stale = self._reply(Kind.NAK, request, state, "STALE", session)
-            return self._stateless(stale, size, now, "STALE")
+            return self._stateless(stale, arrival, now, "STALE")
         session = self._admit(request.sid, session)
         if session is None:
             full = Reply(
                 Kind.NAK, request.sid, request.seq, self.epoch, state, "TOO_MANY_SESSIONS"
             )
-            return self._stateless(full, size, now, "TOO_MANY_SESSIONS")
+            return self._stateless(full, arrival, now, "TOO_MANY_SESSIONS")
         self._mark_valid(now)
         assert request.body is not None
         session.last_seq = request.seq
+        session.source = arrival.source
         try:
             command = parse_body(request.body)
         except BodyError as exc:
@@ -383,7 +438,7 @@ class ServerCore:
     def _stateless(
         self,
         reply: Reply,
-        size: int,
+        arrival: _Arrival,
         now: float,
         reason: str | None = None,
         *,
@@ -395,29 +450,44 @@ class ServerCore:
             self._count_refusal(reason)
         if not keep_markers:
             reply = replace(reply, state=replace(reply.state, objects=None, boxes=None))
-        return self._paid(encode(reply, self.key), size, now, reason, reason or "UNANSWERED")
+        return self._paid(encode(reply, self.key), arrival, now, reason, reason or "UNANSWERED")
 
     def _paid(
-        self, data: bytes, size: int, now: float, reason: str | None, dropped: str
+        self,
+        data: bytes,
+        arrival: _Arrival,
+        now: float,
+        reason: str | None,
+        dropped: str,
     ) -> Decision:
         """``Send(data)`` when datagrams that executed nothing have paid for it, else a drop.
 
-        Each such datagram credits its own size; the allowance caps the credit
-        and refills slowly, so whatever the mix of replays, the bytes sent back
-        stay within the bytes received plus the allowance and its refill.
+        Each such datagram credits its own size to its source's bucket and to
+        the shared one; an answer must be covered by both and spends from both.
+        Whatever the mix of replays, the bytes sent back then stay within the
+        bytes received plus the allowances and their refill, per source and in
+        all; and a flood from one address drains its own bucket first, so a
+        commander elsewhere still has its first contact answered.
         """
-        if self._credit_at is not None:
-            self._credit += max(0.0, now - self._credit_at) * REFILL_BYTES_PER_S
-        self._credit_at = now
-        self._credit = min(float(ALLOWANCE_BYTES), self._credit + size)
-        if len(data) > self._credit:
+        bucket = self._budgets.get(arrival.source)
+        if bucket is None:
+            bucket = self._budgets[arrival.source] = _Bucket(SOURCE_ALLOWANCE_BYTES)
+            while len(self._budgets) > MAX_SOURCES:
+                self._budgets.popitem(last=False)
+        else:
+            self._budgets.move_to_end(arrival.source)
+        bucket.fill(arrival.size, now)
+        self._budget.fill(arrival.size, now)
+        cost = len(data)
+        if cost > bucket.credit or cost > self._budget.credit:
             self.counters.inc("unanswered")
             return Drop(dropped)
-        self._credit -= len(data)
+        bucket.credit -= cost
+        self._budget.credit -= cost
         return Send(data, reason)
 
     def _refuse_unparsed(
-        self, exc: WireError, size: int, now: float, state: RobotState
+        self, exc: WireError, arrival: _Arrival, now: float, state: RobotState
     ) -> Decision:
         if self.key is not None:
             # unauthenticated garbage: answering would only help a prober
@@ -426,7 +496,7 @@ class ServerCore:
             return Drop(exc.code)
         sid = exc.sid or BARE
         reply = Reply(Kind.NAK, sid, exc.seq, self.epoch, state, exc.code)
-        return self._stateless(reply, size, now, exc.code)
+        return self._stateless(reply, arrival, now, exc.code)
 
     def _count_refusal(self, code: str) -> None:
         self.counters.inc("refused")

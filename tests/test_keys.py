@@ -9,6 +9,7 @@ and what to do, never a traceback.
 
 from __future__ import annotations
 
+import base64
 import os
 import secrets
 import subprocess
@@ -69,12 +70,20 @@ def test_key_with_few_distinct_bytes_is_refused(tmp_path, monkeypatch, weak, dis
         NetworkConfig().load_key()
 
 
-def test_hex_keys_count_the_bytes_they_encode(monkeypatch):
-    # `openssl rand -hex 32` has at most 16 different digits, however random
-    for _ in range(20):
-        key = secrets.token_hex(32)
+@pytest.mark.parametrize("make", [
+    lambda: secrets.token_hex(16),  # openssl rand -hex 16: at most 16 different digits
+    lambda: secrets.token_hex(32),
+    lambda: secrets.token_urlsafe(32),  # openssl rand -base64 32, near enough
+    lambda: base64.b64encode(os.urandom(24)).decode(),
+])
+def test_random_keys_of_the_usual_generators_always_pass(monkeypatch, make):
+    for _ in range(1000):
+        key = make()
         monkeypatch.setenv(KEY_ENV, key)
         assert NetworkConfig().load_key() == key.encode()
+
+
+def test_hex_keys_count_the_bytes_they_encode(monkeypatch):
     monkeypatch.setenv(KEY_ENV, "01" * 16)  # a pattern in hex is still a pattern
     with pytest.raises(ValueError, match="hex key decodes to what has only 1 distinct bytes"):
         NetworkConfig().load_key()

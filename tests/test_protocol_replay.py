@@ -323,3 +323,47 @@ class TestClientFreshness:
         client.receive(bare, t)
         assert client.state.objects == BUSY_TABLE.objects
         assert client.state.boxes == BUSY_TABLE.boxes
+
+
+class TestFloodFromElsewhere:
+    """A flood of replays from one address drains only that address's reply budget."""
+
+    FLOODER, COMMANDER = "203.0.113.9", "198.51.100.7"
+
+    def _flood(self, core: ServerCore, t0: float, t1: float, rate: float = 400.0,
+               own: dict[float, bytes] | None = None) -> list[Send | Drop | Execute]:
+        """Replayed first contacts at ``rate`` from ``t0`` to ``t1``; the commander's own
+        datagrams ``own`` (time -> bytes) go in between; their decisions, in order."""
+        own, theirs, i = dict(own or {}), [], 0
+        while t0 + i / rate < t1:
+            now = t0 + i / rate
+            for at in sorted(t for t in own if t <= now):
+                theirs.append(core.receive(own.pop(at), at, BUSY_TABLE, self.COMMANDER))
+            core.receive(_hb(_sid(1000 + i % 1100), 1, "0"), now, BUSY_TABLE, self.FLOODER)
+            i += 1
+        return theirs
+
+    def test_a_new_commander_is_still_answered_during_a_flood(self):
+        core = ServerCore(key=KEY, epoch=EPOCH)
+        # commanders that just started say hello (each until it hears the epoch)
+        hellos = {1.0 + 0.5 * k + 0.0007 * k: _hb(_sid(k), 1, "0") for k in range(5)}
+        decisions = self._flood(core, 0.0, 4.0, own=hellos)
+        assert len(decisions) == 5
+        for d in decisions:
+            assert isinstance(d, Send), d
+            assert _reply(d.data).epoch == EPOCH and _reply(d.data).state.boxes
+        assert core.counters["unanswered"] > 500  # the flood itself mostly is not
+
+    def test_a_live_commanders_retransmissions_are_still_answered_during_a_flood(self):
+        core, robot = ServerCore(key=KEY, epoch=EPOCH), RecordingRobot()
+        first = core.receive(_hb(LIVE, 1, "0"), 0.0, BUSY_TABLE, self.COMMANDER)
+        assert isinstance(first, Send)
+        cmd = _cmd(LIVE, 1, EPOCH)
+        d = core.receive(cmd, 0.1, BUSY_TABLE, self.COMMANDER)
+        assert isinstance(d, Execute)
+        ack = core.executed(d.sid, d.seq, robot.execute(d.command, lambda o: None), BUSY_TABLE)
+        # the ACK was lost on the way: the commander sends the command again, 5 times
+        again = {2.0 + 0.1 * k + 0.0003 * k: cmd for k in range(5)}
+        decisions = self._flood(core, 0.2, 3.0, own=again)
+        assert [isinstance(d, Send) and d.data == ack for d in decisions] == [True] * 5
+        assert robot.executed == [Translate(Axis.X, 30)]
