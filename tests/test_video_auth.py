@@ -213,11 +213,29 @@ def receiver(port: int, key: bytes | None = LIVE_KEY, role: Role = Role.COMMANDE
     return rx
 
 
+def connect_from(source: str, port: int) -> socket.socket:
+    """Connect from ``source``: every 127.x.y.z is loopback on Linux, so tests can play
+    clients at distinct addresses."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.settimeout(5)
+    sock.bind((source, 0))
+    sock.connect(("127.0.0.1", port))
+    return sock
+
+
 class Reader:
     """A raw TCP client that keeps reading whatever it is sent (it never answers)."""
 
-    def __init__(self, port: int, send: bytes = b"", sock: socket.socket | None = None) -> None:
-        self.sock = sock or socket.create_connection(("127.0.0.1", port), timeout=5)
+    def __init__(
+        self,
+        port: int,
+        send: bytes = b"",
+        sock: socket.socket | None = None,
+        source: str | None = None,
+    ) -> None:
+        if sock is None:
+            sock = connect_from(source or "127.0.0.1", port)
+        self.sock = sock
         self.data = bytearray()
         self.closed = threading.Event()
         if send:
@@ -268,7 +286,8 @@ def authed_viewer(
 
 def test_strangers_that_keep_reading_do_not_starve_the_commander(make_executor) -> None:
     ex = make_executor()
-    strangers = [Reader(ex.port) for _ in range(32)]
+    # From 32 addresses: one address is held to max_pending_per_source (test_video_pending).
+    strangers = [Reader(ex.port, source=f"127.0.0.{2 + i}") for i in range(32)]
     try:
         assert wait_for(lambda: all(len(s.data) >= 50 for s in strangers))
         rx = receiver(ex.port)
@@ -346,15 +365,16 @@ def test_the_commander_always_gets_a_place(make_executor) -> None:
 
 def test_pending_hellos_are_bounded_and_do_not_lock_the_commander_out(make_executor) -> None:
     ex = make_executor(max_pending=4, hello_timeout_s=30)
-    silent = [Reader(ex.port) for _ in range(12)]
+    silent = [Reader(ex.port, source="127.0.0.2") for _ in range(12)]
     try:
-        assert wait_for(lambda: ex.server.stats().pending_evicted >= 8)
-        assert ex.server.stats().pending <= 4
+        assert wait_for(lambda: ex.server.stats().pending_refused >= 8)
+        assert ex.server.stats().pending == 4
         rx = receiver(ex.port)
         try:
             assert wait_for(lambda: rx.stats().frames_decoded >= 5), rx.stats()
         finally:
             rx.close()
+        assert ex.server.stats().pending_evicted >= 1  # the commander's hello took a place
     finally:
         for s in silent:
             s.close()

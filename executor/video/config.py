@@ -137,8 +137,17 @@ class VideoConfig(BaseModel):
         64,
         ge=1,
         le=4096,
-        description="With a key: most connections still in the hello; a new one beyond "
-        "this closes the oldest of them, so silent connections cannot lock viewers out, count.",
+        description="With a key: most connections still in the hello; when they are all "
+        "taken, a new one from another source takes the place of the newest connection of "
+        "the source holding the most, so silent connections cannot lock viewers out, count.",
+    )
+    max_pending_per_source: int = Field(
+        4,
+        ge=1,
+        le=4096,
+        description="With a key: most connections still in the hello from one source address "
+        "(IPv6: one /64); a new one beyond this is closed at once, so a flood from one "
+        "address cannot push other clients' hellos (the commander's) out, count.",
     )
     viewer_queue_bytes: int = Field(
         1 << 20,

@@ -17,10 +17,13 @@ With a key, every connection first goes through the video hello of
 PROTOCOL.md §10 (:mod:`protocol.video_auth`): it is *pending* until it has
 answered the challenge, gets no byte of the stream meanwhile, and is closed at
 once on a wrong answer or after ``hello_timeout_s`` of silence.  Pending
-connections are bounded on their own (``max_pending``, the oldest closed for a
-new one) and never hold one of the ``max_viewers`` places, which only
-authenticated viewers take; a viewer that authenticates as the commander
-always gets one (the longest-connected ordinary viewer is dropped for it).
+connections are bounded on their own by :class:`PendingTable` (at most
+``max_pending_per_source`` from one source, refused beyond that; at most
+``max_pending`` in all, where a newcomer takes the place of the newest
+connection of the source holding the most) and never hold one of the
+``max_viewers`` places, which only authenticated viewers take; a viewer that
+authenticates as the commander always gets one (the longest-connected ordinary
+viewer is dropped for it).
 Without a key there is no hello: the stream starts at the first byte, as
 ``ffplay tcp://...`` expects.
 """
@@ -28,6 +31,7 @@ Without a key there is no hello: the stream starts at the first byte, as
 from __future__ import annotations
 
 import errno
+import ipaddress
 import logging
 import os
 import selectors
@@ -63,6 +67,105 @@ HELLO_READ = 512
 
 #: The role of every viewer of a server without a key (there is no hello to tell).
 UNKEYED = "viewer"
+
+
+def source_of(host: str) -> str:
+    """The source a connection from ``host`` counts against in the pending table.
+
+    An IPv4 address (also one mapped into IPv6 by a dual-stack listener) is its
+    own source; IPv6 addresses count by their /64, the smallest block an end site
+    is given, since one host can pick addresses from it at will.
+    """
+    try:
+        ip = ipaddress.ip_address(host.partition("%")[0])
+    except ValueError:
+        return host
+    if isinstance(ip, ipaddress.IPv6Address):
+        if ip.ipv4_mapped is not None:
+            return str(ip.ipv4_mapped)
+        return str(ipaddress.IPv6Network((ip, 64), strict=False))
+    return str(ip)
+
+
+class PendingTable:
+    """Which connections may wait in the video hello: pure bookkeeping, no sockets.
+
+    A source holds at most ``max_per_source`` connections; a new one beyond
+    that is refused, so a source that floods only ever competes with itself.
+    When all ``max_pending`` places are taken, a newcomer takes the place of the
+    newest connection of the source holding the most (the one whose first
+    connection is the oldest among equals), provided that source still holds
+    at least as many as the newcomer's afterwards; else the newcomer is
+    refused, unless its source has nothing pending: that one always gets in.
+    So a source with one connection loses it only when every pending
+    connection comes from a different source (then the oldest goes): the
+    commander's hello survives any number of connections from fewer than
+    ``max_pending`` other sources.
+
+    Parameters
+    ----------
+    max_pending : int
+        Most connections in the hello in all, count.
+    max_per_source : int
+        Most connections in the hello from one source (:func:`source_of`), count.
+    """
+
+    def __init__(self, max_pending: int, max_per_source: int) -> None:
+        if max_pending < 1 or max_per_source < 1:
+            raise ValueError(
+                f"max_pending ({max_pending}) and max_per_source ({max_per_source}) must be >= 1"
+            )
+        self.max_pending = max_pending
+        self.max_per_source = max_per_source
+        # source -> {connection: arrival number}, oldest first
+        self._sources: dict[str, dict[int, int]] = {}
+        self._source: dict[int, str] = {}
+        self._arrivals = 0
+
+    def __len__(self) -> int:
+        return len(self._source)
+
+    def __contains__(self, conn: int) -> bool:
+        return conn in self._source
+
+    def count(self, source: str) -> int:
+        """Connections from ``source`` in the hello now."""
+        return len(self._sources.get(source, ()))
+
+    def make_room(self, source: str) -> tuple[bool, int | None]:
+        """Before a new connection from ``source`` is added: whether to take it, and
+        which connection to close first to make room for it (None: no need)."""
+        n = self.count(source)
+        if n >= self.max_per_source:
+            return False, None
+        if len(self._source) < self.max_pending:
+            return True, None
+        largest = max(
+            ((len(c), -next(iter(c.values())), s) for s, c in self._sources.items() if s != source),
+            default=None,
+        )
+        if largest is None:  # all of them are this source's own
+            return False, None
+        most, _, victim = largest
+        if most >= n + 2 or n == 0:
+            return True, next(reversed(self._sources[victim]))
+        return False, None
+
+    def add(self, conn: int, source: str) -> None:
+        """``conn`` from ``source`` is now in the hello (after :meth:`make_room`)."""
+        self._arrivals += 1
+        self._sources.setdefault(source, {})[conn] = self._arrivals
+        self._source[conn] = source
+
+    def remove(self, conn: int) -> None:
+        """``conn`` left the hello (admitted, failed, timed out, evicted)."""
+        source = self._source.pop(conn, None)
+        if source is None:
+            return
+        conns = self._sources[source]
+        del conns[conn]
+        if not conns:
+            del self._sources[source]
 
 
 class _LogLimiter:
@@ -243,6 +346,7 @@ class ServerStats:
     io_errors: int
     hello_failed: int
     hello_timeouts: int
+    pending_refused: int
     pending_evicted: int
     evicted_for_commander: int
 
@@ -315,6 +419,7 @@ class TsServer:
         )
         self._socks: dict[int, socket.socket] = {}
         self._pending: dict[int, _Pending] = {}  # oldest first
+        self._pending_table = PendingTable(config.max_pending, config.max_pending_per_source)
         self._inbox: deque[tuple[bytes, bool]] = deque()
         self._lock = threading.Lock()
         self._wake_r, self._wake_w = socket.socketpair()
@@ -335,6 +440,7 @@ class TsServer:
                 "io_errors",
                 "hello_failed",
                 "hello_timeouts",
+                "pending_refused",
                 "pending_evicted",
                 "evicted_for_commander",
             ),
@@ -468,7 +574,7 @@ class TsServer:
             sock.setblocking(False)
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             if self._key is not None:
-                self._start_hello(sock, name)
+                self._start_hello(sock, name, source_of(addr[0]))
                 continue
             if len(self._fanout) >= self.config.max_viewers:
                 self._counts["refused"] += 1
@@ -507,14 +613,29 @@ class TsServer:
 
     # -- the video hello (with a key) ------------------------------------------------
 
-    def _start_hello(self, sock: socket.socket, name: str) -> None:
+    def _start_hello(self, sock: socket.socket, name: str, source: str) -> None:
         """Send the challenge; the connection is pending until it answers."""
         assert self._key is not None
-        while len(self._pending) >= self.config.max_pending:
-            # The oldest has had the longest to answer; a flood of silent connections
-            # must not keep every newcomer (the commander among them) out.
+        # A flood from a few sources must not push anyone else's hello (the
+        # commander's among them) out before it is answered: see PendingTable.
+        take, victim = self._pending_table.make_room(source)
+        if not take:
+            # Closed before the challenge: a flood costs no random nonce and no send.
+            self._counts["pending_refused"] += 1
+            sock.close()
+            more = self._hello_log.ready(self._clock())
+            if more is not None:
+                log.warning(
+                    "video: refusing %s: %d connections from %s already in the hello%s",
+                    name,
+                    self._pending_table.count(source),
+                    source,
+                    more,
+                )
+            return
+        if victim is not None:
             self._counts["pending_evicted"] += 1
-            self._close_pending(next(iter(self._pending)))
+            self._close_pending(victim)
         hello = ServerHandshake(self._key, os.urandom(NONCE_BYTES))
         try:
             sent = sock.send(hello.hello)
@@ -525,7 +646,9 @@ class TsServer:
             sock.close()
             return
         fd = sock.fileno()
-        self._pending[fd] = _Pending(sock, name, hello, self._clock() + self.config.hello_timeout_s)
+        deadline = self._clock() + self.config.hello_timeout_s
+        self._pending[fd] = _Pending(sock, name, hello, deadline)
+        self._pending_table.add(fd, source)
         self._sel.register(sock, selectors.EVENT_READ, "pending")
 
     def _read_pending(self, fd: int) -> None:
@@ -557,6 +680,7 @@ class TsServer:
     def _admit(self, fd: int, p: _Pending, admitted: Admitted) -> None:
         """The connection proved the key: give it a place (or say FULL)."""
         del self._pending[fd]
+        self._pending_table.remove(fd)
         self._sel.unregister(p.sock)
         if len(self._fanout) >= self.config.max_viewers:
             victim = self._fanout.victim() if admitted.role is Role.COMMANDER else None
@@ -595,6 +719,7 @@ class TsServer:
         p = self._pending.pop(fd, None)
         if p is None:
             return
+        self._pending_table.remove(fd)
         try:
             self._sel.unregister(p.sock)
         except (KeyError, ValueError):
