@@ -18,7 +18,8 @@ def _compose() -> list[str]:
             return ["docker", "compose"]
     if shutil.which("docker-compose"):
         return ["docker-compose"]
-    pytest.skip("neither `docker compose` nor docker-compose is installed (.ci/run installs docker-compose)")
+    pytest.skip("neither `docker compose` nor docker-compose is installed "
+                "(.ci/run installs docker-compose)")
 
 
 def test_compose_file_validates():
