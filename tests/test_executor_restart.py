@@ -81,7 +81,15 @@ async def _grasp_the_cylinder(client: CommandClient) -> RobotState:
             dist -= step
     here = await _state(client)
     assert (here.x_mm, here.y_mm, here.z_mm) == pytest.approx((x, y, task.grasp_z), abs=2.0)
-    return await _do(client, Grasp(task.posture, task.level))  # closes, then lifts
+    ev = await client.request(Grasp(task.posture, task.level), until_done=True)  # closes, lifts
+    if isinstance(ev, Completed) and ev.reason == "GRASP_EMPTY":
+        raise _SetupMissed(ev)
+    assert isinstance(ev, Completed) and ev.ok, ev
+    return ev.state
+
+
+class _SetupMissed(Exception):
+    """The grasp that sets the scene up came back empty (the watchdog is not tried)."""
 
 
 @pytest.mark.slow
@@ -119,8 +127,18 @@ def test_the_watchdog_keeps_the_grasped_cylinder_held_and_sigterm_stops_in_order
             await b.close()
         return out
 
-    with executor(log) as ex:
-        out = asyncio.run(main(ex))
+    # The scene's grasp in real time (wall-clock-paced physics, a process of its own)
+    # now and then closes on nothing: the standing cylinder is then not where the
+    # hand is.  That is the setup failing, not the watchdog; a fresh executor
+    # tries again.  (In simulated time the same grasp is pinned by test_robot_grasp.)
+    for attempt in range(3):
+        try:
+            with executor(log) as ex:
+                out = asyncio.run(main(ex))
+            break
+        except _SetupMissed:
+            if attempt == 2:
+                raise
     text = log.read_text()
     held, after, later = out["held"], out["after"], out["later"]
     assert held.holding and not held.crushed and held.z_mm == pytest.approx(200.0, abs=3.0)
