@@ -16,6 +16,10 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+# liblsl reads its configuration once, when pylsl is first imported: keep every
+# test's stream discovery on this host (no multicast or broadcast beyond it);
+# subprocesses the tests start inherit it.
+os.environ.setdefault("LSLAPICFG", str(ROOT / "configs" / "lsl_api.cfg"))
 SHARED_DATA = Path(os.environ.get("TELEGRASP_DATA_DIR", ROOT.parent / "shared" / "data"))
 
 
