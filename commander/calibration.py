@@ -23,7 +23,7 @@ the same per-user file; it says which mode made it.
 
 Recording.  With a :class:`CalibrationRecording` the session's raw EEG and its
 markers (cue, onset, gaze end, report, feedback with the label and standard
-CCA's choice) go to one XDF file as they happen (:mod:`shared.recorder`: a
+CCA's choice) go to one XDF file as they happen (:mod:`telegrasp.shared.recorder`: a
 killed process loses at most the last second).  The onset and decision
 markers have the commander's form, so ``telegrasp replay`` decides the
 calibration trials again from the recording.
@@ -39,13 +39,12 @@ from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
-
-from commander.decoding.bench import itr_bpm
-from commander.decoding.cca import CCADecoder, WeightedCCADecoder, correlation_weights
-from commander.decoding.registry import make_decoder
-from commander.eeg.base import Chunk, EEGSource, SourceError, SourceInfo
-from commander.signal.config import FilterConfig, QualityConfig
-from commander.signal.online import BadWindow, SignalBuffer
+from telegrasp.commander.decoding.bench import itr_bpm
+from telegrasp.commander.decoding.cca import CCADecoder, WeightedCCADecoder, correlation_weights
+from telegrasp.commander.decoding.registry import make_decoder
+from telegrasp.commander.eeg.base import Chunk, EEGSource, SourceError, SourceInfo
+from telegrasp.commander.signal.config import FilterConfig, QualityConfig
+from telegrasp.commander.signal.online import BadWindow, SignalBuffer
 
 
 class CalibrationConfig(BaseModel):
@@ -226,7 +225,7 @@ class CalibrationRecording:
     def __init__(self, path: Path, flush_s: float = 1.0) -> None:
         import uuid
 
-        from shared.recorder import SessionRecorder
+        from telegrasp.shared.recorder import SessionRecorder
 
         self.path = Path(path)
         self._rec = SessionRecorder(self.path, f"calibration-{uuid.uuid4().hex[:12]}",
@@ -242,7 +241,7 @@ class CalibrationRecording:
     def start(self, info: SourceInfo, freqs: np.ndarray, config: CalibrationConfig,
               t: float) -> None:
         """Declare the streams and write the protocol marker at ``t`` (EEG clock)."""
-        from shared.recorder import StreamInfo
+        from telegrasp.shared.recorder import StreamInfo
 
         if self._eeg is not None:
             raise ValueError(f"recording {self.path} has already started")
@@ -464,11 +463,11 @@ def run_virtual_session(preset: str, population: Any, seed: int, subject: int,
     -------
     the session's result and the preset's block frequencies (n_blocks,), Hz
     """
-    from commander.eeg.base import Marker
-    from commander.eeg.virtual import VirtualSource
-    from commander.virtual.config import PRESETS
-    from commander.virtual.stimulus import StimulusGenerator
-    from commander.virtual.subject import make_subject
+    from telegrasp.commander.eeg.base import Marker
+    from telegrasp.commander.eeg.virtual import VirtualSource
+    from telegrasp.commander.virtual.config import PRESETS
+    from telegrasp.commander.virtual.stimulus import StimulusGenerator
+    from telegrasp.commander.virtual.subject import make_subject
 
     p = PRESETS[preset]
     vs = make_subject(p, population, seed, subject)

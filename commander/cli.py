@@ -39,7 +39,7 @@ def _display_option(gui: Any, requested: str, fullscreen: bool,
     Headless is run_commander's own software vsync (no argument); a window is
     handed over as ``display=`` (its window opens on the display thread).
     """
-    from commander.gui.presenters import choose_display, make_display_presenter
+    from telegrasp.commander.gui.presenters import choose_display, make_display_presenter
 
     kind, why = choose_display(requested)
     log.info("display: %s (%s)", kind, why)
@@ -109,11 +109,11 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         """
         import asyncio
 
-        from commander.config import CommanderConfig
-        from commander.demo import gaze_steps
-        from commander.loop import MODES, LoopConfig, run_commander
-        from shared.config import ConfigError, load_config
-        from shared.logs import setup_logging
+        from telegrasp.commander.config import CommanderConfig
+        from telegrasp.lab.demo import gaze_steps
+        from telegrasp.commander.loop import MODES, LoopConfig, run_commander
+        from telegrasp.shared.config import ConfigError, load_config
+        from telegrasp.shared.logs import setup_logging
 
         setup_logging(log_level)
         if mode not in MODES:
@@ -138,12 +138,16 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             return
         operator = None
         if operator_object is not None:
-            from commander.gui.compositor import Compositor
-            from commander.operator import SelectOperator, SimulatedOperator, task_from_scenario
+            from telegrasp.commander.gui.compositor import Compositor
+            from telegrasp.commander.operator import (
+                SelectOperator,
+                SimulatedOperator,
+                task_from_scenario,
+            )
 
             if cfg.eeg.source != "virtual":
                 _exit_error("--operator needs the virtual EEG source (--eeg virtual)")
-            from executor.robot.config import SCENARIO_DIR
+            from telegrasp.shared.scenario import SCENARIO_DIR
 
             sc = scenario or SCENARIO_DIR / "default.toml"
             try:
@@ -228,8 +232,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         ascent, to the box, release. Prints a summary (success, completion
         time, commands, wrong decisions); exit status 1 when the task failed.
         """
-        from commander.demo import DemoOptions, format_summary, run_demo
-        from shared.logs import setup_logging
+        from telegrasp.lab.demo import DemoOptions, format_summary, run_demo
+        from telegrasp.shared.logs import setup_logging
 
         setup_logging(log_level)
         try:

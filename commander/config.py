@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
-
-from commander.decoding.config import DecoderConfig
-from commander.eeg.config import EEGConfig
-from commander.gui.config import GuiConfig, RecorderConfig
-from commander.video.config import VideoReceiverConfig
-from protocol.config import DEFAULT_PORT, NetworkConfig
-from shared.config import parse_host_port
+from telegrasp.commander.decoding.config import DecoderConfig
+from telegrasp.commander.eeg.config import EEGConfig
+from telegrasp.commander.gui.config import GuiConfig, RecorderConfig
+from telegrasp.commander.video.config import VideoReceiverConfig
+from telegrasp.protocol.config import DEFAULT_PORT, NetworkConfig
+from telegrasp.shared.config import parse_host_port
 
 
 class CommanderConfig(BaseModel):

@@ -11,7 +11,7 @@ behaviour:
   (a refused move, the end of the automatic ascent, a failed grasp).
 
 A key missing from either table raises :class:`FsmTableError`; nothing falls
-through to a default.  The GUI's symbols (:mod:`commander.gui`) and the
+through to a default.  The GUI's symbols (:mod:`telegrasp.commander.gui`) and the
 README's state diagram (:func:`mermaid_diagram`) are generated from the same
 tables.
 
@@ -74,7 +74,7 @@ import enum
 from dataclasses import dataclass, replace
 from typing import Final, Mapping, Union
 
-from protocol.commands import Axis, Command, Grasp, Posture, Release, Translate
+from telegrasp.protocol.commands import Axis, Command, Grasp, Posture, Release, Translate
 
 #: Number of flickering blocks; blocks are numbered 1..N_BLOCKS.
 N_BLOCKS: Final[int] = 6

@@ -10,8 +10,7 @@ from pathlib import Path
 from typing import Any
 
 import typer
-
-from shared.report import emit_json
+from telegrasp.shared.report import emit_json
 
 log = logging.getLogger(__name__)
 
@@ -34,13 +33,13 @@ def _with_status(scene_at: Any, source: Any) -> Any:
 def _open_live_source(executor: str, video: str | None, wait_s: float) -> Any:
     """A receiver of the executor's stream if a frame arrives within ``wait_s``, else None."""
     try:
-        from commander.video.config import VideoReceiverConfig
-        from commander.video.receiver import VideoReceiver
+        from telegrasp.commander.video.config import VideoReceiverConfig
+        from telegrasp.commander.video.receiver import VideoReceiver
     except ImportError as exc:  # the video part is not installed
         log.warning("no video receiver (%s); using the test pattern", exc)
         return None
-    from protocol.config import NetworkConfig
-    from protocol.video_auth import Role
+    from telegrasp.protocol.config import NetworkConfig
+    from telegrasp.protocol.video_auth import Role
 
     try:
         key = NetworkConfig().load_key()  # a keyed executor's video needs its key (TELEGRASP_KEY)
@@ -77,8 +76,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         log. Exits with status 1 when a limit is exceeded, 2 when the log
         cannot be read.
         """
-        from commander.gui.flicker import check_flicker, format_report
-        from commander.gui.framelog import FrameLogError, read_framelog
+        from telegrasp.commander.gui.flicker import check_flicker, format_report
+        from telegrasp.commander.gui.framelog import FrameLogError, read_framelog
 
         try:
             framelog = read_framelog(log_file)
@@ -114,16 +113,15 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         otherwise over a moving test pattern in simulated time. Writes the
         frame log beside the file and checks it.
         """
+        from telegrasp.commander.gui.compositor import Compositor
+        from telegrasp.commander.gui.config import GuiConfig, RecorderConfig, load_block_layout
+        from telegrasp.commander.gui.flicker import check_flicker, format_report
+        from telegrasp.commander.gui.framelog import FrameLogWriter, read_framelog
+        from telegrasp.commander.gui.presenters import Presenter, SoftwareVsyncPresenter
+        from telegrasp.commander.gui.recorder import RecorderPresenter
+        from telegrasp.commander.gui.runner import DemoScript, GuiRunner, framelog_meta
+        from telegrasp.commander.gui.sources import ReceiverSource, TestPattern
         from tqdm import tqdm
-
-        from commander.gui.compositor import Compositor
-        from commander.gui.config import GuiConfig, RecorderConfig, load_block_layout
-        from commander.gui.flicker import check_flicker, format_report
-        from commander.gui.framelog import FrameLogWriter, read_framelog
-        from commander.gui.presenters import Presenter, SoftwareVsyncPresenter
-        from commander.gui.recorder import RecorderPresenter
-        from commander.gui.runner import DemoScript, GuiRunner, framelog_meta
-        from commander.gui.sources import ReceiverSource, TestPattern
 
         cfg = GuiConfig(width=width, height=height, refresh_hz=refresh, blocks=load_block_layout())
         rc = RecorderConfig(codec=codec)  # type: ignore[arg-type]
@@ -181,13 +179,13 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         Over the executor's live stream when reachable, else the test pattern.
         Escape or closing the window stops it. Reports dropped frames.
         """
-        from commander.gui.compositor import Compositor
-        from commander.gui.config import GuiConfig, load_block_layout
-        from commander.gui.flicker import check_flicker, format_report
-        from commander.gui.framelog import FrameLogWriter, read_framelog
-        from commander.gui.presenters import PresenterUnavailable, create_presenter
-        from commander.gui.runner import DemoScript, GuiRunner, framelog_meta
-        from commander.gui.sources import ReceiverSource, TestPattern
+        from telegrasp.commander.gui.compositor import Compositor
+        from telegrasp.commander.gui.config import GuiConfig, load_block_layout
+        from telegrasp.commander.gui.flicker import check_flicker, format_report
+        from telegrasp.commander.gui.framelog import FrameLogWriter, read_framelog
+        from telegrasp.commander.gui.presenters import PresenterUnavailable, create_presenter
+        from telegrasp.commander.gui.runner import DemoScript, GuiRunner, framelog_meta
+        from telegrasp.commander.gui.sources import ReceiverSource, TestPattern
 
         cfg = GuiConfig(width=width, height=height, refresh_hz=refresh, blocks=load_block_layout())
         try:
@@ -226,7 +224,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
         Golden images: --out tests/golden --width 480 --height 270.
         """
-        from commander.gui.snapshots import write_snapshots
+        from telegrasp.commander.gui.snapshots import write_snapshots
 
         for path in write_snapshots(out, width, height):
             typer.echo(str(path))
@@ -241,7 +239,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
         With --table, the block-to-command assignment of every substep instead.
         """
-        from commander.fsm import assignment_table, mermaid_diagram
+        from telegrasp.commander.fsm import assignment_table, mermaid_diagram
 
         if table:
             text = assignment_table()
@@ -270,9 +268,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         import os
         import platform
 
+        from telegrasp.lab.guibench import composite_times, deadline_run
         from tqdm import tqdm
-
-        from commander.gui.bench import composite_times, deadline_run
 
         result: dict[str, Any] = {"composite_ms": {}, "deadline": {}}
         sizes = [(1920, 1080), (1280, 720)]
@@ -290,5 +287,5 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         result["cpus"] = os.cpu_count()
         result["machine"] = platform.machine()
         result["load"] = (result["deadline"]["1920x1080"]["video_load"]
-                          + " + commander.virtual subject (probe, 250 Hz EEG)")
+                          + " + telegrasp.commander.virtual subject (probe, 250 Hz EEG)")
         emit_json(result, json_path)

@@ -7,8 +7,8 @@ Two layers:
   ``now`` and returns the new state and what to do (:class:`BeginTrial`,
   :class:`SendCommand`, :class:`TrialEnded`, :class:`SubstepShown`).  What a
   decision does is the :class:`Mode`'s: the substep mode of
-  :mod:`commander.fsm` (:class:`SubstepMode`, the default) or the object
-  selection mode of :mod:`commander.select` (:class:`SelectMode`); the core
+  :mod:`telegrasp.commander.fsm` (:class:`SubstepMode`, the default) or the object
+  selection mode of :mod:`telegrasp.commander.select` (:class:`SelectMode`); the core
   only sequences trials and refuses to act while a link is down;
 * a thin asyncio shell, :func:`run_commander`, that joins the EEG source, the
   signal buffer and decoder, the FSM, the protocol client, the GUI thread
@@ -62,12 +62,11 @@ from pathlib import Path
 from typing import Any, Callable, Protocol, Union
 
 import numpy as np
-
-from commander import fsm, select
-from commander.fsm import BlockTable, FsmState, Substep
-from commander.gui.compositor import TrialPhase, TrialView, state_label, trial_phase
-from protocol.commands import Command
-from protocol.state import RobotState
+from telegrasp.commander import fsm, select
+from telegrasp.commander.fsm import BlockTable, FsmState, Substep
+from telegrasp.commander.gui.compositor import TrialPhase, TrialView, state_label, trial_phase
+from telegrasp.protocol.commands import Command
+from telegrasp.protocol.state import RobotState
 
 log = logging.getLogger(__name__)
 
@@ -355,7 +354,7 @@ class Mode(Protocol):
 
 @dataclass(frozen=True)
 class SubstepMode:
-    """Kim et al. 2023: the substep FSM of :mod:`commander.fsm` with block table ``table``."""
+    """Kim et al. 2023: the substep FSM of :mod:`telegrasp.commander.fsm` with block table ``table``."""
 
     table: BlockTable = field(default_factory=lambda: fsm.BLOCK_TABLE)
     name: str = "substep"
@@ -394,7 +393,7 @@ def costly_blocks(state: FsmState, table: BlockTable = fsm.BLOCK_TABLE) -> froze
 
 @dataclass(frozen=True)
 class SelectMode:
-    """Reichert et al. 2015: object selection and autonomous grasps (:mod:`commander.select`)."""
+    """Reichert et al. 2015: object selection and autonomous grasps (:mod:`telegrasp.commander.select`)."""
 
     name: str = "select"
 
@@ -620,7 +619,7 @@ def next_deadline(state: LoopState, config: LoopConfig) -> float:
 
 
 class Operator:
-    """Who decides where the eyes go (a person, or :class:`commander.operator.SimulatedOperator`).
+    """Who decides where the eyes go (a person, or :class:`telegrasp.commander.operator.SimulatedOperator`).
 
     The shell calls :meth:`choose` when a trial begins and :meth:`observe` when
     it ends; ``finished`` ends the run.
@@ -770,7 +769,7 @@ async def run_commander(
         executor must report markers, else the GUI says so and nothing is sent).
     display : Presenter, optional
         The presenter that paces the display (a vsync window for a person,
-        :func:`commander.gui.presenters.make_display_presenter`); default: the
+        :func:`telegrasp.commander.gui.presenters.make_display_presenter`); default: the
         headless software-vsync pacer.  When it reports ``closed`` (the person
         closed the window or pressed Escape) the session ends.
 
@@ -778,18 +777,18 @@ async def run_commander(
     -------
     SessionResult
     """
-    from commander.decoding.base import Outcome
-    from commander.decoding.config import build_stopper
-    from commander.decoding.online import GazeDecider
-    from commander.eeg.registry import open_source
-    from commander.gui.compositor import Compositor
-    from commander.gui.framelog import FrameLogWriter
-    from commander.gui.presenters import Presenter, SoftwareVsyncPresenter
-    from commander.gui.runner import GuiRunner, Scene, framelog_meta
-    from commander.gui.thread import GuiThread
-    from commander.signal.online import SignalBuffer
-    from protocol.aio import CommandClient
-    from protocol.client_core import (
+    from telegrasp.commander.decoding.base import Outcome
+    from telegrasp.commander.decoding.config import build_stopper
+    from telegrasp.commander.decoding.online import GazeDecider
+    from telegrasp.commander.eeg.registry import open_source
+    from telegrasp.commander.gui.compositor import Compositor
+    from telegrasp.commander.gui.framelog import FrameLogWriter
+    from telegrasp.commander.gui.presenters import Presenter, SoftwareVsyncPresenter
+    from telegrasp.commander.gui.runner import GuiRunner, Scene, framelog_meta
+    from telegrasp.commander.gui.thread import GuiThread
+    from telegrasp.commander.signal.online import SignalBuffer
+    from telegrasp.protocol.aio import CommandClient
+    from telegrasp.protocol.client_core import (
         Acked,
         Completed,
         ExecutorBack,
@@ -797,8 +796,8 @@ async def run_commander(
         Lost,
         Refused,
     )
-    from shared.config import parse_host_port
-    from shared.recorder import SessionRecorder, StreamInfo
+    from telegrasp.shared.config import parse_host_port
+    from telegrasp.shared.recorder import SessionRecorder, StreamInfo
 
     aloop = asyncio.get_running_loop()
     stop = stop or asyncio.Event()
@@ -866,8 +865,8 @@ async def run_commander(
         receiver = None
         source = None
         if use_video:
-            from commander.gui.sources import ReceiverSource
-            from commander.video.receiver import VideoReceiver
+            from telegrasp.commander.gui.sources import ReceiverSource
+            from telegrasp.commander.video.receiver import VideoReceiver
 
             receiver = VideoReceiver(
                 config.video, config.video.resolve(config.executor), key=key
@@ -883,13 +882,13 @@ async def run_commander(
         if display is not None:
             closers.append(display.close)
         if subject is not None:
-            from commander.gui.probe import ProbePresenter
+            from telegrasp.commander.gui.probe import ProbePresenter
 
             presenters.append(ProbePresenter(config.gui, subject))
         recorder = None
         logw = None
         if record_dir is not None:
-            from commander.gui.recorder import RecorderPresenter
+            from telegrasp.commander.gui.recorder import RecorderPresenter
 
             recorder = RecorderPresenter(config.gui, record_dir / "gui.mkv", config.recorder)
             presenters.append(recorder)

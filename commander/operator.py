@@ -15,7 +15,7 @@ a wrong posture is chosen again, a grasp that came up empty is followed by
 descending again.
 
 :class:`SelectOperator` does the same for the selection mode
-(:mod:`commander.select`): it recognises the task's object and box among the
+(:mod:`telegrasp.commander.select`): it recognises the task's object and box among the
 executor's markers by their table positions and looks at the blocks that
 select them.
 
@@ -30,12 +30,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from commander import fsm, select
-from commander.fsm import BlockTable, FsmState, Substep
-from commander.loop import Operator, TrialEnded
-from protocol.commands import AutoGrasp, AutoPlace, Axis, Posture
-from protocol.state import Marker, RobotState
+from telegrasp.commander import fsm, select
+from telegrasp.commander.fsm import BlockTable, FsmState, Substep
+from telegrasp.commander.loop import Operator, TrialEnded
+from telegrasp.protocol.commands import AutoGrasp, AutoPlace, Axis, Posture
+from telegrasp.protocol.state import Marker, RobotState
 
 log = logging.getLogger(__name__)
 
@@ -91,7 +90,7 @@ def task_from_scenario(path: Path | str, object_name: str,
     KeyError
         When the scenario has no such object, or the object has no box.
     """
-    from executor.robot.scenario import load_scenario
+    from telegrasp.shared.scenario import load_scenario
 
     sc = load_scenario(path)
     obj = sc.object(object_name)

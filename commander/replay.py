@@ -1,6 +1,6 @@
 """``telegrasp replay FILE``: run a decoder over a recorded session, offline.
 
-A session recording (XDF, :mod:`shared.recorder`) holds the raw EEG and the
+A session recording (XDF, :mod:`telegrasp.shared.recorder`) holds the raw EEG and the
 trial-onset and decision markers the commander wrote. Replay feeds the EEG
 through the same causal filters and the same decision rule as the live loop,
 in recorded time order, and decides every recorded trial again - with the
@@ -16,13 +16,12 @@ from pathlib import Path
 from typing import Any, Optional
 
 import numpy as np
-
-from commander.decoding.base import Outcome
-from commander.decoding.config import DecoderConfig, build_stopper
-from commander.decoding.online import GazeDecider
-from commander.eeg.base import Chunk, SourceInfo
-from commander.signal.config import FilterConfig, QualityConfig
-from commander.signal.online import SignalBuffer
+from telegrasp.commander.decoding.base import Outcome
+from telegrasp.commander.decoding.config import DecoderConfig, build_stopper
+from telegrasp.commander.decoding.online import GazeDecider
+from telegrasp.commander.eeg.base import Chunk, SourceInfo
+from telegrasp.commander.signal.config import FilterConfig, QualityConfig
+from telegrasp.commander.signal.online import SignalBuffer
 
 _ONSET = re.compile(r"onset trial=(\d+) substep=(\S+) intended=(\S+)")
 _DECISION = re.compile(r"decision trial=(\d+) outcome=(\S+) block=(\S+) intended=(\S+)")

@@ -47,11 +47,10 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         accuracies; the JSON object is the last line.
         """
         import numpy as np
-
-        from commander.config import CommanderConfig
-        from commander.decoding.config import DecoderConfig
-        from commander.replay import ReplayError, replay, summarise
-        from shared.config import ConfigError, load_config
+        from telegrasp.commander.config import CommanderConfig
+        from telegrasp.commander.decoding.config import DecoderConfig
+        from telegrasp.commander.replay import ReplayError, replay, summarise
+        from telegrasp.shared.config import ConfigError, load_config
 
         try:
             cfg = load_config(CommanderConfig, "commander", path=config)

@@ -1,6 +1,6 @@
 """The object-selection mode (Reichert et al. 2015): choose an object, the robot grasps it.
 
-The second mode beside the substep mode of :mod:`commander.fsm`.  The executor's
+The second mode beside the substep mode of :mod:`telegrasp.commander.fsm`.  The executor's
 own perception reports object candidates and boxes as markers in its replies
 (PROTOCOL.md §4.1: id, pixel position in its video, table position).  The
 commander gives each candidate one of its six blocks; the GUI draws a mark in
@@ -9,7 +9,7 @@ on the block sends ``[A,G,id]`` and the executor plans and executes the grasp
 itself.  The boxes are then offered the same way and a decision sends
 ``[A,P,box]``.
 
-Pure and table-driven, like :mod:`commander.fsm`: no I/O, no clock.  The
+Pure and table-driven, like :mod:`telegrasp.commander.fsm`: no I/O, no clock.  The
 tables are the whole behaviour:
 
 * :data:`ROLE_TABLE` maps ``(screen, paged, block)`` to the block's
@@ -68,7 +68,7 @@ import enum
 from dataclasses import dataclass, replace
 from typing import Final, Mapping, Union
 
-from commander.fsm import (
+from telegrasp.commander.fsm import (
     BLOCKS,
     Decision,
     NoControl,
@@ -77,8 +77,8 @@ from commander.fsm import (
     Unassigned,
     reply_kind,
 )
-from protocol.commands import MAX_BOX_ID, AutoGrasp, AutoPlace, Command, Stop
-from protocol.state import Marker, RobotState
+from telegrasp.protocol.commands import MAX_BOX_ID, AutoGrasp, AutoPlace, Command, Stop
+from telegrasp.protocol.state import Marker, RobotState
 
 #: Blocks in the order candidates fill them (the upper-right one last: it is "next page").
 BLOCK_ORDER: Final[tuple[int, ...]] = (1, 2, 3, 4, 6, 5)

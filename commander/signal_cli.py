@@ -10,8 +10,7 @@ from typing import Annotated, Any, Callable
 
 import numpy as np
 import typer
-
-from shared.report import emit_json
+from telegrasp.shared.report import emit_json
 
 log = logging.getLogger(__name__)
 
@@ -43,16 +42,15 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             0.9, "--target-accuracy", help="Accuracy dynamic stopping aims for (0..1)."),
     ) -> None:
         """Accuracy, ITR and time per decision of every decoder, per subject and mean."""
-        from tqdm import tqdm
-
-        from commander.decoding.bench import (
+        from telegrasp.commander.decoding.bench import (
             evaluate,
             load_subjects,
             mean_over_subjects,
             spread_over_subjects,
         )
-        from commander.virtual.config import PAPER, PopulationConfig
-        from commander.virtual.dataset import simulate_subject
+        from telegrasp.commander.virtual.config import PAPER, PopulationConfig
+        from telegrasp.commander.virtual.dataset import simulate_subject
+        from tqdm import tqdm
 
         names = [d.strip() for d in decoders.split(",") if d.strip()]
         wins = [float(w) for w in windows.split(",")]
@@ -105,10 +103,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         seed: int = typer.Option(0, "--seed", help="Population seed."),
     ) -> None:
         """Write virtual-subject trials in the SSVEP-Exo npz layout (one file per subject)."""
+        from telegrasp.commander.virtual.config import PRESETS, PopulationConfig
+        from telegrasp.commander.virtual.dataset import simulate_subject
         from tqdm import tqdm
-
-        from commander.virtual.config import PRESETS, PopulationConfig
-        from commander.virtual.dataset import simulate_subject
 
         if preset not in PRESETS:
             raise typer.BadParameter(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
@@ -130,11 +127,11 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                                        "run until interrupted)."),
     ) -> None:
         """Publish a virtual subject's EEG as a real LSL outlet (stimulus generated here)."""
-        from commander.eeg.lsl import LSLOutlet, local_clock
-        from commander.eeg.virtual import VirtualSource
-        from commander.virtual.config import PRESETS, PopulationConfig
-        from commander.virtual.stimulus import StimulusGenerator
-        from commander.virtual.subject import make_subject
+        from telegrasp.commander.eeg.lsl import LSLOutlet, local_clock
+        from telegrasp.commander.eeg.virtual import VirtualSource
+        from telegrasp.commander.virtual.config import PRESETS, PopulationConfig
+        from telegrasp.commander.virtual.stimulus import StimulusGenerator
+        from telegrasp.commander.virtual.subject import make_subject
 
         if preset not in PRESETS:
             raise typer.BadParameter(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
@@ -195,9 +192,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         choose any block during the cue, look at it, and type its number when
         asked (0: I did not keep to one block; the trial is left out).
         """
+        from telegrasp.commander import calibration as cal
         from tqdm import tqdm
-
-        from commander import calibration as cal
 
         if source not in ("virtual", "lsl", "brainflow"):
             raise typer.BadParameter("--source must be virtual, lsl or brainflow")
@@ -217,7 +213,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         recording = cal.CalibrationRecording(xdf_path) if xdf_path is not None else None
         try:
             if source == "virtual":
-                from commander.virtual.config import PopulationConfig
+                from telegrasp.commander.virtual.config import PopulationConfig
 
                 t_start = time.perf_counter()
                 res, fr = cal.run_virtual_session(preset, PopulationConfig(), seed, subject, cfg,
@@ -278,10 +274,9 @@ def _calibrate_real(cal: Any, cfg: Any, source: str, freqs: str, lsl_name: str |
                     board_id: int, prog: Callable[[int, int], None],
                     recording: Any) -> tuple[Any, np.ndarray]:
     """The session on a real source, in real time, with prompts in the terminal."""
+    from telegrasp.commander.eeg.config import EEGConfig
+    from telegrasp.commander.eeg.registry import open_source
     from tqdm import tqdm
-
-    from commander.eeg.config import EEGConfig
-    from commander.eeg.registry import open_source
 
     fr = np.array([float(f) for f in freqs.split(",")])
     cfg_src = EEGConfig(source=source, lsl={"name": lsl_name},

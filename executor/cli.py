@@ -7,9 +7,8 @@ import signal
 from pathlib import Path
 
 import typer
-
-from shared.config import ConfigError, load_config
-from shared.logs import setup_logging
+from telegrasp.shared.config import ConfigError, load_config
+from telegrasp.shared.logs import setup_logging
 
 
 def register(app: typer.Typer, bench: typer.Typer) -> None:
@@ -51,8 +50,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         Precedence: defaults < TOML file < TELEGRASP_EXECUTOR__* environment < these flags.
         Stop with Ctrl-C (the robot holds, the stream closes).
         """
-        from executor.config import ExecutorConfig
-        from executor.runner import run_executor
+        from telegrasp.executor.config import ExecutorConfig
+        from telegrasp.executor.runner import run_executor
 
         setup_logging(log_level)
         overrides: dict = {"bind": bind, "video_enabled": False if no_video else None}

@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
-
-from executor.robot.config import RobotConfig
-from executor.video.config import CameraConfig, VideoConfig
-from protocol.config import DEFAULT_PORT, NetworkConfig
-from shared.config import parse_host_port
+from telegrasp.executor.robot.config import RobotConfig
+from telegrasp.executor.video.config import CameraConfig, VideoConfig
+from telegrasp.protocol.config import DEFAULT_PORT, NetworkConfig
+from telegrasp.shared.config import parse_host_port
 
 
 class ExecutorConfig(BaseModel):
@@ -21,7 +20,7 @@ class ExecutorConfig(BaseModel):
         "address (this one or the video server's) needs a key (network.key_file or "
         "TELEGRASP_KEY), or `telegrasp executor --insecure-no-key`.",
     )
-    backend: str = Field("pybullet", description="Robot backend (registry executor.robots).")
+    backend: str = Field("pybullet", description="Robot backend (registry telegrasp.executor.robots).")
     video_enabled: bool = Field(
         True, description="Serve the camera as HEVC over MPEG-TS/TCP (on/off)."
     )

@@ -4,14 +4,14 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Callable
 
-from executor.interface import Robot
+from telegrasp.protocol.robot_port import Robot
 
 if TYPE_CHECKING:
-    from executor.config import ExecutorConfig
+    from telegrasp.executor.config import ExecutorConfig
 
 
 def _pybullet(config: ExecutorConfig) -> Robot:
-    from executor.robot.pybullet_robot import PyBulletRobot
+    from telegrasp.executor.robot.pybullet_robot import PyBulletRobot
 
     # The perception renders from the video camera's pose and projects its
     # marker pixels into the stream's frame, so that they land on the objects

@@ -11,11 +11,11 @@ import asyncio
 import logging
 from typing import Callable
 
-from executor.config import ExecutorConfig
-from executor.robots import create_robot
-from protocol.aio import ServerHandle, start_server
-from protocol.config import KEY_HOWTO
-from shared.config import format_host_port, is_loopback, parse_host_port
+from telegrasp.executor.config import ExecutorConfig
+from telegrasp.executor.robots import create_robot
+from telegrasp.protocol.aio import ServerHandle, start_server
+from telegrasp.protocol.config import KEY_HOWTO
+from telegrasp.shared.config import format_host_port, is_loopback, parse_host_port
 
 log = logging.getLogger(__name__)
 
@@ -101,7 +101,7 @@ async def run_executor(
     try:
         video_address = None
         if config.video_enabled:
-            from executor.video.pipeline import VideoPipeline
+            from telegrasp.executor.video.pipeline import VideoPipeline
 
             pipeline = VideoPipeline(
                 config.video, config.camera, bind=config.video.resolve_bind(config.bind), key=key

@@ -1,6 +1,6 @@
 """Thin asyncio shells around the pure cores: the executor's command server and
-the commander's client.  All protocol decisions live in :mod:`protocol.server_core`
-and :mod:`protocol.client_core`; this module only moves bytes and time.
+the commander's client.  All protocol decisions live in :mod:`telegrasp.protocol.server_core`
+and :mod:`telegrasp.protocol.client_core`; this module only moves bytes and time.
 """
 
 from __future__ import annotations
@@ -13,15 +13,15 @@ import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Callable
 
-from protocol.client_core import Acked, ClientCore, Completed, Event, Lost, Refused
-from protocol.commands import Command
-from protocol.config import NetworkConfig
-from protocol.envelope import BARE
-from protocol.ratelimit import RateLimiter
-from protocol.server_core import Drop, Execute, Send, ServerCore
+from telegrasp.protocol.client_core import Acked, ClientCore, Completed, Event, Lost, Refused
+from telegrasp.protocol.commands import Command
+from telegrasp.protocol.config import NetworkConfig
+from telegrasp.protocol.envelope import BARE
+from telegrasp.protocol.ratelimit import RateLimiter
+from telegrasp.protocol.server_core import Drop, Execute, Send, ServerCore
 
 if TYPE_CHECKING:
-    from executor.interface import Outcome, Robot, Ticket
+    from telegrasp.protocol.robot_port import Outcome, Robot, Ticket
 
 log = logging.getLogger(__name__)
 Addr = Any  # (host, port) for IPv4, (host, port, flow, scope) for IPv6

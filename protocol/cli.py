@@ -7,19 +7,18 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import typer
-
-from shared.config import ConfigError, load_config, parse_host_port
-from shared.report import emit_json
+from telegrasp.shared.config import ConfigError, load_config, parse_host_port
+from telegrasp.shared.report import emit_json
 
 if TYPE_CHECKING:
-    from protocol.aio import CommandClient
-    from protocol.client_core import Completed
-    from protocol.config import NetworkConfig
-    from protocol.state import RobotState
+    from telegrasp.protocol.aio import CommandClient
+    from telegrasp.protocol.client_core import Completed
+    from telegrasp.protocol.config import NetworkConfig
+    from telegrasp.protocol.state import RobotState
 
 
 def _network(config: Path | None, key_file: Path | None) -> tuple[NetworkConfig, bytes | None]:
-    from protocol.config import NetworkConfig
+    from telegrasp.protocol.config import NetworkConfig
 
     overrides = {"key_file": str(key_file)} if key_file else {}
     cfg = load_config(NetworkConfig, "network", path=config, overrides=overrides)
@@ -48,9 +47,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
         Exit status: 0 all done, 1 a command was refused or failed, 2 bad input, 3 no answer.
         """
-        from protocol.aio import CommandClient
-        from protocol.client_core import Acked, Completed, Lost, Refused
-        from protocol.commands import BodyError, parse_body
+        from telegrasp.protocol.aio import CommandClient
+        from telegrasp.protocol.client_core import Acked, Completed, Lost, Refused
+        from telegrasp.protocol.commands import BodyError, parse_body
 
         try:
             host, port = parse_host_port(target)
@@ -125,9 +124,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         key_file: Path | None = typer.Option(None, "--key-file", help="Key of the live executor."),
     ) -> None:
         """Round trip command -> acknowledgement (p50/p99/max, plain and HMAC) and parse rate."""
+        from telegrasp.lab import protocolbench as pb
         from tqdm import tqdm
-
-        from protocol import bench as pb
 
         key = None
         target = None

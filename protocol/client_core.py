@@ -29,8 +29,8 @@ from collections import OrderedDict, deque
 from dataclasses import dataclass, field, replace
 from typing import Final, Union
 
-from protocol.commands import Command, Stop
-from protocol.envelope import (
+from telegrasp.protocol.commands import Command, Stop
+from telegrasp.protocol.envelope import (
     Counters,
     Kind,
     Reply,
@@ -42,7 +42,7 @@ from protocol.envelope import (
     split_mac,
     verify,
 )
-from protocol.state import RobotState
+from telegrasp.protocol.state import RobotState
 
 
 @dataclass(frozen=True, slots=True)
@@ -133,7 +133,7 @@ class ClientCore:
     key : bytes or None
         Pre-shared HMAC key; replies that are not validly signed are dropped.
     heartbeat_s, retransmit_initial_s, retransmit_max_s, command_deadline_s, lost_after_s : float
-        Timings in seconds, as in :class:`protocol.config.NetworkConfig`.
+        Timings in seconds, as in :class:`telegrasp.protocol.config.NetworkConfig`.
     sid : str
         This session's id (16 hex digits), random by default.
     """

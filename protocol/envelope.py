@@ -27,8 +27,8 @@ import re
 from dataclasses import dataclass, field, replace
 from typing import Final, Union
 
-from protocol.commands import Posture
-from protocol.state import Marker, RobotState
+from telegrasp.protocol.commands import Posture
+from telegrasp.protocol.state import Marker, RobotState
 
 _log = logging.getLogger(__name__)
 

@@ -1,6 +1,6 @@
 """The executor side of the command link, pure: bytes and ``now`` in, decisions out.
 
-The asyncio shell (:mod:`protocol.aio`) feeds every datagram to
+The asyncio shell (:mod:`telegrasp.protocol.aio`) feeds every datagram to
 :meth:`ServerCore.receive`, which returns one :data:`Decision`:
 
 - :class:`Drop` - answer nothing (unauthenticated, when a key is configured);
@@ -33,8 +33,8 @@ from collections import OrderedDict
 from dataclasses import dataclass, field, replace
 from typing import Final, Hashable, Union
 
-from protocol.commands import BodyError, Command, parse_body
-from protocol.envelope import (
+from telegrasp.protocol.commands import BodyError, Command, parse_body
+from telegrasp.protocol.envelope import (
     BARE,
     Counters,
     Kind,
@@ -48,7 +48,7 @@ from protocol.envelope import (
     split_mac,
     verify,
 )
-from protocol.state import RobotState
+from telegrasp.protocol.state import RobotState
 
 
 @dataclass(frozen=True, slots=True)

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Optional
 
-from protocol.commands import Posture
+from telegrasp.protocol.commands import Posture
 
 
 @dataclass(frozen=True, slots=True)

@@ -1,6 +1,6 @@
 """Render ``protocol/vectors.json`` as the golden-vector section of PROTOCOL.md.
 
-``python -m protocol.vectors`` rewrites the section between the markers in
+``python -m telegrasp.protocol.vectors`` rewrites the section between the markers in
 ``protocol/PROTOCOL.md``; a test checks that every vector appears there.
 """
 

@@ -1,6 +1,6 @@
 """Render ``protocol/video_vectors.json`` as the video-hello vectors of PROTOCOL.md §10.
 
-``python -m protocol.video_vectors`` rewrites the section between its markers in
+``python -m telegrasp.protocol.video_vectors`` rewrites the section between its markers in
 ``protocol/PROTOCOL.md``; a test checks that the section is up to date.
 """
 
@@ -10,7 +10,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from protocol.vectors import write_section
+from telegrasp.protocol.vectors import write_section
 
 HERE = Path(__file__).resolve().parent
 BEGIN, END = "<!-- video-vectors:begin -->", "<!-- video-vectors:end -->"

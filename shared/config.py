@@ -3,7 +3,7 @@
 Precedence, lowest to highest (the README states the same):
 
 1. the model's defaults;
-2. the TOML file (``configs/<name>.toml`` beside the checkout, or ``--config
+2. the TOML file (``configs/<name>.toml`` shipped with the package, or ``--config
    PATH``), read as the table ``[<name>]`` or as top-level keys;
 3. environment variables ``TELEGRASP_<NAME>__<FIELD>`` (nested sections with
    another ``__``, e.g. ``TELEGRASP_EXECUTOR__ROBOT__SOLVER_ITERATIONS=150``);
@@ -18,6 +18,7 @@ from __future__ import annotations
 import ipaddress
 import os
 import tomllib
+from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping, TypeVar
 
@@ -32,11 +33,16 @@ class ConfigError(ValueError):
 
 
 def default_config_dir() -> Path:
-    """``$TELEGRASP_CONFIG_DIR``, else the ``configs/`` folder of the checkout."""
+    """``$TELEGRASP_CONFIG_DIR``, else the configuration shipped with the package.
+
+    The shipped files are the package data ``telegrasp.configs`` (the checkout's
+    ``configs/`` folder in an editable install), found with
+    :mod:`importlib.resources`, so an installed copy works from any folder.
+    """
     env = os.environ.get(ENV_PREFIX + "CONFIG_DIR")
     if env:
         return Path(env)
-    return Path(__file__).resolve().parents[1] / "configs"
+    return Path(str(resources.files("telegrasp.configs")))
 
 
 def parse_host_port(text: str) -> tuple[str, int]:

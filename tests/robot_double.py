@@ -16,7 +16,8 @@ import threading
 from dataclasses import replace
 from typing import Callable, Iterator
 
-from executor.interface import (
+from telegrasp.protocol.commands import Axis, Command, Grasp, Release, Stop, Translate
+from telegrasp.protocol.robot_port import (
     DoneCallback,
     ImmediateRobot,
     Outcome,
@@ -25,7 +26,6 @@ from executor.interface import (
     Ticket,
     VerdictCallback,
 )
-from protocol.commands import Axis, Command, Grasp, Release, Stop, Translate
 
 WORKSPACE_MM = {"x": (-250.0, 250.0), "y": (-250.0, 250.0), "z": (0.0, 400.0)}
 

@@ -7,12 +7,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from executor.interface import Outcome
-from executor.robot.config import RobotConfig
-from executor.robot.scenario import load_scenario
-from executor.robot.sim import Simulation
-from protocol.commands import AutoGrasp, AutoPlace, Axis, Stop, Translate
+from telegrasp.executor.robot.config import RobotConfig
+from telegrasp.executor.robot.sim import Simulation
+from telegrasp.protocol.commands import AutoGrasp, AutoPlace, Axis, Stop, Translate
+from telegrasp.protocol.robot_port import Outcome
+from telegrasp.shared.scenario import load_scenario
 
 
 def _candidate(sim: Simulation, name: str) -> int:
@@ -150,7 +149,7 @@ ALONE_OK = AUTONOMOUS_OK
 
 @pytest.mark.slow
 def test_full_scene_benchmark():
-    from executor.planner.bench import bench_autonomous
+    from telegrasp.executor.planner.bench import bench_autonomous
 
     result = bench_autonomous()
     assert result["summary"]["found"] == len(result["objects"])
@@ -165,7 +164,7 @@ def test_full_scene_benchmark():
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ALONE_OK)
 def test_each_shape_alone_is_grasped_and_placed(name):
-    from executor.planner.bench import bench_autonomous
+    from telegrasp.executor.planner.bench import bench_autonomous
 
     cfg = RobotConfig()
     scene = load_scenario(cfg.scenario)
@@ -178,9 +177,8 @@ def test_each_shape_alone_is_grasped_and_placed(name):
 def test_bench_planner_cli_prints_the_per_object_json(tmp_path):
     import json
 
+    from telegrasp.lab.cli import app
     from typer.testing import CliRunner
-
-    from shared.cli import app
 
     res = CliRunner().invoke(app, ["bench", "planner", "--objects", "cube",
                                    "--json", str(tmp_path / "p.json")])

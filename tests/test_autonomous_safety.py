@@ -15,13 +15,12 @@ import queue
 
 import numpy as np
 import pytest
-
-from executor.interface import Outcome
-from executor.robot.config import RobotConfig
-from executor.robot.pybullet_robot import PyBulletRobot
-from executor.robot.scenario import BoxSpec, Scenario, load_scenario
-from executor.robot.sim import Simulation
-from protocol.commands import AutoGrasp, AutoPlace, Axis, Translate
+from telegrasp.executor.robot.config import RobotConfig
+from telegrasp.executor.robot.pybullet_robot import PyBulletRobot
+from telegrasp.executor.robot.sim import Simulation
+from telegrasp.protocol.commands import AutoGrasp, AutoPlace, Axis, Translate
+from telegrasp.protocol.robot_port import Outcome
+from telegrasp.shared.scenario import BoxSpec, Scenario, load_scenario
 
 
 def _scene(cfg: RobotConfig, cube_mm: tuple[float, float],
@@ -129,7 +128,7 @@ def test_unreachable_box_ends_ik_miss_holding_and_table2_still_works():
 
 
 def test_a_line_point_out_of_reach_stops_the_move_there():
-    from executor.robot.sim import _TaskAbort
+    from telegrasp.executor.robot.sim import _TaskAbort
 
     cfg = RobotConfig(autonomous={"enabled": False})
     with Simulation(cfg) as sim:

@@ -11,13 +11,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from telegrasp.commander import calibration as cal
+from telegrasp.commander.eeg.virtual import VirtualSource
+from telegrasp.commander.virtual.config import PAPER, PopulationConfig
+from telegrasp.commander.virtual.stimulus import StimulusGenerator
+from telegrasp.commander.virtual.subject import make_subject
 from typer.testing import CliRunner
-
-from commander import calibration as cal
-from commander.eeg.virtual import VirtualSource
-from commander.virtual.config import PAPER, PopulationConfig
-from commander.virtual.stimulus import StimulusGenerator
-from commander.virtual.subject import make_subject
 
 pyxdf = pytest.importorskip("pyxdf")
 POP = PopulationConfig(ssvep_uv=12.0, ssvep_sd_db=0.0)  # a clear responder
@@ -100,9 +99,9 @@ def test_a_cued_session_is_recorded_with_its_eeg_and_markers(tmp_path: Path) -> 
 
 
 def test_replay_decides_a_calibration_recording_again(tmp_path: Path) -> None:
-    from commander.decoding.config import DecoderConfig
-    from commander.replay import replay, summarise
-    from shared.cli import app
+    from telegrasp.commander.decoding.config import DecoderConfig
+    from telegrasp.commander.replay import replay, summarise
+    from telegrasp.lab.cli import app
 
     path = tmp_path / "cal.xdf"
     res = _session(path)
@@ -190,7 +189,7 @@ def test_free_selection_refuses_bad_reports_and_unchosen_blocks() -> None:
 
 
 def test_cli_records_beside_the_file_and_never_overwrites(tmp_path: Path) -> None:
-    from shared.cli import app
+    from telegrasp.lab.cli import app
 
     out = tmp_path / "u.npz"
     args = ["calibrate", "--out", str(out), "--trials", "6", "--selection", "free"]
@@ -223,7 +222,7 @@ def test_a_killed_calibration_leaves_a_readable_recording(tmp_path: Path) -> Non
 
     out = tmp_path / "u.npz"
     xdf = tmp_path / "u.xdf"
-    proc = subprocess.Popen([sys.executable, "-m", "shared.cli", "calibrate", "--out", str(out),
+    proc = subprocess.Popen([sys.executable, "-m", "telegrasp.lab.cli", "calibrate", "--out", str(out),
                              "--trials", "600"], stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     try:
@@ -250,7 +249,7 @@ def test_the_terminal_report_asks_until_it_gets_a_block(monkeypatch: pytest.Monk
                                                         capsys: pytest.CaptureFixture) -> None:
     import io
 
-    from commander.signal_cli import _ask_block
+    from telegrasp.commander.signal_cli import _ask_block
 
     monkeypatch.setattr("sys.stdin", io.StringIO("left\n9\n 3 \n0\n"))
     assert _ask_block(6, 4) == 2

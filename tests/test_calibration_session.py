@@ -6,14 +6,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from telegrasp.commander import calibration as cal
+from telegrasp.commander.eeg.base import SourceError
+from telegrasp.commander.eeg.virtual import VirtualSource
+from telegrasp.commander.virtual.config import PAPER, PopulationConfig
+from telegrasp.commander.virtual.stimulus import StimulusGenerator
+from telegrasp.commander.virtual.subject import make_subject
 from typer.testing import CliRunner
-
-from commander import calibration as cal
-from commander.eeg.base import SourceError
-from commander.eeg.virtual import VirtualSource
-from commander.virtual.config import PAPER, PopulationConfig
-from commander.virtual.stimulus import StimulusGenerator
-from commander.virtual.subject import make_subject
 
 
 def test_schedule_is_balanced_and_shuffled() -> None:
@@ -93,7 +92,7 @@ def test_stalled_source_aborts_with_a_reason() -> None:
 
 
 def test_cli_calibrate(tmp_path: Path) -> None:
-    from shared.cli import app
+    from telegrasp.lab.cli import app
 
     out = tmp_path / "u.npz"
     res = CliRunner().invoke(app, ["calibrate", "--out", str(out), "--trials", "6",

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-CLI = [sys.executable, "-m", "shared.cli"]
+CLI = [sys.executable, "-m", "telegrasp.lab.cli"]
 
 
 def _run(*args, timeout=120, env=None):

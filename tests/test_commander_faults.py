@@ -12,14 +12,13 @@ import time
 
 import pytest
 from robot_double import RecordingRobot
-
-from commander.config import CommanderConfig
-from commander.eeg.virtual import VirtualSource
-from commander.loop import LoopConfig, run_commander
-from commander.operator import SimulatedOperator, Task
-from protocol.aio import start_server
-from protocol.commands import Posture
-from protocol.config import NetworkConfig
+from telegrasp.commander.config import CommanderConfig
+from telegrasp.commander.eeg.virtual import VirtualSource
+from telegrasp.commander.loop import LoopConfig, run_commander
+from telegrasp.commander.operator import SimulatedOperator, Task
+from telegrasp.protocol.aio import start_server
+from telegrasp.protocol.commands import Posture
+from telegrasp.protocol.config import NetworkConfig
 
 TASK = Task("cube", (0.0, 100.0), 70.0, "toys", (-100.0, 200.0), 50.0, Posture.PARALLEL, 2)
 KEY = b"0123456789abcdef0123"
@@ -35,7 +34,7 @@ def config(port: int) -> CommanderConfig:
 
 
 async def _run(port: int, fault, seconds: float):
-    from commander.gui.compositor import Compositor
+    from telegrasp.commander.gui.compositor import Compositor
 
     cfg = config(port)
     op = SimulatedOperator(TASK, Compositor(cfg.gui).table)
@@ -120,7 +119,7 @@ def test_the_commander_waits_for_a_restarted_executor_and_goes_on():
 
 
 def test_a_commander_with_the_wrong_key_cannot_move_the_robot():
-    from commander.gui.compositor import Compositor
+    from telegrasp.commander.gui.compositor import Compositor
 
     async def main():
         robot = RecordingRobot()

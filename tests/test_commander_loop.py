@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import pytest
-
-from commander import fsm
-from commander.fsm import Substep
-from commander.gui.compositor import TrialPhase
-from commander.loop import (
+from telegrasp.commander import fsm
+from telegrasp.commander.fsm import Substep
+from telegrasp.commander.gui.compositor import TrialPhase
+from telegrasp.commander.loop import (
     BeginTrial,
     Decided,
     Health,
@@ -25,7 +24,7 @@ from commander.loop import (
     step,
     trial_view,
 )
-from protocol.commands import Axis, Grasp, Posture, Translate
+from telegrasp.protocol.commands import Axis, Grasp, Posture, Translate
 
 CFG = LoopConfig(gaze_s=2.0, motion_s=1.0, decide_grace_s=1.0, reply_timeout_s=10.0,
                  gaze_shift_s=0.0)

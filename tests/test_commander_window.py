@@ -12,9 +12,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from commander.gui.config import GuiConfig
-from commander.gui.presenters import (
+from telegrasp.commander.gui.config import GuiConfig
+from telegrasp.commander.gui.presenters import (
     SoftwareVsyncPresenter,
     choose_display,
     make_display_presenter,
@@ -62,12 +61,12 @@ def dummy_video(monkeypatch: pytest.MonkeyPatch) -> None:
 @pytest.mark.filterwarnings("ignore:no fast renderer")
 def test_the_window_runs_a_gui_run_in_the_display_thread(dummy_video: None, tmp_path: Path,
                                                          monkeypatch: pytest.MonkeyPatch) -> None:
-    from commander.fsm import initial_state
-    from commander.gui.compositor import Compositor, TrialPhase, TrialView
-    from commander.gui.framelog import FrameLogWriter, read_framelog
-    from commander.gui.runner import GuiRunner, Scene, framelog_meta
-    from commander.gui.thread import GuiThread
-    from commander.gui.window import WindowPresenter
+    from telegrasp.commander.fsm import initial_state
+    from telegrasp.commander.gui.compositor import Compositor, TrialPhase, TrialView
+    from telegrasp.commander.gui.framelog import FrameLogWriter, read_framelog
+    from telegrasp.commander.gui.runner import GuiRunner, Scene, framelog_meta
+    from telegrasp.commander.gui.thread import GuiThread
+    from telegrasp.commander.gui.window import WindowPresenter
 
     opened_on: list[str] = []
     real_open = WindowPresenter.open
@@ -123,7 +122,7 @@ def test_the_window_runs_a_gui_run_in_the_display_thread(dummy_video: None, tmp_
 
 @pytest.mark.filterwarnings("ignore:no fast renderer")
 def test_a_screen_that_does_not_exist_is_refused(dummy_video: None) -> None:
-    from commander.gui.window import WindowPresenter
+    from telegrasp.commander.gui.window import WindowPresenter
 
     win = make_display_presenter(GuiConfig(width=320, height=180), "window", screen=7)
     assert isinstance(win, WindowPresenter)
@@ -136,11 +135,11 @@ def test_the_commander_cli_hands_the_window_over_only_where_it_can(
         dummy_video: None, caplog: pytest.LogCaptureFixture) -> None:
     import logging
 
-    from commander.cli import _display_option
-    from commander.gui.window import WindowPresenter
+    from telegrasp.commander.cli import _display_option
+    from telegrasp.commander.gui.window import WindowPresenter
 
     cfg = GuiConfig(width=320, height=180)
-    with caplog.at_level(logging.INFO, logger="commander.cli"):
+    with caplog.at_level(logging.INFO, logger="telegrasp.commander.cli"):
         got = _display_option(cfg, "window", False, None)
     assert isinstance(got["display"], WindowPresenter) and got["display"].screen is None
     got["display"].close()
@@ -160,12 +159,11 @@ def test_the_commander_paces_its_gui_with_the_window_and_ends_when_it_is_closed(
 
     sys.path.insert(0, str(Path(__file__).parent))
     from robot_double import RecordingRobot
-
-    from commander.config import CommanderConfig
-    from commander.gui.window import WindowPresenter
-    from commander.loop import LoopConfig, run_commander
-    from protocol.aio import start_server
-    from protocol.config import NetworkConfig
+    from telegrasp.commander.config import CommanderConfig
+    from telegrasp.commander.gui.window import WindowPresenter
+    from telegrasp.commander.loop import LoopConfig, run_commander
+    from telegrasp.protocol.aio import start_server
+    from telegrasp.protocol.config import NetworkConfig
 
     key = b"0123456789abcdef0123"
     win = make_display_presenter(GuiConfig(width=320, height=180), "window")

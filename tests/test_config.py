@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import pytest
-
-from commander.config import CommanderConfig
-from executor.config import ExecutorConfig
-from protocol.config import NetworkConfig
-from shared.config import ConfigError, describe, load_config, parse_host_port
+from telegrasp.commander.config import CommanderConfig
+from telegrasp.executor.config import ExecutorConfig
+from telegrasp.protocol.config import NetworkConfig
+from telegrasp.shared.config import ConfigError, describe, load_config, parse_host_port
 
 
 def test_defaults(tmp_path):

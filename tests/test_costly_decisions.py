@@ -11,12 +11,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from commander import fsm
-from commander.decoding.base import Outcome
-from commander.decoding.stopping import DynamicStopper, StoppingRule
-from commander.fsm import Substep
-from commander.loop import SubstepMode, costly_blocks
+from telegrasp.commander import fsm
+from telegrasp.commander.decoding.base import Outcome
+from telegrasp.commander.decoding.stopping import DynamicStopper, StoppingRule
+from telegrasp.commander.fsm import Substep
+from telegrasp.commander.loop import SubstepMode, costly_blocks
 
 
 class _Fixed:
@@ -82,9 +81,9 @@ def test_the_release_over_the_box_substep_is_the_costly_block():
 
 
 def test_build_stopper_learns_strict_margins_from_the_calibration(tmp_path):
-    from commander.decoding.config import DecoderConfig, build_stopper
-    from commander.demo import calibrate_virtual, gaze_steps
-    from commander.virtual.config import PRESETS, VirtualSubjectConfig
+    from telegrasp.commander.decoding.config import DecoderConfig, build_stopper
+    from telegrasp.lab.demo import calibrate_virtual, gaze_steps
+    from telegrasp.commander.virtual.config import PRESETS, VirtualSubjectConfig
 
     v = VirtualSubjectConfig(subject=0, seed=0)
     cal = calibrate_virtual(v, tmp_path / "cal.npz", trials=36)
@@ -105,9 +104,9 @@ def test_build_stopper_learns_strict_margins_from_the_calibration(tmp_path):
 
 
 def test_in_the_selection_mode_the_box_blocks_are_costly():
-    from commander import select
-    from commander.loop import SelectMode
-    from protocol.state import Marker, RobotState
+    from telegrasp.commander import select
+    from telegrasp.commander.loop import SelectMode
+    from telegrasp.protocol.state import Marker, RobotState
 
     mode = SelectMode()
     st = mode.initial_state()

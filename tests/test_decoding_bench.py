@@ -7,11 +7,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from telegrasp.commander.decoding.bench import evaluate, itr_bpm, load_subjects
+from telegrasp.commander.virtual.config import EXO, PopulationConfig
+from telegrasp.commander.virtual.dataset import simulate_subject
 from typer.testing import CliRunner
-
-from commander.decoding.bench import evaluate, itr_bpm, load_subjects
-from commander.virtual.config import EXO, PopulationConfig
-from commander.virtual.dataset import simulate_subject
 
 SMALL_EXO = EXO.model_copy(update={"trials_per_class": 3})
 
@@ -43,7 +42,7 @@ def test_evaluate_shape_and_cross_validation() -> None:
 
 
 def test_cli_simulate_dataset_then_bench(tmp_path: Path) -> None:
-    from shared.cli import app
+    from telegrasp.lab.cli import app
 
     runner = CliRunner()
     out = tmp_path / "sim"

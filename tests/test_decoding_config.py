@@ -7,13 +7,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 from pydantic import ValidationError
-
-from commander import calibration as cal
-from commander.decoding.config import DecoderConfig, build_stopper
-from commander.eeg.virtual import VirtualSource
-from commander.virtual.config import PAPER, PopulationConfig
-from commander.virtual.stimulus import StimulusGenerator
-from commander.virtual.subject import make_subject
+from telegrasp.commander import calibration as cal
+from telegrasp.commander.decoding.config import DecoderConfig, build_stopper
+from telegrasp.commander.eeg.virtual import VirtualSource
+from telegrasp.commander.virtual.config import PAPER, PopulationConfig
+from telegrasp.commander.virtual.stimulus import StimulusGenerator
+from telegrasp.commander.virtual.subject import make_subject
 
 
 def test_config_validation_names_the_problem() -> None:
@@ -57,7 +56,7 @@ def test_build_refuses_other_montage_and_missing_file(calibration_file: Path) ->
 
 
 def test_no_control_from_rest_trials(calibration_file: Path) -> None:
-    from commander.decoding.base import Outcome
+    from telegrasp.commander.decoding.base import Outcome
 
     c = cal.load(calibration_file)
     assert c.X_rest.shape == (12, 9, 1000) and len(c.y) == 30

@@ -5,9 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from commander.decoding.base import NotFittedError, Outcome
-from commander.decoding.cca import (
+from telegrasp.commander.decoding.base import NotFittedError, Outcome
+from telegrasp.commander.decoding.cca import (
     CCADecoder,
     FBCCADecoder,
     WeightedCCADecoder,
@@ -15,8 +14,8 @@ from commander.decoding.cca import (
     correlation_weights,
     references,
 )
-from commander.decoding.registry import DECODERS, make_decoder
-from commander.decoding.stopping import (
+from telegrasp.commander.decoding.registry import DECODERS, make_decoder
+from telegrasp.commander.decoding.stopping import (
     DynamicStopper,
     StoppingRule,
     learn_margins,

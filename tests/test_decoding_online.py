@@ -3,18 +3,17 @@
 from __future__ import annotations
 
 import numpy as np
-
-from commander.decoding.base import Outcome
-from commander.decoding.cca import CCADecoder
-from commander.decoding.online import GazeDecider
-from commander.decoding.stopping import DynamicStopper, StoppingRule
-from commander.eeg.base import make_chunk
-from commander.eeg.virtual import VirtualSource
-from commander.signal.config import FilterConfig, QualityConfig
-from commander.signal.online import SignalBuffer
-from commander.virtual.config import PAPER, PopulationConfig
-from commander.virtual.stimulus import StimulusGenerator
-from commander.virtual.subject import make_subject
+from telegrasp.commander.decoding.base import Outcome
+from telegrasp.commander.decoding.cca import CCADecoder
+from telegrasp.commander.decoding.online import GazeDecider
+from telegrasp.commander.decoding.stopping import DynamicStopper, StoppingRule
+from telegrasp.commander.eeg.base import make_chunk
+from telegrasp.commander.eeg.virtual import VirtualSource
+from telegrasp.commander.signal.config import FilterConfig, QualityConfig
+from telegrasp.commander.signal.online import SignalBuffer
+from telegrasp.commander.virtual.config import PAPER, PopulationConfig
+from telegrasp.commander.virtual.stimulus import StimulusGenerator
+from telegrasp.commander.virtual.subject import make_subject
 
 STRONG = PopulationConfig(ssvep_uv=20.0, ssvep_sd_db=0.0, trial_gain_sd_db=0.0)
 
@@ -85,7 +84,7 @@ def test_stopped_source_gives_signal_bad() -> None:
 def test_samples_not_there_yet_are_undecided_not_signal_bad() -> None:
     # A sender whose clock runs 2 % slow (245 Hz for a nominal 250 Hz): the span since the
     # onset holds fewer samples than nominal, and the decider called that "signal bad".
-    from commander.eeg.base import SourceInfo
+    from telegrasp.commander.eeg.base import SourceInfo
 
     buf = SignalBuffer(SourceInfo("amp", ("Oz", "O1", "O2"), 250.0), FilterConfig(),
                        QualityConfig())

@@ -13,8 +13,7 @@ import sys
 from pathlib import Path
 
 import pytest
-
-from commander.demo import DemoOptions, free_port_pair, gaze_steps, run_demo
+from telegrasp.lab.demo import DemoOptions, free_port_pair, gaze_steps, run_demo
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -35,7 +34,7 @@ def test_free_port_pair_gives_a_usable_pair():
 
 
 def test_commander_cli_refuses_a_bad_executor_address():
-    r = subprocess.run([sys.executable, "-m", "shared.cli", "commander", "--executor", "nohost",
+    r = subprocess.run([sys.executable, "-m", "telegrasp.lab.cli", "commander", "--executor", "nohost",
                         "--no-video", "--max-s", "1"], capture_output=True, text=True, cwd=ROOT,
                        timeout=120)
     assert r.returncode == 2
@@ -90,8 +89,8 @@ def test_demo_runs_the_whole_task_headless(tmp_path):
     assert eeg["time_stamps"][0] < t_on < eeg["time_stamps"][-1]
 
     # the frame log proves the flicker from the frames alone
-    from commander.gui.flicker import check_flicker
-    from commander.gui.framelog import read_framelog
+    from telegrasp.commander.gui.flicker import check_flicker
+    from telegrasp.commander.gui.framelog import read_framelog
 
     report = check_flicker(read_framelog(Path(files["frame_log"])), max_freq_error_hz=0.05,
                            max_phase_drift_deg=30.0)

@@ -26,7 +26,7 @@ MAX_S = 240.0  # far longer than the demo may take to notice a death
 
 
 def test_exit_description_names_the_signal_or_the_code():
-    from commander.demo import exit_description
+    from telegrasp.lab.demo import exit_description
 
     assert exit_description(-9) == "signal 9"
     assert exit_description(3) == "exit code 3"
@@ -37,7 +37,7 @@ class Demo:
     """``telegrasp demo`` in a subprocess; its stderr is collected by a thread."""
 
     def __init__(self, out: Path) -> None:
-        cmd = [sys.executable, "-m", "shared.cli", "demo", "--decoder", "cca", "--gaze-s", "1",
+        cmd = [sys.executable, "-m", "telegrasp.lab.cli", "demo", "--decoder", "cca", "--gaze-s", "1",
                "--max-s", str(MAX_S), "--out", str(out)]
         self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE,
                                      stderr=subprocess.PIPE, text=True)

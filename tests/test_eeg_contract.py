@@ -9,12 +9,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from commander.eeg.base import EEGSource, GapDetector, SourceError, find_gaps
-from commander.eeg.config import EEGConfig
-from commander.eeg.registry import SOURCES, open_source, source_class
-from commander.virtual.config import EXO, PAPER, PopulationConfig
-from commander.virtual.dataset import simulate_subject
+from telegrasp.commander.eeg.base import EEGSource, GapDetector, SourceError, find_gaps
+from telegrasp.commander.eeg.config import EEGConfig
+from telegrasp.commander.eeg.registry import SOURCES, open_source, source_class
+from telegrasp.commander.virtual.config import EXO, PAPER, PopulationConfig
+from telegrasp.commander.virtual.dataset import simulate_subject
 
 
 def _npz(tmp: Path) -> Path:
@@ -49,9 +48,9 @@ def source(request, tmp_path) -> Iterator[tuple[EEGSource, object]]:
         src = open_source(EEGConfig(source="brainflow"))
     else:
         pytest.importorskip("pylsl")
-        from commander.eeg.base import make_chunk
-        from commander.eeg.lsl import LSLOutlet, LSLSource, local_clock
-        from commander.eeg.virtual import VirtualSource
+        from telegrasp.commander.eeg.base import make_chunk
+        from telegrasp.commander.eeg.lsl import LSLOutlet, LSLSource, local_clock
+        from telegrasp.commander.eeg.virtual import VirtualSource
 
         name = f"test-{uuid.uuid4().hex[:8]}"
         virt = VirtualSource.from_config(EEGConfig().model_copy())
@@ -122,7 +121,7 @@ def test_gap_detector_finds_loss_across_chunks() -> None:
 
 
 def test_timestamp_smoother_removes_push_jitter_and_keeps_a_loss_as_a_step() -> None:
-    from commander.eeg.base import TimestampSmoother
+    from telegrasp.commander.eeg.base import TimestampSmoother
 
     rng = np.random.default_rng(0)
     rate, size = 250.0, 25
@@ -144,8 +143,8 @@ def test_lsl_inlet_passes_a_sample_loss_as_a_step() -> None:
     # liblsl's own dejitter (90 s half-time fit) absorbed a 0.2 s loss slowly: no gap was
     # found and the timestamps after it were wrong by up to 0.2 s for many seconds.
     pytest.importorskip("pylsl")
-    from commander.eeg.base import SourceInfo, make_chunk
-    from commander.eeg.lsl import LSLOutlet, LSLSource, local_clock
+    from telegrasp.commander.eeg.base import SourceInfo, make_chunk
+    from telegrasp.commander.eeg.lsl import LSLOutlet, LSLSource, local_clock
 
     name = f"test-{uuid.uuid4().hex[:8]}"
     info = SourceInfo(name, ("Oz", "O1"), 250.0)
@@ -175,7 +174,7 @@ def test_lsl_inlet_passes_a_sample_loss_as_a_step() -> None:
 
 
 def test_npz_replay_marks_cues_and_leaves_gaps_between_epochs(tmp_path) -> None:
-    from commander.eeg.replay import NpzReplay
+    from telegrasp.commander.eeg.replay import NpzReplay
 
     src = NpzReplay(_npz(tmp_path), chunk_s=0.5, epoch_gap_s=1.0)
     chunks = list(src.chunks())
@@ -188,7 +187,7 @@ def test_npz_replay_marks_cues_and_leaves_gaps_between_epochs(tmp_path) -> None:
 
 
 def test_npz_replay_refuses_wrong_layout(tmp_path) -> None:
-    from commander.eeg.replay import NpzReplay
+    from telegrasp.commander.eeg.replay import NpzReplay
 
     bad = tmp_path / "bad.npz"
     np.savez(bad, X=np.zeros((2, 3, 10)))
@@ -198,8 +197,8 @@ def test_npz_replay_refuses_wrong_layout(tmp_path) -> None:
 
 def _push_lsl(outlet, n: int = 10) -> None:
     """Push ``n`` samples of two channels at 100 Hz, stamped up to now."""
-    from commander.eeg.base import make_chunk
-    from commander.eeg.lsl import local_clock
+    from telegrasp.commander.eeg.base import make_chunk
+    from telegrasp.commander.eeg.lsl import local_clock
 
     t = local_clock()
     outlet.push(make_chunk(np.ones((2, n)) * 1e-6, t - np.arange(n)[::-1] / 100.0))
@@ -218,8 +217,8 @@ def _read_pushed(src, outlet, tries: int) -> object:
 
 def test_lsl_watchdog_reconnects_to_restarted_sender() -> None:
     pytest.importorskip("pylsl")
-    from commander.eeg.base import SourceInfo
-    from commander.eeg.lsl import LSLOutlet, LSLSource
+    from telegrasp.commander.eeg.base import SourceInfo
+    from telegrasp.commander.eeg.lsl import LSLOutlet, LSLSource
 
     name = f"test-{uuid.uuid4().hex[:8]}"
     info = SourceInfo(name, ("Oz", "O1"), 100.0)
@@ -246,8 +245,8 @@ def test_lsl_reconnect_to_a_reordered_montage_is_refused() -> None:
     # Only the channel count and rate were compared after a reconnect, so a sender that came
     # back with O1 and Oz swapped was decoded through the filters calibrated for Oz, O1.
     pytest.importorskip("pylsl")
-    from commander.eeg.base import SourceInfo
-    from commander.eeg.lsl import LSLOutlet, LSLSource
+    from telegrasp.commander.eeg.base import SourceInfo
+    from telegrasp.commander.eeg.lsl import LSLOutlet, LSLSource
 
     name = f"test-{uuid.uuid4().hex[:8]}"
 
@@ -282,7 +281,7 @@ def test_brainflow_missing_package_message(monkeypatch) -> None:
             raise ImportError("No module named 'brainflow'")
         return real_import(name, *a, **k)
 
-    monkeypatch.delitem(sys.modules, "commander.eeg.brainflow_source", raising=False)
+    monkeypatch.delitem(sys.modules, "telegrasp.commander.eeg.brainflow_source", raising=False)
     monkeypatch.setattr(builtins, "__import__", fake)
     with pytest.raises(SourceError, match="brainflow.*pip install brainflow"):
         source_class("brainflow")
@@ -295,7 +294,7 @@ def test_virtual_source_paper_preset_is_default() -> None:
 
 def test_brainflow_counter_turns_drops_into_gaps_and_bursts_into_regular_stamps() -> None:
     pytest.importorskip("brainflow")
-    from commander.eeg.brainflow_source import BrainFlowSource
+    from telegrasp.commander.eeg.brainflow_source import BrainFlowSource
 
     src = BrainFlowSource()  # synthetic board; not started, only the timestamp logic
     rows = max(src.pkg_row, src.ts_row, *src.rows) + 1
@@ -316,7 +315,7 @@ def test_brainflow_counter_turns_drops_into_gaps_and_bursts_into_regular_stamps(
 
 
 def test_npz_replay_in_real_time_is_paced(tmp_path) -> None:
-    from commander.eeg.replay import NpzReplay
+    from telegrasp.commander.eeg.replay import NpzReplay
 
     path = tmp_path / "tiny.npz"
     np.savez(path, X=np.zeros((1, 2, 64), np.float32), y=np.array([1], np.int8),

@@ -9,16 +9,15 @@ import uuid
 
 import numpy as np
 import pytest
-
-from commander.eeg.base import find_gaps
+from telegrasp.commander.eeg.base import find_gaps
 
 
 def test_simulate_eeg_end_to_end_over_lsl() -> None:
     pytest.importorskip("pylsl")
-    from commander.eeg.lsl import LSLSource
+    from telegrasp.commander.eeg.lsl import LSLSource
 
     name = f"sim-{uuid.uuid4().hex[:8]}"
-    proc = subprocess.Popen([sys.executable, "-m", "shared.cli", "simulate-eeg", "--name", name,
+    proc = subprocess.Popen([sys.executable, "-m", "telegrasp.lab.cli", "simulate-eeg", "--name", name,
                              "--target", "4", "--duration", "8"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:

@@ -7,8 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from commander.eeg.base import SourceError, find_gaps
+from telegrasp.commander.eeg.base import SourceError, find_gaps
 
 pytest.importorskip("pyxdf")
 
@@ -50,7 +49,7 @@ def write_xdf(path: Path, data_uv: np.ndarray, ts: np.ndarray, markers: list[tup
 
 
 def test_xdf_replay_delivers_eeg_in_volts_with_markers(tmp_path: Path) -> None:
-    from commander.eeg.replay import XdfReplay
+    from telegrasp.commander.eeg.replay import XdfReplay
 
     ts = 50.0 + np.arange(300) / 100.0
     data = np.vstack([np.arange(300), -np.arange(300)]).astype(np.float32)  # sample counter
@@ -72,7 +71,7 @@ def test_xdf_replay_delivers_eeg_in_volts_with_markers(tmp_path: Path) -> None:
 def test_xdf_replay_keeps_a_short_loss_as_a_gap(tmp_path: Path) -> None:
     # pyxdf's default dejitter fits one line across any gap under max(1 s, 500 samples), so a
     # 20-sample loss was smeared over the whole recording and no gap was found.
-    from commander.eeg.replay import XdfReplay
+    from telegrasp.commander.eeg.replay import XdfReplay
 
     ts = 50.0 + np.arange(400) / 100.0
     ts[200:] += 0.2  # 20 samples lost at 52 s

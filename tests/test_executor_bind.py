@@ -17,11 +17,10 @@ import sys
 from pathlib import Path
 
 import pytest
+import telegrasp.executor.runner as runner
+from telegrasp.executor.config import ExecutorConfig
+from telegrasp.protocol.config import KEY_ENV
 from typer.testing import CliRunner
-
-import executor.runner as runner
-from executor.config import ExecutorConfig
-from protocol.config import KEY_ENV
 
 ROOT = Path(__file__).resolve().parents[1]
 KEY = b"bind-test-key-0123456789abcdef"
@@ -62,7 +61,7 @@ def test_unkeyed_exposed_bind_is_refused(cfg, exposed):
     ids=["loopback", "localhost-and-v6", "video-off", "tcp-off"],
 )
 def test_loopback_needs_no_key(cfg, caplog):
-    with caplog.at_level(logging.WARNING, logger="executor.runner"):
+    with caplog.at_level(logging.WARNING, logger="telegrasp.executor.runner"):
         runner.check_exposure(cfg, None)
     assert "INSECURE" not in caplog.text
 
@@ -72,7 +71,7 @@ def test_a_key_allows_any_bind():
 
 
 def test_insecure_no_key_starts_with_a_banner(caplog):
-    with caplog.at_level(logging.WARNING, logger="executor.runner"):
+    with caplog.at_level(logging.WARNING, logger="telegrasp.executor.runner"):
         runner.check_exposure(_cfg("0.0.0.0:47800"), None, insecure_no_key=True)
     banner = [r for r in caplog.records if r.levelno >= logging.WARNING]
     assert len(banner) >= 3
@@ -96,7 +95,7 @@ def test_run_executor_refuses_before_the_robot_exists(monkeypatch):
 
 def test_cli_flag_reaches_the_runner(monkeypatch):
     """``--insecure-no-key`` is passed through (the runner itself is a stand-in here)."""
-    from shared.cli import app
+    from telegrasp.lab.cli import app
 
     seen = {}
 
@@ -114,7 +113,7 @@ def test_cli_flag_reaches_the_runner(monkeypatch):
 def test_cli_refuses_unkeyed_wildcard_bind_in_one_line():
     env = {k: v for k, v in os.environ.items() if k != KEY_ENV}
     out = subprocess.run(
-        [sys.executable, "-m", "shared.cli", "executor", "--bind", "0.0.0.0:0", "--no-video"],
+        [sys.executable, "-m", "telegrasp.lab.cli", "executor", "--bind", "0.0.0.0:0", "--no-video"],
         cwd=ROOT, env=env, capture_output=True, text=True, timeout=120,
     )
     assert out.returncode == 2, out.stdout + out.stderr

@@ -25,15 +25,14 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
-
-from commander.demo import ExecutorProcess, free_port_pair
-from commander.operator import task_from_scenario
-from executor.robot.config import SCENARIO_DIR
-from protocol.aio import CommandClient
-from protocol.client_core import Acked, Completed, ExecutorBack, ExecutorLost
-from protocol.commands import Axis, Grasp, Translate
-from protocol.config import NetworkConfig
-from protocol.state import RobotState
+from telegrasp.lab.demo import ExecutorProcess, free_port_pair
+from telegrasp.commander.operator import task_from_scenario
+from telegrasp.protocol.aio import CommandClient
+from telegrasp.protocol.client_core import Acked, Completed, ExecutorBack, ExecutorLost
+from telegrasp.protocol.commands import Axis, Grasp, Translate
+from telegrasp.protocol.config import NetworkConfig
+from telegrasp.protocol.state import RobotState
+from telegrasp.shared.scenario import SCENARIO_DIR
 
 KEY = b"0123456789abcdef0123"
 WATCHDOG_S = 0.4
@@ -158,10 +157,10 @@ def test_the_watchdog_keeps_the_grasped_cylinder_held_and_sigterm_stops_in_order
 
 @pytest.mark.slow
 def test_the_commander_across_an_executor_kill_and_restart(tmp_path: Path) -> None:
-    from commander.config import CommanderConfig
-    from commander.gui.compositor import Compositor
-    from commander.loop import LoopConfig, run_commander
-    from commander.operator import SimulatedOperator
+    from telegrasp.commander.config import CommanderConfig
+    from telegrasp.commander.gui.compositor import Compositor
+    from telegrasp.commander.loop import LoopConfig, run_commander
+    from telegrasp.commander.operator import SimulatedOperator
 
     port = free_port_pair()
     cfg = CommanderConfig.model_validate({

@@ -5,9 +5,8 @@ from __future__ import annotations
 import itertools
 
 import pytest
-
-from commander import fsm
-from commander.fsm import (
+from telegrasp.commander import fsm
+from telegrasp.commander.fsm import (
     BLOCKS,
     BlockDecided,
     CommandDone,
@@ -22,7 +21,7 @@ from commander.fsm import (
     initial_state,
     on_reply,
 )
-from protocol.commands import Axis, Grasp, Posture, Release, Translate
+from telegrasp.protocol.commands import Axis, Grasp, Posture, Release, Translate
 
 S = Substep
 G, P, M, E = Posture.THREE_FINGER, Posture.PARALLEL, Posture.PINCH, Posture.ENVELOPE
@@ -81,7 +80,7 @@ def test_every_substep_block_and_posture(substep: Substep, block: int, posture: 
         assert step.emissions == (want,)
         assert step.state.substep is substep and step.state.awaiting == want
     # Every emitted command is valid Table 2 text that round-trips.
-    from protocol.commands import parse_body
+    from telegrasp.protocol.commands import parse_body
 
     for e in step.emissions:
         if not isinstance(e, SubstepChanged):

@@ -6,10 +6,9 @@ from pathlib import Path
 
 import pytest
 from pydantic import ValidationError
-
-from commander.gui.config import BlockLayout, BlockSpec, GuiConfig, load_block_layout
-from commander.gui.layout import resolve_layout
-from shared.config import ConfigError
+from telegrasp.commander.gui.config import BlockLayout, BlockSpec, GuiConfig, load_block_layout
+from telegrasp.commander.gui.layout import resolve_layout
+from telegrasp.shared.config import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -65,14 +64,14 @@ def test_layout_scales_with_the_canvas() -> None:
 
 
 def test_screen_axes_are_validated_and_drive_the_table() -> None:
-    from commander.gui.compositor import Compositor
-    from protocol.commands import Axis, Translate
+    from telegrasp.commander.gui.compositor import Compositor
+    from telegrasp.protocol.commands import Axis, Translate
 
     with pytest.raises(ValidationError, match="screen right '\\+z'"):
         GuiConfig(screen_right="+z")
     with pytest.raises(ValidationError, match="different axes"):
         GuiConfig(screen_right="+x", screen_up="-x")
     comp = Compositor(GuiConfig(width=320, height=180, screen_right="+x", screen_up="+y"))
-    from commander.fsm import Substep, action_for
+    from telegrasp.commander.fsm import Substep, action_for
 
     assert action_for(Substep.TRANSLATE, 3, comp.table).command == Translate(Axis.X, 50)

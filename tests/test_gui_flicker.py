@@ -6,21 +6,20 @@ import io
 
 import numpy as np
 import pytest
-
-from commander.fsm import FsmState, Substep
-from commander.gui.compositor import Compositor, TrialPhase, TrialView
-from commander.gui.config import GuiConfig
-from commander.gui.flicker import check_flicker, fit_sinusoid, frame_timing
-from commander.gui.framelog import (
+from telegrasp.commander.fsm import FsmState, Substep
+from telegrasp.commander.gui.compositor import Compositor, TrialPhase, TrialView
+from telegrasp.commander.gui.config import GuiConfig
+from telegrasp.commander.gui.flicker import check_flicker, fit_sinusoid, frame_timing
+from telegrasp.commander.gui.framelog import (
     FrameLogError,
     FrameLogMeta,
     FrameLogWriter,
     framelog_from_arrays,
     read_framelog,
 )
-from commander.gui.layout import measure_luminance
-from commander.gui.runner import framelog_meta
-from commander.gui.sources import TestPattern
+from telegrasp.commander.gui.layout import measure_luminance
+from telegrasp.commander.gui.runner import framelog_meta
+from telegrasp.commander.gui.sources import TestPattern
 
 W, H = 320, 180  # the layout scales; small frames keep 10 s of rendering fast
 

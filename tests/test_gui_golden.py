@@ -13,12 +13,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
-from commander import fsm
-from commander.fsm import Substep
-from commander.gui.compositor import Compositor, TrialPhase, TrialView
-from commander.gui.config import GuiConfig
-from commander.gui.snapshots import render_snapshot, snapshot_path, write_snapshots
+from telegrasp.commander import fsm
+from telegrasp.commander.fsm import Substep
+from telegrasp.commander.gui.compositor import Compositor, TrialPhase, TrialView
+from telegrasp.commander.gui.config import GuiConfig
+from telegrasp.commander.gui.snapshots import render_snapshot, snapshot_path, write_snapshots
 
 GOLDEN = Path(__file__).parent / "golden"
 W, H = 480, 270

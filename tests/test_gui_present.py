@@ -8,24 +8,23 @@ from pathlib import Path
 import av
 import numpy as np
 import pytest
-from typer.testing import CliRunner
-
-from commander.fsm import FsmState, Substep
-from commander.gui.compositor import Compositor, TrialPhase, TrialView
-from commander.gui.config import GuiConfig, RecorderConfig
-from commander.gui.flicker import check_flicker
-from commander.gui.framelog import FrameLogWriter, read_framelog
-from commander.gui.presenters import (
+from telegrasp.commander.fsm import FsmState, Substep
+from telegrasp.commander.gui.compositor import Compositor, TrialPhase, TrialView
+from telegrasp.commander.gui.config import GuiConfig, RecorderConfig
+from telegrasp.commander.gui.flicker import check_flicker
+from telegrasp.commander.gui.framelog import FrameLogWriter, read_framelog
+from telegrasp.commander.gui.presenters import (
     PRESENTERS,
     Presenter,
     SoftwareVsyncPresenter,
     create_presenter,
     presenter_class,
 )
-from commander.gui.probe import ProbePresenter
-from commander.gui.recorder import RecorderPresenter
-from commander.gui.runner import DemoScript, GuiRunner, Scene, framelog_meta
-from commander.gui.sources import ReceiverSource, TestPattern
+from telegrasp.commander.gui.probe import ProbePresenter
+from telegrasp.commander.gui.recorder import RecorderPresenter
+from telegrasp.commander.gui.runner import DemoScript, GuiRunner, Scene, framelog_meta
+from telegrasp.commander.gui.sources import ReceiverSource, TestPattern
+from typer.testing import CliRunner
 
 CFG = GuiConfig(width=320, height=180)
 
@@ -175,7 +174,7 @@ def test_a_late_frame_is_composed_for_the_flip_it_is_shown_at(tmp_path: Path) ->
 
 
 def test_achievable_flip_rounds_up_to_the_refresh_grid() -> None:
-    from commander.gui.presenters import achievable_flip
+    from telegrasp.commander.gui.presenters import achievable_flip
 
     p = 0.02
     assert achievable_flip(1.0, 0.99, 0.005, p) == 1.0  # ready in time
@@ -230,7 +229,7 @@ def test_demo_script_visits_every_substep_with_trial_phases() -> None:
 
 
 def test_cli_fsm_diagram_check_flicker_and_gui_record(tmp_path: Path) -> None:
-    from shared.cli import app
+    from telegrasp.lab.cli import app
 
     cli = CliRunner()
     r = cli.invoke(app, ["fsm-diagram", "--fenced"])
@@ -258,11 +257,11 @@ def test_gui_record_over_the_live_stream(tmp_path: Path) -> None:
     import threading
     import time
 
-    pytest.importorskip("executor.video.server")
-    from executor.video.config import VideoConfig
-    from executor.video.encoder import EncoderThread
-    from executor.video.server import TsServer
-    from shared.cli import app
+    pytest.importorskip("telegrasp.executor.video.server")
+    from telegrasp.executor.video.config import VideoConfig
+    from telegrasp.executor.video.encoder import EncoderThread
+    from telegrasp.executor.video.server import TsServer
+    from telegrasp.lab.cli import app
 
     config = VideoConfig()
     encoder = EncoderThread(config)
@@ -302,9 +301,9 @@ def test_gui_record_over_the_live_stream(tmp_path: Path) -> None:
 
 def test_probe_drives_the_virtual_subject_to_the_attended_frequency() -> None:
     """Frames composited by the GUI, measured by the probe, evoke SSVEP at the attended block."""
-    pytest.importorskip("commander.virtual.subject")
-    from commander.virtual.config import PAPER, PopulationConfig
-    from commander.virtual.subject import make_subject
+    pytest.importorskip("telegrasp.commander.virtual.subject")
+    from telegrasp.commander.virtual.config import PAPER, PopulationConfig
+    from telegrasp.commander.virtual.subject import make_subject
 
     subject = make_subject(PAPER, PopulationConfig(), seed=3, subject=0, t0=0.0)
     subject.look_at(2, 0.0)  # block 3 (index 2): 7 Hz
@@ -328,14 +327,14 @@ def test_a_bad_video_frame_keeps_the_stimulus_running(caplog: pytest.LogCaptureF
     bad = runner.show(np.zeros((480, 640, 3), np.float32), _scene(0.0))
     assert runner.bad_video_frames == 1 and "video frame refused" in caplog.text
     assert [f.index for f in (first, grey, bad)] == [0, 1, 2]
-    from commander.gui.compositor import VideoFrameError, as_rgb
+    from telegrasp.commander.gui.compositor import VideoFrameError, as_rgb
 
     with pytest.raises(VideoFrameError, match=r"got shape \(4, 4, 2\)"):
         as_rgb(np.zeros((4, 4, 2), np.uint8))
 
 
 def test_bench_pieces_report_what_the_json_needs() -> None:
-    from commander.gui.bench import composite_times, deadline_run
+    from telegrasp.lab.guibench import composite_times, deadline_run
 
     t = composite_times(320, 180, n_frames=64)
     assert {"p50", "p95", "p99"} <= set(t) and 0 < t["p50"] <= t["p99"]
@@ -347,7 +346,7 @@ def test_bench_pieces_report_what_the_json_needs() -> None:
 def test_display_thread_takes_scenes_from_another_thread() -> None:
     import time
 
-    from commander.gui.thread import GuiThread
+    from telegrasp.commander.gui.thread import GuiThread
 
     comp = Compositor(CFG)
     subject = RecordingSubject()
@@ -386,7 +385,7 @@ def test_a_scene_set_while_the_display_thread_takes_the_last_one_is_not_lost() -
     import threading
     import time
 
-    from commander.gui.thread import GuiThread
+    from telegrasp.commander.gui.thread import GuiThread
 
     comp = Compositor(CFG)
     runner = GuiRunner(comp, [SoftwareVsyncPresenter(64.0)], t0=time.perf_counter() + 0.02)

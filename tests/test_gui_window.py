@@ -6,9 +6,12 @@ import sys
 
 import numpy as np
 import pytest
-
-from commander.gui.config import GuiConfig
-from commander.gui.presenters import PresenterUnavailable, create_presenter, presenter_class
+from telegrasp.commander.gui.config import GuiConfig
+from telegrasp.commander.gui.presenters import (
+    PresenterUnavailable,
+    create_presenter,
+    presenter_class,
+)
 
 
 @pytest.fixture
@@ -45,6 +48,6 @@ def test_window_shows_frames_paced_and_counts_drops(dummy_video: None) -> None:
 
 def test_window_unavailable_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(sys.modules, "pygame", None)  # import pygame -> ImportError
-    monkeypatch.delitem(sys.modules, "commander.gui.window", raising=False)
+    monkeypatch.delitem(sys.modules, "telegrasp.commander.gui.window", raising=False)
     with pytest.raises(PresenterUnavailable, match="display"):
         presenter_class("window")

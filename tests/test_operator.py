@@ -13,13 +13,12 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
-
-from commander import fsm
-from commander.fsm import Substep
-from commander.loop import TrialEnded
-from commander.operator import SimulatedOperator, Task, task_from_scenario
-from protocol.commands import Grasp, Posture, Release, Translate
-from protocol.state import RobotState
+from telegrasp.commander import fsm
+from telegrasp.commander.fsm import Substep
+from telegrasp.commander.loop import TrialEnded
+from telegrasp.commander.operator import SimulatedOperator, Task, task_from_scenario
+from telegrasp.protocol.commands import Grasp, Posture, Release, Translate
+from telegrasp.protocol.state import RobotState
 
 SCENARIO = Path(__file__).resolve().parent.parent / "configs" / "scenarios" / "default.toml"
 TASK = Task("standing_cylinder", (100.0, 0.0), 70.0, "kitchen", (200.0, -200.0), 50.0,

@@ -9,12 +9,11 @@ from __future__ import annotations
 import numpy as np
 import pybullet as p
 import pytest
-
-from executor.perception.cloud import back_project, linear_depth, project
-from executor.perception.model import build_model
-from executor.perception.segment import Shape, match_ids, robot_mask
-from executor.robot.config import RobotConfig
-from executor.robot.sim import Simulation
+from telegrasp.executor.perception.cloud import back_project, linear_depth, project
+from telegrasp.executor.perception.model import build_model
+from telegrasp.executor.perception.segment import Shape, match_ids, robot_mask
+from telegrasp.executor.robot.config import RobotConfig
+from telegrasp.executor.robot.sim import Simulation
 
 
 def _true_centre(sim: Simulation, name: str) -> np.ndarray:
@@ -99,7 +98,7 @@ def test_ids_stable_across_rescans_and_an_arm_move(scene):
 
 
 def test_disabled_mode_reports_nothing_and_refuses():
-    from protocol.commands import AutoGrasp
+    from telegrasp.protocol.commands import AutoGrasp
 
     cfg = RobotConfig(autonomous={"enabled": False})
     with Simulation(cfg) as sim:
@@ -113,7 +112,7 @@ def test_back_projection_inverts_projection():
     pts = np.array([[0.0, 0.0, 0.0], [0.1, -0.05, 0.03], [-0.2, 0.1, 0.1]])
     uv = project(pts, view, proj, (64, 48))
     # A synthetic depth buffer holding those points at their pixels.
-    from executor.perception.cloud import gl_matrix
+    from telegrasp.executor.perception.cloud import gl_matrix
 
     clip = np.c_[pts, np.ones(3)] @ (gl_matrix(proj) @ gl_matrix(view)).T
     d = (clip[:, 2] / clip[:, 3] + 1) / 2
@@ -204,7 +203,7 @@ def test_model_of_a_box_top_and_sides():
 
 
 def test_reply_with_every_marker_fits_a_datagram(scene):
-    from protocol.envelope import MAX_DATAGRAM, Kind, Reply, encode
+    from telegrasp.protocol.envelope import MAX_DATAGRAM, Kind, Reply, encode
 
     st = scene.state()
     gc = scene.grasp_centre() * 1000
@@ -221,9 +220,9 @@ def test_reply_with_every_marker_fits_a_datagram(scene):
 def test_the_executor_camera_config_reaches_the_scanner():
     # The runner builds its robot with create_robot: the perception must render
     # from the same (here non-default) camera as the video stream.
-    from executor.config import ExecutorConfig
-    from executor.robots import create_robot
-    from executor.video.config import CameraConfig
+    from telegrasp.executor.config import ExecutorConfig
+    from telegrasp.executor.robots import create_robot
+    from telegrasp.executor.video.config import CameraConfig
 
     camera = CameraConfig(eye=(0.6, 0.45, 0.7), target=(0.0, 0.05, 0.1), fov_deg=50.0)
     config = ExecutorConfig(camera=camera, video_enabled=False,
@@ -273,9 +272,9 @@ def _assert_markers_on_objects(hits: dict[str, tuple[int, int, bool]],
 def test_markers_land_on_their_objects_in_a_1280x720_stream():
     # The executor config's stream size reaches the perception through
     # create_robot: marker pixels are in that frame, on their objects.
-    from executor.config import ExecutorConfig
-    from executor.robots import create_robot
-    from executor.video.config import VideoConfig
+    from telegrasp.executor.config import ExecutorConfig
+    from telegrasp.executor.robots import create_robot
+    from telegrasp.executor.video.config import VideoConfig
 
     config = ExecutorConfig(video=VideoConfig(width=1280, height=720), video_enabled=False,
                             robot=RobotConfig(realtime=False))
@@ -294,7 +293,7 @@ def test_markers_land_on_their_objects_in_a_1280x720_stream():
 def test_markers_follow_a_wide_camera_render():
     # The camera renders 16:9 (the depth render stays 4:3): marker pixels use
     # the video's own projection.
-    from executor.video.config import CameraConfig
+    from telegrasp.executor.video.config import CameraConfig
 
     camera = CameraConfig(render_width=640, render_height=360)
     with Simulation(RobotConfig(), camera=camera, stream_size=(1280, 720)) as sim:
@@ -306,8 +305,7 @@ def test_markers_follow_a_wide_camera_render():
 
 def test_markers_off_the_frame_or_beyond_the_mm_field_are_not_produced():
     from pydantic import ValidationError
-
-    from executor.robot.config import PerceptionConfig
+    from telegrasp.executor.robot.config import PerceptionConfig
 
     cfg = RobotConfig(workspace_min_mm=(-20000.0, -20000.0, 20.0),
                       workspace_max_mm=(20000.0, 20000.0, 420.0),

@@ -9,11 +9,10 @@ from __future__ import annotations
 import numpy as np
 import pybullet as p
 import pytest
-
-from executor.planner.closure import force_closure
-from executor.planner.planner import pole_forces
-from executor.robot.config import RobotConfig
-from executor.robot.sim import Simulation
+from telegrasp.executor.planner.closure import force_closure
+from telegrasp.executor.planner.planner import pole_forces
+from telegrasp.executor.robot.config import RobotConfig
+from telegrasp.executor.robot.sim import Simulation
 
 C = np.zeros(3)
 

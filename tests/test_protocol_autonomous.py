@@ -13,8 +13,7 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
-from protocol.commands import (
+from telegrasp.protocol.commands import (
     MAX_BOX_ID,
     MAX_OBJECT_ID,
     AutoGrasp,
@@ -23,7 +22,7 @@ from protocol.commands import (
     Posture,
     parse_body,
 )
-from protocol.envelope import (
+from telegrasp.protocol.envelope import (
     MAX_DATAGRAM,
     Kind,
     Reply,
@@ -34,8 +33,8 @@ from protocol.envelope import (
     split_mac,
     verify,
 )
-from protocol.server_core import Drop, Execute, Send, ServerCore
-from protocol.state import Marker, RobotState
+from telegrasp.protocol.server_core import Drop, Execute, Send, ServerCore
+from telegrasp.protocol.state import Marker, RobotState
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC = json.loads((ROOT / "protocol" / "vectors.json").read_text())
@@ -133,7 +132,7 @@ def test_protocol_md_lists_the_extension_and_its_vectors():
         assert f"| `{code}` |" in text, code
     missing = [v["name"] for v in VECTORS if v["layer"].startswith("auto-")
                and json.dumps(v["datagram"])[1:-1][:200] not in text]
-    assert not missing, f"PROTOCOL.md lacks {missing}; run python -m protocol.vectors"
+    assert not missing, f"PROTOCOL.md lacks {missing}; run python -m telegrasp.protocol.vectors"
 
 
 # -- round trips -------------------------------------------------------------------------------
@@ -244,7 +243,7 @@ def test_malformed_marker_tokens_are_refused(tail):
 
 def test_a_malformed_marker_reply_is_dropped_by_the_client():
     """The commander's client counts such a reply as malformed; it never reaches the FSM."""
-    from protocol.client_core import ClientCore
+    from telegrasp.protocol.client_core import ClientCore
 
     core = ClientCore(0.0, sid=SID)
     bad = (f"TG1 HBA sid={SID} seq=1 ep=3fa9c01d pos=0.0,0.0,200.0 post=g grip=0 hold=0 "

@@ -5,8 +5,7 @@ from __future__ import annotations
 import pytest
 from lossy import LossyLink
 from robot_double import RecordingRobot
-
-from protocol.client_core import (
+from telegrasp.protocol.client_core import (
     Acked,
     ClientCore,
     Completed,
@@ -16,10 +15,10 @@ from protocol.client_core import (
     Refused,
     StateUpdate,
 )
-from protocol.commands import Axis, Grasp, Posture, Release, Stop, Translate
-from protocol.envelope import Kind, Request, encode, parse_reply, split_mac
-from protocol.server_core import Drop, Execute, Send, ServerCore
-from protocol.state import RobotState
+from telegrasp.protocol.commands import Axis, Grasp, Posture, Release, Stop, Translate
+from telegrasp.protocol.envelope import Kind, Request, encode, parse_reply, split_mac
+from telegrasp.protocol.server_core import Drop, Execute, Send, ServerCore
+from telegrasp.protocol.state import RobotState
 
 KEY = b"k" * 32
 SID = "0123456789abcdef"
@@ -117,7 +116,7 @@ class TestServerAuth:
         core = ServerCore(key=KEY, epoch="3fa9c01d")
         d = core.receive(_hb(1, "3fa9c01d", KEY), 0.0, RobotState())
         assert isinstance(d, Send)
-        from protocol.envelope import verify
+        from telegrasp.protocol.envelope import verify
 
         assert verify(d.data, KEY) is not None
 

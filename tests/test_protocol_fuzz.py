@@ -6,11 +6,27 @@ import string
 
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
-from protocol.commands import Axis, BodyError, Grasp, Posture, Release, Stop, Translate, parse_body
-from protocol.envelope import Kind, Reply, Request, WireError, encode, parse_reply, parse_request
-from protocol.server_core import Drop, Execute, Send, ServerCore
-from protocol.state import RobotState
+from telegrasp.protocol.commands import (
+    Axis,
+    BodyError,
+    Grasp,
+    Posture,
+    Release,
+    Stop,
+    Translate,
+    parse_body,
+)
+from telegrasp.protocol.envelope import (
+    Kind,
+    Reply,
+    Request,
+    WireError,
+    encode,
+    parse_reply,
+    parse_request,
+)
+from telegrasp.protocol.server_core import Drop, Execute, Send, ServerCore
+from telegrasp.protocol.state import RobotState
 
 KEY = b"fuzz-key-0123456789"
 SID = "0123456789abcdef"

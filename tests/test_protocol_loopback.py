@@ -10,12 +10,11 @@ import time
 import pytest
 from lossy import UdpLossyProxy
 from robot_double import RecordingRobot
-
-from protocol.aio import CommandClient, start_server
-from protocol.client_core import Acked, Completed, ExecutorLost, Lost, Refused
-from protocol.commands import Axis, Grasp, Posture, Release, Stop, Translate, parse_body
-from protocol.config import NetworkConfig
-from protocol.envelope import Kind, Request, encode
+from telegrasp.protocol.aio import CommandClient, start_server
+from telegrasp.protocol.client_core import Acked, Completed, ExecutorLost, Lost, Refused
+from telegrasp.protocol.commands import Axis, Grasp, Posture, Release, Stop, Translate, parse_body
+from telegrasp.protocol.config import NetworkConfig
+from telegrasp.protocol.envelope import Kind, Request, encode
 
 KEY = b"loopback-test-key-0123"
 NET = NetworkConfig()

@@ -16,11 +16,10 @@ from __future__ import annotations
 from dataclasses import replace
 
 from robot_double import RecordingRobot
-
-from protocol.client_core import ClientCore, ExecutorBack, ExecutorLost, StateUpdate
-from protocol.commands import Axis, Translate
-from protocol.envelope import Kind, Request, encode, parse_reply, split_mac
-from protocol.server_core import (
+from telegrasp.protocol.client_core import ClientCore, ExecutorBack, ExecutorLost, StateUpdate
+from telegrasp.protocol.commands import Axis, Translate
+from telegrasp.protocol.envelope import Kind, Request, encode, parse_reply, split_mac
+from telegrasp.protocol.server_core import (
     ALLOWANCE_BYTES,
     REFILL_BYTES_PER_S,
     Drop,
@@ -28,7 +27,7 @@ from protocol.server_core import (
     Send,
     ServerCore,
 )
-from protocol.state import Marker, RobotState
+from telegrasp.protocol.state import Marker, RobotState
 
 KEY = b"replay-test-key-0123456789abcdef"
 EPOCH = "3fa9c01d"
@@ -316,7 +315,7 @@ class TestClientFreshness:
         out, _ = client.poll(t)
         hb = next(d for d in out if b" HB " in d)
         seq = int(hb.split(b" seq=")[1].split(b" ")[0])
-        from protocol.envelope import Reply
+        from telegrasp.protocol.envelope import Reply
 
         bare = encode(Reply(Kind.HBA, LIVE, seq, EPOCH, replace(BUSY_TABLE, objects=None,
                                                                   boxes=None)), KEY)

@@ -10,9 +10,8 @@ import json
 from pathlib import Path
 
 import pytest
-
-from protocol.commands import BodyError, Grasp, Release, Stop, Translate, parse_body
-from protocol.envelope import (
+from telegrasp.protocol.commands import BodyError, Grasp, Release, Stop, Translate, parse_body
+from telegrasp.protocol.envelope import (
     WireError,
     check_text,
     encode,
@@ -21,8 +20,8 @@ from protocol.envelope import (
     split_mac,
     verify,
 )
-from protocol.server_core import Drop, Execute, Send, ServerCore
-from protocol.state import RobotState
+from telegrasp.protocol.server_core import Drop, Execute, Send, ServerCore
+from telegrasp.protocol.state import RobotState
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC = json.loads((ROOT / "protocol" / "vectors.json").read_text())
@@ -133,4 +132,4 @@ def test_server_vectors(vector):
 def test_protocol_md_lists_every_vector():
     text = (ROOT / "protocol" / "PROTOCOL.md").read_text()
     missing = [v["name"] for v in VECTORS if json.dumps(v["datagram"])[1:-1][:200] not in text]
-    assert not missing, f"PROTOCOL.md lacks vectors: {missing}; run python -m protocol.vectors"
+    assert not missing, f"PROTOCOL.md lacks vectors: {missing}; run python -m telegrasp.protocol.vectors"

@@ -16,14 +16,13 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
-from commander.decoding.base import Outcome
-from commander.decoding.cca import CCADecoder
-from commander.decoding.online import GazeDecider
-from commander.decoding.stopping import DynamicStopper, StoppingRule
-from commander.eeg.base import SourceInfo, make_chunk
-from commander.signal.config import FilterConfig, QualityConfig
-from commander.signal.online import BadWindow, SignalBuffer
+from telegrasp.commander.decoding.base import Outcome
+from telegrasp.commander.decoding.cca import CCADecoder
+from telegrasp.commander.decoding.online import GazeDecider
+from telegrasp.commander.decoding.stopping import DynamicStopper, StoppingRule
+from telegrasp.commander.eeg.base import SourceInfo, make_chunk
+from telegrasp.commander.signal.config import FilterConfig, QualityConfig
+from telegrasp.commander.signal.online import BadWindow, SignalBuffer
 
 CH3 = ("Oz", "O1", "O2")
 CH9 = ("PO3", "POz", "PO4", "PO7", "PO8", "O1", "Oz", "O2", "Iz")
@@ -233,7 +232,7 @@ def _onset(i: int) -> float:
 
 def _recording(path: Path, fault: str) -> None:
     """Four trials (blocks 1..4, sinusoid + noise as in test_replay) with one fault."""
-    from shared.recorder import SessionRecorder, StreamInfo
+    from telegrasp.shared.recorder import SessionRecorder, StreamInfo
 
     rng = np.random.default_rng(7)
     n = int((N_TRIALS * TRIAL_S + 2.0) * RATE)
@@ -282,9 +281,8 @@ REFUSED = {
 @pytest.mark.parametrize("fault", sorted(REFUSED))
 def test_replay_verdicts_are_the_same_for_every_chunk_size(tmp_path: Path, fault: str) -> None:
     pytest.importorskip("pyxdf", reason="pyxdf reads the recordings")
+    from telegrasp.lab.cli import app
     from typer.testing import CliRunner
-
-    from shared.cli import app
 
     path = tmp_path / f"{fault}.xdf"
     _recording(path, fault)
@@ -305,9 +303,8 @@ def test_replay_verdicts_are_the_same_for_every_chunk_size(tmp_path: Path, fault
 
 
 def test_replay_refuses_a_chunk_size_below_one(tmp_path: Path) -> None:
+    from telegrasp.lab.cli import app
     from typer.testing import CliRunner
-
-    from shared.cli import app
 
     res = CliRunner().invoke(app, ["replay", str(tmp_path / "x.xdf"), "--chunk-samples", "0"])
     assert res.exit_code == 2

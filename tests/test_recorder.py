@@ -12,8 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from shared.recorder import SessionRecorder, StreamInfo
+from telegrasp.shared.recorder import SessionRecorder, StreamInfo
 
 pyxdf = pytest.importorskip("pyxdf", reason="pyxdf (extra: xdf) reads the recordings back")
 ROOT = Path(__file__).resolve().parents[1]
@@ -73,7 +72,7 @@ WRITER = textwrap.dedent(
     """
     import sys, time
     import numpy as np
-    from shared.recorder import SessionRecorder, StreamInfo
+    from telegrasp.shared.recorder import SessionRecorder, StreamInfo
     rec = SessionRecorder(sys.argv[1], flush_s=0.5, clock=time.time)
     e = rec.add_stream(StreamInfo("EEG", "EEG", 4, 250.0, "float32"))
     m = rec.add_stream(StreamInfo("Markers", "Markers", 1, 0.0, "string"))

@@ -24,8 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from shared.recorder import SessionRecorder, StreamInfo
+from telegrasp.shared.recorder import SessionRecorder, StreamInfo
 
 pyxdf = pytest.importorskip("pyxdf", reason="pyxdf (extra: xdf) reads the recordings back")
 ROOT = Path(__file__).resolve().parents[1]
@@ -63,7 +62,7 @@ WRITER = textwrap.dedent(
     """
     import json, logging, resource, signal, sys
     import numpy as np
-    from shared.recorder import SessionRecorder, StreamInfo
+    from telegrasp.shared.recorder import SessionRecorder, StreamInfo
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     # a write past the limit then fails with EFBIG (as a full disk fails with ENOSPC)
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
@@ -178,7 +177,7 @@ def test_a_read_only_remount_in_mid_write_is_undone_and_retried(tmp_path, monkey
     e = rec.add_stream(StreamInfo("EEG", "EEG", N_CH, float(RATE), "float32"))
     m = rec.add_stream(StreamInfo("Markers", "Markers", 1, 0.0, "string"))
     failures = []
-    with caplog.at_level(logging.INFO, logger="shared.recorder"):
+    with caplog.at_level(logging.INFO, logger="telegrasp.shared.recorder"):
         for k in range(12):
             if k == 3:
                 disk.go_read_only()
@@ -192,7 +191,7 @@ def test_a_read_only_remount_in_mid_write_is_undone_and_retried(tmp_path, monkey
                 pass
             failures.append(getattr(rec, "failure", None))
         rec.close()
-    errors = [r.getMessage() for r in caplog.records if r.name == "shared.recorder"
+    errors = [r.getMessage() for r in caplog.records if r.name == "telegrasp.shared.recorder"
               and r.levelno >= logging.ERROR]
     assert disk.calls > 5  # the disk really refused a few times
     _check_prefix(_load(path, caplog), 12)
@@ -273,13 +272,12 @@ def test_the_commander_gui_says_that_the_recording_fails(tmp_path, monkeypatch):
     import asyncio
 
     from robot_double import RecordingRobot
-
-    from commander.config import CommanderConfig
-    from commander.gui.runner import Scene
-    from commander.gui.thread import GuiThread
-    from commander.loop import LoopConfig, run_commander
-    from protocol.aio import start_server
-    from protocol.config import NetworkConfig
+    from telegrasp.commander.config import CommanderConfig
+    from telegrasp.commander.gui.runner import Scene
+    from telegrasp.commander.gui.thread import GuiThread
+    from telegrasp.commander.loop import LoopConfig, run_commander
+    from telegrasp.protocol.aio import start_server
+    from telegrasp.protocol.config import NetworkConfig
 
     key = b"0123456789abcdef0123"
     record = tmp_path / "rec"

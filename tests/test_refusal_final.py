@@ -15,15 +15,14 @@ import socket
 import time
 
 import pytest
-
-from executor.robot.config import RobotConfig
-from executor.robot.pybullet_robot import PyBulletRobot
-from executor.robot.scenario import Scenario
-from protocol.aio import CommandClient, start_server
-from protocol.client_core import Completed, Refused
-from protocol.commands import Axis, Translate, parse_body
-from protocol.config import NetworkConfig
-from protocol.envelope import Kind, Request, encode, parse_reply
+from telegrasp.executor.robot.config import RobotConfig
+from telegrasp.executor.robot.pybullet_robot import PyBulletRobot
+from telegrasp.protocol.aio import CommandClient, start_server
+from telegrasp.protocol.client_core import Completed, Refused
+from telegrasp.protocol.commands import Axis, Translate, parse_body
+from telegrasp.protocol.config import NetworkConfig
+from telegrasp.protocol.envelope import Kind, Request, encode, parse_reply
+from telegrasp.shared.scenario import Scenario
 
 #: The commander gives up late, so that the executor's verdict is what it hears; the
 #: watchdog is slow, so that its hold cannot mask a refused command that runs anyway.

@@ -12,10 +12,9 @@ import re
 
 import pytest
 from robot_double import RecordingRobot
-
-from protocol.aio import LOG_BURST, CommandServer
-from protocol.ratelimit import MAX_KEYS, OTHER, RateLimiter
-from protocol.server_core import ServerCore
+from telegrasp.protocol.aio import LOG_BURST, CommandServer
+from telegrasp.protocol.ratelimit import MAX_KEYS, OTHER, RateLimiter
+from telegrasp.protocol.server_core import ServerCore
 
 # -- the pure limiter --------------------------------------------------------------
 
@@ -83,14 +82,14 @@ async def test_five_seconds_of_one_byte_datagrams_write_a_bounded_log(caplog):
     server.clock = lambda: now[0]
     transport = _Transport()
     server.connection_made(transport)  # type: ignore[arg-type]
-    caplog.set_level(logging.DEBUG, logger="protocol.aio")
+    caplog.set_level(logging.DEBUG, logger="telegrasp.protocol.aio")
     try:
         for i in range(n):
             now[0] = seconds * i / n
             server.datagram_received(b"\x00" if i % 2 else b"x", ("192.0.2.7", 4000 + i % 50))
     finally:
         server.connection_lost(None)  # writes the last summary
-    lines = [r for r in caplog.records if r.name == "protocol.aio"]
+    lines = [r for r in caplog.records if r.name == "telegrasp.protocol.aio"]
     # the burst and one summary a second for each kind of line: here at most
     # four (refused or, past the reply budget, dropped; MALFORMED or NON_ASCII)
     assert len(lines) <= 4 * (LOG_BURST + 1) * (seconds + 1), len(lines)

@@ -9,10 +9,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from commander.decoding.config import DecoderConfig
-from commander.replay import ReplayError, replay, summarise
-from shared.recorder import SessionRecorder, StreamInfo
+from telegrasp.commander.decoding.config import DecoderConfig
+from telegrasp.commander.replay import ReplayError, replay, summarise
+from telegrasp.shared.recorder import SessionRecorder, StreamInfo
 
 pytest.importorskip("pyxdf", reason="pyxdf reads the recordings")
 ROOT = Path(__file__).resolve().parents[1]
@@ -90,7 +89,7 @@ def test_cli_prints_json_last(tmp_path):
         [
             sys.executable,
             "-m",
-            "shared.cli",
+            "telegrasp.lab.cli",
             "replay",
             str(path),
             "--json",
@@ -105,7 +104,7 @@ def test_cli_prints_json_last(tmp_path):
     result = json.loads(out.stdout.strip().splitlines()[-1])
     assert result["trials"] == 3 and result == json.loads((tmp_path / "r.json").read_text())
     bad = subprocess.run(
-        [sys.executable, "-m", "shared.cli", "replay", str(tmp_path / "missing.xdf")],
+        [sys.executable, "-m", "telegrasp.lab.cli", "replay", str(tmp_path / "missing.xdf")],
         capture_output=True,
         text=True,
         cwd=ROOT,

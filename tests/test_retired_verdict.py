@@ -10,9 +10,9 @@ command lost although it ran.
 
 from __future__ import annotations
 
-from protocol.envelope import Kind, Request, encode, parse_reply, split_mac
-from protocol.server_core import Execute, Send, ServerCore
-from protocol.state import RobotState
+from telegrasp.protocol.envelope import Kind, Request, encode, parse_reply, split_mac
+from telegrasp.protocol.server_core import Execute, Send, ServerCore
+from telegrasp.protocol.state import RobotState
 
 KEY = b"0123456789abcdefghijklmnopqrstuv"
 A, B = "aaaaaaaaaaaaaaaa", "bbbbbbbbbbbbbbbb"

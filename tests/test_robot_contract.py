@@ -1,7 +1,7 @@
-"""The Robot port's promises (``executor/interface.py``), run against every robot.
+"""The Robot port's promises (``protocol/robot_port.py``), run against every robot.
 
 One suite, every implementation, in the manner of python-can's back-to-back
-tests: every robot of the ``executor.robots.BACKENDS`` registry (PyBullet),
+tests: every robot of the ``telegrasp.executor.robots.BACKENDS`` registry (PyBullet),
 the protocol benchmark's instant robot, and the test doubles.  A robot that can keep a
 verdict pending (its deciding thread can be stalled) also runs the checks
 that need one; the others decide inside ``submit()``, so nothing of theirs is
@@ -18,10 +18,9 @@ from typing import Callable, ContextManager, Iterator
 
 import pytest
 from robot_double import RecordingRobot, ThreadedRobot
-
-from executor.interface import Outcome, Robot, TicketState
-from protocol.bench import InstantRobot
-from protocol.commands import AutoGrasp, Axis, Command, Stop, Translate
+from telegrasp.lab.protocolbench import InstantRobot
+from telegrasp.protocol.commands import AutoGrasp, Axis, Command, Stop, Translate
+from telegrasp.protocol.robot_port import Outcome, Robot, TicketState
 
 #: Generous for a loaded 2-core machine: a motion of the suite takes at most 1 s.
 SETTLE_S = 1.5
@@ -80,9 +79,9 @@ def _ran_recorded(robot: Robot, command: Command) -> bool:
 
 
 def _pybullet() -> Robot:
-    from executor.robot.config import RobotConfig
-    from executor.robot.pybullet_robot import PyBulletRobot
-    from executor.robot.scenario import Scenario
+    from telegrasp.executor.robot.config import RobotConfig
+    from telegrasp.executor.robot.pybullet_robot import PyBulletRobot
+    from telegrasp.shared.scenario import Scenario
 
     return PyBulletRobot(RobotConfig(), Scenario())
 
@@ -184,7 +183,7 @@ def _settle(b: Backend, robot: Robot, seconds: float = SETTLE_S) -> None:
 
 
 def test_every_registered_backend_runs_the_suite():
-    from executor.robots import BACKENDS as REGISTERED
+    from telegrasp.executor.robots import BACKENDS as REGISTERED
 
     assert set(REGISTERED) <= set(BACKENDS), "add the new backend to this suite"
 

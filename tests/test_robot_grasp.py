@@ -14,13 +14,12 @@ measures them all over seven placements.
 from __future__ import annotations
 
 import pytest
-
-from executor.interface import Outcome
-from executor.robot.config import SCENARIO_DIR, RobotConfig
-from executor.robot.scenario import BoxSpec, load_scenario
-from executor.robot.sim import Simulation
-from executor.robot.trials import run_grasp_trial
-from protocol.commands import Axis, Grasp, Posture, Release, Translate
+from telegrasp.executor.robot.config import RobotConfig
+from telegrasp.executor.robot.sim import Simulation
+from telegrasp.executor.robot.trials import run_grasp_trial
+from telegrasp.protocol.commands import Axis, Grasp, Posture, Release, Translate
+from telegrasp.protocol.robot_port import Outcome
+from telegrasp.shared.scenario import SCENARIO_DIR, BoxSpec, load_scenario
 
 HOLD, CRUSH, FAIL = "hold", "crush", "fail"
 G, P, M, E = Posture.THREE_FINGER, Posture.PARALLEL, Posture.PINCH, Posture.ENVELOPE

@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from executor.robot.hand import (
+from telegrasp.executor.robot.hand import (
     POSTURES,
     FingerAction,
     ForceWindow,
@@ -15,9 +14,9 @@ from executor.robot.hand import (
     guarded_close_step,
     regulate_gain,
 )
-from executor.robot.motion import line_point, min_jerk, outside_workspace
-from executor.robot.urdf import FINGERS
-from protocol.commands import Posture
+from telegrasp.executor.robot.motion import line_point, min_jerk, outside_workspace
+from telegrasp.executor.robot.urdf import FINGERS
+from telegrasp.protocol.commands import Posture
 
 coords = st.floats(-0.1, 0.1, allow_nan=False)
 

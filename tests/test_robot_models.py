@@ -7,8 +7,7 @@ import xml.etree.ElementTree as ET
 
 import pybullet as p
 import pytest
-
-from executor.robot import urdf
+from telegrasp.executor.robot import urdf
 
 
 @pytest.fixture()

@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from executor.interface import Outcome
-from executor.robot.config import RobotConfig
-from executor.robot.scenario import Scenario
-from executor.robot.sim import REASONS, Simulation
-from protocol.commands import Axis, Grasp, Posture, Release, Stop, Translate
+from telegrasp.executor.robot.config import RobotConfig
+from telegrasp.executor.robot.sim import REASONS, Simulation
+from telegrasp.protocol.commands import Axis, Grasp, Posture, Release, Stop, Translate
+from telegrasp.protocol.robot_port import Outcome
+from telegrasp.shared.scenario import Scenario
 
 
 @pytest.fixture()
@@ -149,8 +148,7 @@ def test_periodic_hook_runs_at_its_rate_in_sim_time(sim):
 
 
 def test_laser_dot_follows_the_gripper_onto_an_object():
-    from executor.robot.config import SCENARIO_DIR
-    from executor.robot.scenario import load_scenario
+    from telegrasp.shared.scenario import SCENARIO_DIR, load_scenario
 
     scene = load_scenario(SCENARIO_DIR / "default.toml").only("cube", (0, 0))
     with Simulation(RobotConfig(), scene) as sim:
@@ -175,10 +173,10 @@ def test_a_failing_hook_does_not_stop_the_simulation(sim, caplog):
 
 
 def test_a_translate_after_a_stop_starts_from_where_the_arm_stopped():
-    from executor.robot.config import RobotConfig
-    from executor.robot.scenario import Scenario
-    from executor.robot.sim import Simulation
-    from protocol.commands import Axis, Stop, Translate
+    from telegrasp.executor.robot.config import RobotConfig
+    from telegrasp.executor.robot.sim import Simulation
+    from telegrasp.protocol.commands import Axis, Stop, Translate
+    from telegrasp.shared.scenario import Scenario
 
     with Simulation(RobotConfig(), Scenario()) as sim:
         sim.run_for(0.3)

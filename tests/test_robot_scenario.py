@@ -5,9 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-
-from executor.robot.config import SCENARIO_DIR, RobotConfig
-from executor.robot.scenario import ScenarioError, load_scenario, parse_scenario
+from telegrasp.executor.robot.config import RobotConfig
+from telegrasp.shared.scenario import SCENARIO_DIR, ScenarioError, load_scenario, parse_scenario
 
 
 def test_default_scenario_has_the_objects_the_issue_lists():
@@ -91,8 +90,7 @@ def test_default_objects_rest_where_put_with_room_around_them():
     # neighbours and the box walls, so the autonomous grasp has room.
     import numpy as np
     import pybullet as p
-
-    from executor.robot.sim import Simulation
+    from telegrasp.executor.robot.sim import Simulation
 
     cfg = RobotConfig()
     cfg = cfg.model_copy(update={"autonomous": cfg.autonomous.model_copy(

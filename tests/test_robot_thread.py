@@ -5,12 +5,11 @@ from __future__ import annotations
 import threading
 
 import pytest
-
-from executor.interface import Outcome
-from executor.robot.config import RobotConfig
-from executor.robot.pybullet_robot import PyBulletRobot
-from executor.robot.scenario import Scenario
-from protocol.commands import Axis, Stop, Translate
+from telegrasp.executor.robot.config import RobotConfig
+from telegrasp.executor.robot.pybullet_robot import PyBulletRobot
+from telegrasp.protocol.commands import Axis, Stop, Translate
+from telegrasp.protocol.robot_port import Outcome
+from telegrasp.shared.scenario import Scenario
 
 
 class _Done:
@@ -95,8 +94,7 @@ def test_threading_contract():
 def test_egl_rendering_from_the_periodic_hook():
     import numpy as np
     import pybullet as p
-
-    from executor.robot.sim import Simulation
+    from telegrasp.executor.robot.sim import Simulation
 
     frames: list[np.ndarray] = []
     view = p.computeViewMatrix([0.5, -0.4, 0.5], [0, 0, 0.05], [0, 0, 1])

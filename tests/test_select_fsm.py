@@ -6,11 +6,10 @@ import itertools
 from dataclasses import replace
 
 import pytest
-
-from commander import fsm
-from commander import select as sel
-from commander.fsm import BlockDecided, CommandDone, CommandRefused, NoControl, ReplyKind
-from commander.select import (
+from telegrasp.commander import fsm
+from telegrasp.commander import select as sel
+from telegrasp.commander.fsm import BlockDecided, CommandDone, CommandRefused, NoControl, ReplyKind
+from telegrasp.commander.select import (
     NextPage,
     PickBox,
     PickObject,
@@ -19,8 +18,8 @@ from commander.select import (
     SelectState,
     StopMotion,
 )
-from protocol.commands import AutoGrasp, AutoPlace, Axis, Stop, Translate
-from protocol.state import Marker, RobotState
+from telegrasp.protocol.commands import AutoGrasp, AutoPlace, Axis, Stop, Translate
+from telegrasp.protocol.state import Marker, RobotState
 
 
 def markers(*ids: int, base: int = 0) -> tuple[Marker, ...]:

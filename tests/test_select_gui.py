@@ -2,8 +2,8 @@
 
 Regenerate the golden images (after an intended change, and look at every one):
 
-    python -m commander.gui.snapshots --select tests/golden 480 270
-    python -m commander.gui.snapshots --select docs/img 960 540
+    python -m telegrasp.commander.gui.snapshots --select tests/golden 480 270
+    python -m telegrasp.commander.gui.snapshots --select docs/img 960 540
 """
 
 from __future__ import annotations
@@ -13,20 +13,19 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
-from commander import fsm
-from commander import select as sel
-from commander.gui.compositor import Compositor, TrialPhase, TrialView, state_label
-from commander.gui.config import GuiConfig
-from commander.gui.snapshots import (
+from telegrasp.commander import fsm
+from telegrasp.commander import select as sel
+from telegrasp.commander.gui.compositor import Compositor, TrialPhase, TrialView, state_label
+from telegrasp.commander.gui.config import GuiConfig
+from telegrasp.commander.gui.snapshots import (
     SELECT_SCREENS,
     render_select_snapshot,
     select_snapshot_path,
     select_snapshot_state,
     write_select_snapshots,
 )
-from commander.gui.symbols import MARK_COLOURS, _badge_place, video_point
-from protocol.state import Marker, RobotState
+from telegrasp.commander.gui.symbols import MARK_COLOURS, _badge_place, video_point
+from telegrasp.protocol.state import Marker, RobotState
 
 GOLDEN = Path(__file__).parent / "golden"
 W, H = 480, 270
@@ -49,7 +48,7 @@ def test_selection_screen_matches_golden_image(screen):
 
 
 def test_selection_screens_differ_from_each_other_and_from_the_substeps():
-    from commander.gui.snapshots import render_snapshot
+    from telegrasp.commander.gui.snapshots import render_snapshot
 
     imgs = {s: render_select_snapshot(s, W, H).astype(int) for s in SELECT_SCREENS}
     imgs["translate"] = render_snapshot(fsm.Substep.TRANSLATE, W, H).astype(int)
@@ -173,8 +172,8 @@ def test_discs_keep_their_exact_luminance_over_the_marks():
     """The marks are under the discs: every disc pixel has the formula's value."""
     comp = Compositor(GuiConfig(width=W, height=H))
     state, trial = select_snapshot_state("objects")
-    from commander.gui.layout import luminance_to_value
-    from commander.gui.snapshots import select_scene_frame
+    from telegrasp.commander.gui.layout import luminance_to_value
+    from telegrasp.commander.gui.snapshots import select_scene_frame
 
     img = comp.compose(0.37, select_scene_frame(), state, trial)
     want = luminance_to_value(comp.luminance(0.37, trial.onset), comp.config.display_gamma)

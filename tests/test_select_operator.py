@@ -18,10 +18,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
-
-from commander import fsm
-from commander import select as sel
-from commander.loop import (
+from telegrasp.commander import fsm
+from telegrasp.commander import select as sel
+from telegrasp.commander.loop import (
     Decided,
     Health,
     LoopConfig,
@@ -38,10 +37,10 @@ from commander.loop import (
     make_mode,
     step,
 )
-from commander.operator import SelectOperator, Task, task_from_scenario
-from executor.interface import ImmediateRobot, Outcome
-from protocol.commands import AutoGrasp, AutoPlace, Posture, Stop
-from protocol.state import Marker, RobotState
+from telegrasp.commander.operator import SelectOperator, Task, task_from_scenario
+from telegrasp.protocol.commands import AutoGrasp, AutoPlace, Posture, Stop
+from telegrasp.protocol.robot_port import ImmediateRobot, Outcome
+from telegrasp.protocol.state import Marker, RobotState
 
 SCENARIO = Path(__file__).resolve().parent.parent / "configs" / "scenarios" / "default.toml"
 TASK = Task("standing_cylinder", (100.0, 0.0), 70.0, "kitchen", (200.0, -200.0), 50.0,
@@ -438,10 +437,10 @@ class AutoRobot(ImmediateRobot):
 
 
 def _live(robot: AutoRobot, seconds: float):
-    from commander.config import CommanderConfig
-    from commander.loop import run_commander
-    from protocol.aio import start_server
-    from protocol.config import NetworkConfig
+    from telegrasp.commander.config import CommanderConfig
+    from telegrasp.commander.loop import run_commander
+    from telegrasp.protocol.aio import start_server
+    from telegrasp.protocol.config import NetworkConfig
 
     key = b"select-key-0123456789"
 
@@ -487,9 +486,8 @@ def test_the_commander_in_selection_mode_sends_nothing_to_a_robot_without_marker
 
 
 def test_the_cli_takes_a_mode_and_names_a_wrong_one():
+    from telegrasp.lab.cli import app
     from typer.testing import CliRunner
-
-    from shared.cli import app
 
     for cmd in (["commander", "--no-video", "--max-s", "0.1"], ["demo", "--out", "x"]):
         out = CliRunner().invoke(app, [*cmd, "--mode", "teleport"])

@@ -9,11 +9,10 @@ from __future__ import annotations
 
 import json
 
+from telegrasp.lab import selectbench as sb
+from telegrasp.lab import taskbench as tb
+from telegrasp.shared.scenario import SCENARIO_DIR
 from typer.testing import CliRunner
-
-from commander import selectbench as sb
-from commander import taskbench as tb
-from executor.robot.config import SCENARIO_DIR
 
 SCENARIO = SCENARIO_DIR / "default.toml"
 PAPER, _BEST = tb.default_settings()
@@ -31,7 +30,7 @@ def test_the_standing_cylinder_is_selected_planned_grasped_and_placed():
 
 
 def test_bench_select_cli_reports_the_issue_keys(tmp_path):
-    from shared.cli import app
+    from telegrasp.lab.cli import app
 
     res = CliRunner().invoke(app, ["bench", "select", "--runs", "1", "--objects", "mug",
                                    "--setting", "paper", "--no-substep", "--out",
@@ -46,7 +45,7 @@ def test_bench_select_cli_reports_the_issue_keys(tmp_path):
 
 
 def test_bench_select_cli_refuses_an_unknown_object(tmp_path):
-    from shared.cli import app
+    from telegrasp.lab.cli import app
 
     res = CliRunner().invoke(app, ["bench", "select", "--objects", "teapot",
                                    "--out", str(tmp_path)])

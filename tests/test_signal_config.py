@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import pytest
 from pydantic import BaseModel, ValidationError
-
-from commander.calibration import CalibrationConfig
-from commander.decoding.config import DecoderConfig
-from commander.eeg.config import BrainFlowConfig, EEGConfig, LSLConfig, ReplayConfig
-from commander.signal.config import FilterConfig, QualityConfig
-from commander.virtual.config import PopulationConfig, PresetConfig, VirtualSubjectConfig
+from telegrasp.commander.calibration import CalibrationConfig
+from telegrasp.commander.decoding.config import DecoderConfig
+from telegrasp.commander.eeg.config import BrainFlowConfig, EEGConfig, LSLConfig, ReplayConfig
+from telegrasp.commander.signal.config import FilterConfig, QualityConfig
+from telegrasp.commander.virtual.config import PopulationConfig, PresetConfig, VirtualSubjectConfig
 
 MODELS: list[type[BaseModel]] = [EEGConfig, LSLConfig, BrainFlowConfig, ReplayConfig,
                                  FilterConfig, QualityConfig, DecoderConfig, CalibrationConfig,

@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from commander.signal.config import FilterConfig, QualityConfig
-from commander.signal.filters import PolyphaseResampler, Preprocessor
-from commander.signal.quality import check_stream, check_window
+from telegrasp.commander.signal.config import FilterConfig, QualityConfig
+from telegrasp.commander.signal.filters import PolyphaseResampler, Preprocessor
+from telegrasp.commander.signal.quality import check_stream, check_window
 
 
 def _run(pre: Preprocessor, x: np.ndarray, rate: float, cuts: list[int]):

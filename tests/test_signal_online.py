@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from commander.eeg.base import SourceInfo, make_chunk
-from commander.signal.config import FilterConfig, QualityConfig
-from commander.signal.online import BadWindow, SignalBuffer, StreamMismatch
+from telegrasp.commander.eeg.base import SourceInfo, make_chunk
+from telegrasp.commander.signal.config import FilterConfig, QualityConfig
+from telegrasp.commander.signal.online import BadWindow, SignalBuffer, StreamMismatch
 
 INFO = SourceInfo("t", ("Oz", "O1", "O2"), 250.0)
 

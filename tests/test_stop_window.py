@@ -13,12 +13,11 @@ from __future__ import annotations
 import threading
 
 import pytest
-
-from executor.interface import Outcome, Ticket, TicketState
-from executor.robot.config import RobotConfig
-from executor.robot.pybullet_robot import PyBulletRobot
-from executor.robot.scenario import Scenario
-from protocol.commands import Axis, Stop, Translate
+from telegrasp.executor.robot.config import RobotConfig
+from telegrasp.executor.robot.pybullet_robot import PyBulletRobot
+from telegrasp.protocol.commands import Axis, Stop, Translate
+from telegrasp.protocol.robot_port import Outcome, Ticket, TicketState
+from telegrasp.shared.scenario import Scenario
 
 
 class _HookedLock:

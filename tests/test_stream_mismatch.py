@@ -14,12 +14,11 @@ from pathlib import Path
 
 import pytest
 from robot_double import RecordingRobot
-
-from commander.config import CommanderConfig
-from commander.loop import run_commander
-from commander.signal.online import StreamMismatch
-from protocol.aio import start_server
-from protocol.config import NetworkConfig
+from telegrasp.commander.config import CommanderConfig
+from telegrasp.commander.loop import run_commander
+from telegrasp.commander.signal.online import StreamMismatch
+from telegrasp.protocol.aio import start_server
+from telegrasp.protocol.config import NetworkConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 KEY = b"0123456789abcdef0123"
@@ -61,7 +60,7 @@ def test_a_source_with_another_montage_stops_the_session() -> None:
 def test_the_commander_cli_says_so_in_one_line() -> None:
     env = dict(os.environ, TELEGRASP_COMMANDER__EEG__EXPECTED_RATE_HZ="500")
     out = subprocess.run(
-        [sys.executable, "-m", "shared.cli", "commander", "--no-video", "--display",
+        [sys.executable, "-m", "telegrasp.lab.cli", "commander", "--no-video", "--display",
          "headless", "--executor", "127.0.0.1:9", "--max-s", "3", "--log-level", "error"],
         capture_output=True, text=True, cwd=ROOT, env=env, timeout=120)
     assert out.returncode == 2, (out.returncode, out.stderr[-2000:])

@@ -12,12 +12,11 @@ import json
 
 import numpy as np
 import pytest
+from telegrasp.lab import taskbench as tb
+from telegrasp.executor.robot.config import RobotConfig
+from telegrasp.executor.robot.sim import Simulation
+from telegrasp.shared.scenario import SCENARIO_DIR, load_scenario
 from typer.testing import CliRunner
-
-from commander import taskbench as tb
-from executor.robot.config import SCENARIO_DIR, RobotConfig
-from executor.robot.scenario import load_scenario
-from executor.robot.sim import Simulation
 
 SCENARIO = SCENARIO_DIR / "default.toml"
 PAPER, BEST = tb.default_settings()
@@ -84,7 +83,7 @@ def test_whole_task_with_the_paper_settings_succeeds_and_takes_paper_like_time()
 
 
 def test_bench_task_cli_prints_the_report_as_its_last_line(tmp_path):
-    from shared.cli import app
+    from telegrasp.lab.cli import app
 
     out = tmp_path / "bench"
     res = CliRunner().invoke(app, ["bench", "task", "--runs", "1", "--tasks", "task2",
@@ -100,7 +99,7 @@ def test_bench_task_cli_prints_the_report_as_its_last_line(tmp_path):
 
 
 def test_bench_task_cli_refuses_unknown_tasks_and_settings(tmp_path):
-    from shared.cli import app
+    from telegrasp.lab.cli import app
 
     for args in (["--tasks", "task9"], ["--settings", "fastest"]):
         res = CliRunner().invoke(app, ["bench", "task", "--out", str(tmp_path), *args])

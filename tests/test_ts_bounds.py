@@ -17,13 +17,19 @@ import av
 import numpy as np
 import psutil
 import pytest
-
-from commander.video.config import VideoReceiverConfig
-from commander.video.receiver import VideoReceiver
-from commander.video.stamp import is_irap
-from commander.video.ts import MAX_UNIT_BYTES, PACKET, AccessUnit, Gap, TsDemuxer, TsSegmenter
-from executor.video.config import VideoConfig
-from executor.video.encoder import EncodedFrame, HevcTsEncoder
+from telegrasp.commander.video.config import VideoReceiverConfig
+from telegrasp.commander.video.receiver import VideoReceiver
+from telegrasp.commander.video.ts import (
+    MAX_UNIT_BYTES,
+    PACKET,
+    AccessUnit,
+    Gap,
+    TsDemuxer,
+    TsSegmenter,
+)
+from telegrasp.executor.video.config import VideoConfig
+from telegrasp.executor.video.encoder import EncodedFrame, HevcTsEncoder
+from telegrasp.protocol.video_stamp import is_irap
 
 MB = 1 << 20
 

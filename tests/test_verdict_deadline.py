@@ -17,15 +17,14 @@ import time
 
 import pytest
 from robot_double import ThreadedRobot
+from telegrasp.executor.robot.config import RobotConfig
+from telegrasp.executor.robot.pybullet_robot import PyBulletRobot
+from telegrasp.protocol.aio import start_server
+from telegrasp.protocol.commands import Axis, Command, Translate
+from telegrasp.protocol.envelope import Kind
+from telegrasp.protocol.robot_port import Outcome, Ticket, TicketState
+from telegrasp.shared.scenario import Scenario
 from test_refusal_final import NET, _Wire
-
-from executor.interface import Outcome, Ticket, TicketState
-from executor.robot.config import RobotConfig
-from executor.robot.pybullet_robot import PyBulletRobot
-from executor.robot.scenario import Scenario
-from protocol.aio import start_server
-from protocol.commands import Axis, Command, Translate
-from protocol.envelope import Kind
 
 SID = "cccccccccccccccc"
 
@@ -99,7 +98,7 @@ async def _until(predicate, timeout_s: float = 10.0) -> None:  # noqa: ANN001
 async def test_a_claimed_command_without_a_verdict_holds_the_robot(served, caplog):
     robot = ThreadedRobot(motion_s=5.0)
     server, wire = await served(robot)
-    with caplog.at_level(logging.ERROR, logger="protocol.aio"), robot.stall_start() as inside:
+    with caplog.at_level(logging.ERROR, logger="telegrasp.protocol.aio"), robot.stall_start() as inside:
         await wire.send(Kind.CMD, SID, 1, "[O,T,x,30]")
         assert await asyncio.get_running_loop().run_in_executor(None, inside.wait, 10)
         await _until(lambda: robot.holds >= 1)  # 0.5 s after it came; before: never

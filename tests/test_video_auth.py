@@ -19,15 +19,14 @@ from typing import Callable, Iterator
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
-
-from commander.video.config import VideoReceiverConfig
-from commander.video.receiver import VideoReceiver
-from executor.video.config import VideoConfig
-from executor.video.encoder import EncoderThread
-from executor.video.server import TsServer
-from protocol import video_vectors
-from protocol.video_auth import (
+from telegrasp.commander.video.config import VideoReceiverConfig
+from telegrasp.commander.video.receiver import VideoReceiver
+from telegrasp.executor.video.config import VideoConfig
+from telegrasp.executor.video.encoder import EncoderThread
+from telegrasp.executor.video.server import TsServer
+from telegrasp.lab.cli import app
+from telegrasp.protocol import video_vectors
+from telegrasp.protocol.video_auth import (
     LABEL,
     Admitted,
     ClientHandshake,
@@ -36,7 +35,7 @@ from protocol.video_auth import (
     Status,
     VideoAuthError,
 )
-from shared.cli import app
+from typer.testing import CliRunner
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC = json.loads((ROOT / "protocol" / "video_vectors.json").read_text())
@@ -136,7 +135,7 @@ def test_a_wrong_key_fails_both_ways() -> None:
 
 def test_protocol_md_shows_the_current_vectors() -> None:
     text = (ROOT / "protocol" / "PROTOCOL.md").read_text()
-    assert video_vectors.render() in text, "run: python -m protocol.video_vectors"
+    assert video_vectors.render() in text, "run: python -m telegrasp.protocol.video_vectors"
 
 
 # -- the server and the receiver over loopback -------------------------------------------
@@ -444,7 +443,7 @@ def test_video_view_authenticates_and_re_serves_plain_ts(make_executor) -> None:
     ex = make_executor()
     port = _free_port()
     cli = subprocess.Popen(
-        [sys.executable, "-m", "shared.cli", "video-view", f"127.0.0.1:{ex.port}",
+        [sys.executable, "-m", "telegrasp.lab.cli", "video-view", f"127.0.0.1:{ex.port}",
          "--serve", f"127.0.0.1:{port}", "--seconds", "120", "--every", "0.5"],
         env={**os.environ, "TELEGRASP_KEY": LIVE_KEY.decode()},
         cwd=ROOT,
@@ -491,8 +490,8 @@ def test_video_view_serves_only_on_loopback(make_executor, monkeypatch) -> None:
 
 def test_the_executor_pipeline_serves_with_its_key() -> None:
     """The key reaches the encoder child process that serves the viewers."""
-    from executor.video.config import CameraConfig
-    from executor.video.pipeline import VideoPipeline
+    from telegrasp.executor.video.config import CameraConfig
+    from telegrasp.executor.video.pipeline import VideoPipeline
 
     pipe = VideoPipeline(VideoConfig(), CameraConfig(), ("127.0.0.1", 0), key=LIVE_KEY)
     pipe.start()

@@ -8,11 +8,10 @@ import numpy as np
 import pybullet as p
 import pytest
 from pydantic import ValidationError
-
-from commander.video.config import VideoReceiverConfig
-from executor.video.camera import Camera
-from executor.video.config import CameraConfig, VideoConfig
-from executor.video.devscene import DevSimulation
+from telegrasp.commander.video.config import VideoReceiverConfig
+from telegrasp.executor.video.camera import Camera
+from telegrasp.executor.video.config import CameraConfig, VideoConfig
+from telegrasp.executor.video.devscene import DevSimulation
 
 
 @pytest.fixture
@@ -58,8 +57,8 @@ def test_camera_needs_a_connected_client() -> None:
 
 
 def test_pipeline_renders_on_the_physics_thread_only_when_watched() -> None:
-    from commander.video.receiver import VideoReceiver
-    from executor.video.pipeline import VideoPipeline
+    from telegrasp.commander.video.receiver import VideoReceiver
+    from telegrasp.executor.video.pipeline import VideoPipeline
 
     sim = DevSimulation()
     pipe = VideoPipeline(VideoConfig(), CameraConfig(), ("127.0.0.1", 0))

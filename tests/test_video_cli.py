@@ -9,12 +9,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from telegrasp.executor.video.config import VideoConfig
+from telegrasp.executor.video.encoder import EncoderThread
+from telegrasp.executor.video.server import TsServer
+from telegrasp.lab.cli import app
 from typer.testing import CliRunner
-
-from executor.video.config import VideoConfig
-from executor.video.encoder import EncoderThread
-from executor.video.server import TsServer
-from shared.cli import app
 
 
 def test_video_view_prints_receiver_stats() -> None:

@@ -12,10 +12,9 @@ from typing import Iterator
 
 import numpy as np
 import pytest
-
-from executor.video.config import VideoConfig
-from executor.video.encoder import EncoderThread
-from executor.video.server import TsServer
+from telegrasp.executor.video.config import VideoConfig
+from telegrasp.executor.video.encoder import EncoderThread
+from telegrasp.executor.video.server import TsServer
 
 pytestmark = pytest.mark.skipif(
     shutil.which("ffprobe") is None or shutil.which("ffmpeg") is None,

@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import pytest
-
-from commander.video.gate import FrameGate
-from commander.video.receiver import is_stale, reconnect_delay, unwrap_pts
-from commander.video.stamp import Stamp
-from executor.video.encoder import KeyframeLimiter
-from executor.video.server import Drop, Fanout
+from telegrasp.commander.video.gate import FrameGate
+from telegrasp.commander.video.receiver import is_stale, reconnect_delay, unwrap_pts
+from telegrasp.executor.video.encoder import KeyframeLimiter
+from telegrasp.executor.video.server import Drop, Fanout
+from telegrasp.protocol.video_stamp import Stamp
 
 
 def s(seq: int, stream: int = 1) -> Stamp:

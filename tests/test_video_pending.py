@@ -14,10 +14,9 @@ from dataclasses import dataclass
 from typing import Iterator
 
 import pytest
-
-from executor.video.config import VideoConfig
-from executor.video.server import PendingTable, TsServer, source_of
-from protocol.video_auth import ClientHandshake, Role
+from telegrasp.executor.video.config import VideoConfig
+from telegrasp.executor.video.server import PendingTable, TsServer, source_of
+from telegrasp.protocol.video_auth import ClientHandshake, Role
 
 KEY = b"Video-Link-Test-Key-0123456789abcdef"
 HELLO_LEN = 50

@@ -19,10 +19,9 @@ from typing import Iterator
 
 import numpy as np
 import pytest
-
-from executor.video.config import VideoConfig
-from executor.video.encoder import EncoderThread
-from executor.video.rtsp import RtspPusher, ffmpeg_command
+from telegrasp.executor.video.config import VideoConfig
+from telegrasp.executor.video.encoder import EncoderThread
+from telegrasp.executor.video.rtsp import RtspPusher, ffmpeg_command
 
 pytestmark = pytest.mark.skipif(
     shutil.which("ffmpeg") is None,
@@ -176,7 +175,7 @@ def test_push_announces_hevc_and_sends_rtp(rtsp_server: FakeRtspServer) -> None:
 def test_push_retries_when_the_server_is_absent_or_hangs_up(
     rtsp_server: FakeRtspServer, caplog: pytest.LogCaptureFixture
 ) -> None:
-    caplog.set_level(logging.WARNING, logger="executor.video.rtsp")
+    caplog.set_level(logging.WARNING, logger="telegrasp.executor.video.rtsp")
     rtsp_server.hang_up_after = 20
     cfg = VideoConfig(rtsp_url=f"rtsp://127.0.0.1:{rtsp_server.port}/x", rtsp_retry_s=0.2)
     pusher = run_push(cfg, lambda p: rtsp_server.sessions >= 2 and len(rtsp_server.rtp) > 30)

@@ -7,15 +7,16 @@ import re
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
-
-from commander.video.stamp import (
+from telegrasp.protocol.video_stamp import (
     Stamp,
+    build_sei,
+    escape_rbsp,
     find_stamp,
+    insert_stamp,
     is_irap,
     nal_types,
     unescape_rbsp,
 )
-from executor.video.stamp import build_sei, escape_rbsp, insert_stamp
 
 # The wire form pinned: start code, NAL header 4e 01 (prefix SEI), payload type 5,
 # size 38 (0x26), UUID, version 1, reserved, stream id, seq 256, time 0, with

@@ -10,12 +10,11 @@ from typing import Callable, Iterator
 
 import numpy as np
 import pytest
-
-from commander.video.config import VideoReceiverConfig
-from commander.video.receiver import DecodedFrame, VideoReceiver
-from executor.video.config import VideoConfig
-from executor.video.encoder import EncoderThread, HevcTsEncoder
-from executor.video.server import TsServer
+from telegrasp.commander.video.config import VideoReceiverConfig
+from telegrasp.commander.video.receiver import DecodedFrame, VideoReceiver
+from telegrasp.executor.video.config import VideoConfig
+from telegrasp.executor.video.encoder import EncoderThread, HevcTsEncoder
+from telegrasp.executor.video.server import TsServer
 
 FPS = 30.0
 
@@ -191,7 +190,7 @@ def test_second_viewer_joins_mid_stream_quickly(gop_cache: bool) -> None:
 
 
 def test_executor_restart_is_survived(caplog: pytest.LogCaptureFixture) -> None:
-    caplog.set_level(logging.INFO, logger="commander.video.receiver")
+    caplog.set_level(logging.INFO, logger="telegrasp.commander.video.receiver")
     ex = Executor(VideoConfig())
     port = ex.port
     rx = receiver(port)
@@ -225,7 +224,7 @@ def free_port() -> int:
 
 
 def test_port_where_nothing_listens_keeps_trying(caplog: pytest.LogCaptureFixture) -> None:
-    caplog.set_level(logging.INFO, logger="commander.video.receiver")
+    caplog.set_level(logging.INFO, logger="telegrasp.commander.video.receiver")
     port = free_port()
     rx = receiver(port, VideoReceiverConfig(reconnect_s=0.05, retry_log_every_s=0.2))
     try:
@@ -283,7 +282,7 @@ def test_a_server_that_hangs_up_at_once_is_not_hammered() -> None:
 def test_a_full_server_refuses_quietly_and_the_viewer_backs_off(
     caplog: pytest.LogCaptureFixture,
 ) -> None:
-    caplog.set_level(logging.INFO, logger="executor.video.server")
+    caplog.set_level(logging.INFO, logger="telegrasp.executor.video.server")
     ex = Executor(VideoConfig(max_viewers=1))
     rx1 = receiver(ex.port)
     rx2: VideoReceiver | None = None
@@ -372,7 +371,7 @@ def test_damage_freezes_until_the_next_keyframe() -> None:
 
 def test_a_corrupt_frame_while_catching_up_keeps_the_good_one_before_it() -> None:
     """Decoded good frame waiting to be shown, then the decoder flags the next corrupt."""
-    from commander.video.ts import TsDemuxer
+    from telegrasp.commander.video.ts import TsDemuxer
 
     units = list(TsDemuxer().feed(b"".join(f.ts for f in encode_stream(2))))  # one per frame
     rx = VideoReceiver(RX, ("127.0.0.1", 9))  # not started: its thread's steps by hand
@@ -413,7 +412,7 @@ def test_garbage_before_the_stream_is_skipped() -> None:
 
 
 def test_bad_viewers_do_not_disturb_a_good_one(caplog: pytest.LogCaptureFixture) -> None:
-    caplog.set_level(logging.INFO, logger="executor.video.server")
+    caplog.set_level(logging.INFO, logger="telegrasp.executor.video.server")
     ex = Executor(VideoConfig(viewer_queue_bytes=64 * 1024, viewer_sndbuf_bytes=4096))
     rx = receiver(ex.port)
     hog: socket.socket | None = None
@@ -475,7 +474,7 @@ def test_an_error_in_the_servers_io_loop_is_logged_and_serving_goes_on(
 
 
 def test_the_servers_inbox_is_bounded_when_its_thread_does_not_drain() -> None:
-    from executor.video.server import INBOX_FRAMES
+    from telegrasp.executor.video.server import INBOX_FRAMES
 
     srv = TsServer(VideoConfig(), "127.0.0.1", 0)  # not started: nothing drains the inbox
     try:

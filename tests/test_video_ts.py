@@ -7,11 +7,10 @@ import time
 
 import numpy as np
 import pytest
-
-from commander.video.stamp import find_stamp, is_irap
-from commander.video.ts import PACKET, AccessUnit, Gap, TsDemuxer, crc32_mpeg2
-from executor.video.config import VideoConfig
-from executor.video.encoder import EncodedFrame, HevcTsEncoder
+from telegrasp.commander.video.ts import PACKET, AccessUnit, Gap, TsDemuxer, crc32_mpeg2
+from telegrasp.executor.video.config import VideoConfig
+from telegrasp.executor.video.encoder import EncodedFrame, HevcTsEncoder
+from telegrasp.protocol.video_stamp import find_stamp, is_irap
 
 N_FRAMES = 36
 

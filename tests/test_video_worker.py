@@ -12,12 +12,11 @@ import time
 
 import numpy as np
 import pytest
-
-from commander.video.config import VideoReceiverConfig
-from commander.video.receiver import DecodedFrame, VideoReceiver
-from executor.video.config import VideoConfig
-from executor.video.encoder import EncodedFrame, EncoderThread, HevcTsEncoder
-from executor.video.worker import EncoderProcess
+from telegrasp.commander.video.config import VideoReceiverConfig
+from telegrasp.commander.video.receiver import DecodedFrame, VideoReceiver
+from telegrasp.executor.video.config import VideoConfig
+from telegrasp.executor.video.encoder import EncodedFrame, EncoderThread, HevcTsEncoder
+from telegrasp.executor.video.worker import EncoderProcess
 
 
 def frame(i: int) -> np.ndarray:

@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from commander.virtual.config import EXO, PAPER, PopulationConfig
-from commander.virtual.stimulus import StimulusGenerator
-from commander.virtual.subject import draw_subject, make_subject
+from telegrasp.commander.virtual.config import EXO, PAPER, PopulationConfig
+from telegrasp.commander.virtual.stimulus import StimulusGenerator
+from telegrasp.commander.virtual.subject import draw_subject, make_subject
 
 QUIET = PopulationConfig(artefact_rate_hz=0.0, line_uv=0.0)
 

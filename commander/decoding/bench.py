@@ -24,13 +24,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from commander.decoding.registry import make_decoder
-from commander.decoding.stopping import DynamicStopper, StoppingRule, learn_margins
-from commander.eeg.base import SourceError
-from commander.eeg.replay import load_npz_epochs
-from commander.signal.config import FilterConfig
-from commander.signal.filters import filter_epochs
+from telegrasp.commander.decoding.registry import make_decoder
+from telegrasp.commander.decoding.stopping import DynamicStopper, StoppingRule, learn_margins
+from telegrasp.commander.eeg.base import SourceError
+from telegrasp.commander.eeg.replay import load_npz_epochs
+from telegrasp.commander.signal.config import FilterConfig
+from telegrasp.commander.signal.filters import filter_epochs
 
 DEFAULT_DECODERS = ("cca", "cca_weighted", "fbcca", "trca", "tdca", "dsf")
 DEFAULT_WINDOWS = (0.5, 1.0, 2.0, 4.0)

@@ -32,9 +32,8 @@ from typing import Any
 
 import numpy as np
 from scipy import linalg, signal
-
-from commander.decoding.base import Decoder, NotFittedError, as_batch, check_labels
-from commander.decoding.cca import FBCCADecoder, _reference_basis
+from telegrasp.commander.decoding.base import Decoder, NotFittedError, as_batch, check_labels
+from telegrasp.commander.decoding.cca import FBCCADecoder, _reference_basis
 
 
 def common_period(freqs: np.ndarray, max_period_s: float = 2.0) -> float | None:

@@ -13,8 +13,7 @@ from functools import lru_cache
 
 import numpy as np
 from scipy import signal
-
-from commander.decoding.base import Decoder, as_batch, check_labels
+from telegrasp.commander.decoding.base import Decoder, as_batch, check_labels
 
 
 def references(freqs: np.ndarray, rate: float, n_samples: int, n_harmonics: int) -> np.ndarray:

@@ -6,8 +6,7 @@ from pathlib import Path
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
-
-from commander.decoding.registry import DECODERS
+from telegrasp.commander.decoding.registry import DECODERS
 
 
 class DecoderConfig(BaseModel):
@@ -72,12 +71,12 @@ def build_stopper(config: DecoderConfig, freqs: np.ndarray, rate: float,
     ------
     ValueError
         When the method needs a calibration file and none is configured.
-    commander.calibration.CalibrationMismatch
+    telegrasp.commander.calibration.CalibrationMismatch
         When the file was made for another montage, frequency set or rate.
     """
-    from commander import calibration as cal
-    from commander.decoding.registry import make_decoder
-    from commander.decoding.stopping import (
+    from telegrasp.commander import calibration as cal
+    from telegrasp.commander.decoding.registry import make_decoder
+    from telegrasp.commander.decoding.stopping import (
         DynamicStopper,
         StoppingRule,
         learn_margins,

@@ -1,8 +1,8 @@
 """Decisions for gaze trials from the live signal buffer (pure: no threads, no clock).
 
-:class:`GazeDecider` asks the :class:`~commander.signal.online.SignalBuffer`
+:class:`GazeDecider` asks the :class:`~telegrasp.commander.signal.online.SignalBuffer`
 for the samples since a gaze onset and hands them to a
-:class:`~commander.decoding.stopping.DynamicStopper`.  Whatever is wrong with
+:class:`~telegrasp.commander.decoding.stopping.DynamicStopper`.  Whatever is wrong with
 the samples (a gap, NaNs, flat or saturated channels, a stalled source) comes
 back as ``Outcome.SIGNAL_BAD`` with the reason; it never becomes a block.
 """
@@ -10,10 +10,9 @@ back as ``Outcome.SIGNAL_BAD`` with the reason; it never becomes a block.
 from __future__ import annotations
 
 import numpy as np
-
-from commander.decoding.base import Decision, Outcome
-from commander.decoding.stopping import DynamicStopper
-from commander.signal.online import BadWindow, SignalBuffer
+from telegrasp.commander.decoding.base import Decision, Outcome
+from telegrasp.commander.decoding.stopping import DynamicStopper
+from telegrasp.commander.signal.online import BadWindow, SignalBuffer
 
 
 class GazeDecider:

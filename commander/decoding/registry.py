@@ -5,15 +5,15 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from commander.decoding.base import Decoder
+from telegrasp.commander.decoding.base import Decoder
 
 DECODERS: dict[str, str] = {
-    "cca": "commander.decoding.cca:CCADecoder",
-    "cca_weighted": "commander.decoding.cca:WeightedCCADecoder",
-    "fbcca": "commander.decoding.cca:FBCCADecoder",
-    "trca": "commander.decoding.calibrated:TRCADecoder",
-    "tdca": "commander.decoding.calibrated:TDCADecoder",
-    "dsf": "commander.decoding.calibrated:DSFDecoder",
+    "cca": "telegrasp.commander.decoding.cca:CCADecoder",
+    "cca_weighted": "telegrasp.commander.decoding.cca:WeightedCCADecoder",
+    "fbcca": "telegrasp.commander.decoding.cca:FBCCADecoder",
+    "trca": "telegrasp.commander.decoding.calibrated:TRCADecoder",
+    "tdca": "telegrasp.commander.decoding.calibrated:TDCADecoder",
+    "dsf": "telegrasp.commander.decoding.calibrated:DSFDecoder",
 }
 
 

@@ -13,7 +13,7 @@ correct; the no-control threshold is the top score that only ``rest_pass``
 of rest trials (looking at no block) exceeded.
 
 The stopper is pure: :meth:`DynamicStopper.decide` takes the samples since the
-onset and returns a :class:`~commander.decoding.base.Decision`.
+onset and returns a :class:`~telegrasp.commander.decoding.base.Decision`.
 """
 
 from __future__ import annotations
@@ -22,8 +22,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-
-from commander.decoding.base import Decision, Decoder, Outcome, margin
+from telegrasp.commander.decoding.base import Decision, Decoder, Outcome, margin
 
 
 @dataclass(frozen=True)

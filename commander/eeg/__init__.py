@@ -4,7 +4,7 @@ Importing this package loads no optional dependency (pylsl, pyxdf, brainflow);
 :func:`open_source` imports an adapter only when it is asked for.
 """
 
-from commander.eeg.base import (
+from telegrasp.commander.eeg.base import (
                                 Chunk,
                                 EEGSource,
                                 Gap,
@@ -15,8 +15,8 @@ from commander.eeg.base import (
                                 find_gaps,
                                 make_chunk,
 )
-from commander.eeg.config import EEGConfig
-from commander.eeg.registry import SOURCES, open_source, source_class
+from telegrasp.commander.eeg.config import EEGConfig
+from telegrasp.commander.eeg.registry import SOURCES, open_source, source_class
 
 __all__ = ["Chunk", "EEGSource", "Gap", "GapDetector", "Marker", "SourceError", "SourceInfo",
            "find_gaps", "make_chunk", "EEGConfig", "SOURCES", "open_source", "source_class"]

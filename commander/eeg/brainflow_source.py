@@ -16,8 +16,7 @@ import time
 from typing import Any
 
 import numpy as np
-
-from commander.eeg.base import Chunk, EEGSource, SourceError, SourceInfo, make_chunk
+from telegrasp.commander.eeg.base import Chunk, EEGSource, SourceError, SourceInfo, make_chunk
 
 try:
     from brainflow.board_shim import BoardShim, BrainFlowError, BrainFlowInputParams

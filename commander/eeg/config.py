@@ -6,9 +6,8 @@ from pathlib import Path
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
-
-from commander.signal.config import FilterConfig, QualityConfig
-from commander.virtual.config import VirtualSubjectConfig
+from telegrasp.commander.signal.config import FilterConfig, QualityConfig
+from telegrasp.commander.virtual.config import VirtualSubjectConfig
 
 
 class LSLConfig(BaseModel):

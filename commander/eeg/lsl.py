@@ -12,7 +12,7 @@ Timestamps are only time-corrected by liblsl (``proc_clocksync``), not dejittere
 liblsl's dejitter is a linear fit with a 90 s half-time, which absorbs a sample loss
 slowly instead of passing it as a step, so gaps went undetected and timestamps were
 off by the loss for many seconds.  Chunk-push jitter is removed here instead by a
-:class:`~commander.eeg.base.TimestampSmoother`, which restarts at a jump.
+:class:`~telegrasp.commander.eeg.base.TimestampSmoother`, which restarts at a jump.
 """
 
 from __future__ import annotations
@@ -22,8 +22,7 @@ import time
 from typing import Any
 
 import numpy as np
-
-from commander.eeg.base import (
+from telegrasp.commander.eeg.base import (
     Chunk,
     EEGSource,
     SourceError,
@@ -72,7 +71,7 @@ class LSLSource(EEGSource):
     no_data_timeout_s : watchdog period (see module docs)
     max_buffer_s : inlet buffer, seconds
     dejitter_half_life_s, dejitter_jump_s : timestamp smoothing (see
-        :class:`~commander.eeg.base.TimestampSmoother`; half-life 0 = none)
+        :class:`~telegrasp.commander.eeg.base.TimestampSmoother`; half-life 0 = none)
     """
 
     kind = "lsl"

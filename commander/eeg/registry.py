@@ -6,15 +6,15 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from commander.eeg.base import EEGSource, SourceError
-from commander.eeg.config import EEGConfig
+from telegrasp.commander.eeg.base import EEGSource, SourceError
+from telegrasp.commander.eeg.config import EEGConfig
 
 SOURCES: dict[str, str] = {
-    "virtual": "commander.eeg.virtual:VirtualSource",
-    "lsl": "commander.eeg.lsl:LSLSource",
-    "brainflow": "commander.eeg.brainflow_source:BrainFlowSource",
-    "npz": "commander.eeg.replay:NpzReplay",
-    "xdf": "commander.eeg.replay:XdfReplay",
+    "virtual": "telegrasp.commander.eeg.virtual:VirtualSource",
+    "lsl": "telegrasp.commander.eeg.lsl:LSLSource",
+    "brainflow": "telegrasp.commander.eeg.brainflow_source:BrainFlowSource",
+    "npz": "telegrasp.commander.eeg.replay:NpzReplay",
+    "xdf": "telegrasp.commander.eeg.replay:XdfReplay",
 }
 
 

@@ -14,8 +14,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from commander.eeg.base import Chunk, EEGSource, Marker, SourceError, SourceInfo, make_chunk
+from telegrasp.commander.eeg.base import (
+    Chunk,
+    EEGSource,
+    Marker,
+    SourceError,
+    SourceInfo,
+    make_chunk,
+)
 
 
 class ArrayReplay(EEGSource):

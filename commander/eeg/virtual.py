@@ -16,10 +16,10 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from commander.eeg.base import Chunk, EEGSource, Marker, SourceInfo, make_chunk
-from commander.virtual.config import PRESETS, PresetConfig
-from commander.virtual.stimulus import StimulusGenerator
-from commander.virtual.subject import VirtualSubject, make_subject
+from telegrasp.commander.eeg.base import Chunk, EEGSource, Marker, SourceInfo, make_chunk
+from telegrasp.commander.virtual.config import PRESETS, PresetConfig
+from telegrasp.commander.virtual.stimulus import StimulusGenerator
+from telegrasp.commander.virtual.subject import VirtualSubject, make_subject
 
 
 class VirtualSource(EEGSource):

@@ -12,7 +12,7 @@ Layers, bottom to top:
    multiplied by ``video_alpha`` over the stimulus window's black background —
    the paper's two windows superimposed by transparency (Kim et al. §2.2);
 2. the substep's symbols (opaque, outlined), the dotted rings of unassigned
-   blocks and the block numbers; in the selection mode (:mod:`commander.select`)
+   blocks and the block numbers; in the selection mode (:mod:`telegrasp.commander.select`)
    the screen's symbols and a mark beside every candidate in the video: the
    badge (colour and number) of the block that selects it, placed at the
    marker's ``(u, v)`` mapped through the video's scaling
@@ -40,12 +40,11 @@ from typing import Callable
 
 import cv2
 import numpy as np
-
-from commander import select
-from commander.fsm import FsmState, PreShape, Substep, assignments, block_table
-from commander.gui.config import GuiConfig
-from commander.gui.layout import CanvasLayout, luminance_to_value, resolve_layout
-from commander.gui.symbols import (
+from telegrasp.commander import select
+from telegrasp.commander.fsm import FsmState, PreShape, Substep, assignments, block_table
+from telegrasp.commander.gui.config import GuiConfig
+from telegrasp.commander.gui.layout import CanvasLayout, luminance_to_value, resolve_layout
+from telegrasp.commander.gui.symbols import (
     BLACK,
     FONT,
     GREEN,

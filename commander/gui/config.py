@@ -13,8 +13,7 @@ from pathlib import Path
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
-
-from commander.fsm import N_BLOCKS, ScreenAxes
+from telegrasp.commander.fsm import N_BLOCKS, ScreenAxes
 
 Side = Literal["up", "down", "left", "right"]
 
@@ -178,7 +177,7 @@ class RecorderConfig(BaseModel):
 
 def default_blocks_path() -> Path:
     """``configs/blocks.toml`` of the checkout (or ``$TELEGRASP_CONFIG_DIR``)."""
-    from shared.config import default_config_dir
+    from telegrasp.shared.config import default_config_dir
 
     return default_config_dir() / "blocks.toml"
 
@@ -188,9 +187,9 @@ def load_block_layout(path: Path | None = None) -> BlockLayout:
 
     Raises
     ------
-    shared.config.ConfigError
+    telegrasp.shared.config.ConfigError
         When the file is not valid TOML or a value is not allowed.
     """
-    from shared.config import load_config
+    from telegrasp.shared.config import load_config
 
     return load_config(BlockLayout, "blocks", path=path or default_blocks_path(), environ={})

@@ -27,8 +27,7 @@ from typing import Any
 
 import numpy as np
 from scipy.optimize import minimize_scalar
-
-from commander.gui.framelog import FrameLog
+from telegrasp.commander.gui.framelog import FrameLog
 
 #: Default pass limits (the issue's acceptance criteria).
 MAX_FREQ_ERROR_HZ = 0.01

@@ -13,7 +13,7 @@ both in seconds on the stimulus clock, and ``lumN`` block N's luminance in
 [0, 1] *measured from the composited pixels* (never copied from the formula),
 so the log is evidence of what was on the screen.  The header's JSON holds the
 nominal refresh rate, canvas size and each block's nominal frequency and
-phase; :mod:`commander.gui.flicker` needs nothing else.
+phase; :mod:`telegrasp.commander.gui.flicker` needs nothing else.
 """
 
 from __future__ import annotations

@@ -6,8 +6,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-
-from commander.gui.config import GuiConfig
+from telegrasp.commander.gui.config import GuiConfig
 
 _SIDE_VECTOR = {"up": (0.0, -1.0), "down": (0.0, 1.0), "left": (-1.0, 0.0), "right": (1.0, 0.0)}
 

@@ -12,7 +12,7 @@ headless   paces frames on a software vsync (no output)     —
 
 A presenter that *paces* (``paces = True``: the window, the headless vsync)
 decides when a frame is really shown and returns that flip time; the others
-return the time they are given.  :class:`~commander.gui.runner.GuiRunner`
+return the time they are given.  :class:`~telegrasp.commander.gui.runner.GuiRunner`
 calls the pacing presenter first and hands its flip time to the rest.
 """
 
@@ -30,10 +30,10 @@ import numpy as np
 
 #: name -> "module:Class"; modules are imported only when the presenter is used.
 PRESENTERS: dict[str, str] = {
-    "window": "commander.gui.window:WindowPresenter",
-    "recorder": "commander.gui.recorder:RecorderPresenter",
-    "probe": "commander.gui.probe:ProbePresenter",
-    "headless": "commander.gui.presenters:SoftwareVsyncPresenter",
+    "window": "telegrasp.commander.gui.window:WindowPresenter",
+    "recorder": "telegrasp.commander.gui.recorder:RecorderPresenter",
+    "probe": "telegrasp.commander.gui.probe:ProbePresenter",
+    "headless": "telegrasp.commander.gui.presenters:SoftwareVsyncPresenter",
 }
 
 

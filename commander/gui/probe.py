@@ -10,14 +10,13 @@ from __future__ import annotations
 from typing import Protocol
 
 import numpy as np
-
-from commander.gui.config import GuiConfig
-from commander.gui.layout import measure_luminance, resolve_layout
-from commander.gui.presenters import Presenter
+from telegrasp.commander.gui.config import GuiConfig
+from telegrasp.commander.gui.layout import measure_luminance, resolve_layout
+from telegrasp.commander.gui.presenters import Presenter
 
 
 class LuminanceSink(Protocol):
-    """Anything that watches the blocks (``commander.virtual.VirtualSubject``)."""
+    """Anything that watches the blocks (``telegrasp.commander.virtual.VirtualSubject``)."""
 
     def present(self, t_flip: float, luminance: np.ndarray) -> None:
         """One frame's luminance ``(n_blocks,)`` in [0, 1], on screen from ``t_flip``."""

@@ -22,9 +22,8 @@ from pathlib import Path
 
 import av
 import numpy as np
-
-from commander.gui.config import GuiConfig, RecorderConfig
-from commander.gui.presenters import Presenter
+from telegrasp.commander.gui.config import GuiConfig, RecorderConfig
+from telegrasp.commander.gui.presenters import Presenter
 
 log = logging.getLogger(__name__)
 

@@ -28,10 +28,9 @@ from dataclasses import dataclass
 from typing import Callable, Sequence
 
 import numpy as np
-
-from commander import fsm
-from commander.fsm import BlockDecided, CommandDone, FsmState, NoControl, Substep
-from commander.gui.compositor import (
+from telegrasp.commander import fsm
+from telegrasp.commander.fsm import BlockDecided, CommandDone, FsmState, NoControl, Substep
+from telegrasp.commander.gui.compositor import (
     Compositor,
     ModeState,
     TrialPhase,
@@ -40,10 +39,10 @@ from commander.gui.compositor import (
     state_label,
     trial_phase,
 )
-from commander.gui.framelog import FrameLogMeta, FrameLogWriter
-from commander.gui.layout import measure_luminance
-from commander.gui.presenters import Presenter
-from commander.gui.sources import FrameSource
+from telegrasp.commander.gui.framelog import FrameLogMeta, FrameLogWriter
+from telegrasp.commander.gui.layout import measure_luminance
+from telegrasp.commander.gui.presenters import Presenter
+from telegrasp.commander.gui.sources import FrameSource
 
 log = logging.getLogger(__name__)
 
@@ -53,7 +52,7 @@ class Scene:
     """What the GUI shows at one moment (everything but the video).
 
     ``state`` is the substep FSM's state or the selection mode's
-    (:class:`commander.select.SelectState`).
+    (:class:`telegrasp.commander.select.SelectState`).
     """
 
     state: ModeState

@@ -17,13 +17,12 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-
-from commander import fsm, select
-from commander.fsm import FsmState, Substep
-from commander.gui.compositor import Compositor, TrialPhase, TrialView
-from commander.gui.config import GuiConfig
-from commander.gui.sources import TestPattern
-from protocol.commands import Stop
+from telegrasp.commander import fsm, select
+from telegrasp.commander.fsm import FsmState, Substep
+from telegrasp.commander.gui.compositor import Compositor, TrialPhase, TrialView
+from telegrasp.commander.gui.config import GuiConfig
+from telegrasp.commander.gui.sources import TestPattern
+from telegrasp.protocol.commands import Stop
 
 SNAPSHOT_T_FLIP = 0.3
 
@@ -73,8 +72,8 @@ def write_snapshots(out_dir: Path, width: int, height: int) -> list[Path]:
 #
 # Regenerate with::
 #
-#     python -m commander.gui.snapshots --select tests/golden 480 270
-#     python -m commander.gui.snapshots --select docs/img 960 540
+#     python -m telegrasp.commander.gui.snapshots --select tests/golden 480 270
+#     python -m telegrasp.commander.gui.snapshots --select docs/img 960 540
 
 #: Objects on the snapshot's table: id, pixel position in the 640x480 frame, table
 #: position (mm), colour and size of the drawn object.
@@ -113,7 +112,7 @@ def select_snapshot_state(screen: str) -> tuple[select.SelectState, TrialView]:
     (``objects``: seven candidates over five blocks and "next page";
     ``grasping``: object 2's grasp running, the stop block; ``boxes``: object 2
     held, three boxes)."""
-    from protocol.state import Marker, RobotState
+    from telegrasp.protocol.state import Marker, RobotState
 
     objs = tuple(Marker(i, u, v, x, y) for i, u, v, x, y, _, _ in _SNAP_OBJECTS)
     boxes = tuple(Marker(i, u, v, x, y) for i, u, v, x, y, _ in _SNAP_BOXES)
@@ -159,6 +158,6 @@ if __name__ == "__main__":
     import sys
 
     if len(sys.argv) != 5 or sys.argv[1] != "--select":
-        raise SystemExit("usage: python -m commander.gui.snapshots --select OUT_DIR WIDTH HEIGHT")
+        raise SystemExit("usage: python -m telegrasp.commander.gui.snapshots --select OUT_DIR WIDTH HEIGHT")
     for written in write_select_snapshots(Path(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])):
         print(written)

@@ -5,7 +5,7 @@ frame, a new array per video frame) is a :class:`FrameSource`.  Two here:
 
 * :class:`TestPattern` — a moving pattern at 30 fps on a clock passed in (so it
   works in simulated time), for runs without an executor;
-* :class:`ReceiverSource` — adapts ``commander.video.receiver.VideoReceiver``
+* :class:`ReceiverSource` — adapts ``telegrasp.commander.video.receiver.VideoReceiver``
   (whose ``latest()`` returns a ``DecodedFrame`` with ``.rgb``) and reports its
   staleness as a status line.
 """

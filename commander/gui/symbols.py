@@ -6,10 +6,10 @@ then the shape, so it reads over bright and dark video alike.  A
 symbols over the video with one masked copy.
 
 Which symbol a block gets is decided by the type of its action in
-:data:`commander.fsm.BLOCK_TABLE` (table :data:`_DRAWERS`); nothing here knows
+:data:`telegrasp.commander.fsm.BLOCK_TABLE` (table :data:`_DRAWERS`); nothing here knows
 the substeps' assignments.  The selection mode's symbols (candidate badges,
 "next page", "stop") and the marks beside the objects in the video come from
-:func:`commander.select.assignments` the same way (:func:`select_symbol_layer`).
+:func:`telegrasp.commander.select.assignments` the same way (:func:`select_symbol_layer`).
 """
 
 from __future__ import annotations
@@ -18,11 +18,10 @@ from typing import Callable, Final
 
 import cv2
 import numpy as np
-
-from commander import fsm, select
-from commander.fsm import Substep
-from commander.gui.layout import BlockGeometry, CanvasLayout
-from protocol.commands import AutoGrasp, AutoPlace, Axis, Posture, Translate
+from telegrasp.commander import fsm, select
+from telegrasp.commander.fsm import Substep
+from telegrasp.commander.gui.layout import BlockGeometry, CanvasLayout
+from telegrasp.protocol.commands import AutoGrasp, AutoPlace, Axis, Posture, Translate
 
 RGB = tuple[int, int, int]
 
@@ -314,7 +313,7 @@ def draw_force_arrow(layer: Layer, layout: CanvasLayout) -> None:
 
     It starts at the tail (minimum force) and thickens toward the head
     (maximum), passing the two moderate blocks, in the order of
-    :data:`commander.fsm.BLOCK_TABLE`'s grip levels.
+    :data:`telegrasp.commander.fsm.BLOCK_TABLE`'s grip levels.
     """
     ring = [b for b in layout.blocks[:4]]
     cx = float(np.mean([b.cx for b in ring]))

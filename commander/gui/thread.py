@@ -14,8 +14,8 @@ import logging
 import threading
 from typing import Callable
 
-from commander.gui.runner import GuiRunner, PresentedFrame, Scene
-from commander.gui.sources import FrameSource
+from telegrasp.commander.gui.runner import GuiRunner, PresentedFrame, Scene
+from telegrasp.commander.gui.sources import FrameSource
 
 log = logging.getLogger(__name__)
 

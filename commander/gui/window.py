@@ -15,7 +15,7 @@ targets, not the display's.
 Threads: SDL wants a window and its renderer used from the thread that made
 them.  The commander presents from its display thread, so it constructs the
 presenter with ``open_now=False``: the window opens at the first frame, on
-the thread that presents (:func:`~commander.gui.presenters.make_display_presenter`).
+the thread that presents (:func:`~telegrasp.commander.gui.presenters.make_display_presenter`).
 """
 
 from __future__ import annotations
@@ -27,9 +27,8 @@ import time
 from typing import Callable
 
 import numpy as np
-
-from commander.gui.config import GuiConfig
-from commander.gui.presenters import Presenter, achievable_flip
+from telegrasp.commander.gui.config import GuiConfig
+from telegrasp.commander.gui.presenters import Presenter, achievable_flip
 
 try:
     os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")

@@ -17,8 +17,7 @@ from fractions import Fraction
 
 import numpy as np
 from scipy import signal
-
-from commander.signal.config import FilterConfig
+from telegrasp.commander.signal.config import FilterConfig
 
 
 class PolyphaseResampler:

@@ -17,11 +17,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
-from commander.eeg.base import Chunk, GapDetector, Marker, SourceInfo
-from commander.signal.config import FilterConfig, QualityConfig
-from commander.signal.filters import Preprocessor
-from commander.signal.quality import (
+from telegrasp.commander.eeg.base import Chunk, GapDetector, Marker, SourceInfo
+from telegrasp.commander.signal.config import FilterConfig, QualityConfig
+from telegrasp.commander.signal.filters import Preprocessor
+from telegrasp.commander.signal.quality import (
     QualityReport,
     check_stream,
     check_window,

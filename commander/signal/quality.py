@@ -1,7 +1,7 @@
 """Signal-quality checks: a window that fails them yields "signal bad", never a decision.
 
 The checks judge the raw samples of the window a decision would use (see
-:meth:`commander.signal.online.SignalBuffer.window`), never a chunk as it arrived:
+:meth:`telegrasp.commander.signal.online.SignalBuffer.window`), never a chunk as it arrived:
 a source that hands over one sample per read gets the same verdicts as one that
 hands over a second at a time.
 """
@@ -12,8 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
-
-from commander.signal.config import QualityConfig
+from telegrasp.commander.signal.config import QualityConfig
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,7 @@
 time and sequence number).
 """
 
-from commander.video.config import VideoReceiverConfig
-from commander.video.receiver import DecodedFrame, ReceiverStats, VideoReceiver
+from telegrasp.commander.video.config import VideoReceiverConfig
+from telegrasp.commander.video.receiver import DecodedFrame, ReceiverStats, VideoReceiver
 
 __all__ = ["DecodedFrame", "ReceiverStats", "VideoReceiver", "VideoReceiverConfig"]

@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
-
-from shared.config import parse_host_port
+from telegrasp.shared.config import parse_host_port
 
 
 def _strip_tcp(url: str) -> str:

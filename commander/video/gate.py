@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from commander.video.stamp import Stamp
+from telegrasp.protocol.video_stamp import Stamp
 
 
 @dataclass

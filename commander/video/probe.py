@@ -1,6 +1,6 @@
 """A measuring viewer for ``telegrasp bench video``: a receiver in its own process.
 
-Runs a :class:`~commander.video.receiver.VideoReceiver` and records, per shown
+Runs a :class:`~telegrasp.commander.video.receiver.VideoReceiver` and records, per shown
 frame, its stamp, capture and decode times and a small grey thumbnail (so the
 benchmark can check each shown frame against what the executor encoded).
 It answers commands on a multiprocessing connection: ``status``, ``join``
@@ -16,9 +16,8 @@ from typing import Any
 
 import cv2
 import numpy as np
-
-from commander.video.config import VideoReceiverConfig
-from commander.video.receiver import DecodedFrame, VideoReceiver
+from telegrasp.commander.video.config import VideoReceiverConfig
+from telegrasp.commander.video.receiver import DecodedFrame, VideoReceiver
 
 THUMB = (32, 24)
 

@@ -1,8 +1,8 @@
 """The commander's video receiver: TCP bytes → own TS depacketiser → HEVC decoder → newest frame.
 
 One worker thread connects to the executor's MPEG-TS server, reassembles
-access units with :class:`~commander.video.ts.TsDemuxer`, lets
-:class:`~commander.video.gate.FrameGate` decide what may be decoded and shown,
+access units with :class:`~telegrasp.commander.video.ts.TsDemuxer`, lets
+:class:`~telegrasp.commander.video.gate.FrameGate` decide what may be decoded and shown,
 decodes with ``av.CodecContext('hevc')`` (low delay, one thread) and puts the
 frame into a slot of one: the GUI always gets the newest frame, and a frame
 replaced before anyone took it is counted as dropped.  When it is behind (the
@@ -11,7 +11,7 @@ decodes every frame but converts and shows only the newest, once no more
 bytes are waiting; the skipped ones count as dropped too.
 
 Capture time and latency: every frame's capture time comes from the stamp SEI
-the executor writes into each access unit (see ``commander.video.stamp``;
+the executor writes into each access unit (see ``telegrasp.protocol.video_stamp``;
 ns since the Unix epoch on the executor's clock, plus a sequence number that
 exposes lost frames).  For a stream without the stamp (another encoder), the
 33-bit PES PTS is read as the capture time in 90 kHz ticks of the Unix epoch,
@@ -20,7 +20,7 @@ frame is decoded − capture time, so across hosts it is only as good as the two
 clocks' synchronisation (NTP/PTP); on one host it is exact.
 
 Authentication: with the pre-shared key, every connection first passes the
-video hello of PROTOCOL.md §10 (:mod:`protocol.video_auth`) before a byte is
+video hello of PROTOCOL.md §10 (:mod:`telegrasp.protocol.video_auth`) before a byte is
 decoded; the executor proves the key too, so video from anyone else is never
 shown.  The commander's receiver identifies as ``commander`` and always gets a
 place at the executor; other tools say ``viewer``.
@@ -48,12 +48,11 @@ from typing import Any, AsyncIterator, Callable
 
 import av
 import numpy as np
-
-from commander.video.config import VideoReceiverConfig
-from commander.video.gate import FrameGate
-from commander.video.stamp import Stamp, find_stamp, is_irap
-from commander.video.ts import AccessUnit, Gap, TsDemuxer
-from protocol.video_auth import NONCE_BYTES, ClientHandshake, Role, VideoAuthError
+from telegrasp.commander.video.config import VideoReceiverConfig
+from telegrasp.commander.video.gate import FrameGate
+from telegrasp.commander.video.ts import AccessUnit, Gap, TsDemuxer
+from telegrasp.protocol.video_auth import NONCE_BYTES, ClientHandshake, Role, VideoAuthError
+from telegrasp.protocol.video_stamp import Stamp, find_stamp, is_irap
 
 log = logging.getLogger(__name__)
 

@@ -1,6 +1,6 @@
 """The virtual subject (DESIGN §8) and the stimulus generator that stands in for the GUI."""
 
-from commander.virtual.config import (
+from telegrasp.commander.virtual.config import (
            EXO,
            PAPER,
            PRESETS,
@@ -8,8 +8,13 @@ from commander.virtual.config import (
            PresetConfig,
            VirtualSubjectConfig,
 )
-from commander.virtual.stimulus import StimulusGenerator
-from commander.virtual.subject import SubjectParams, VirtualSubject, draw_subject, make_subject
+from telegrasp.commander.virtual.stimulus import StimulusGenerator
+from telegrasp.commander.virtual.subject import (
+           SubjectParams,
+           VirtualSubject,
+           draw_subject,
+           make_subject,
+)
 
 __all__ = ["EXO", "PAPER", "PRESETS", "PopulationConfig", "PresetConfig",
            "VirtualSubjectConfig", "StimulusGenerator", "SubjectParams", "VirtualSubject",

@@ -11,10 +11,9 @@ and t = 0 is the gaze onset, where the flicker phase restarts.  Epochs span
 from __future__ import annotations
 
 import numpy as np
-
-from commander.virtual.config import PopulationConfig, PresetConfig
-from commander.virtual.stimulus import StimulusGenerator
-from commander.virtual.subject import make_subject
+from telegrasp.commander.virtual.config import PopulationConfig, PresetConfig
+from telegrasp.commander.virtual.stimulus import StimulusGenerator
+from telegrasp.commander.virtual.subject import make_subject
 
 TMIN = -0.5
 

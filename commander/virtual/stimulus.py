@@ -14,8 +14,7 @@ from __future__ import annotations
 from typing import Protocol
 
 import numpy as np
-
-from commander.eeg.base import Marker
+from telegrasp.commander.eeg.base import Marker
 
 
 class Presenter(Protocol):

@@ -29,8 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy import signal
-
-from commander.virtual.config import PopulationConfig, PresetConfig
+from telegrasp.commander.virtual.config import PopulationConfig, PresetConfig
 
 #: Relative SSVEP amplitude by 10-20 channel name (occipital strongest); unknown names: 0.3.
 CHANNEL_WEIGHT = {
@@ -117,7 +116,7 @@ class VirtualSubject:
 
     Notes
     -----
-    The GUI (or :class:`~commander.virtual.stimulus.StimulusGenerator`) calls
+    The GUI (or :class:`~telegrasp.commander.virtual.stimulus.StimulusGenerator`) calls
     :meth:`present` for every presented frame and :meth:`look_at` when the
     simulated operator moves the gaze; :meth:`generate` produces the EEG up to a
     time.  Frames must be presented before the EEG for ``t - latency`` is

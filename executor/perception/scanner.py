@@ -3,8 +3,8 @@
 :class:`Scanner` renders one depth image from the executor's camera pose (the
 pose of the video stream, so marker pixels land on the objects the operator
 sees), back-projects it to a table-frame point cloud and hands it to the pure
-steps of :mod:`executor.perception.segment` and
-:mod:`executor.perception.model`.  It reads the robot's own link shapes and
+steps of :mod:`telegrasp.executor.perception.segment` and
+:mod:`telegrasp.executor.perception.model`.  It reads the robot's own link shapes and
 joint state (its kinematic model) to remove the robot from the cloud; it never
 looks at the scene's object bodies.  The boxes are the lab's fixed, known
 drop sites: their footprints are masked.
@@ -20,19 +20,18 @@ import numpy as np
 import pybullet as p
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
-
-from executor.perception.cloud import back_project, project
-from executor.perception.model import ObjectModel, build_model
-from executor.perception.segment import (
+from telegrasp.executor.perception.cloud import back_project, project
+from telegrasp.executor.perception.model import ObjectModel, build_model
+from telegrasp.executor.perception.segment import (
     Shape,
     cluster_image,
     fixture_mask,
     match_ids,
     robot_mask,
 )
-from executor.robot.config import PerceptionConfig
-from executor.robot.scenario import BoxSpec, TableSpec
-from executor.video.config import CameraConfig
+from telegrasp.executor.robot.config import PerceptionConfig
+from telegrasp.executor.video.config import CameraConfig
+from telegrasp.shared.scenario import BoxSpec, TableSpec
 
 
 @dataclass(frozen=True, slots=True)

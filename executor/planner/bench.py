@@ -14,12 +14,11 @@ import time
 from typing import Any
 
 import numpy as np
-
-from executor.interface import Outcome
-from executor.robot.config import RobotConfig
-from executor.robot.scenario import Scenario, load_scenario
-from executor.robot.sim import Simulation
-from protocol.commands import AutoGrasp, AutoPlace, Command
+from telegrasp.executor.robot.config import RobotConfig
+from telegrasp.executor.robot.sim import Simulation
+from telegrasp.protocol.commands import AutoGrasp, AutoPlace, Command
+from telegrasp.protocol.robot_port import Outcome
+from telegrasp.shared.scenario import Scenario, load_scenario
 
 
 def _run(sim: Simulation, command: Command, timeout_s: float) -> tuple[Outcome, float]:

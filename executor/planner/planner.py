@@ -1,6 +1,6 @@
 """The point-pole grasp planner (Reichert et al. 2015, appendix, Eqs. 1-6).
 
-Planning runs on a :class:`~executor.planner.twin.PlanningTwin` in two stages.
+Planning runs on a :class:`~telegrasp.executor.planner.twin.PlanningTwin` in two stages.
 
 *Approach* (a plain pre-positioning, before the pole simulation): the hand is
 turned about the vertical so that its closing line (thumb to fingers, the
@@ -33,7 +33,7 @@ repulsive force of Eq. 1's form toward their last valid position in the next
 frame, and the reverted joints lose their velocity.  Every few frames the
 contacts (manipulator poles within ``contact_mm`` of the model's surface,
 with opposing normals) are tested for force closure
-(:func:`executor.planner.closure.force_closure`); the plan ends when they
+(:func:`telegrasp.executor.planner.closure.force_closure`); the plan ends when they
 close, or fails when the iteration budget is spent.
 """
 
@@ -47,12 +47,11 @@ import numpy as np
 import pybullet as p
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
-
-from executor.perception.model import ObjectModel
-from executor.planner.closure import Closure, force_closure
-from executor.planner.twin import PlanningTwin
-from executor.robot.config import PlannerConfig
-from executor.robot.urdf import FINGERS, GRASP_CENTRE_DEPTH, PALM_SIZE
+from telegrasp.executor.perception.model import ObjectModel
+from telegrasp.executor.planner.closure import Closure, force_closure
+from telegrasp.executor.planner.twin import PlanningTwin
+from telegrasp.executor.robot.config import PlannerConfig
+from telegrasp.executor.robot.urdf import FINGERS, GRASP_CENTRE_DEPTH, PALM_SIZE
 
 
 @dataclass(slots=True)

@@ -6,7 +6,7 @@ holds only what the robot knows: the table, the lab's fixed boxes and the
 perceived objects' convex hulls; collision checks are ``getClosestPoints``
 against those.  Manipulator point poles are sampled on the inner (closing)
 faces of the phalanges and the underside of the palm, in link frames, from
-the hand's link geometry (``executor.robot.urdf``).
+the hand's link geometry (``telegrasp.executor.robot.urdf``).
 """
 
 from __future__ import annotations
@@ -17,10 +17,8 @@ from typing import Sequence
 import numpy as np
 import pybullet as p
 from numpy.typing import NDArray
-
-from executor.perception.model import ObjectModel
-from executor.robot.scenario import BoxSpec, TableSpec
-from executor.robot.urdf import (
+from telegrasp.executor.perception.model import ObjectModel
+from telegrasp.executor.robot.urdf import (
     ARM_JOINTS,
     FINGERS,
     FLEX_NAMES,
@@ -30,6 +28,7 @@ from executor.robot.urdf import (
     PHALANX_LENGTH,
     write_models,
 )
+from telegrasp.shared.scenario import BoxSpec, TableSpec
 
 
 @dataclass(frozen=True, slots=True)

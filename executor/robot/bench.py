@@ -15,14 +15,13 @@ import time
 from typing import Any, Callable, Iterable
 
 import numpy as np
-
-from executor.robot.config import RobotConfig
-from executor.robot.scenario import Scenario, load_scenario
-from executor.robot.trials import run_grasp_trial, run_moves
-from protocol.commands import Axis, Posture, Translate
+from telegrasp.executor.robot.config import RobotConfig
+from telegrasp.executor.robot.trials import run_grasp_trial, run_moves
+from telegrasp.protocol.commands import Axis, Posture, Translate
+from telegrasp.shared.scenario import Scenario, load_scenario
 
 #: Camera used for the real-time-factor measurement when no project camera
-#: (``executor.video.camera.Camera``) is available: the paper's webcam size.
+#: (``telegrasp.executor.video.camera.Camera``) is available: the paper's webcam size.
 CAMERA_SIZE = (640, 480)
 CAMERA_FPS = 30.0
 
@@ -111,7 +110,7 @@ def realtime_factor(config: RobotConfig, seconds: float = 5.0) -> dict[str, Any]
     The arm keeps moving (translate commands back and forth) so the
     measurement includes motion planning, not only idle stepping.
     """
-    from executor.robot.pybullet_robot import PyBulletRobot
+    from telegrasp.executor.robot.pybullet_robot import PyBulletRobot
 
     cfg = config.model_copy(update={"realtime": False, "render": True})
     robot = PyBulletRobot(cfg)
@@ -147,11 +146,11 @@ def realtime_factor(config: RobotConfig, seconds: float = 5.0) -> dict[str, Any]
 
 
 def _camera_hook(robot: Any) -> tuple[str, Callable[[], int], Any]:
-    """Register the project's camera (``executor.video.camera.Camera``) if it
+    """Register the project's camera (``telegrasp.executor.video.camera.Camera``) if it
     exists, else a built-in 640x480 EGL render, on the physics thread at 30 fps."""
     try:
-        cam_mod = importlib.import_module("executor.video.camera")
-        cfg_mod = importlib.import_module("executor.video.config")
+        cam_mod = importlib.import_module("telegrasp.executor.video.camera")
+        cfg_mod = importlib.import_module("telegrasp.executor.video.config")
         camera_cls = cam_mod.Camera
         cam_cfg = cfg_mod.CameraConfig()
     except (ImportError, AttributeError):
@@ -169,7 +168,7 @@ def _camera_hook(robot: Any) -> tuple[str, Callable[[], int], Any]:
         count[0] += 1
 
     robot.add_periodic(CAMERA_FPS, render_project)
-    note = (f"executor.video.camera.Camera, renders {cam_cfg.render_width}x"
+    note = (f"telegrasp.executor.video.camera.Camera, renders {cam_cfg.render_width}x"
             f"{cam_cfg.render_height} (EGL={cam_cfg.egl}), output 640x480")
     return note, lambda: count[0], holder
 

@@ -8,8 +8,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-
-from shared.report import emit_json
+from telegrasp.shared.report import emit_json
 
 
 def register(app: typer.Typer, bench: typer.Typer) -> None:
@@ -30,8 +29,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         (point-pole planner, wall time), grasp, lift and place into the object's box;
         judged against the physics.  No EEG: ``bench select`` adds the operator.
         """
-        from executor.planner.bench import bench_autonomous
-        from executor.robot.scenario import ScenarioError, load_scenario
+        from telegrasp.executor.planner.bench import bench_autonomous
+        from telegrasp.shared.scenario import ScenarioError, load_scenario
 
         scene = None
         try:
@@ -71,10 +70,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
         Progress goes to stderr; the JSON object is the last line of stdout.
         """
+        from telegrasp.executor.robot.bench import MATRIX_OBJECTS, OFFSETS_MM, run_bench, summarise
+        from telegrasp.executor.robot.config import RobotConfig
         from tqdm import tqdm
-
-        from executor.robot.bench import MATRIX_OBJECTS, OFFSETS_MM, run_bench, summarise
-        from executor.robot.config import RobotConfig
 
         logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
         updates: dict[str, object] = {}

@@ -5,15 +5,11 @@ from __future__ import annotations
 from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
-
-from shared.config import default_config_dir
-
-#: The scenario files shipped with the project (``$TELEGRASP_CONFIG_DIR/scenarios`` if set).
-SCENARIO_DIR = default_config_dir() / "scenarios"
+from telegrasp.shared.scenario import SCENARIO_DIR  # noqa: F401  (re-exported)
 
 
 class PerceptionConfig(BaseModel):
-    """The depth-camera perception of the autonomous mode (``executor.perception``)."""
+    """The depth-camera perception of the autonomous mode (``telegrasp.executor.perception``)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -94,7 +90,7 @@ class PerceptionConfig(BaseModel):
 
 
 class PlannerConfig(BaseModel):
-    """The point-pole grasp planner (``executor.planner``; Reichert et al. 2015, appendix)."""
+    """The point-pole grasp planner (``telegrasp.executor.planner``; Reichert et al. 2015, appendix)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 

@@ -25,9 +25,8 @@ from typing import Final, Mapping
 
 import numpy as np
 from numpy.typing import NDArray
-
-from executor.robot.urdf import FINGERS
-from protocol.commands import Posture
+from telegrasp.executor.robot.urdf import FINGERS
+from telegrasp.protocol.commands import Posture
 
 Triple = tuple[float, float, float]
 

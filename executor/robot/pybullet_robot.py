@@ -3,12 +3,12 @@
 PyBullet clients are not thread-safe, so one *physics thread* makes every
 PyBullet call: it drains a queue of requests from the command server's event
 loop, steps the simulation at ``physics_hz`` paced against the wall clock, and
-publishes a :class:`~executor.interface.RobotState` snapshot that ``state()``
+publishes a :class:`~telegrasp.protocol.robot_port.RobotState` snapshot that ``state()``
 returns without locking (replacing a reference is atomic in CPython).
 
 A command's verdict (accepted or a refusal code) depends on inverse
 kinematics, which is PyBullet work, so ``submit`` queues the command's
-:class:`~executor.interface.Ticket` and returns at once; the physics thread
+:class:`~telegrasp.protocol.robot_port.Ticket` and returns at once; the physics thread
 decides it, normally within one physics step (about 4 ms), and only if it can
 claim it: a ticket the server cancelled meanwhile (its verdict overdue, a
 watchdog hold, a stop) is skipped, so a command refused while the physics
@@ -27,7 +27,11 @@ from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Callable, Union
 
-from executor.interface import (
+from telegrasp.executor.robot.config import RobotConfig
+from telegrasp.executor.robot.sim import PeriodicFn, Simulation
+from telegrasp.executor.video.config import CameraConfig
+from telegrasp.protocol.commands import Command, Stop
+from telegrasp.protocol.robot_port import (
     DoneCallback,
     Outcome,
     Robot,
@@ -36,11 +40,7 @@ from executor.interface import (
     TicketState,
     VerdictCallback,
 )
-from executor.robot.config import RobotConfig
-from executor.robot.scenario import Scenario
-from executor.robot.sim import PeriodicFn, Simulation
-from executor.video.config import CameraConfig
-from protocol.commands import Command, Stop
+from telegrasp.shared.scenario import Scenario
 
 log = logging.getLogger(__name__)
 

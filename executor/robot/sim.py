@@ -4,11 +4,11 @@
 twin of the arm used only for inverse kinematics) and advances only when told
 to (:meth:`Simulation.step`, :meth:`Simulation.run_for`).  It never looks at a
 wall clock and starts no thread, so tests drive it directly and the same code
-runs in real time inside :class:`executor.robot.pybullet_robot.PyBulletRobot`.
+runs in real time inside :class:`telegrasp.executor.robot.pybullet_robot.PyBulletRobot`.
 Every PyBullet call of a simulation must come from one thread.
 
 A command runs as a *task*: a generator advanced once per physics step that
-returns an :class:`~executor.interface.Outcome`.  The arm and the hand each have
+returns an :class:`~telegrasp.protocol.robot_port.Outcome`.  The arm and the hand each have
 a small controller that is applied before every step.
 """
 
@@ -24,14 +24,11 @@ import numpy as np
 import pybullet as p
 import pybullet_data
 from numpy.typing import NDArray
-
-from executor.interface import DoneCallback, Outcome, RobotState
-from executor.robot import hand as hand_law
-from executor.robot.config import RobotConfig
-from executor.robot.hand import POSTURES, FingerAction, ForceWindow, PostureSpec
-from executor.robot.motion import line_point, min_jerk, outside_workspace
-from executor.robot.scenario import BoxSpec, ObjectSpec, Scenario, load_scenario
-from executor.robot.urdf import (
+from telegrasp.executor.robot import hand as hand_law
+from telegrasp.executor.robot.config import RobotConfig
+from telegrasp.executor.robot.hand import POSTURES, FingerAction, ForceWindow, PostureSpec
+from telegrasp.executor.robot.motion import line_point, min_jerk, outside_workspace
+from telegrasp.executor.robot.urdf import (
     ARM_JOINTS,
     FINGER_EFFORT,
     FINGER_FRICTION,
@@ -44,8 +41,8 @@ from executor.robot.urdf import (
     THUMB_EFFORT,
     write_models,
 )
-from executor.video.config import CameraConfig
-from protocol.commands import (
+from telegrasp.executor.video.config import CameraConfig
+from telegrasp.protocol.commands import (
     AutoGrasp,
     AutoPlace,
     Command,
@@ -55,45 +52,22 @@ from protocol.commands import (
     Stop,
     Translate,
 )
-from protocol.state import Marker
+from telegrasp.protocol.robot_port import DoneCallback, Outcome, RobotState
+from telegrasp.protocol.state import Marker
+from telegrasp.shared.scenario import BoxSpec, ObjectSpec, Scenario, load_scenario
 
 if TYPE_CHECKING:
-    from executor.perception.scanner import Scanner
-    from executor.planner.planner import GraspPlanner, Plan
-    from executor.planner.twin import PlanningTwin
+    from telegrasp.executor.perception.scanner import Scanner
+    from telegrasp.executor.planner.planner import GraspPlanner, Plan
+    from telegrasp.executor.planner.twin import PlanningTwin
+
+from telegrasp.executor.robot.reasons import REASONS  # noqa: F401  (re-exported)
 
 log = logging.getLogger(__name__)
 
 Task = Generator[None, None, Outcome]
 PeriodicFn = Callable[[int, float], None]
 
-#: Reason codes this robot puts in refusals and outcomes (PROTOCOL.md's table).
-REASONS: dict[str, str] = {
-    "WORKSPACE": "translate target, [A,G] candidate or [A,P] box outside the configured "
-    "workspace box; arm not moved",
-    "IK_MISS": "inverse kinematics cannot reach the target within tolerance; arm not moved "
-    "(an autonomous motion: braked to rest and held when a point was out of reach)",
-    "BUSY": "a motion is already running; send [S] first or wait for its completion",
-    "STOPPED": "the motion was halted by a stop command",
-    "WATCHDOG": "the motion was halted by the command-link watchdog (hold)",
-    "BLOCKED": "a translate ended more than the tolerance away from its target "
-    "(something stopped the arm)",
-    "GRASP_EMPTY": "the grasp ended (after the ascent) with nothing held",
-    "CRUSHED": "a fragile object was crushed by the grasp's force",
-    "CLOSED": "the robot has been shut down",
-    "STALLED": "the physics thread did not answer in time; the command was cancelled and "
-    "never runs",
-    "UNSUPPORTED": "the autonomous mode is switched off on this robot ([A,G]/[A,P] refused)",
-    "NO_OBJECT": "[A,G,id]: id is not in the current candidate list",
-    "NO_BOX": "[A,P,box]: the robot knows no box with that number",
-    "NOT_HOLDING": "[A,P,box]: nothing is held",
-    "HOLDING": "[A,G,id]: the hand holds an object: place it first ([A,P,box]) or release it",
-    "INTERNAL": "the robot failed inside the running command (logged with its traceback); "
-    "the arm and the grip were held where they were",
-    "PLAN_FAILED": "[A,G,id]: no force-closure grasp was found within the planning budget, "
-    "or the planned grasp would take the grasp centre outside the workspace; the robot "
-    "did not move",
-}
 
 _AXIS = {"x": 0, "y": 1, "z": 2}
 #: Time over which a failed task's motion is braked to rest, s.
@@ -298,9 +272,9 @@ class Simulation:
 
     def _build_autonomous(self) -> None:
         """Perception, the planning twin and the box markers of the autonomous mode."""
-        from executor.perception.scanner import Scanner
-        from executor.planner.planner import GraspPlanner
-        from executor.planner.twin import PlanningTwin
+        from telegrasp.executor.perception.scanner import Scanner
+        from telegrasp.executor.planner.planner import GraspPlanner
+        from telegrasp.executor.planner.twin import PlanningTwin
 
         auto = self.config.autonomous
         self.scanner = Scanner(self._cid, self.robot, self._camera, self.scenario.table,
@@ -1319,7 +1293,7 @@ class Simulation:
             return
         extra = []
         if self.laser_point is not None:
-            from executor.perception.segment import Shape
+            from telegrasp.executor.perception.segment import Shape
 
             pose = np.eye(4)
             pose[:3, 3] = self.laser_point
@@ -1435,7 +1409,7 @@ class Simulation:
 
     def _auto_grasp_task(self, cand: object) -> Task:
         """[A,G,id]: plan on the twin (the robot does not move), then execute and lift."""
-        from executor.perception.scanner import Candidate
+        from telegrasp.executor.perception.scanner import Candidate
 
         assert isinstance(cand, Candidate) and self.planner is not None
         assert self.scanner is not None

@@ -14,13 +14,12 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-
-from executor.interface import Outcome
-from executor.robot.config import RobotConfig
-from executor.robot.hand import POSTURES
-from executor.robot.scenario import Scenario
-from executor.robot.sim import Simulation
-from protocol.commands import Axis, Command, Grasp, Posture, Release, Translate
+from telegrasp.executor.robot.config import RobotConfig
+from telegrasp.executor.robot.hand import POSTURES
+from telegrasp.executor.robot.sim import Simulation
+from telegrasp.protocol.commands import Axis, Command, Grasp, Posture, Release, Translate
+from telegrasp.protocol.robot_port import Outcome
+from telegrasp.shared.scenario import Scenario
 
 #: Lift (mm) and in-hand slip (mm) that make a grasp a success (issue text).
 MIN_LIFT_MM = 100.0

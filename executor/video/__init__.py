@@ -3,9 +3,9 @@
 Camera render (PyBullet EGL) → libx265 (PyAV, low-latency settings) →
 MPEG-TS → TCP server for any number of viewers, optionally pushed to an RTSP
 media server.  Every frame carries its capture time and sequence number in an
-SEI stamp (:mod:`executor.video.stamp`).
+SEI stamp (:mod:`telegrasp.protocol.video_stamp`).
 """
 
-from executor.video.config import CameraConfig, VideoConfig
+from telegrasp.executor.video.config import CameraConfig, VideoConfig
 
 __all__ = ["CameraConfig", "VideoConfig"]

@@ -28,8 +28,7 @@ import pkgutil
 import cv2
 import numpy as np
 import pybullet as p
-
-from executor.video.config import CameraConfig
+from telegrasp.executor.video.config import CameraConfig
 
 log = logging.getLogger(__name__)
 

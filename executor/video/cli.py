@@ -10,12 +10,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
 import typer
-
-from shared.report import emit_json
+from telegrasp.shared.report import emit_json
 
 if TYPE_CHECKING:
-    from commander.video.receiver import VideoReceiver
-    from executor.video.server import TsServer
+    from telegrasp.commander.video.receiver import VideoReceiver
+    from telegrasp.executor.video.server import TsServer
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -46,8 +45,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             str | None,
             typer.Option(
                 "--scene",
-                help="'robot' (executor.robot's scene; default when importable) or 'dev' "
-                "(executor.video.devscene).",
+                help="'robot' (telegrasp.executor.robot's scene; default when importable) or 'dev' "
+                "(telegrasp.executor.video.devscene).",
             ),
         ] = None,
         render: Annotated[
@@ -64,9 +63,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         """Executor (scene, camera, HEVC encoder, TCP server) and commander receiver as two
         processes on loopback: latency, render/encode/decode time, join, restart recovery,
         frames lost, corrupt frames shown, CPU share."""
+        from telegrasp.lab.videobench import run_bench
         from tqdm import tqdm
-
-        from executor.video.bench import run_bench
 
         if scene not in (None, "robot", "dev"):
             raise typer.BadParameter(f"--scene {scene!r}: use 'robot' or 'dev'")
@@ -129,11 +127,11 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         """
         import logging
 
-        from commander.video.config import VideoReceiverConfig
-        from commander.video.receiver import VideoReceiver
-        from protocol.config import NetworkConfig
-        from protocol.video_auth import Role
-        from shared.config import format_host_port, is_loopback, parse_host_port
+        from telegrasp.commander.video.config import VideoReceiverConfig
+        from telegrasp.commander.video.receiver import VideoReceiver
+        from telegrasp.protocol.config import NetworkConfig
+        from telegrasp.protocol.video_auth import Role
+        from telegrasp.shared.config import format_host_port, is_loopback, parse_host_port
 
         logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
         try:
@@ -185,9 +183,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
 def _relay(rx: VideoReceiver, at: tuple[str, int]) -> TsServer:
     """A plain TS server on ``at`` fed with the stream bytes ``rx`` receives (started)."""
-    from commander.video.ts import TsSegmenter
-    from executor.video.config import VideoConfig
-    from executor.video.server import TsServer
+    from telegrasp.commander.video.ts import TsSegmenter
+    from telegrasp.executor.video.config import VideoConfig
+    from telegrasp.executor.video.server import TsServer
 
     # Without a hello and on loopback: what ffplay and ffprobe read.
     server = TsServer(VideoConfig(), at[0], at[1])

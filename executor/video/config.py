@@ -9,8 +9,7 @@ configuration embeds them; constructors take them, never globals.
 from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
-
-from shared.config import parse_host_port
+from telegrasp.shared.config import parse_host_port
 
 #: The x265 options that keep the encoder at one frame in, one frame out
 #: (DESIGN.md §2): no B-frames, no look-ahead, closed GOPs with headers repeated

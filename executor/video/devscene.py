@@ -1,6 +1,6 @@
 """A small stand-alone PyBullet scene and physics loop for developing and benchmarking video.
 
-The real robot scene lives in ``executor.robot``; this one only has what the
+The real robot scene lives in ``telegrasp.executor.robot``; this one only has what the
 camera must see (a table, objects, two boxes, a gripper stand-in that moves,
 and its laser dot) and the same hook the robot's simulation offers:
 ``add_periodic(hz, fn)`` with ``fn(client_id, sim_time)`` called on the
@@ -18,8 +18,7 @@ from dataclasses import dataclass
 from typing import Callable
 
 import pybullet as p
-
-from executor.video.camera import load_egl
+from telegrasp.executor.video.camera import load_egl
 
 log = logging.getLogger(__name__)
 

@@ -10,7 +10,7 @@ of delaying physics.
 
 Timestamps: the PES PTS of a frame is its capture time on the executor's wall
 clock in 90 kHz ticks (kept strictly increasing), and every access unit carries
-the stamp of :mod:`executor.video.stamp` (stream id, sequence number, capture
+the stamp of :mod:`telegrasp.protocol.video_stamp` (stream id, sequence number, capture
 time in ns).  The MPEG-TS muxer runs with ``mpegts_copyts=1`` so the PTS is
 written as given, ``flush_packets=1`` so each frame leaves at once, and
 ``omit_video_pes_length=0`` so a receiver knows where a frame ends without
@@ -30,9 +30,8 @@ from typing import Callable, Protocol, Sequence
 
 import av
 import numpy as np
-
-from executor.video.config import VideoConfig
-from executor.video.stamp import build_sei, insert_stamp
+from telegrasp.executor.video.config import VideoConfig
+from telegrasp.protocol.video_stamp import build_sei, insert_stamp
 
 log = logging.getLogger(__name__)
 

@@ -12,7 +12,7 @@ Usage from the executor process::
 
 The camera renders on the physics thread (PyBullet is single-threaded); by
 default the encoder, TCP server and RTSP push run in a child process
-(:mod:`executor.video.worker`), because PyBullet keeps the GIL through every
+(:mod:`telegrasp.executor.video.worker`), because PyBullet keeps the GIL through every
 render and step and would starve an encoder thread.  ``encoder_process=False``
 keeps them in threads of this process (tests, or a process that does not step
 PyBullet).  Rendering is skipped while nobody watches (no viewer, no RTSP
@@ -28,13 +28,12 @@ from collections import deque
 from typing import Any, Callable, Protocol
 
 import numpy as np
-
-from executor.video.camera import Camera
-from executor.video.config import CameraConfig, VideoConfig
-from executor.video.encoder import EncoderThread, HevcTsEncoder
-from executor.video.rtsp import RtspPusher
-from executor.video.server import TsServer
-from executor.video.worker import EncoderProcess
+from telegrasp.executor.video.camera import Camera
+from telegrasp.executor.video.config import CameraConfig, VideoConfig
+from telegrasp.executor.video.encoder import EncoderThread, HevcTsEncoder
+from telegrasp.executor.video.rtsp import RtspPusher
+from telegrasp.executor.video.server import TsServer
+from telegrasp.executor.video.worker import EncoderProcess
 
 log = logging.getLogger(__name__)
 

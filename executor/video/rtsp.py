@@ -29,8 +29,8 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Callable
 
-from executor.video.config import VideoConfig
-from executor.video.encoder import EncodedFrame
+from telegrasp.executor.video.config import VideoConfig
+from telegrasp.executor.video.encoder import EncodedFrame
 
 log = logging.getLogger(__name__)
 

@@ -14,7 +14,7 @@ whatever viewers send, so garbage, silence and vanishing peers cost nothing.
 The encoder thread only appends to a queue and wakes the I/O thread.
 
 With a key, every connection first goes through the video hello of
-PROTOCOL.md §10 (:mod:`protocol.video_auth`): it is *pending* until it has
+PROTOCOL.md §10 (:mod:`telegrasp.protocol.video_auth`): it is *pending* until it has
 answered the challenge, gets no byte of the stream meanwhile, and is closed at
 once on a wrong answer or after ``hello_timeout_s`` of silence.  Pending
 connections are bounded on their own by :class:`PendingTable` (at most
@@ -42,9 +42,16 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable
 
-from executor.video.config import VideoConfig
-from executor.video.encoder import EncodedFrame
-from protocol.video_auth import NONCE_BYTES, Admitted, Role, ServerHandshake, Status, VideoAuthError
+from telegrasp.executor.video.config import VideoConfig
+from telegrasp.executor.video.encoder import EncodedFrame
+from telegrasp.protocol.video_auth import (
+    NONCE_BYTES,
+    Admitted,
+    Role,
+    ServerHandshake,
+    Status,
+    VideoAuthError,
+)
 
 log = logging.getLogger(__name__)
 

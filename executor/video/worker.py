@@ -12,7 +12,7 @@ physics thread copies a frame into the next slot (a seqlock generation number
 written before and after, so a slot overwritten while the child copies it is
 detected and discarded, never encoded torn) and sends a ~40-byte notice over a
 pipe.  A reader thread in the child copies the slot out and hands it to the
-usual :class:`~executor.video.encoder.EncoderThread`.  A shared flag tells the
+usual :class:`~telegrasp.executor.video.encoder.EncoderThread`.  A shared flag tells the
 parent whether anyone watches, so it can skip rendering.
 """
 
@@ -29,11 +29,10 @@ from multiprocessing import shared_memory
 from typing import Any, Callable
 
 import numpy as np
-
-from executor.video.config import VideoConfig
-from executor.video.encoder import EncoderThread, HevcTsEncoder, _check_frame
-from executor.video.rtsp import RtspPusher
-from executor.video.server import TsServer
+from telegrasp.executor.video.config import VideoConfig
+from telegrasp.executor.video.encoder import EncoderThread, HevcTsEncoder, _check_frame
+from telegrasp.executor.video.rtsp import RtspPusher
+from telegrasp.executor.video.server import TsServer
 
 log = logging.getLogger(__name__)
 

@@ -16,13 +16,13 @@ import platform
 import time
 from typing import Any, Callable
 
-from executor.interface import DoneCallback, ImmediateRobot, Outcome, RobotState
-from protocol.aio import CommandClient, start_server
-from protocol.client_core import Acked
-from protocol.commands import Axis, Command, Stop, Translate
-from protocol.config import NetworkConfig
-from protocol.envelope import Kind, Request, encode
-from protocol.server_core import ServerCore
+from telegrasp.protocol.aio import CommandClient, start_server
+from telegrasp.protocol.client_core import Acked
+from telegrasp.protocol.commands import Axis, Command, Stop, Translate
+from telegrasp.protocol.config import NetworkConfig
+from telegrasp.protocol.envelope import Kind, Request, encode
+from telegrasp.protocol.robot_port import DoneCallback, ImmediateRobot, Outcome, RobotState
+from telegrasp.protocol.server_core import ServerCore
 
 BENCH_KEY = b"telegrasp-bench-key-not-secret!!"
 

@@ -1,6 +1,6 @@
 """The robot port the command server drives.
 
-The command server (``protocol.aio.CommandServer``) knows robots only through
+The command server (``telegrasp.protocol.aio.CommandServer``) knows robots only through
 :class:`Robot`.  The PyBullet robot implements it; tests use doubles, the
 protocol benchmark an instant robot.
 
@@ -54,8 +54,8 @@ import threading
 from dataclasses import dataclass
 from typing import Callable, Optional
 
-from protocol.commands import Command
-from protocol.state import RobotState
+from telegrasp.protocol.commands import Command
+from telegrasp.protocol.state import RobotState
 
 __all__ = [
     "DoneCallback",

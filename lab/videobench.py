@@ -1,12 +1,12 @@
 """``telegrasp bench video``: executor and commander as two processes on loopback.
 
 The executor process renders a PyBullet scene (the robot of
-``executor.robot.pybullet_robot.PyBulletRobot`` with its scenario when it is
-importable, else :mod:`executor.video.devscene`) on its real-time physics
+``telegrasp.executor.robot.pybullet_robot.PyBulletRobot`` with its scenario when it is
+importable, else :mod:`telegrasp.executor.video.devscene`) on its real-time physics
 thread, encodes and serves it (the encoder in its own process, as in
 operation); the commander process
-runs a :class:`~commander.video.receiver.VideoReceiver` (see
-:mod:`commander.video.probe`).  The benchmark then
+runs a :class:`~telegrasp.commander.video.receiver.VideoReceiver` (see
+:mod:`telegrasp.commander.video.probe`).  The benchmark then
 
 1. measures ``frames`` frames of steady streaming (latency, render, encode and
    decode times, CPU share of each process, physics real-time factor);
@@ -33,10 +33,9 @@ import time
 from typing import Any, Callable
 
 import numpy as np
-
-from commander.video.probe import thumbnail
-from executor.video.config import VideoConfig
-from executor.video.encoder import HevcTsEncoder
+from telegrasp.commander.video.probe import thumbnail
+from telegrasp.executor.video.config import VideoConfig
+from telegrasp.executor.video.encoder import HevcTsEncoder
 
 log = logging.getLogger(__name__)
 
@@ -104,7 +103,7 @@ class _SceneRunner:
             self._hooks.append((hz, fn))
 
     def _build(self) -> tuple[Any, Callable[[], None], float]:
-        from executor.video.devscene import DevSimulation
+        from telegrasp.executor.video.devscene import DevSimulation
 
         dev = DevSimulation()
         dev.build()
@@ -146,8 +145,8 @@ class _SceneRunner:
 
 def _compare_renders(client_id: int, sizes: list[tuple[int, int]]) -> dict[str, float]:
     """Median render time per size on ``client_id``, ms (call on the rendering thread)."""
-    from executor.video.camera import Camera
-    from executor.video.config import CameraConfig
+    from telegrasp.executor.video.camera import Camera
+    from telegrasp.executor.video.config import CameraConfig
 
     out = {}
     for w, h in sizes:
@@ -162,15 +161,15 @@ def _compare_renders(client_id: int, sizes: list[tuple[int, int]]) -> dict[str, 
 
 
 class _RobotHost:
-    """The robot's own real-time shell (``executor.robot.pybullet_robot.PyBulletRobot``)."""
+    """The robot's own real-time shell (``telegrasp.executor.robot.pybullet_robot.PyBulletRobot``)."""
 
     def __init__(self, sizes: list[tuple[int, int]]) -> None:
         self._sizes = sizes
         self.render_compare_ms: dict[str, float] = {}
 
     def start(self) -> None:
-        from executor.robot.config import RobotConfig
-        from executor.robot.pybullet_robot import PyBulletRobot
+        from telegrasp.executor.robot.config import RobotConfig
+        from telegrasp.executor.robot.pybullet_robot import PyBulletRobot
 
         self.robot = PyBulletRobot(RobotConfig(render=True))
         self._t0 = time.monotonic()
@@ -196,8 +195,8 @@ def executor_main(
     logging.basicConfig(
         level=log_level, format="%(created).3f executor %(levelname)s %(name)s: %(message)s"
     )
-    from executor.video.config import CameraConfig, VideoConfig
-    from executor.video.pipeline import VideoPipeline
+    from telegrasp.executor.video.config import CameraConfig, VideoConfig
+    from telegrasp.executor.video.pipeline import VideoPipeline
 
     sizes = sorted({(640, 480), (320, 240), render}, reverse=True)
     runner: Any = _RobotHost(sizes) if scene == "robot" else _SceneRunner(scene, sizes)
@@ -302,7 +301,7 @@ class _Cpu:
 def default_scene() -> str:
     """``robot`` when the robot simulation is importable, else ``dev``."""
     try:
-        import executor.robot.pybullet_robot  # noqa: F401
+        import telegrasp.executor.robot.pybullet_robot  # noqa: F401
     except Exception:
         return "dev"
     return "robot"
@@ -317,7 +316,7 @@ def run_bench(
     log_level: int = logging.WARNING,
 ) -> dict[str, Any]:
     """Run the two-process benchmark; returns the result dict (see module docstring)."""
-    from commander.video import probe
+    from telegrasp.commander.video import probe
 
     scene = scene or default_scene()
     ctx = mp.get_context("spawn")

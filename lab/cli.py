@@ -27,16 +27,16 @@ app.add_typer(bench, name="bench")
 
 # Modules that add subcommands.  Each defines register(app, bench).
 _PARTS = [
-    "shared.sysinfo",
-    "protocol.cli",
-    "executor.cli",
-    "executor.robot.cli",
-    "executor.video.cli",
-    "commander.cli",
-    "commander.signal_cli",
-    "commander.gui_cli",
-    "commander.replay_cli",
-    "commander.experiments_cli",
+    "telegrasp.shared.sysinfo",
+    "telegrasp.protocol.cli",
+    "telegrasp.executor.cli",
+    "telegrasp.executor.robot.cli",
+    "telegrasp.executor.video.cli",
+    "telegrasp.commander.cli",
+    "telegrasp.commander.signal_cli",
+    "telegrasp.commander.gui_cli",
+    "telegrasp.commander.replay_cli",
+    "telegrasp.lab.experiments_cli",
 ]
 
 

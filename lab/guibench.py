@@ -10,12 +10,12 @@ Two measurements:
 2. **Missed deadlines at the display rate** in real time: the GUI paced by a
    software vsync at ``refresh_hz`` (a frame that is not composited, measured
    and handed to the presenters before its flip time misses it), while in
-   other threads the commander's video receiver (``commander.video``) depacketises
+   other threads the commander's video receiver (``telegrasp.commander.video``) depacketises
    and decodes the executor's 640 x 480, 30 fps HEVC MPEG-TS stream — encoded
    beforehand by the executor's own encoder and replayed over loopback TCP, as
    the executor runs on another host — and feeds the GUI's video (without
    those modules: a PyAV decode loop of a libx265 clip), and the virtual
-   subject (``commander.virtual``) receives every frame's luminance through
+   subject (``telegrasp.commander.virtual``) receives every frame's luminance through
    the probe and synthesises 9-channel EEG at 250 Hz in 40 ms chunks.
 """
 
@@ -30,13 +30,12 @@ from typing import Any, Callable
 
 import av
 import numpy as np
-
-from commander.gui.compositor import Compositor
-from commander.gui.config import GuiConfig
-from commander.gui.presenters import SoftwareVsyncPresenter
-from commander.gui.probe import ProbePresenter
-from commander.gui.runner import DemoScript, GuiRunner
-from commander.gui.sources import TestPattern
+from telegrasp.commander.gui.compositor import Compositor
+from telegrasp.commander.gui.config import GuiConfig
+from telegrasp.commander.gui.presenters import SoftwareVsyncPresenter
+from telegrasp.commander.gui.probe import ProbePresenter
+from telegrasp.commander.gui.runner import DemoScript, GuiRunner
+from telegrasp.commander.gui.sources import TestPattern
 
 log = logging.getLogger(__name__)
 
@@ -142,8 +141,8 @@ class StreamReplay:
     """The executor's MPEG-TS stream, pre-encoded, replayed over loopback TCP at ``fps``.
 
     The clip is encoded beforehand with the executor's own encoder
-    (``executor.video.encoder.HevcTsEncoder``), so the commander's real
-    receiver (``commander.video.receiver.VideoReceiver``: TS depacketiser,
+    (``telegrasp.executor.video.encoder.HevcTsEncoder``), so the commander's real
+    receiver (``telegrasp.commander.video.receiver.VideoReceiver``: TS depacketiser,
     HEVC decoder, RGB conversion) does all of its work on this machine, while
     the executor's encoding, which runs on the other host, costs nothing here.
     """
@@ -151,8 +150,8 @@ class StreamReplay:
     def __init__(self, seconds: float, fps: float = 30.0) -> None:
         import socket
 
-        from executor.video.config import VideoConfig
-        from executor.video.encoder import HevcTsEncoder
+        from telegrasp.executor.video.config import VideoConfig
+        from telegrasp.executor.video.encoder import HevcTsEncoder
 
         enc = HevcTsEncoder(VideoConfig(fps=fps))
         pattern = TestPattern(lambda: 0.0)
@@ -205,11 +204,11 @@ class StreamReplay:
 
 
 class ReceiverLoad:
-    """``commander.video``'s receiver on a :class:`StreamReplay`, as a frame source."""
+    """``telegrasp.commander.video``'s receiver on a :class:`StreamReplay`, as a frame source."""
 
     def __init__(self, seconds: float) -> None:
-        from commander.video.config import VideoReceiverConfig
-        from commander.video.receiver import VideoReceiver
+        from telegrasp.commander.video.config import VideoReceiverConfig
+        from telegrasp.commander.video.receiver import VideoReceiver
 
         self.replay = StreamReplay(seconds + 2.0)
         self.receiver = VideoReceiver(VideoReceiverConfig(), address=self.replay.address)
@@ -240,7 +239,7 @@ class ReceiverLoad:
 def video_load(seconds: float) -> tuple[Any, str]:
     """The commander's receiver on a replayed stream, or our own decode loop if it is absent."""
     try:
-        return ReceiverLoad(seconds), "commander.video VideoReceiver on a replayed executor stream"
+        return ReceiverLoad(seconds), "telegrasp.commander.video VideoReceiver on a replayed executor stream"
     except ImportError as exc:
         log.info("video modules not available (%s): using a PyAV decode loop", exc)
         return DecoderLoad(encode_test_clip()), "PyAV HEVC decode loop (own)"
@@ -250,8 +249,8 @@ class SubjectLoad:
     """The virtual subject: frames in from the GUI thread, EEG out in its own thread."""
 
     def __init__(self, t0: float, chunk_s: float = 0.04) -> None:
-        from commander.virtual.config import PAPER, PopulationConfig
-        from commander.virtual.subject import make_subject
+        from telegrasp.commander.virtual.config import PAPER, PopulationConfig
+        from telegrasp.commander.virtual.subject import make_subject
 
         self.subject = make_subject(PAPER, PopulationConfig(), seed=0, subject=0, t0=t0)
         self.subject.look_at(2, t0)

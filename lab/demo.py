@@ -3,7 +3,7 @@
 Two processes, as on two hosts: the executor (``telegrasp executor``, a
 subprocess on free loopback ports, HMAC key shared through the environment)
 and, in this process, the commander with a virtual subject whose gaze a
-:class:`~commander.operator.SimulatedOperator` directs.  The run records the
+:class:`~telegrasp.commander.operator.SimulatedOperator` directs.  The run records the
 GUI (lossless video and frame log) and the session (XDF: EEG, markers,
 commands and replies, robot state) and ends when the operator has put the
 object in its box (or given up, or the time limit passed, or the executor
@@ -16,7 +16,7 @@ closes; all of them run in a process group of their own, which the demo
 clears when it stops the executor.
 
 ``mode="select"`` runs the object-selection mode instead
-(:mod:`commander.select`, a :class:`~commander.operator.SelectOperator`): it
+(:mod:`telegrasp.commander.select`, a :class:`~telegrasp.commander.operator.SelectOperator`): it
 needs an executor that reports object candidates; one without the autonomous
 mode reports none, nothing is sent and the operator reports the task failed.
 
@@ -42,8 +42,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from commander.loop import MODES, LoopConfig, SessionResult, run_commander
-from commander.operator import SelectOperator, SimulatedOperator, task_from_scenario
+from telegrasp.commander.loop import MODES, LoopConfig, SessionResult, run_commander
+from telegrasp.commander.operator import SelectOperator, SimulatedOperator, task_from_scenario
 
 log = logging.getLogger(__name__)
 
@@ -123,7 +123,7 @@ class ExecutorProcess:
                  env: dict[str, str] | None = None) -> None:
         self.port = port
         self.log_path = log_path
-        cmd = [sys.executable, "-m", "shared.cli", "executor", "--bind", f"127.0.0.1:{port}",
+        cmd = [sys.executable, "-m", "telegrasp.lab.cli", "executor", "--bind", f"127.0.0.1:{port}",
                "--log-level", "info"]
         if scenario is not None:
             cmd += ["--scenario", str(scenario)]
@@ -232,7 +232,7 @@ def calibrate_virtual(virtual: Any, path: Path, trials: int = 60) -> Path:
     path : Path
         The per-user file to write.
     """
-    from commander import calibration as cal
+    from telegrasp.commander import calibration as cal
 
     cfg = cal.CalibrationConfig(n_trials=trials, seed=virtual.seed)
     res, _ = cal.run_virtual_session(virtual.preset, virtual.population, virtual.seed,
@@ -255,13 +255,13 @@ def run_demo(opts: DemoOptions, progress: Any = None) -> dict[str, Any]:
     RuntimeError
         When the executor cannot be started.
     """
-    from commander.config import CommanderConfig
-    from commander.gui.compositor import Compositor
-    from shared.config import load_config
+    from telegrasp.commander.config import CommanderConfig
+    from telegrasp.commander.gui.compositor import Compositor
+    from telegrasp.shared.config import load_config
 
     say = progress or (lambda s: None)
     opts.out.mkdir(parents=True, exist_ok=True)
-    from executor.robot.config import SCENARIO_DIR
+    from telegrasp.shared.scenario import SCENARIO_DIR
 
     scenario = opts.scenario or SCENARIO_DIR / "default.toml"
     task = task_from_scenario(scenario, opts.object_name)

@@ -10,15 +10,15 @@ project's best decoder (TDCA with dynamic stopping).
 What runs is the live system's own parts, in one process and in simulated
 time so that dozens of sessions fit in minutes:
 
-- the trial loop's pure core (:func:`commander.loop.step`: announcement, gaze
+- the trial loop's pure core (:func:`telegrasp.commander.loop.step`: announcement, gaze
   shift, gaze window, decision, command, motion display, next trial) and the
   substep FSM;
 - the virtual subject and its phase-locked stimulus (the GUI's flicker), the
   signal buffer with the live filters and quality checks, and the decoder with
-  its stopping rule (:class:`commander.decoding.online.GazeDecider`);
-- the simulated operator (:class:`commander.operator.SimulatedOperator`), which
+  its stopping rule (:class:`telegrasp.commander.decoding.online.GazeDecider`);
+- the simulated operator (:class:`telegrasp.commander.operator.SimulatedOperator`), which
   sees only the substep and the robot's reported state;
-- the executor's PyBullet robot (:class:`executor.robot.sim.Simulation`, the
+- the executor's PyBullet robot (:class:`telegrasp.executor.robot.sim.Simulation`, the
   same physics the executor process steps in real time), stepped in lockstep
   with the EEG clock.
 
@@ -58,11 +58,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from commander import fsm
-from commander.decoding.base import Outcome
-from commander.fsm import Substep
-from commander.loop import (
+from telegrasp.commander import fsm
+from telegrasp.commander.decoding.base import Outcome
+from telegrasp.commander.fsm import Substep
+from telegrasp.commander.loop import (
     BeginTrial,
     Decided,
     Health,
@@ -78,7 +77,7 @@ from commander.loop import (
     TrialEnded,
     step,
 )
-from protocol.commands import Axis, Command, Grasp, Posture, Release, Translate
+from telegrasp.protocol.commands import Axis, Command, Grasp, Posture, Release, Translate
 
 log = logging.getLogger(__name__)
 
@@ -125,7 +124,7 @@ class Setting:
 
 def default_settings(best_gaze_s: float = 2.0) -> tuple[Setting, Setting]:
     """``paper`` (standard CCA, fixed 4 s) and ``best`` (TDCA, dynamic stopping)."""
-    from commander.demo import gaze_steps
+    from telegrasp.lab.demo import gaze_steps
 
     return (Setting("paper", "cca", (4.0,), False),
             Setting("best", "tdca", gaze_steps(best_gaze_s), True))
@@ -133,7 +132,7 @@ def default_settings(best_gaze_s: float = 2.0) -> tuple[Setting, Setting]:
 
 def decoder_config(setting: Setting, calibration: Path | None) -> Any:
     """The live decoder's settings for ``setting`` (the demo's target accuracy, 0.95)."""
-    from commander.decoding.config import DecoderConfig
+    from telegrasp.commander.decoding.config import DecoderConfig
 
     return DecoderConfig(method=setting.method, steps_s=setting.steps_s,
                          dynamic=setting.dynamic, target_accuracy=0.95,
@@ -144,11 +143,11 @@ def decoder_config(setting: Setting, calibration: Path | None) -> Any:
 def build_subject_stopper(setting: Setting, calibration: Path | None, subject: int,
                           seed: int = 0) -> Any:
     """The decoder and stopping rule of ``setting`` for one virtual subject."""
-    from commander.decoding.config import build_stopper
-    from commander.eeg.config import EEGConfig
-    from commander.eeg.virtual import VirtualSource
-    from commander.signal.online import SignalBuffer
-    from commander.virtual.config import PRESETS, VirtualSubjectConfig
+    from telegrasp.commander.decoding.config import build_stopper
+    from telegrasp.commander.eeg.config import EEGConfig
+    from telegrasp.commander.eeg.virtual import VirtualSource
+    from telegrasp.commander.signal.online import SignalBuffer
+    from telegrasp.commander.virtual.config import PRESETS, VirtualSubjectConfig
 
     eeg = EEGConfig(source="virtual", virtual=VirtualSubjectConfig(subject=subject, seed=seed))
     src = VirtualSource.from_config(eeg)
@@ -174,8 +173,8 @@ class SubjectDecoders:
     def get(self, subject: int) -> tuple[Path | None, Any]:
         """``(calibration file or None, stopper)`` of ``subject``."""
         if subject not in self._got:
-            from commander.demo import calibrate_virtual
-            from commander.virtual.config import VirtualSubjectConfig
+            from telegrasp.lab.demo import calibrate_virtual
+            from telegrasp.commander.virtual.config import VirtualSubjectConfig
 
             cal = None
             if self.setting.method not in ("cca", "fbcca"):
@@ -267,7 +266,7 @@ class SimulatedSession:
 
     Parameters
     ----------
-    sim : executor.robot.sim.Simulation
+    sim : telegrasp.executor.robot.sim.Simulation
         The robot and scene, already set up for the task.
     decoder : DecoderConfig
         The live decoder's settings (with its calibration file if it needs one).
@@ -281,7 +280,7 @@ class SimulatedSession:
         The loop's period (EEG chunk and physics step), s.
     stopper : DynamicStopper, optional
         The decoder, built once per subject (else from ``decoder``).
-    mode : commander.loop.Mode, optional
+    mode : telegrasp.commander.loop.Mode, optional
         The machine behind the blocks (default: the substep mode); ``initial``
         is that mode's state.
     """
@@ -289,12 +288,12 @@ class SimulatedSession:
     def __init__(self, sim: Any, decoder: Any, virtual: Any, operator: Any,
                  initial: Any, loop_config: Any, eeg: Any = None,
                  poll_s: float = 0.05, stopper: Any = None, mode: Any = None) -> None:
-        from commander.decoding.config import build_stopper
-        from commander.decoding.online import GazeDecider
-        from commander.eeg.config import EEGConfig
-        from commander.eeg.virtual import VirtualSource
-        from commander.signal.online import SignalBuffer
-        from commander.virtual.config import PRESETS
+        from telegrasp.commander.decoding.config import build_stopper
+        from telegrasp.commander.decoding.online import GazeDecider
+        from telegrasp.commander.eeg.config import EEGConfig
+        from telegrasp.commander.eeg.virtual import VirtualSource
+        from telegrasp.commander.signal.online import SignalBuffer
+        from telegrasp.commander.virtual.config import PRESETS
 
         eeg = eeg or EEGConfig(source="virtual", virtual=virtual)
         self.sim = sim
@@ -485,11 +484,11 @@ def run_task(task_name: str, setting: Setting, subject: int, placement: Placemen
     ``stopper`` is the decoder built for this subject and setting
     (:func:`build_stopper`), to share between runs; built here when None.
     """
-    from commander.operator import SimulatedOperator
-    from commander.virtual.config import VirtualSubjectConfig
-    from executor.robot.config import RobotConfig
-    from executor.robot.scenario import load_scenario
-    from executor.robot.sim import Simulation
+    from telegrasp.commander.operator import SimulatedOperator
+    from telegrasp.commander.virtual.config import VirtualSubjectConfig
+    from telegrasp.executor.robot.config import RobotConfig
+    from telegrasp.executor.robot.sim import Simulation
+    from telegrasp.shared.scenario import load_scenario
 
     wall0 = time.perf_counter()
     scene, box = placed_scene(load_scenario(scenario_path), placement)
@@ -539,7 +538,7 @@ def run_task(task_name: str, setting: Setting, subject: int, placement: Placemen
 
 def _operator_task(scenario_path: Path, placement: Placement, box: Any) -> Any:
     """The operator's task: the scenario's object and box, at this run's placement."""
-    from commander.operator import task_from_scenario
+    from telegrasp.commander.operator import task_from_scenario
 
     posture, level = GRIPS.get(placement.object_name, (None, None))
     base = task_from_scenario(scenario_path, placement.object_name, posture, level)
@@ -625,8 +624,7 @@ def bench_task(out: Path, runs: int = 10, tasks: tuple[str, ...] = TASKS,
     paper's 60-trial session, in simulated time) are written to
     ``out/calibration-seedS-sNN.npz`` and reused.
     """
-    from executor.robot.config import SCENARIO_DIR
-    from executor.robot.scenario import load_scenario
+    from telegrasp.shared.scenario import SCENARIO_DIR, load_scenario
 
     say = progress or (lambda s: None)
     out.mkdir(parents=True, exist_ok=True)

@@ -12,12 +12,11 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-
-from shared.report import emit_json
+from telegrasp.shared.report import emit_json
 
 
 def _table(report: dict[str, Any]) -> str:
-    from commander.taskbench import PAPER_TABLE3, TASKS
+    from telegrasp.lab.taskbench import PAPER_TABLE3, TASKS
 
     names = [n for n in ("paper", "best") if n in report]
     head = f"{'task':8s}" + "".join(f" | {n + ' success':>14s} {n + ' time':>11s}"
@@ -76,8 +75,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         paper's Table 3, then the report as JSON (keys ``paper`` and ``best``,
         each ``{task1..task4, whole}`` of ``{runs, success_rate, completion_s}``).
         """
-        from commander.taskbench import TASKS, default_settings
-        from commander.taskbench import bench_task as run
+        from telegrasp.lab.taskbench import TASKS, default_settings
+        from telegrasp.lab.taskbench import bench_task as run
 
         logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
                             format="%(levelname)s %(name)s: %(message)s")
@@ -141,10 +140,9 @@ def register_select(bench: typer.Typer) -> None:
         ``selection_s``, ``planning_s``, ``grasp_success_rate``,
         ``select_grasp_place_s``, ``success_rate``, ``substep``, ``per_object``).
         """
-        from commander.selectbench import bench_select as run
-        from commander.taskbench import default_settings
-        from executor.robot.config import SCENARIO_DIR
-        from executor.robot.scenario import load_scenario
+        from telegrasp.lab.selectbench import bench_select as run
+        from telegrasp.lab.taskbench import default_settings
+        from telegrasp.shared.scenario import SCENARIO_DIR, load_scenario
 
         logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
                             format="%(levelname)s %(name)s: %(message)s")

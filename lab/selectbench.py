@@ -6,7 +6,7 @@ SSVEP, the executor perceives and plans the grasp on its own, select the box,
 it carries the object there — with the live loop's core, the selection FSM,
 the selection operator, the virtual subject with the live decoder, and the
 executor's physics, perception and planner, in lockstep in simulated time
-(:class:`commander.taskbench.SimulatedSession`).  Beside it, the substep
+(:class:`telegrasp.lab.taskbench.SimulatedSession`).  Beside it, the substep
 mode's whole task for the same objects and boxes (same subjects, same
 decoder), so the two modes compare on equal terms.
 
@@ -45,9 +45,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from commander import taskbench as tb
-from protocol.commands import AutoGrasp, AutoPlace
+from telegrasp.lab import taskbench as tb
+from telegrasp.protocol.commands import AutoGrasp, AutoPlace
 
 log = logging.getLogger(__name__)
 
@@ -76,12 +75,12 @@ def run_select(object_name: str, setting: tb.Setting, subject: int, scenario_pat
                calibration: Path | None, stopper: Any = None, seed: int = 0,
                max_sim_s: float = 240.0) -> SelectRun:
     """The selection mode's whole task for ``object_name`` on the scenario's full table."""
-    from commander.loop import LoopConfig, SelectMode
-    from commander.operator import SelectOperator, task_from_scenario
-    from commander.virtual.config import VirtualSubjectConfig
-    from executor.robot.config import RobotConfig
-    from executor.robot.scenario import load_scenario
-    from executor.robot.sim import Simulation
+    from telegrasp.commander.loop import LoopConfig, SelectMode
+    from telegrasp.commander.operator import SelectOperator, task_from_scenario
+    from telegrasp.commander.virtual.config import VirtualSubjectConfig
+    from telegrasp.executor.robot.config import RobotConfig
+    from telegrasp.executor.robot.sim import Simulation
+    from telegrasp.shared.scenario import load_scenario
 
     wall0 = time.perf_counter()
     scenario = load_scenario(scenario_path)
@@ -172,8 +171,7 @@ def bench_select(out: Path, runs: int = 3, objects: tuple[str, ...] | None = Non
                  calibration_trials: int = 60,
                  progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Every object ``runs`` times (virtual subjects 0..runs-1) in both modes."""
-    from executor.robot.config import SCENARIO_DIR
-    from executor.robot.scenario import load_scenario
+    from telegrasp.shared.scenario import SCENARIO_DIR, load_scenario
 
     say = progress or (lambda s: None)
     out.mkdir(parents=True, exist_ok=True)

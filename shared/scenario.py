@@ -33,6 +33,10 @@ from pathlib import Path
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from telegrasp.shared.config import default_config_dir
+
+#: The scenario files shipped with the project (``$TELEGRASP_CONFIG_DIR/scenarios`` if set).
+SCENARIO_DIR = default_config_dir() / "scenarios"
 
 #: How many numbers ``size_mm`` takes per shape, and what they mean.
 SHAPE_SIZES: dict[str, tuple[int, str]] = {

@@ -1,0 +1,1 @@
+"""The shipped configuration files (package data, read with importlib.resources)."""

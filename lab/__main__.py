@@ -1,0 +1,5 @@
+"""``python -m telegrasp.lab``: the ``telegrasp`` command."""
+
+from telegrasp.lab.cli import main
+
+main()
