@@ -110,8 +110,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         import asyncio
 
         from telegrasp.commander.config import CommanderConfig
-        from telegrasp.lab.demo import gaze_steps
         from telegrasp.commander.loop import MODES, LoopConfig, run_commander
+        from telegrasp.lab.demo import gaze_steps
         from telegrasp.shared.config import ConfigError, load_config
         from telegrasp.shared.logs import setup_logging
 

@@ -354,7 +354,7 @@ class Mode(Protocol):
 
 @dataclass(frozen=True)
 class SubstepMode:
-    """Kim et al. 2023: the substep FSM of :mod:`telegrasp.commander.fsm` with block table ``table``."""
+    """Kim et al. 2023: the substep FSM of :mod:`telegrasp.commander.fsm`, block table ``table``."""
 
     table: BlockTable = field(default_factory=lambda: fsm.BLOCK_TABLE)
     name: str = "substep"
@@ -393,7 +393,7 @@ def costly_blocks(state: FsmState, table: BlockTable = fsm.BLOCK_TABLE) -> froze
 
 @dataclass(frozen=True)
 class SelectMode:
-    """Reichert et al. 2015: object selection and autonomous grasps (:mod:`telegrasp.commander.select`)."""
+    """Reichert et al. 2015: object selection and autonomous grasps (:mod:`~.select`)."""
 
     name: str = "select"
 
@@ -619,7 +619,7 @@ def next_deadline(state: LoopState, config: LoopConfig) -> float:
 
 
 class Operator:
-    """Who decides where the eyes go (a person, or :class:`telegrasp.commander.operator.SimulatedOperator`).
+    """Who decides where the eyes go (a person, or :class:`~.operator.SimulatedOperator`).
 
     The shell calls :meth:`choose` when a trial begins and :meth:`observe` when
     it ends; ``finished`` ends the run.

@@ -20,7 +20,9 @@ class ExecutorConfig(BaseModel):
         "address (this one or the video server's) needs a key (network.key_file or "
         "TELEGRASP_KEY), or `telegrasp executor --insecure-no-key`.",
     )
-    backend: str = Field("pybullet", description="Robot backend (registry telegrasp.executor.robots).")
+    backend: str = Field(
+        "pybullet", description="Robot backend (registry telegrasp.executor.robots)."
+    )
     video_enabled: bool = Field(
         True, description="Serve the camera as HEVC over MPEG-TS/TCP (on/off)."
     )

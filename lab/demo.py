@@ -123,7 +123,7 @@ class ExecutorProcess:
                  env: dict[str, str] | None = None) -> None:
         self.port = port
         self.log_path = log_path
-        cmd = [sys.executable, "-m", "telegrasp.lab.cli", "executor", "--bind", f"127.0.0.1:{port}",
+        cmd = [sys.executable, "-m", "telegrasp.lab", "executor", "--bind", f"127.0.0.1:{port}",
                "--log-level", "info"]
         if scenario is not None:
             cmd += ["--scenario", str(scenario)]

@@ -239,7 +239,8 @@ class ReceiverLoad:
 def video_load(seconds: float) -> tuple[Any, str]:
     """The commander's receiver on a replayed stream, or our own decode loop if it is absent."""
     try:
-        return ReceiverLoad(seconds), "telegrasp.commander.video VideoReceiver on a replayed executor stream"
+        return (ReceiverLoad(seconds),
+                "telegrasp.commander.video VideoReceiver on a replayed executor stream")
     except ImportError as exc:
         log.info("video modules not available (%s): using a PyAV decode loop", exc)
         return DecoderLoad(encode_test_clip()), "PyAV HEVC decode loop (own)"

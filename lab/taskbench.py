@@ -173,8 +173,8 @@ class SubjectDecoders:
     def get(self, subject: int) -> tuple[Path | None, Any]:
         """``(calibration file or None, stopper)`` of ``subject``."""
         if subject not in self._got:
-            from telegrasp.lab.demo import calibrate_virtual
             from telegrasp.commander.virtual.config import VirtualSubjectConfig
+            from telegrasp.lab.demo import calibrate_virtual
 
             cal = None
             if self.setting.method not in ("cca", "fbcca"):

@@ -161,7 +161,7 @@ def _compare_renders(client_id: int, sizes: list[tuple[int, int]]) -> dict[str, 
 
 
 class _RobotHost:
-    """The robot's own real-time shell (``telegrasp.executor.robot.pybullet_robot.PyBulletRobot``)."""
+    """The robot's own real-time shell (``telegrasp.executor.robot.pybullet_robot``)."""
 
     def __init__(self, sizes: list[tuple[int, int]]) -> None:
         self._sizes = sizes

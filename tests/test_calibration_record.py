@@ -222,7 +222,7 @@ def test_a_killed_calibration_leaves_a_readable_recording(tmp_path: Path) -> Non
 
     out = tmp_path / "u.npz"
     xdf = tmp_path / "u.xdf"
-    proc = subprocess.Popen([sys.executable, "-m", "telegrasp.lab.cli", "calibrate", "--out", str(out),
+    proc = subprocess.Popen([sys.executable, "-m", "telegrasp.lab", "calibrate", "--out", str(out),
                              "--trials", "600"], stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     try:

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-CLI = [sys.executable, "-m", "telegrasp.lab.cli"]
+CLI = [sys.executable, "-m", "telegrasp.lab"]
 
 
 def _run(*args, timeout=120, env=None):

@@ -82,8 +82,8 @@ def test_the_release_over_the_box_substep_is_the_costly_block():
 
 def test_build_stopper_learns_strict_margins_from_the_calibration(tmp_path):
     from telegrasp.commander.decoding.config import DecoderConfig, build_stopper
-    from telegrasp.lab.demo import calibrate_virtual, gaze_steps
     from telegrasp.commander.virtual.config import PRESETS, VirtualSubjectConfig
+    from telegrasp.lab.demo import calibrate_virtual, gaze_steps
 
     v = VirtualSubjectConfig(subject=0, seed=0)
     cal = calibrate_virtual(v, tmp_path / "cal.npz", trials=36)

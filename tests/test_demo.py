@@ -34,7 +34,7 @@ def test_free_port_pair_gives_a_usable_pair():
 
 
 def test_commander_cli_refuses_a_bad_executor_address():
-    r = subprocess.run([sys.executable, "-m", "telegrasp.lab.cli", "commander", "--executor", "nohost",
+    r = subprocess.run([sys.executable, "-m", "telegrasp.lab", "commander", "--executor", "nohost",
                         "--no-video", "--max-s", "1"], capture_output=True, text=True, cwd=ROOT,
                        timeout=120)
     assert r.returncode == 2

@@ -37,7 +37,7 @@ class Demo:
     """``telegrasp demo`` in a subprocess; its stderr is collected by a thread."""
 
     def __init__(self, out: Path) -> None:
-        cmd = [sys.executable, "-m", "telegrasp.lab.cli", "demo", "--decoder", "cca", "--gaze-s", "1",
+        cmd = [sys.executable, "-m", "telegrasp.lab", "demo", "--decoder", "cca", "--gaze-s", "1",
                "--max-s", str(MAX_S), "--out", str(out)]
         self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE,
                                      stderr=subprocess.PIPE, text=True)

@@ -17,7 +17,7 @@ def test_simulate_eeg_end_to_end_over_lsl() -> None:
     from telegrasp.commander.eeg.lsl import LSLSource
 
     name = f"sim-{uuid.uuid4().hex[:8]}"
-    proc = subprocess.Popen([sys.executable, "-m", "telegrasp.lab.cli", "simulate-eeg", "--name", name,
+    proc = subprocess.Popen([sys.executable, "-m", "telegrasp.lab", "simulate-eeg", "--name", name,
                              "--target", "4", "--duration", "8"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:

@@ -113,7 +113,7 @@ def test_cli_flag_reaches_the_runner(monkeypatch):
 def test_cli_refuses_unkeyed_wildcard_bind_in_one_line():
     env = {k: v for k, v in os.environ.items() if k != KEY_ENV}
     out = subprocess.run(
-        [sys.executable, "-m", "telegrasp.lab.cli", "executor", "--bind", "0.0.0.0:0", "--no-video"],
+        [sys.executable, "-m", "telegrasp.lab", "executor", "--bind", "0.0.0.0:0", "--no-video"],
         cwd=ROOT, env=env, capture_output=True, text=True, timeout=120,
     )
     assert out.returncode == 2, out.stdout + out.stderr

@@ -25,8 +25,8 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
-from telegrasp.lab.demo import ExecutorProcess, free_port_pair
 from telegrasp.commander.operator import task_from_scenario
+from telegrasp.lab.demo import ExecutorProcess, free_port_pair
 from telegrasp.protocol.aio import CommandClient
 from telegrasp.protocol.client_core import Acked, Completed, ExecutorBack, ExecutorLost
 from telegrasp.protocol.commands import Axis, Grasp, Translate

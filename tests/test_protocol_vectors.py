@@ -132,4 +132,6 @@ def test_server_vectors(vector):
 def test_protocol_md_lists_every_vector():
     text = (ROOT / "protocol" / "PROTOCOL.md").read_text()
     missing = [v["name"] for v in VECTORS if json.dumps(v["datagram"])[1:-1][:200] not in text]
-    assert not missing, f"PROTOCOL.md lacks vectors: {missing}; run python -m telegrasp.protocol.vectors"
+    assert not missing, (
+        f"PROTOCOL.md lacks vectors: {missing}; run python -m telegrasp.protocol.vectors"
+    )

@@ -104,7 +104,7 @@ def test_cli_prints_json_last(tmp_path):
     result = json.loads(out.stdout.strip().splitlines()[-1])
     assert result["trials"] == 3 and result == json.loads((tmp_path / "r.json").read_text())
     bad = subprocess.run(
-        [sys.executable, "-m", "telegrasp.lab.cli", "replay", str(tmp_path / "missing.xdf")],
+        [sys.executable, "-m", "telegrasp.lab", "replay", str(tmp_path / "missing.xdf")],
         capture_output=True,
         text=True,
         cwd=ROOT,

@@ -60,7 +60,7 @@ def test_a_source_with_another_montage_stops_the_session() -> None:
 def test_the_commander_cli_says_so_in_one_line() -> None:
     env = dict(os.environ, TELEGRASP_COMMANDER__EEG__EXPECTED_RATE_HZ="500")
     out = subprocess.run(
-        [sys.executable, "-m", "telegrasp.lab.cli", "commander", "--no-video", "--display",
+        [sys.executable, "-m", "telegrasp.lab", "commander", "--no-video", "--display",
          "headless", "--executor", "127.0.0.1:9", "--max-s", "3", "--log-level", "error"],
         capture_output=True, text=True, cwd=ROOT, env=env, timeout=120)
     assert out.returncode == 2, (out.returncode, out.stderr[-2000:])

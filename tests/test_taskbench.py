@@ -12,9 +12,9 @@ import json
 
 import numpy as np
 import pytest
-from telegrasp.lab import taskbench as tb
 from telegrasp.executor.robot.config import RobotConfig
 from telegrasp.executor.robot.sim import Simulation
+from telegrasp.lab import taskbench as tb
 from telegrasp.shared.scenario import SCENARIO_DIR, load_scenario
 from typer.testing import CliRunner
 

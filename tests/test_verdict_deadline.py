@@ -98,7 +98,8 @@ async def _until(predicate, timeout_s: float = 10.0) -> None:  # noqa: ANN001
 async def test_a_claimed_command_without_a_verdict_holds_the_robot(served, caplog):
     robot = ThreadedRobot(motion_s=5.0)
     server, wire = await served(robot)
-    with caplog.at_level(logging.ERROR, logger="telegrasp.protocol.aio"), robot.stall_start() as inside:
+    log_errors = caplog.at_level(logging.ERROR, logger="telegrasp.protocol.aio")
+    with log_errors, robot.stall_start() as inside:
         await wire.send(Kind.CMD, SID, 1, "[O,T,x,30]")
         assert await asyncio.get_running_loop().run_in_executor(None, inside.wait, 10)
         await _until(lambda: robot.holds >= 1)  # 0.5 s after it came; before: never

@@ -443,7 +443,7 @@ def test_video_view_authenticates_and_re_serves_plain_ts(make_executor) -> None:
     ex = make_executor()
     port = _free_port()
     cli = subprocess.Popen(
-        [sys.executable, "-m", "telegrasp.lab.cli", "video-view", f"127.0.0.1:{ex.port}",
+        [sys.executable, "-m", "telegrasp.lab", "video-view", f"127.0.0.1:{ex.port}",
          "--serve", f"127.0.0.1:{port}", "--seconds", "120", "--every", "0.5"],
         env={**os.environ, "TELEGRASP_KEY": LIVE_KEY.decode()},
         cwd=ROOT,

@@ -158,6 +158,8 @@ if __name__ == "__main__":
     import sys
 
     if len(sys.argv) != 5 or sys.argv[1] != "--select":
-        raise SystemExit("usage: python -m telegrasp.commander.gui.snapshots --select OUT_DIR WIDTH HEIGHT")
+        raise SystemExit(
+            "usage: python -m telegrasp.commander.gui.snapshots --select OUT_DIR WIDTH HEIGHT"
+        )
     for written in write_select_snapshots(Path(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])):
         print(written)

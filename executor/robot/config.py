@@ -90,7 +90,7 @@ class PerceptionConfig(BaseModel):
 
 
 class PlannerConfig(BaseModel):
-    """The point-pole grasp planner (``telegrasp.executor.planner``; Reichert et al. 2015, appendix)."""
+    """The point-pole grasp planner (``telegrasp.executor.planner``; Reichert et al. 2015)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
