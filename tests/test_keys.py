@@ -107,7 +107,8 @@ def test_cli_refuses_a_readable_key_file_in_one_line(tmp_path):
     path = _key_file(tmp_path, GOOD, 0o644)
     env = {k: v for k, v in os.environ.items() if k != KEY_ENV}
     out = subprocess.run(
-        [sys.executable, "-m", "telegrasp.lab", "send", "127.0.0.1:9", "[S]", "--key-file", str(path)],
+        [sys.executable, "-m", "telegrasp.lab", "send", "127.0.0.1:9", "[S]",
+         "--key-file", str(path)],
         cwd=ROOT, env=env, capture_output=True, text=True, timeout=120,
     )
     assert out.returncode == 2, out.stdout + out.stderr
