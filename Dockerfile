@@ -12,10 +12,11 @@ COPY protocol protocol
 COPY shared shared
 COPY executor executor
 COPY commander commander
+COPY lab lab
 COPY configs configs
+# A plain (non-editable) install: the configuration ships inside the package.
 RUN pip install --no-cache-dir '.[lsl,xdf]'
 
-ENV TELEGRASP_CONFIG_DIR=/app/configs \
-    PYTHONUNBUFFERED=1
+ENV PYTHONUNBUFFERED=1
 ENTRYPOINT ["telegrasp"]
 CMD ["--help"]
