@@ -128,14 +128,14 @@ def test_unreachable_box_ends_ik_miss_holding_and_table2_still_works():
 
 
 def test_a_line_point_out_of_reach_stops_the_move_there():
-    from telegrasp.executor.robot.sim import _TaskAbort
+    from telegrasp.executor.robot.plant import TaskAbort
 
     cfg = RobotConfig(autonomous={"enabled": False})
     with Simulation(cfg) as sim:
         here = sim.grasp_centre()
         far = np.array([0.8, 0.0, 0.2])
         mover = sim._move_arm(here, far, 2.0, guard=True)
-        with pytest.raises(_TaskAbort) as abort:
+        with pytest.raises(TaskAbort) as abort:
             for _ in mover:
                 sim.step()
         assert abort.value.reason == "IK_MISS"

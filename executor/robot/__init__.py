@@ -7,7 +7,22 @@ Modules (imported lazily, so ``import telegrasp.executor.robot`` does not load P
 - :mod:`telegrasp.shared.scenario` -- scenario files (table, objects, boxes).
 - :mod:`telegrasp.executor.robot.hand` -- postures and the blind-grasp law (pure).
 - :mod:`telegrasp.executor.robot.motion` -- smooth straight-line profile, workspace check (pure).
-- :mod:`telegrasp.executor.robot.sim` -- :class:`Simulation`, the core in simulated time.
+- :mod:`telegrasp.executor.robot.reasons` -- what this robot means by each reason code.
+- :mod:`telegrasp.executor.robot.plant` -- :class:`Plant`, what the command tasks may read
+  and ask of the robot, and the data they share with it (no PyBullet).
+- :mod:`telegrasp.executor.robot.tasks` -- the command tasks (translate, grasp, release,
+  [A,G], [A,P]) and :class:`TaskRunner`, written against the plant only.
+- :mod:`telegrasp.executor.robot.scene` -- the PyBullet clients, table, boxes, objects and
+  the robot model (joint index, collision groups, crushed shapes).
+- :mod:`telegrasp.executor.robot.kinematics` -- the arm: inverse kinematics on the twin,
+  straight-line moves, holding and braking.
+- :mod:`telegrasp.executor.robot.grip` -- the hand: shaping, guarded close, balancing grip,
+  contact sensing, crush detection.
+- :mod:`telegrasp.executor.robot.laser` -- the laser pointer's dot.
+- :mod:`telegrasp.executor.robot.sensing` -- the autonomous mode's perception, planner and
+  planning twin, and the markers of the state report.
+- :mod:`telegrasp.executor.robot.sim` -- :class:`Simulation`, which composes them into the
+  robot in simulated time (the tasks' plant).
 - :mod:`telegrasp.executor.robot.pybullet_robot` -- :class:`PyBulletRobot`, the real-time
   physics thread implementing :class:`telegrasp.protocol.robot_port.Robot`.
 - :mod:`telegrasp.executor.robot.trials`, :mod:`telegrasp.executor.robot.bench` -- grasp/move trials

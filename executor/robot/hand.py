@@ -1,6 +1,6 @@
 """The hand's postures and the blind-grasp law, as data and pure functions.
 
-Nothing here touches PyBullet: the simulation adapter (``sim.py``) measures
+Nothing here touches PyBullet: the simulated hand (``grip.py``) measures
 contacts, calls these functions and applies what they return.
 
 Blind grasp (Bae et al. 2012, as used by Kim et al. 2023 §2.3.2): the hand

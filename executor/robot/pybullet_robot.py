@@ -31,6 +31,7 @@ from telegrasp.executor.robot.config import RobotConfig
 from telegrasp.executor.robot.sim import PeriodicFn, Simulation
 from telegrasp.executor.video.config import CameraConfig
 from telegrasp.protocol.commands import Command, Stop
+from telegrasp.protocol.reasons import Reason
 from telegrasp.protocol.robot_port import (
     DoneCallback,
     Outcome,
@@ -147,12 +148,12 @@ class PyBulletRobot(Robot):
         ticket = Ticket(command, on_verdict, on_done)
         with self._lock:
             if self._closed or self._stop.is_set():
-                ticket.refuse("CLOSED")
+                ticket.refuse(Reason.CLOSED)
                 return ticket
             if isinstance(command, Stop):
                 # always accepted; halts at the next physics step, and nothing
                 # queued before it may start after it
-                self._cancel_pending("STOPPED")
+                self._cancel_pending(Reason.STOPPED)
                 ticket.claim()
                 ticket.accept()
             else:
@@ -167,7 +168,7 @@ class PyBulletRobot(Robot):
         Commands still waiting for the physics thread are cancelled ``WATCHDOG``.
         """
         with self._lock:
-            self._cancel_pending("WATCHDOG")
+            self._cancel_pending(Reason.WATCHDOG)
             self._requests.put(_Hold())
         self._wake.set()
 
@@ -288,7 +289,7 @@ class PyBulletRobot(Robot):
             if ticket.state is TicketState.RUNNING:  # an accepted stop
                 ticket.finish(Outcome(True, None, "stopped (robot closing)"))
             else:
-                ticket.refuse("CLOSED")
+                ticket.refuse(Reason.CLOSED)
             return
 
         def start(command: Command, on_done: DoneCallback) -> str | None:
@@ -306,7 +307,7 @@ class PyBulletRobot(Robot):
             start(ticket.command, ticket.finish)
         except Exception as exc:  # a bug must not kill the physics thread
             log.exception("%s failed", ticket.command)
-            ticket.finish(Outcome(False, "INTERNAL", f"stop failed: {exc}"))
+            ticket.finish(Outcome(False, Reason.INTERNAL, f"stop failed: {exc}"))
 
     def _drain(self, sim: Simulation, refuse: bool = False) -> None:
         while True:
@@ -318,7 +319,7 @@ class PyBulletRobot(Robot):
                 self._decide(sim, req.ticket, refuse)
             elif isinstance(req, _Hold):
                 if not refuse:
-                    sim.halt("WATCHDOG", "command link silent")
+                    sim.halt(Reason.WATCHDOG, "command link silent")
                     self._state = sim.state()
             elif isinstance(req, _Periodic):
                 if refuse:
