@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 from telegrasp.commander.decoding.config import DecoderConfig
 from telegrasp.commander.eeg.config import EEGConfig
@@ -9,6 +11,29 @@ from telegrasp.commander.gui.config import GuiConfig, RecorderConfig
 from telegrasp.commander.video.config import VideoReceiverConfig
 from telegrasp.protocol.config import DEFAULT_PORT, NetworkConfig
 from telegrasp.shared.config import parse_host_port
+
+
+class LoopSettings(BaseModel):
+    """How the live session runs (``[commander.loop]``): its mode and when a link is lost.
+
+    The session sleeps until its next input (EEG samples, a reply, an onset
+    frame) or its next deadline; it has no polling period.  ``watch_s`` only
+    bounds that sleep for what announces nothing (the display window being
+    closed, the video receiver's frames).
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    mode: Literal["substep", "select"] = Field(
+        "substep", description="substep: the substeps of Kim et al. 2023; select: object "
+        "selection (Reichert et al. 2015), the executor grasps and places on its own.")
+    eeg_stale_s: float = Field(
+        1.0, gt=0, description="No EEG samples for this long is a lost EEG link, s.")
+    video_lost_s: float = Field(
+        1.0, gt=0, description="No fresh video frame for this long is a lost video link, s.")
+    watch_s: float = Field(
+        0.1, gt=0, description="Longest sleep without an input or a deadline, s: the display "
+        "and the video receiver are looked at on every wake.")
 
 
 class CommanderConfig(BaseModel):
@@ -30,6 +55,7 @@ class CommanderConfig(BaseModel):
     decoder: DecoderConfig = Field(default_factory=DecoderConfig, description="SSVEP decoder.")
     gui: GuiConfig = Field(default_factory=GuiConfig, description="Augmented GUI and stimulus.")
     recorder: RecorderConfig = Field(default_factory=RecorderConfig, description="GUI recording.")
+    loop: LoopSettings = Field(default_factory=LoopSettings, description="The live session.")
 
     @field_validator("executor")
     @classmethod

@@ -32,7 +32,8 @@ from typing import Any
 import numpy as np
 from telegrasp.commander import fsm, select
 from telegrasp.commander.fsm import BlockTable, FsmState, Substep
-from telegrasp.commander.loop import Operator, TrialEnded
+from telegrasp.commander.session import Operator
+from telegrasp.commander.trials import TrialEnded
 from telegrasp.protocol.commands import AutoGrasp, AutoPlace, Axis, Posture
 from telegrasp.protocol.state import Marker, RobotState
 
@@ -134,7 +135,7 @@ def _toward(pos: tuple[float, float], goal: tuple[float, float],
     return min(sorted(moves), key=dist)
 
 
-class SimulatedOperator(Operator):
+class SimulatedOperator(Operator[FsmState]):
     """Chooses the gaze for each trial to get the task done.
 
     Parameters
@@ -271,7 +272,7 @@ def _nearest(markers: tuple[Marker, ...], xy: tuple[float, float]) -> tuple[Mark
     return best, float(np.hypot(best.x_mm - xy[0], best.y_mm - xy[1]))
 
 
-class SelectOperator(Operator):
+class SelectOperator(Operator[select.SelectState]):
     """Chooses the gaze in the selection mode to get the task done.
 
     A person recognises the task's object in the video: here, the candidate

@@ -3,7 +3,7 @@
 ``telegrasp bench select`` runs, for each object of the scenario and several
 virtual subjects, the selection mode's whole task — select the object by
 SSVEP, the executor perceives and plans the grasp on its own, select the box,
-it carries the object there — with the live loop's core, the selection FSM,
+it carries the object there — with the live commander's session core, the selection FSM,
 the selection operator, the virtual subject with the live decoder, and the
 executor's physics, perception and planner, in lockstep in simulated time
 (:class:`telegrasp.lab.taskbench.SimulatedSession`).  Beside it, the substep
@@ -75,8 +75,9 @@ def run_select(object_name: str, setting: tb.Setting, subject: int, scenario_pat
                calibration: Path | None, stopper: Any = None, seed: int = 0,
                max_sim_s: float = 240.0) -> SelectRun:
     """The selection mode's whole task for ``object_name`` on the scenario's full table."""
-    from telegrasp.commander.loop import LoopConfig, SelectMode
+    from telegrasp.commander.modes import SelectMode
     from telegrasp.commander.operator import SelectOperator, task_from_scenario
+    from telegrasp.commander.trials import LoopConfig
     from telegrasp.commander.virtual.config import VirtualSubjectConfig
     from telegrasp.executor.robot.config import RobotConfig
     from telegrasp.executor.robot.sim import Simulation

@@ -10,9 +10,9 @@ project's best decoder (TDCA with dynamic stopping).
 What runs is the live system's own parts, in one process and in simulated
 time so that dozens of sessions fit in minutes:
 
-- the trial loop's pure core (:func:`telegrasp.commander.loop.step`: announcement, gaze
-  shift, gaze window, decision, command, motion display, next trial) and the
-  substep FSM;
+- the commander's session (:class:`telegrasp.commander.session.CommanderSession`: the
+  trial loop's announcement, gaze shift, gaze window, decision, command, motion display,
+  next trial, the link health) and the substep FSM;
 - the virtual subject and its phase-locked stimulus (the GUI's flicker), the
   signal buffer with the live filters and quality checks, and the decoder with
   its stopping rule (:class:`telegrasp.commander.decoding.online.GazeDecider`);
@@ -49,6 +49,7 @@ judged from the physics (ground truth), not from what the operator believes.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 import time
@@ -59,24 +60,11 @@ from typing import Any
 
 import numpy as np
 from telegrasp.commander import fsm
-from telegrasp.commander.decoding.base import Outcome
 from telegrasp.commander.fsm import Substep
-from telegrasp.commander.loop import (
-    BeginTrial,
-    Decided,
-    Health,
-    LoopConfig,
-    LoopState,
-    OnsetShown,
-    Phase,
-    PrepareTrial,
-    Replied,
-    SendCommand,
-    SubstepMode,
-    Tick,
-    TrialEnded,
-    step,
-)
+from telegrasp.commander.modes import SubstepMode
+from telegrasp.commander.session import CommanderSession, LookAt, ShowOnset, Submit, TrialDone
+from telegrasp.commander.trials import LoopConfig
+from telegrasp.protocol.client_core import Completed, Refused, StateUpdate
 from telegrasp.protocol.commands import Axis, Command, Grasp, Posture, Release, Translate
 
 log = logging.getLogger(__name__)
@@ -262,7 +250,15 @@ def placed_scene(scenario: Any, placement: Placement) -> tuple[Any, Any]:
 
 
 class SimulatedSession:
-    """The commander's trial loop, the virtual subject and the robot, in lockstep.
+    """The commander's session, the virtual subject and the robot, in lockstep.
+
+    It drives the live commander's own :class:`~telegrasp.commander.session.CommanderSession`
+    in simulated time: it feeds it the virtual subject's EEG chunk by chunk, the
+    robot's state (as the executor's heartbeat answers would) and its replies
+    (as the command link's events), with the EEG clock as ``now``, and performs
+    its effects: the subject's gaze, the onset on the next display flip (the
+    stimulus generator is the GUI's luminance formula), the commands started on
+    the physics.  The physics is stepped to the EEG clock.
 
     Parameters
     ----------
@@ -277,10 +273,10 @@ class SimulatedSession:
         Where the substep machine starts.
     loop_config : LoopConfig
     poll_s : float
-        The loop's period (EEG chunk and physics step), s.
+        The lockstep's period (EEG chunk and physics step), s.
     stopper : DynamicStopper, optional
         The decoder, built once per subject (else from ``decoder``).
-    mode : telegrasp.commander.loop.Mode, optional
+    mode : telegrasp.commander.modes.Mode, optional
         The machine behind the blocks (default: the substep mode); ``initial``
         is that mode's state.
     """
@@ -309,11 +305,14 @@ class SimulatedSession:
         preset = PRESETS[virtual.preset]
         self.freqs = np.array(preset.freqs)
         info = self.src.info
-        self.buffer = SignalBuffer(info, eeg.filters, eeg.quality)
+        buffer = SignalBuffer(info, eeg.filters, eeg.quality)
         if stopper is None:
-            stopper = build_stopper(decoder, self.freqs, self.buffer.rate, info.ch_names)
-        self.decider = GazeDecider(self.buffer, stopper, latency_s=decoder.latency_s)
+            stopper = build_stopper(decoder, self.freqs, buffer.rate, info.ch_names)
+        self.decider = GazeDecider(buffer, stopper, latency_s=decoder.latency_s)
         self.refresh_hz = preset.refresh_hz
+        self.mode = mode or SubstepMode()
+        self.core: CommanderSession[Any] = CommanderSession(
+            self.mode, self.decider, loop_config, operator=operator, initial=initial)
         # warm the filters up: the live loop starts trials only when the links are up
         self.now = 0.0
         self._feed(1.0)
@@ -321,15 +320,23 @@ class SimulatedSession:
         self._sim_at = (self.sim.time, self.now)  # the physics clock follows the EEG clock
         self._plan = getattr(self.sim, "last_plan", None)
         self.planning_hold_s = 0.0
-        self.mode = mode or SubstepMode()
-        self.state = LoopState(fsm=initial, since=self.now)
-        self.health = Health()
-        self.done: list[tuple[Command, Any]] = []
-        self.trials = 0
-        self.wrong = 0
+        self.done: list[tuple[int, Command, Any]] = []
         self.commands: list[str] = []
         self.events: list[tuple[float, str, Any]] = []
-        self._intended: dict[int, int | None] = {}
+        self._seq = itertools.count(1)
+
+    @property
+    def state(self) -> Any:
+        """The trial loop's state (``state.fsm``: the mode's)."""
+        return self.core.state
+
+    @property
+    def trials(self) -> int:
+        return len(self.core.trials)
+
+    @property
+    def wrong(self) -> int:
+        return self.core.wrong_decisions
 
     def _feed(self, seconds: float) -> None:
         end = self.now + seconds
@@ -337,50 +344,39 @@ class SimulatedSession:
             chunk = self.src.read()
             if chunk is None:
                 continue
-            self.buffer.feed(chunk)
             self.now = float(chunk.timestamps[-1])
+            self.core.receive_eeg(chunk, self.now)
 
-    def _perform(self, outputs: tuple[Any, ...]) -> None:
-        queue = list(outputs)
-        while queue:
-            out = queue.pop(0)
-            if isinstance(out, PrepareTrial):
-                choice = self.operator.choose(out.fsm, self.sim.state(), self.now)
-                self._intended[out.trial] = choice
-                self.subject.look_at(None if choice is None else choice - 1, self.now)
-            elif isinstance(out, BeginTrial):
+    def _perform(self, effects: list[Any]) -> None:
+        for e in effects:
+            if isinstance(e, LookAt):
+                self.subject.look_at(fsm.to_index(e.block), self.now)
+            elif isinstance(e, ShowOnset):
                 t = (math.floor(self.now * self.refresh_hz) + 1) / self.refresh_hz
-                target = self._intended.get(out.trial)
-                self.stim.onset(t, -1 if target is None else target - 1)
-                s = step(self.state, OnsetShown(out.trial, t), self.now, self.lc,
-                         mode=self.mode)
-                self.state = s.state
-                queue.extend(s.outputs)
-            elif isinstance(out, SendCommand):
-                cmd = out.command
-                self.commands.append(str(cmd))
-                self.events.append((self.now, "send", cmd))
-                refusal = self.sim.start(cmd, lambda o, c=cmd: self.done.append((c, o)))
-                if refusal is not None:
-                    self._reply(fsm.CommandRefused(cmd, refusal))
-            elif isinstance(out, TrialEnded):
-                self.trials += 1
-                intended = self._intended.get(out.trial)
-                if out.outcome == "block" and intended is not None and out.block != intended:
-                    self.wrong += 1
-                self.events.append((self.now, "decided", (out, intended)))
-                self.subject.look_at(None, self.now)
-                self.operator.observe(out, self.state.fsm, self.sim.state())
+                self.stim.onset(t, -1 if e.intended is None else fsm.to_index(e.intended))
+                self._perform(self.core.frame_shown(e.trial, t, self.now))
+            elif isinstance(e, Submit):
+                self._start(e.command)
+            elif isinstance(e, TrialDone):
+                self.events.append((self.now, "decided", (e.ended, e.record.intended)))
 
-    def _reply(self, reply: Any) -> None:
+    def _start(self, cmd: Command) -> None:
+        """Hand ``cmd`` to the physics, as the executor does with a command it receives."""
+        seq = next(self._seq)
+        self.core.submitted(seq, cmd, self.now)
+        self.commands.append(str(cmd))
+        self.events.append((self.now, "send", cmd))
+        refusal = self.sim.start(cmd, lambda o, c=cmd, n=seq: self.done.append((n, c, o)))
+        if refusal is not None:
+            self._reply(fsm.CommandRefused(cmd, refusal),
+                        Refused(seq, cmd, refusal, self.sim.state()))
+
+    def _reply(self, reply: Any, event: Any) -> None:
         self.events.append((self.now, "reply", reply))
-        s = step(self.state, Replied(reply, self.sim.state()), self.now, self.lc,
-                 mode=self.mode)
-        self.state = s.state
-        self._perform(s.outputs)
+        self._perform(self.core.handle_link_event(event, self.now))
 
     def poll(self) -> None:
-        """One period: EEG, physics, replies, the loop's tick, the decoder."""
+        """One period: EEG, physics, replies, the robot's state, the session's tick."""
         self._feed(self.poll_s)
         plan = getattr(self.sim, "last_plan", None)
         if plan is not None and plan is not self._plan:
@@ -394,21 +390,11 @@ class SimulatedSession:
         if behind > 0:
             self.sim.run_for(behind)
         while self.done:
-            cmd, outcome = self.done.pop(0)
-            self._reply(fsm.CommandDone(cmd, outcome.ok, outcome.reason))
-        s = step(self.state, Tick(self.health, self.sim.state()), self.now, self.lc,
-                 mode=self.mode)
-        self.state = s.state
-        self._perform(s.outputs)
-        if self.state.phase is Phase.GAZE:
-            costly = frozenset(b - 1 for b in self.mode.costly(self.state.fsm))
-            d = self.decider.decide(self.state.onset, self.now, costly)
-            if d.outcome is not Outcome.UNDECIDED:
-                block = None if d.block is None else d.block + 1
-                s = step(self.state, Decided(self.state.trial, d.outcome.value, block, d.reason),
-                         self.now, self.lc, mode=self.mode)
-                self.state = s.state
-                self._perform(s.outputs)
+            seq, cmd, outcome = self.done.pop(0)
+            self._reply(fsm.CommandDone(cmd, outcome.ok, outcome.reason),
+                        Completed(seq, cmd, outcome.ok, outcome.reason, self.sim.state()))
+        self._perform(self.core.handle_link_event(StateUpdate(self.sim.state()), self.now))
+        self._perform(self.core.handle_timer(self.now))
 
     def run_physics_ahead(self, seconds: float) -> None:
         """Step the physics ``seconds`` ahead of the EEG clock (a ground-truth check:

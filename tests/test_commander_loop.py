@@ -6,7 +6,8 @@ import pytest
 from telegrasp.commander import fsm
 from telegrasp.commander.fsm import Substep
 from telegrasp.commander.gui.compositor import TrialPhase
-from telegrasp.commander.loop import (
+from telegrasp.commander.modes import SubstepMode
+from telegrasp.commander.trials import (
     BeginTrial,
     Decided,
     Health,
@@ -31,13 +32,15 @@ CFG = LoopConfig(gaze_s=2.0, motion_s=1.0, decide_grace_s=1.0, reply_timeout_s=1
 UP = Health()
 NO_EXEC = Health(executor=False)
 NO_EEG = Health(eeg=False, eeg_reason="no samples for 1.2 s")
+MODE = SubstepMode()
+START = fsm.initial_state()
 
 
 def run(state: LoopState, events: list[tuple[float, object]], cfg: LoopConfig = CFG):
     """Feed (now, event) pairs; returns the final state and all outputs."""
     outs = []
     for now, ev in events:
-        s = step(state, ev, now, cfg)  # type: ignore[arg-type]
+        s = step(state, ev, now, cfg, MODE)  # type: ignore[arg-type]
         state = s.state
         outs.extend(s.outputs)
     return state, outs
@@ -45,7 +48,7 @@ def run(state: LoopState, events: list[tuple[float, object]], cfg: LoopConfig = 
 
 def started(now: float = 0.0) -> LoopState:
     """A loop whose first trial's onset was shown at ``now + 0.02``."""
-    s, outs = run(LoopState(), [(now, Tick(UP)), (now, Tick(UP)),
+    s, outs = run(LoopState(START), [(now, Tick(UP)), (now, Tick(UP)),
                                 (now + 0.02, OnsetShown(1, now + 0.02))])
     assert outs == [PrepareTrial(1, fsm.initial_state()), BeginTrial(1, fsm.initial_state())]
     assert s.phase is Phase.GAZE and s.onset == pytest.approx(now + 0.02)
@@ -63,18 +66,19 @@ def test_first_tick_with_links_up_begins_a_trial_and_its_onset_starts_the_gaze()
 
 def test_the_onset_comes_gaze_shift_s_after_the_trial_is_announced():
     cfg = LoopConfig(gaze_s=2.0, gaze_shift_s=0.5)
-    s, outs = run(LoopState(), [(0.0, Tick(UP)), (0.3, Tick(UP))], cfg)
+    s, outs = run(LoopState(START), [(0.0, Tick(UP)), (0.3, Tick(UP))], cfg)
     assert outs == [PrepareTrial(1, fsm.initial_state())] and s.phase is Phase.PREPARE
     assert next_deadline(s, cfg) == pytest.approx(0.5)
     s, outs = run(s, [(0.5, Tick(UP))], cfg)
     assert outs == [BeginTrial(1, fsm.initial_state())]
     # a link lost while the eyes move: back to waiting, no onset
-    s, outs = run(LoopState(), [(0.0, Tick(UP)), (0.2, Tick(NO_EEG)), (0.6, Tick(NO_EEG))], cfg)
+    s, outs = run(LoopState(START), [(0.0, Tick(UP)), (0.2, Tick(NO_EEG)), (0.6, Tick(NO_EEG))],
+                  cfg)
     assert [type(o) for o in outs] == [PrepareTrial] and s.phase is Phase.WAITING
 
 
 def test_nothing_starts_while_a_link_is_down():
-    s, outs = run(LoopState(), [(0.0, Tick(NO_EXEC)), (1.0, Tick(NO_EEG))])
+    s, outs = run(LoopState(START), [(0.0, Tick(NO_EXEC)), (1.0, Tick(NO_EEG))])
     assert outs == [] and s.phase is Phase.WAITING
     assert "executor lost" in (NO_EXEC.status() or "")
     assert "EEG lost (no samples" in (NO_EEG.status() or "")
@@ -173,7 +177,7 @@ def test_a_reply_that_never_comes_is_reported_failed_after_the_timeout():
 
 
 def test_a_stalled_onset_is_asked_for_again():
-    s, outs = run(LoopState(), [(0.0, Tick(UP)), (0.0, Tick(UP)), (2.5, Tick(UP))])
+    s, outs = run(LoopState(START), [(0.0, Tick(UP)), (0.0, Tick(UP)), (2.5, Tick(UP))])
     assert [type(o) for o in outs] == [PrepareTrial, BeginTrial, PrepareTrial]
     assert [o.trial for o in outs if isinstance(o, PrepareTrial)] == [1, 2]
 

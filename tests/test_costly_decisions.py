@@ -15,7 +15,7 @@ from telegrasp.commander import fsm
 from telegrasp.commander.decoding.base import Outcome
 from telegrasp.commander.decoding.stopping import DynamicStopper, StoppingRule
 from telegrasp.commander.fsm import Substep
-from telegrasp.commander.loop import SubstepMode, costly_blocks
+from telegrasp.commander.modes import SubstepMode, costly_blocks
 
 
 class _Fixed:
@@ -105,7 +105,7 @@ def test_build_stopper_learns_strict_margins_from_the_calibration(tmp_path):
 
 def test_in_the_selection_mode_the_box_blocks_are_costly():
     from telegrasp.commander import select
-    from telegrasp.commander.loop import SelectMode
+    from telegrasp.commander.modes import SelectMode
     from telegrasp.protocol.state import Marker, RobotState
 
     mode = SelectMode()

@@ -15,8 +15,8 @@ from pathlib import Path
 import pytest
 from telegrasp.commander import fsm
 from telegrasp.commander.fsm import Substep
-from telegrasp.commander.loop import TrialEnded
 from telegrasp.commander.operator import SimulatedOperator, Task, task_from_scenario
+from telegrasp.commander.trials import TrialEnded
 from telegrasp.protocol.commands import Grasp, Posture, Release, Translate
 from telegrasp.protocol.state import RobotState
 

@@ -20,7 +20,9 @@ from pathlib import Path
 import pytest
 from telegrasp.commander import fsm
 from telegrasp.commander import select as sel
-from telegrasp.commander.loop import (
+from telegrasp.commander.modes import SelectMode, make_mode
+from telegrasp.commander.operator import SelectOperator, Task, task_from_scenario
+from telegrasp.commander.trials import (
     Decided,
     Health,
     LoopConfig,
@@ -29,15 +31,12 @@ from telegrasp.commander.loop import (
     Phase,
     PrepareTrial,
     Replied,
-    SelectMode,
     SendCommand,
     SubstepShown,
     Tick,
     TrialEnded,
-    make_mode,
     step,
 )
-from telegrasp.commander.operator import SelectOperator, Task, task_from_scenario
 from telegrasp.protocol.commands import AutoGrasp, AutoPlace, Posture, Stop
 from telegrasp.protocol.robot_port import ImmediateRobot, Outcome
 from telegrasp.protocol.state import Marker, RobotState
