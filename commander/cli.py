@@ -1,15 +1,24 @@
-"""CLI of the commander: ``telegrasp commander`` (the trial loop) and ``telegrasp demo``."""
+"""The commander's commands: the trial loop, the signal path, the GUI, replay, the video.
+
+``telegrasp commander`` (the trial loop), ``simulate-dataset``,
+``simulate-eeg``, ``calibrate``, ``check-flicker``, ``gui-record``,
+``gui-show``, ``gui-snapshots``, ``fsm-diagram``, ``replay``, ``video-view``
+and ``bench decode``.  :func:`register` adds them to the root app
+(:mod:`telegrasp.lab.cli`).  Each command declares its options and calls
+into the part of the commander that does the work; heavy imports stay inside
+the commands, so ``telegrasp --help`` starts quickly.
+"""
 
 from __future__ import annotations
 
 import json
 import logging
 import signal
-import sys
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import typer
+from telegrasp.shared.report import emit_json
 
 log = logging.getLogger(__name__)
 
@@ -50,8 +59,12 @@ def _display_option(gui: Any, requested: str, fullscreen: bool,
     return {"display": make_display_presenter(gui, kind, fullscreen=fullscreen, screen=screen)}
 
 
-def register(app: typer.Typer, bench: typer.Typer) -> None:
-    """Add ``commander`` and ``demo`` to ``app``."""
+def _add_commander(app: typer.Typer) -> None:
+    """Add ``commander`` to ``app``.
+
+    One long function: the command's twenty options and its body, which builds
+    the configuration from them and runs the trial loop, read best as one.
+    """
 
     @app.command("commander")
     def commander(
@@ -92,11 +105,12 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         fullscreen: bool = typer.Option(False, "--fullscreen", help="Window: cover the screen."),
         screen: int | None = typer.Option(
             None, "--screen", min=0, help="Window: which display (0-based)."),
-        mode: str = typer.Option(
-            "substep", "--mode", help="substep: the substeps of Kim et al. 2023 (translate, "
+        mode: str | None = typer.Option(
+            None, "--mode", help="substep: the substeps of Kim et al. 2023 (translate, "
             "posture, descend, grip force, to box); select: object selection (Reichert et al. "
             "2015), one block per object candidate the executor reports, which then grasps "
-            "and places on its own ([A,G,id], [A,P,box])."),
+            "and places on its own ([A,G,id], [A,P,box]). Default: [commander.loop] mode, "
+            "substep."),
         log_level: str = typer.Option("info", "--log-level", help="debug, info, warning, error."),
     ) -> None:
         """Run the trial loop: gaze window, decision, command, robot motion, repeated.
@@ -110,13 +124,13 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         import asyncio
 
         from telegrasp.commander.config import CommanderConfig
+        from telegrasp.commander.decoding.stopping import gaze_steps
         from telegrasp.commander.loop import MODES, LoopConfig, run_commander
-        from telegrasp.lab.demo import gaze_steps
         from telegrasp.shared.config import ConfigError, load_config
         from telegrasp.shared.logs import setup_logging
 
         setup_logging(log_level)
-        if mode not in MODES:
+        if mode is not None and mode not in MODES:
             _exit_error(f"--mode {mode!r} is not one of {', '.join(MODES)}")
         dec: dict[str, Any] = {"method": decoder,
                                "calibration": str(calibration) if calibration else None}
@@ -125,7 +139,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         overrides: dict[str, Any] = {
             "executor": executor, "decoder": dec,
             "video": {"url": video}, "gui": {"width": width, "height": height},
-            "eeg": {"source": eeg_source},
+            "eeg": {"source": eeg_source}, "loop": {"mode": mode},
         }
         if key_file is not None:
             overrides["network"] = {"key_file": str(key_file)}
@@ -155,7 +169,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             except (KeyError, ValueError) as exc:
                 _exit_error(str(exc))
                 return
-            operator = SelectOperator(task) if mode == "select" else \
+            operator = SelectOperator(task) if cfg.loop.mode == "select" else \
                 SimulatedOperator(task, Compositor(cfg.gui).table)
         shown: dict[str, Any] = {}
         try:
@@ -172,7 +186,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             return await run_commander(
                 cfg, key, loop_config=LoopConfig(gaze_s=cfg.decoder.steps_s[-1]),
                 operator=operator, record_dir=record, stop=stop, max_s=max_s,
-                use_video=not no_video, mode=mode, **shown)
+                use_video=not no_video, **shown)
 
         try:
             result = asyncio.run(main())
@@ -187,68 +201,444 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         for k, v in result.files.items():
             typer.echo(f"wrote {k}: {v}")
 
-    @app.command("demo")
-    def demo(
-        json_path: Path | None = typer.Option(  # noqa: B008
-            None, "--json", help="Also write the summary (with the paths written) here."),
-        out: Path = typer.Option(  # noqa: B008
-            Path("demo-out"), "--out", help="Folder for the GUI video, frame log, XDF session, "
-            "calibration and executor log."),
-        gaze_s: float = typer.Option(
-            2.0, "--gaze-s", min=0.5, max=10.0, help="Longest gaze window, s (the paper used "
-            "4 s with standard CCA); dynamic stopping decides earlier when it can."),
-        decoder: str = typer.Option(
-            "tdca", "--decoder", help="cca, cca_weighted, fbcca, trca, tdca or dsf; the "
-            "calibrated ones use --calibration or a simulated calibration run first."),
-        calibration: Path | None = typer.Option(  # noqa: B008
-            None, "--calibration", help="Per-user file (default: calibrate the virtual "
-            "subject in simulated time first)."),
-        object_name: str = typer.Option(
-            "standing_cylinder", "--object", help="Which object of the scenario to take to "
-            "its box."),
-        scenario: Path | None = typer.Option(  # noqa: B008
-            None, "--scenario", help="Scenario TOML (default configs/scenarios/default.toml)."),
-        subject: int = typer.Option(0, "--subject", min=0, help="Virtual subject index."),
-        seed: int = typer.Option(0, "--seed", min=0, help="Virtual population seed."),
-        width: int = typer.Option(640, "--width", help="GUI canvas width, px."),
-        height: int = typer.Option(360, "--height", help="GUI canvas height, px."),
-        max_s: float = typer.Option(300.0, "--max-s", help="Give up after this long, s."),
-        target_accuracy: float = typer.Option(
-            0.95, "--target-accuracy", min=0.5, max=1.0, help="Accuracy that early (dynamic "
-            "stopping) decisions must have had in calibration."),
-        mode: str = typer.Option(
-            "substep", "--mode", help="substep: the substeps of Kim et al. 2023 (translate, "
-            "posture, descend, grip force, to box); select: object selection (Reichert et al. "
-            "2015), one block per object candidate the executor reports, which then grasps "
-            "and places on its own ([A,G,id], [A,P,box])."),
-        log_level: str = typer.Option("warning", "--log-level", help="debug, info, warning."),
-    ) -> None:
-        """The whole task on this machine: executor subprocess, commander, virtual subject.
 
-        Starts `telegrasp executor` on free loopback ports (a second process, as
-        on a second host, HMAC key shared), runs the commander here with a
-        virtual subject whose gaze a simulated operator directs, and carries one
-        object to its box: translate, posture, descend, grip force, grasp,
-        ascent, to the box, release. Prints a summary (success, completion
-        time, commands, wrong decisions); exit status 1 when the task failed.
-        """
-        from telegrasp.lab.demo import DemoOptions, format_summary, run_demo
-        from telegrasp.shared.logs import setup_logging
+# -- the signal path: virtual subjects, calibration, the decoding benchmark -----------------
 
-        setup_logging(log_level)
+
+def simulate_dataset(
+    out: Annotated[Path, typer.Option("--out", help="Folder for subjectNN.npz files.")],
+    preset: str = typer.Option("paper", "--preset", help="paper or exo."),
+    subjects: int = typer.Option(6, "--subjects", min=1, help="Number of subjects."),
+    seed: int = typer.Option(0, "--seed", help="Population seed."),
+) -> None:
+    """Write virtual-subject trials in the SSVEP-Exo npz layout (one file per subject)."""
+    from telegrasp.commander.virtual.config import PRESETS
+    from telegrasp.commander.virtual.dataset import write_dataset
+
+    if preset not in PRESETS:
+        raise typer.BadParameter(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
+    write_dataset(out, PRESETS[preset], subjects, seed)
+    print(f"wrote {subjects} files to {out}")
+
+
+def simulate_eeg(
+    preset: str = typer.Option("paper", "--preset", help="paper or exo."),
+    subject: int = typer.Option(0, "--subject", help="Subject index in the population."),
+    seed: int = typer.Option(0, "--seed", help="Population seed."),
+    name: str = typer.Option("telegrasp-virtual", "--name", help="LSL stream name."),
+    target: int | None = typer.Option(
+        None, "--target", help="Block the subject looks at (1-based; none = no block)."),
+    duration: float = typer.Option(0.0, "--duration", help="Stop after this many s (0 = "
+                                   "run until interrupted)."),
+) -> None:
+    """Publish a virtual subject's EEG as a real LSL outlet (stimulus generated here)."""
+    from telegrasp.commander.virtual.config import PRESETS
+    from telegrasp.commander.virtual.outlet import publish_lsl
+
+    if preset not in PRESETS:
+        raise typer.BadParameter(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
+    p = PRESETS[preset]
+    if target is not None and not 1 <= target <= len(p.freqs):
+        raise typer.BadParameter(f"--target must be 1..{len(p.freqs)}")
+    publish_lsl(p, subject, seed, name, target, duration, say=print)
+
+
+def calibrate(
+    out: Annotated[Path, typer.Option("--out", help="Per-user file to write.")] = Path(
+        "calibration.npz"),
+    source: str = typer.Option(
+        "virtual", "--source", help="virtual (simulated time), lsl or brainflow (real "
+        "time; the flicker must be shown by the GUI)."),
+    board_id: int = typer.Option(-1, "--board-id", help="BrainFlow board id."),
+    preset: str = typer.Option("paper", "--preset", help="Virtual subject preset."),
+    subject: int = typer.Option(0, "--subject", help="Virtual subject index."),
+    seed: int = typer.Option(0, "--seed", help="Population and target-order seed."),
+    trials: int = typer.Option(60, "--trials", help="Trials (multiple of the blocks)."),
+    rest_trials: int = typer.Option(
+        0, "--rest-trials", help="Extra trials looking at no block (for no control)."),
+    selection: str = typer.Option(
+        "cued", "--selection", help="cued: the cue shows the target; free: choose any "
+        "block, then report which (the report is the label)."),
+    lsl_name: str | None = typer.Option(None, "--lsl-name", help="LSL stream name."),
+    freqs: str = typer.Option("5,6,7,8,9,11", "--freqs",
+                              help="Block frequencies (Hz) for a real source."),
+    plot_path: Annotated[Path | None, typer.Option(
+        "--plot", help="PNG report (default: beside --out).")] = None,
+    xdf: Annotated[Path | None, typer.Option(
+        "--xdf", help="XDF recording of the session's EEG and markers (default: beside "
+        "--out, numbered if one is there already).")] = None,
+    no_xdf: bool = typer.Option(False, "--no-xdf", help="Do not record the session."),
+) -> None:
+    """The paper's calibration session: 1 s rest, 2 s cue, 4 s gaze, 1 s feedback.
+
+    Writes the per-user file (--out), its PNG report and an XDF recording of
+    the raw EEG and the markers (cue, onset, gaze end, report, feedback),
+    written as the session runs. With --selection free no target is cued:
+    choose any block during the cue, look at it, and type its number when
+    asked (0: I did not keep to one block; the trial is left out).
+    """
+    from telegrasp.commander import calibration as cal
+    from telegrasp.commander.calibration_live import CalibrationFailed, run_calibration
+
+    if source not in ("virtual", "lsl", "brainflow"):
+        raise typer.BadParameter("--source must be virtual, lsl or brainflow")
+    if selection not in ("cued", "free"):
+        raise typer.BadParameter(f"--selection must be cued or free, got {selection!r}")
+    try:
+        cfg = cal.CalibrationConfig(n_trials=trials, seed=seed, rest_trials=rest_trials,
+                                    selection=selection)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from None
+    xdf_path = None if no_xdf else _recording_path(xdf, out)
+    try:
+        lines = run_calibration(cfg, source, out, plot_path, xdf_path, preset=preset,
+                                subject=subject, seed=seed, freqs=freqs, lsl_name=lsl_name,
+                                board_id=board_id)
+    except CalibrationFailed as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from None
+    for line in lines:
+        print(line)
+
+
+def _recording_path(xdf: Path | None, out: Path) -> Path:
+    """The XDF path: ``xdf`` (refused when it exists), else beside ``out``, numbered."""
+    if xdf is not None:
+        if xdf.exists():
+            raise typer.BadParameter(f"{xdf} exists: recordings are never overwritten; give "
+                                     "another --xdf or --no-xdf")
+        xdf.parent.mkdir(parents=True, exist_ok=True)
+        return xdf
+    out.parent.mkdir(parents=True, exist_ok=True)
+    path, n = out.with_suffix(".xdf"), 1
+    while path.exists():
+        path, n = out.with_name(f"{out.stem}-{n}.xdf"), n + 1
+    return path
+
+
+def bench_decode(
+    dataset: Annotated[Path | None, typer.Option(
+        "--dataset", help="An npz of the SSVEP-Exo layout, or a folder of them.")] = None,
+    json_out: Annotated[Path | None, typer.Option(
+        "--json", help="Also write the JSON here.")] = None,
+    simulated: int = typer.Option(
+        0, "--simulated", help="Instead, run on N virtual subjects of the paper preset."),
+    seed: int = typer.Option(0, "--seed", help="Population seed for --simulated."),
+    decoders: str = typer.Option("cca,cca_weighted,fbcca,trca,tdca,dsf", "--decoders",
+                                 help="Comma-separated decoder names."),
+    windows: str = typer.Option("0.5,1,2,4", "--windows", help="Window lengths, seconds."),
+    start: float | None = typer.Option(
+        None, "--start", help="Window start after t=0, s (default: file's window_start, "
+        "else 1 s after the cue)."),
+    gaze_shift: float = typer.Option(
+        1.0, "--gaze-shift", help="Seconds added to each window in the ITR (gaze shift)."),
+    dynamic: str = typer.Option(
+        "cca,fbcca,tdca", "--dynamic",
+        help="Decoders also run with dynamic stopping (comma-separated; '' for none)."),
+    target_accuracy: float = typer.Option(
+        0.9, "--target-accuracy", help="Accuracy dynamic stopping aims for (0..1)."),
+) -> None:
+    """Accuracy, ITR and time per decision of every decoder, per subject and mean."""
+    from telegrasp.commander.decoding.bench import (
+        load_subjects,
+        run_bench,
+        simulated_subjects,
+        summary_lines,
+    )
+
+    names = [d.strip() for d in decoders.split(",") if d.strip()]
+    wins = [float(w) for w in windows.split(",")]
+    if simulated > 0:
+        subjects = simulated_subjects(simulated, seed)
+        source = f"simulated paper preset, {simulated} subjects, seed {seed}"
+    elif dataset is not None:
+        subjects = load_subjects(dataset)
+        source = str(dataset)
+    else:
+        raise typer.BadParameter("give --dataset PATH or --simulated N")
+    result = run_bench(subjects, source, names, wins, start, gaze_shift,
+                       [d.strip() for d in dynamic.split(",") if d.strip()], target_accuracy)
+    for line in summary_lines(result, names):
+        print(line)
+    emit_json(result, json_out)
+
+
+# -- the GUI ------------------------------------------------------------------------------
+
+
+def check_flicker_cmd(
+    log_file: Path = typer.Argument(..., help="A frame log (*.framelog.csv)."),  # noqa: B008
+    segment_s: float = typer.Option(1.0, help="Segment length for phase drift, s."),
+    max_freq_error_hz: float = typer.Option(0.01, help="Pass limit on |frequency error|, Hz."),
+    max_drift_deg: float = typer.Option(10.0, help="Pass limit on phase drift, degrees."),
+    as_json: bool = typer.Option(False, "--json", help="Print the report as one JSON object."),
+) -> None:
+    """Fit each block's flicker frequency and phase from a frame log alone.
+
+    Reports the measured refresh rate, dropped frames, each block's fitted
+    frequency and its error, phase error at onset and phase drift over the
+    log. Exits with status 1 when a limit is exceeded, 2 when the log
+    cannot be read.
+    """
+    from telegrasp.commander.gui.flicker import check_flicker, format_report
+    from telegrasp.commander.gui.framelog import FrameLogError, read_framelog
+
+    try:
+        framelog = read_framelog(log_file)
+        report = check_flicker(framelog, segment_s, max_freq_error_hz, max_drift_deg)
+    except (FrameLogError, ValueError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(json.dumps(report.to_dict()) if as_json else format_report(report))
+    if not report.ok:
+        raise typer.Exit(1)
+
+
+def gui_record(
+    seconds: float = typer.Option(30.0, min=0.1, help="Length of the recording, s."),
+    refresh: float = typer.Option(64.0, min=30, max=360, help="Display refresh rate, Hz."),
+    out: Path = typer.Option(Path("gui.mkv"), help="Video file to write (Matroska)."),  # noqa: B008
+    width: int = typer.Option(1920, help="Canvas width, px."),
+    height: int = typer.Option(1080, help="Canvas height, px."),
+    codec: str = typer.Option("libx264rgb", help="Lossless codec: libx264rgb or ffv1."),
+    trial_s: float = typer.Option(5.0, min=1.0, help="Length of one scripted trial, s."),
+    executor: str = typer.Option(
+        "127.0.0.1:47800", help="Executor command HOST:PORT (its video is on PORT+1)."
+    ),
+    video: str | None = typer.Option(None, help="Video stream tcp://HOST:PORT (overrides)."),
+    live: bool = typer.Option(True, help="Try the executor's live stream first."),
+    wait_s: float = typer.Option(2.0, help="How long to wait for a first live frame, s."),
+) -> None:
+    """Render the composited GUI headless to a lossless video, one frame per display frame.
+
+    Cycles through every substep with a scripted operator (five-second
+    trials by default). Over the executor's live stream when a frame
+    arrives within --wait-s (then paced in real time by a software vsync),
+    otherwise over a moving test pattern in simulated time. Writes the
+    frame log beside the file and checks it.
+    """
+    from telegrasp.commander.gui.tools import LiveSource, record_gui
+
+    lines = record_gui(out, seconds, refresh, width, height, codec, trial_s,
+                       LiveSource(executor, video, live, wait_s),
+                       say=lambda s: typer.echo(s, err=True))
+    for line in lines:
+        typer.echo(line)
+
+
+def gui_show(
+    seconds: float = typer.Option(60.0, min=0.1, help="How long to show, s."),
+    refresh: float = typer.Option(64.0, min=30, max=360,
+                                  help="The display's refresh rate, Hz (set it to match)."),
+    width: int = typer.Option(1920, help="Canvas width, px."),
+    height: int = typer.Option(1080, help="Canvas height, px."),
+    fullscreen: bool = typer.Option(False, help="Cover the whole screen."),
+    trial_s: float = typer.Option(5.0, min=1.0, help="Length of one scripted trial, s."),
+    executor: str = typer.Option(
+        "127.0.0.1:47800", help="Executor command HOST:PORT (its video is on PORT+1)."
+    ),
+    video: str | None = typer.Option(None, help="Video stream tcp://HOST:PORT (overrides)."),
+    live: bool = typer.Option(True, help="Try the executor's live stream first."),
+    log_file: Path | None = typer.Option(None, "--log", help="Write the frame log here."),  # noqa: B008
+) -> None:
+    """Show the scripted substep cycle in a vsync-locked window (needs the 'display' extra).
+
+    Over the executor's live stream when reachable, else the test pattern.
+    Escape or closing the window stops it. Reports dropped frames.
+    """
+    from telegrasp.commander.gui.presenters import PresenterUnavailable
+    from telegrasp.commander.gui.tools import LiveSource, show_gui
+
+    try:
+        show_gui(seconds, refresh, width, height, fullscreen, trial_s,
+                 LiveSource(executor, video, live, 1.0), log_file, echo=typer.echo)
+    except PresenterUnavailable as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+
+
+def gui_snapshots(
+    out: Path = typer.Option(Path("docs/img"), help="Folder for substep_<name>.png."),  # noqa: B008
+    width: int = typer.Option(960, help="Image width, px."),
+    height: int = typer.Option(540, help="Image height, px."),
+) -> None:
+    """Write one still image per substep (README figures, test golden images).
+
+    Golden images: --out tests/golden --width 480 --height 270.
+    """
+    from telegrasp.commander.gui.snapshots import write_snapshots
+
+    for path in write_snapshots(out, width, height):
+        typer.echo(str(path))
+
+
+def fsm_diagram(
+    out: Path | None = typer.Option(None, help="Write to this file instead of stdout."),  # noqa: B008
+    fenced: bool = typer.Option(False, help="Wrap in a ```mermaid fence for Markdown."),
+    table: bool = typer.Option(False, help="Print the block assignment table (Markdown)."),
+) -> None:
+    """Print the substep state diagram (Mermaid), generated from the FSM's tables.
+
+    With --table, the block-to-command assignment of every substep instead.
+    """
+    from telegrasp.commander.fsm import assignment_table, mermaid_diagram
+
+    if table:
+        text = assignment_table()
+    else:
+        text = mermaid_diagram()
+        if fenced:
+            text = "```mermaid\n" + text + "```\n"
+    if out is None:
+        typer.echo(text, nl=False)
+    else:
+        out.write_text(text, encoding="utf-8")
+
+
+# -- replay and the video -----------------------------------------------------------------
+
+
+def replay_cmd(
+    path: Path = typer.Argument(
+        ..., help="Session recording (.xdf) written by the commander or demo."
+    ),
+    decoder: str = typer.Option(
+        "cca", "--decoder", help="cca, fbcca, cca_weighted, trca, tdca or dsf."
+    ),
+    calibration: Path | None = typer.Option(
+        None, "--calibration", help="Per-user file (needed by all but cca and fbcca)."
+    ),
+    gaze_s: float = typer.Option(
+        4.0, "--gaze-s", min=0.5, max=10.0, help="Longest gaze window, s."
+    ),
+    dynamic: bool = typer.Option(
+        False, "--dynamic/--fixed", help="Dynamic stopping (default: fixed window)."
+    ),
+    config: Path | None = typer.Option(
+        None, "--config", "-c", help="Commander TOML (block frequencies, filters)."
+    ),
+    json_path: Path | None = typer.Option(
+        None, "--json", help="Also write the result here."
+    ),
+    chunk_samples: int | None = typer.Option(
+        None,
+        "--chunk-samples",
+        min=1,
+        help="Feed the EEG through the live path in chunks of this many samples "
+        "(default: eeg.replay.chunk_s of the config, 0.04 s, as the live sources deliver).",
+    ),
+) -> None:
+    """Run a decoder over a recording's EEG, trial by trial; compare with the live decisions.
+
+    Prints a line per trial (intended, recorded and replayed block) and the
+    accuracies; the JSON object is the last line.
+    """
+    from telegrasp.commander.replay import ReplayError, replay_recording, summarise
+    from telegrasp.shared.config import ConfigError
+
+    try:
+        trials = replay_recording(path, decoder, calibration, gaze_s, dynamic, config,
+                                  chunk_samples)
+    except (ConfigError, ReplayError, ValueError, OSError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    result = summarise(trials)
+    for t in trials:
+        typer.echo(
+            f"trial {t.trial:3d} {t.substep:<11} intended {t.intended!s:>4}  "
+            f"recorded {t.recorded!s:>4}  replayed {t.replayed!s:>4} ({t.replayed_outcome}, "
+            f"{t.replayed_window_s:.2f} s)"
+        )
+    typer.echo(
+        f"{decoder}: replayed accuracy {result['replayed_accuracy']}, recorded "
+        f"{result['recorded_accuracy']}, agreement {result['agreement']}"
+    )
+    text = json.dumps({"decoder": decoder, "gaze_s": gaze_s, **result})
+    if json_path is not None:
+        json_path.write_text(text + "\n")
+    typer.echo(text)
+
+
+def video_view(
+    address: Annotated[
+        str, typer.Argument(help="The executor's video stream, HOST:PORT or tcp://HOST:PORT.")
+    ],
+    seconds: Annotated[
+        float,
+        typer.Option("--seconds", min=0.0, help="Stop after this long (0: until Ctrl-C)."),
+    ] = 0.0,
+    every: Annotated[
+        float, typer.Option("--every", min=0.1, help="Print stats this often, s.")
+    ] = 1.0,
+    serve: Annotated[
+        str | None,
+        typer.Option(
+            "--serve",
+            help="Also re-serve the received stream, plain MPEG-TS with no hello, on this "
+            "loopback HOST:PORT (e.g. 127.0.0.1:47811), for ffplay tcp://HOST:PORT.",
+        ),
+    ] = None,
+    key_file: Annotated[
+        Path | None,
+        typer.Option(
+            "--key-file",
+            help="Pre-shared key file, when the executor has one (or TELEGRASP_KEY).",
+        ),
+    ] = None,
+) -> None:
+    """Receive an executor's video stream and print the receiver's stats as JSON lines.
+
+    With a key (--key-file or TELEGRASP_KEY) it passes the video hello as a viewer.
+    --serve hands the stream on to standard tools that cannot authenticate.
+    """
+    from telegrasp.commander.video.config import VideoReceiverConfig
+    from telegrasp.commander.video.relay import TsRelay
+    from telegrasp.commander.video.view import watch
+    from telegrasp.protocol.config import NetworkConfig
+    from telegrasp.shared.config import format_host_port, is_loopback, parse_host_port
+    from telegrasp.shared.logs import setup_logging
+
+    setup_logging("info")
+    try:
+        cfg = VideoReceiverConfig(url=address)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from None
+    try:
+        key = NetworkConfig(key_file=key_file).load_key()
+    except ValueError as exc:
+        _exit_error(str(exc))
+        return
+    try:
+        relay_at = None if serve is None else parse_host_port(serve)
+    except ValueError as exc:
+        _exit_error(f"--serve {serve}: {exc}")
+        return
+    relay = None
+    if relay_at is not None:
+        if not is_loopback(relay_at[0]):
+            _exit_error(f"--serve {serve}: the re-served stream has no authentication, so it "
+                        "is offered on a loopback address only (127.0.0.1 or ::1)")
         try:
-            opts = DemoOptions(out=out, gaze_s=gaze_s, decoder=decoder, calibration=calibration,
-                               object_name=object_name, scenario=scenario, subject=subject,
-                               seed=seed, width=width, height=height, max_s=max_s,
-                               target_accuracy=target_accuracy, mode=mode)
-            summary = run_demo(opts, progress=lambda s: typer.echo(s, err=True))
-        except (KeyError, ValueError, OSError, RuntimeError) as exc:
-            _exit_error(str(exc))
+            relay = TsRelay(*relay_at)
+        except OSError as exc:
+            _exit_error(f"--serve {serve}: {exc.strerror or exc}")
             return
-        typer.echo(format_summary(summary))
-        if json_path is not None:
-            json_path.parent.mkdir(parents=True, exist_ok=True)
-            json_path.write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
-        typer.echo(json.dumps(summary))
-        if not summary["success"]:
-            sys.exit(1)
+        typer.echo(f"re-serving the stream as plain MPEG-TS on "
+                   f"tcp://{format_host_port(*relay.address)}", err=True)
+    watch(cfg, key, relay, seconds, every, emit=lambda stats: typer.echo(json.dumps(stats)))
+
+
+def register(app: typer.Typer, bench: typer.Typer) -> None:
+    """Add the commander's commands to ``app`` and ``bench decode`` to ``bench``."""
+    app.command("video-view")(video_view)
+    _add_commander(app)
+    app.command("simulate-dataset")(simulate_dataset)
+    app.command("simulate-eeg")(simulate_eeg)
+    app.command("calibrate")(calibrate)
+    app.command("check-flicker")(check_flicker_cmd)
+    app.command("gui-record")(gui_record)
+    app.command("gui-show")(gui_show)
+    app.command("gui-snapshots")(gui_snapshots)
+    app.command("fsm-diagram")(fsm_diagram)
+    app.command("replay")(replay_cmd)
+    bench.command("decode")(bench_decode)

@@ -178,3 +178,45 @@ def summarise(trials: list[Trial]) -> dict[str, Any]:
         "mean_replayed_window_s": round(float(np.mean([t.replayed_window_s for t in trials])), 3),
         "per_trial": [asdict(t) for t in trials],
     }
+
+
+#: The dynamic-stopping steps of ``telegrasp replay --dynamic``, up to its ``--gaze-s``, s.
+REPLAY_STEPS_S = (0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0)
+
+
+def replay_recording(path: Path, method: str, calibration: Path | None, gaze_s: float,
+                     dynamic: bool, config: Path | None = None,
+                     chunk_samples: int | None = None) -> list[Trial]:
+    """:func:`replay` with the commander's configuration (``config``: its TOML file).
+
+    The blocks' frequencies, the filters, the quality checks and the chunk
+    length come from the configuration; the decoder is ``method`` with a
+    fixed ``gaze_s`` window, or with dynamic stopping at :data:`REPLAY_STEPS_S`
+    up to ``gaze_s``.
+
+    Raises
+    ------
+    ConfigError, ReplayError, ValueError, OSError
+        A bad configuration or recording.
+    """
+    from telegrasp.commander.config import CommanderConfig
+    from telegrasp.shared.config import load_config
+
+    cfg = load_config(CommanderConfig, "commander", path=config)
+    steps = tuple(s for s in REPLAY_STEPS_S if s < gaze_s) + (gaze_s,)
+    dec = DecoderConfig(
+        method=method,
+        calibration=calibration,
+        dynamic=dynamic,
+        steps_s=steps if dynamic else (gaze_s,),
+    )
+    freqs = np.array([b.freq_hz for b in cfg.gui.blocks.block])
+    return replay(
+        path,
+        dec,
+        freqs,
+        cfg.eeg.filters,
+        cfg.eeg.quality,
+        chunk_s=cfg.eeg.replay.chunk_s,
+        chunk_samples=chunk_samples,
+    )

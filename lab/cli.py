@@ -1,16 +1,33 @@
-"""The ``telegrasp`` command: one typer app, subcommands per part.
+"""The ``telegrasp`` command: one typer app, the parts' subcommands and the lab's own.
 
-Each part of the system registers its own subcommands from a ``register(app,
-bench)`` function in its own module (listed in ``_PARTS``), so the CLI grows
-without one file knowing every part's options.
+Each part registers its subcommands from a ``register(app, bench)`` function in
+its own CLI module: :mod:`telegrasp.protocol.cli` (``send``),
+:mod:`telegrasp.executor.cli` (``executor``, ``bench robot``, ``bench planner``)
+and :mod:`telegrasp.commander.cli` (``commander``, ``calibrate``, the GUI tools,
+``replay``, ``video-view``, ``bench decode``, ...).  The lab adds what needs
+both sides or the whole install: ``demo``, ``sys-info`` and the benchmarks
+``bench protocol``, ``bench video``, ``bench gui``, ``bench task`` and
+``bench select``.
+
+Every command logs through :func:`telegrasp.shared.logs.setup_logging`: the
+app sets it up at ``warning`` before the command runs, and a command with a
+``--log-level`` or ``--verbose`` flag sets its own level.
 """
 
 from __future__ import annotations
 
-import importlib
-import importlib.util
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Annotated, Any
 
 import typer
+from telegrasp.commander import cli as commander_cli
+from telegrasp.executor import cli as executor_cli
+from telegrasp.protocol import cli as protocol_cli
+from telegrasp.shared.logs import setup_logging
+from telegrasp.shared.report import emit_json
 
 app = typer.Typer(
     name="telegrasp",
@@ -23,34 +40,413 @@ bench = typer.Typer(
     help="Benchmarks. Each prints human-readable progress, then JSON as its last line.",
     no_args_is_help=True,
 )
-app.add_typer(bench, name="bench")
-
-# Modules that add subcommands.  Each defines register(app, bench).
-_PARTS = [
-    "telegrasp.shared.sysinfo",
-    "telegrasp.protocol.cli",
-    "telegrasp.executor.cli",
-    "telegrasp.executor.robot.cli",
-    "telegrasp.executor.video.cli",
-    "telegrasp.commander.cli",
-    "telegrasp.commander.signal_cli",
-    "telegrasp.commander.gui_cli",
-    "telegrasp.commander.replay_cli",
-    "telegrasp.lab.experiments_cli",
-]
 
 
-def _register_parts() -> None:
-    for name in _PARTS:
-        try:
-            if importlib.util.find_spec(name) is None:
-                continue
-        except ModuleNotFoundError:  # parent package not there yet
+def _exit_error(msg: str) -> None:
+    typer.echo(f"error: {msg}", err=True)
+    raise typer.Exit(2)
+
+
+# -- the whole install ----------------------------------------------------------------------
+
+
+def sys_info(
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object only."),
+) -> None:
+    """Print versions of Python, numpy, pybullet, av/FFmpeg and the optional adapters."""
+    from telegrasp.shared.sysinfo import collect, text_lines
+
+    info = collect()
+    if as_json:
+        typer.echo(json.dumps(info))
+        return
+    for line in text_lines(info):
+        typer.echo(line)
+
+
+def demo(
+    json_path: Path | None = typer.Option(  # noqa: B008
+        None, "--json", help="Also write the summary (with the paths written) here."),
+    out: Path = typer.Option(  # noqa: B008
+        Path("demo-out"), "--out", help="Folder for the GUI video, frame log, XDF session, "
+        "calibration and executor log."),
+    gaze_s: float = typer.Option(
+        2.0, "--gaze-s", min=0.5, max=10.0, help="Longest gaze window, s (the paper used "
+        "4 s with standard CCA); dynamic stopping decides earlier when it can."),
+    decoder: str = typer.Option(
+        "tdca", "--decoder", help="cca, cca_weighted, fbcca, trca, tdca or dsf; the "
+        "calibrated ones use --calibration or a simulated calibration run first."),
+    calibration: Path | None = typer.Option(  # noqa: B008
+        None, "--calibration", help="Per-user file (default: calibrate the virtual "
+        "subject in simulated time first)."),
+    object_name: str = typer.Option(
+        "standing_cylinder", "--object", help="Which object of the scenario to take to "
+        "its box."),
+    scenario: Path | None = typer.Option(  # noqa: B008
+        None, "--scenario", help="Scenario TOML (default configs/scenarios/default.toml)."),
+    subject: int = typer.Option(0, "--subject", min=0, help="Virtual subject index."),
+    seed: int = typer.Option(0, "--seed", min=0, help="Virtual population seed."),
+    width: int = typer.Option(640, "--width", help="GUI canvas width, px."),
+    height: int = typer.Option(360, "--height", help="GUI canvas height, px."),
+    max_s: float = typer.Option(300.0, "--max-s", help="Give up after this long, s."),
+    target_accuracy: float = typer.Option(
+        0.95, "--target-accuracy", min=0.5, max=1.0, help="Accuracy that early (dynamic "
+        "stopping) decisions must have had in calibration."),
+    mode: str = typer.Option(
+        "substep", "--mode", help="substep: the substeps of Kim et al. 2023 (translate, "
+        "posture, descend, grip force, to box); select: object selection (Reichert et al. "
+        "2015), one block per object candidate the executor reports, which then grasps "
+        "and places on its own ([A,G,id], [A,P,box])."),
+    log_level: str = typer.Option("warning", "--log-level", help="debug, info, warning."),
+) -> None:
+    """The whole task on this machine: executor subprocess, commander, virtual subject.
+
+    Starts `telegrasp executor` on free loopback ports (a second process, as
+    on a second host, HMAC key shared), runs the commander here with a
+    virtual subject whose gaze a simulated operator directs, and carries one
+    object to its box: translate, posture, descend, grip force, grasp,
+    ascent, to the box, release. Prints a summary (success, completion
+    time, commands, wrong decisions); exit status 1 when the task failed.
+    """
+    from telegrasp.lab.demo import DemoOptions, format_summary, run_demo
+
+    setup_logging(log_level)
+    try:
+        opts = DemoOptions(out=out, gaze_s=gaze_s, decoder=decoder, calibration=calibration,
+                           object_name=object_name, scenario=scenario, subject=subject,
+                           seed=seed, width=width, height=height, max_s=max_s,
+                           target_accuracy=target_accuracy, mode=mode)
+        summary = run_demo(opts, progress=lambda s: typer.echo(s, err=True))
+    except (KeyError, ValueError, OSError, RuntimeError) as exc:
+        _exit_error(str(exc))
+        return
+    typer.echo(format_summary(summary))
+    if json_path is not None:
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        json_path.write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    typer.echo(json.dumps(summary))
+    if not summary["success"]:
+        sys.exit(1)
+
+
+# -- benchmarks across both sides -----------------------------------------------------------
+
+
+def bench_protocol(
+    json_path: Path | None = typer.Option(None, "--json", help="Also write the JSON here."),
+    commands: int = typer.Option(
+        2000, "--commands", "-n", min=10, help="Round trips per mode."
+    ),
+    executor: str | None = typer.Option(
+        None, "--executor", help="Measure against a live executor HOST:PORT ([S] only) instead."
+    ),
+    key_file: Path | None = typer.Option(None, "--key-file", help="Key of the live executor."),
+) -> None:
+    """Round trip command -> acknowledgement (p50/p99/max, plain and HMAC) and parse rate."""
+    from telegrasp.lab import protocolbench as pb
+    from telegrasp.shared.config import parse_host_port
+    from tqdm import tqdm
+
+    key = None
+    target = None
+    if executor is not None:
+        target = parse_host_port(executor)
+        key = protocol_cli.load_network(None, key_file)[1]
+    total = commands * (1 if target else 2)
+    with tqdm(total=total, desc="round trips", unit="cmd", leave=False) as bar:
+        result = pb.run(commands, target, key, progress=bar.update)
+    typer.echo(
+        f"command -> ack over loopback: p50 {result['rtt_ms']['p50']} ms, "
+        f"p99 {result['rtt_ms']['p99']} ms; parse {result['parse_per_s']}/s"
+    )
+    emit_json(result, json_path)
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise typer.BadParameter(f"{text!r} is not WIDTHxHEIGHT, e.g. 320x240") from None
+    if w < 16 or h < 16:
+        raise typer.BadParameter(f"{text!r}: at least 16x16")
+    return w, h
+
+
+def bench_video(
+    json_path: Annotated[
+        Path | None, typer.Option("--json", help="Also write the JSON result to this file.")
+    ] = None,
+    frames: Annotated[
+        int,
+        typer.Option(
+            "--frames", min=30, help="Frames of steady streaming to measure (30 fps)."
+        ),
+    ] = 300,
+    scene: Annotated[
+        str | None,
+        typer.Option(
+            "--scene",
+            help="'robot' (telegrasp.executor.robot's scene; default when importable) or 'dev' "
+            "(telegrasp.executor.video.devscene).",
+        ),
+    ] = None,
+    render: Annotated[
+        str,
+        typer.Option(
+            "--render", help="Render size WIDTHxHEIGHT, scaled to the 640x480 stream."
+        ),
+    ] = "320x240",
+    joins: Annotated[int, typer.Option("--joins", min=1, help="Mid-stream joins to time.")] = 5,
+    verbose: Annotated[
+        bool, typer.Option("--verbose", help="Log the two processes' video events (stderr).")
+    ] = False,
+) -> None:
+    """Executor (scene, camera, HEVC encoder, TCP server) and commander receiver as two
+    processes on loopback: latency, render/encode/decode time, join, restart recovery,
+    frames lost, corrupt frames shown, CPU share."""
+    from telegrasp.lab.videobench import run_bench
+    from tqdm import tqdm
+
+    if scene not in (None, "robot", "dev"):
+        raise typer.BadParameter(f"--scene {scene!r}: use 'robot' or 'dev'")
+    bar = tqdm(total=None, file=sys.stderr, bar_format="{desc}", leave=False)
+
+    def progress(msg: str) -> None:
+        bar.set_description_str(f"bench video: {msg}")
+
+    try:
+        result = run_bench(
+            frames=frames,
+            scene=scene,
+            render=_size(render),
+            joins=joins,
+            progress=progress,
+            log_level=logging.INFO if verbose else logging.WARNING,
+        )
+    finally:
+        bar.close()
+    lat = result["latency_ms"] or {}
+    typer.echo(
+        f"latency p50/p95/p99 {lat.get('p50')}/{lat.get('p95')}/{lat.get('p99')} ms, "
+        f"join {result['join_ms']} ms, recovery {result['recovery_ms']} ms, "
+        f"lost {result['frames_lost']}, corrupt shown {result['corrupt_frames_shown']}"
+    )
+    emit_json(result, json_path)
+
+
+def bench_gui(
+    json_path: Path | None = typer.Option(None, "--json", help="Also write the JSON here."),  # noqa: B008
+    frames: int = typer.Option(640, min=64, help="Frames timed per canvas size."),
+    seconds: float = typer.Option(10.0, min=1.0, help="Real-time deadline run length, s."),
+    refresh: float = typer.Option(64.0, help="Display refresh rate, Hz."),
+) -> None:
+    """Compositing time per frame at 1920x1080 and 1280x720, and missed deadlines.
+
+    The deadline run paces the GUI at --refresh on a software vsync for
+    --seconds at each size while an HEVC decoder thread and the virtual
+    subject run.
+    """
+    import os
+    import platform
+
+    from telegrasp.lab.guibench import composite_times, deadline_run
+    from tqdm import tqdm
+
+    result: dict[str, Any] = {"composite_ms": {}, "deadline": {}}
+    sizes = [(1920, 1080), (1280, 720)]
+    for w, h in sizes:
+        typer.echo(f"compositing {frames} frames at {w}x{h} ...", err=True)
+        result["composite_ms"][f"{w}x{h}"] = composite_times(w, h, frames, refresh)
+    for w, h in sizes:
+        n = int(round(seconds * refresh))
+        with tqdm(total=n, unit="frame", file=sys.stderr, desc=f"deadlines {w}x{h}") as bar:
+            result["deadline"][f"{w}x{h}"] = deadline_run(w, h, seconds, refresh,
+                                                          progress=bar.update)
+    result["missed_deadline_share"] = result["deadline"]["1920x1080"]["missed_deadline_share"]
+    result["refresh_hz"] = refresh
+    result["frame_budget_ms"] = round(1000.0 / refresh, 3)
+    result["cpus"] = os.cpu_count()
+    result["machine"] = platform.machine()
+    result["load"] = (result["deadline"]["1920x1080"]["video_load"]
+                      + " + telegrasp.commander.virtual subject (probe, 250 Hz EEG)")
+    emit_json(result, json_path)
+
+
+# -- the experiments, in simulated time -----------------------------------------------------
+
+
+def _table(report: dict[str, Any]) -> str:
+    """``bench task``'s report beside the paper's Table 3 (success rate, completion time)."""
+    from telegrasp.lab.taskbench import PAPER_TABLE3, TASKS
+
+    names = [n for n in ("paper", "best") if n in report]
+    head = f"{'task':8s}" + "".join(f" | {n + ' success':>14s} {n + ' time':>11s}"
+                                    for n in ["Table 3", *names])
+    lines = [head, "-" * len(head)]
+    for t in TASKS:
+        if not any(t in report[n] for n in names):
             continue
-        importlib.import_module(name).register(app, bench)
+        row = f"{t:8s}"
+        for src in [PAPER_TABLE3, *(report[n] for n in names)]:
+            d = src.get(t, {})
+            sr, ct = d.get("success_rate"), d.get("completion_s")
+            row += f" | {'-' if sr is None else f'{100 * sr:.1f} %':>14s} " \
+                   f"{'-' if ct is None else f'{ct:.1f} s':>11s}"
+        lines.append(row)
+    return "\n".join(lines)
 
 
-_register_parts()
+def bench_task(
+    json_path: Annotated[Path | None, typer.Option(
+        "--json", help="Also write the report here.")] = None,
+    out: Annotated[Path, typer.Option(
+        "--out", help="Folder for the calibrations, the per-run list and the plot.")] =
+        Path("bench-task"),
+    runs: Annotated[int, typer.Option(
+        "--runs", min=1, max=200, help="Runs per task and setting (run i uses virtual "
+        "subject i mod --subjects and the i-th random placement).")] = 10,
+    subjects: Annotated[int, typer.Option(
+        "--subjects", min=1, max=100, help="Virtual subjects (the paper had 10).")] = 10,
+    tasks: Annotated[str, typer.Option(
+        "--tasks", help="Comma-separated: task1, task2, task3, task4, whole.")] =
+        "task1,task2,task3,task4,whole",
+    settings: Annotated[str, typer.Option(
+        "--settings", help="Comma-separated: paper (standard CCA, 4 s) and/or best "
+        "(TDCA, dynamic stopping up to --best-gaze-s).")] = "paper,best",
+    best_gaze_s: Annotated[float, typer.Option(
+        "--best-gaze-s", min=0.5, max=8.0, help="Longest gaze window of the best "
+        "setting, s.")] = 2.0,
+    seed: Annotated[int, typer.Option(
+        "--seed", min=0, help="Seed of the placements and of the virtual subjects.")] = 0,
+    verbose: Annotated[bool, typer.Option(
+        "--verbose", "-v", help="Log the loop's and the robot's progress.")] = False,
+) -> None:
+    """Tasks 1-4 and the whole task with the virtual-subject population, in simulated time.
+
+    Runs the trial loop's core, the substep FSM, the simulated operator, the
+    virtual subject with the live filters and decoder, and the executor's
+    PyBullet robot, in lockstep in simulated time; objects and boxes are
+    placed at random on the 5 cm grid.  Prints progress, a table beside the
+    paper's Table 3, then the report as JSON (keys ``paper`` and ``best``,
+    each ``{task1..task4, whole}`` of ``{runs, success_rate, completion_s}``).
+    """
+    from telegrasp.lab.taskbench import TASKS, default_settings
+    from telegrasp.lab.taskbench import bench_task as run
+
+    setup_logging("info" if verbose else "warning")
+    chosen = tuple(t.strip() for t in tasks.split(",") if t.strip())
+    bad = [t for t in chosen if t not in TASKS]
+    if bad or not chosen:
+        raise typer.BadParameter(f"unknown task(s) {bad}; choose from {list(TASKS)}",
+                                 param_hint="--tasks")
+    known = {s.name: s for s in default_settings(best_gaze_s)}
+    names = [s.strip() for s in settings.split(",") if s.strip()]
+    bad = [n for n in names if n not in known]
+    if bad or not names:
+        raise typer.BadParameter(f"unknown setting(s) {bad}; choose from {list(known)}",
+                                 param_hint="--settings")
+    report = run(out, runs=runs, tasks=chosen, settings=tuple(known[n] for n in names),
+                 subjects=subjects, seed=seed,
+                 progress=lambda s: typer.echo(s, err=True))
+    typer.echo(_table(report), err=True)
+    if "goal" in report:
+        g = report["goal"]
+        typer.echo(f"goal: whole task under {g['whole_under_s']} s with a higher success "
+                   f"rate than the paper's settings -> time "
+                   f"{'met' if g['time_met'] else 'NOT met'} ({g['best_whole_s']} s), "
+                   f"success {'higher' if g['success_higher'] else 'NOT higher'}", err=True)
+    emit_json(report, json_path)
+
+
+def bench_select(
+    json_path: Annotated[Path | None, typer.Option(
+        "--json", help="Also write the report here.")] = None,
+    out: Annotated[Path, typer.Option(
+        "--out", help="Folder for the calibrations and the per-run list.")] =
+        Path("bench-select"),
+    runs: Annotated[int, typer.Option(
+        "--runs", min=1, max=50, help="Runs per object (virtual subjects 0..N-1).")] = 3,
+    objects: Annotated[str | None, typer.Option(
+        "--objects", help="Comma-separated object names (default: every object of the "
+        "scenario that has a box).")] = None,
+    setting: Annotated[str, typer.Option(
+        "--setting", help="best (TDCA, dynamic stopping) or paper (standard CCA, 4 s).")] =
+        "best",
+    substep: Annotated[bool, typer.Option(
+        "--substep/--no-substep", help="Also run the substep mode's whole task for the "
+        "same objects and boxes.")] = True,
+    seed: Annotated[int, typer.Option(
+        "--seed", min=0, help="Seed of the virtual subjects.")] = 0,
+    verbose: Annotated[bool, typer.Option(
+        "--verbose", "-v", help="Log the loop's, the planner's and the robot's "
+        "progress.")] = False,
+) -> None:
+    """Object selection, autonomous grasp and place, beside the substep mode (simulated time).
+
+    For each object of the default scene (all objects on the table) and each
+    virtual subject: select the object by SSVEP, the executor perceives it and
+    plans the grasp with the point-pole planner, select its box, it carries the
+    object there.  Prints progress, then JSON (``selection_accuracy``,
+    ``selection_s``, ``planning_s``, ``grasp_success_rate``,
+    ``select_grasp_place_s``, ``success_rate``, ``substep``, ``per_object``).
+    """
+    from telegrasp.lab.selectbench import bench_select as run
+    from telegrasp.lab.taskbench import default_settings
+    from telegrasp.shared.scenario import SCENARIO_DIR, load_scenario
+
+    setup_logging("info" if verbose else "warning")
+    known = {s.name: s for s in default_settings()}
+    if setting not in known:
+        raise typer.BadParameter(f"unknown setting {setting!r}; choose from {list(known)}",
+                                 param_hint="--setting")
+    names = None
+    if objects:
+        names = tuple(n.strip() for n in objects.split(",") if n.strip())
+        sc = load_scenario(SCENARIO_DIR / "default.toml")
+        have = {o.name for o in sc.objects if o.box is not None}
+        bad = [n for n in names if n not in have]
+        if bad:
+            raise typer.BadParameter(f"unknown object(s) {bad}; the scene has "
+                                     f"{sorted(have)}", param_hint="--objects")
+    report = run(out, runs=runs, objects=names, setting=known[setting], seed=seed,
+                 substep=substep, progress=lambda s: typer.echo(s, err=True))
+    typer.echo(f"selection mode: success {report['success_rate']}, "
+               f"{report['select_grasp_place_s']} s select-grasp-place, selection "
+               f"accuracy {report['selection_accuracy']} in {report['selection_s']} s, "
+               f"planning {report['planning_s']} s (max {report['planning_s_max']}), "
+               f"grasp success {report['grasp_success_rate']}", err=True)
+    if report["substep"]:
+        s = report["substep"]
+        typer.echo(f"substep mode, same objects: success {s['success_rate']}, "
+                   f"{s['completion_s']} s", err=True)
+    emit_json(report, json_path)
+
+
+# -- the app ----------------------------------------------------------------------------------
+
+
+def _log_warnings() -> None:
+    """Set every command's logging up (warnings and errors) before it runs."""
+    setup_logging("warning")
+
+
+def _register() -> None:
+    """Every command, in the order ``telegrasp --help`` and ``telegrasp bench --help`` list."""
+    app.callback()(_log_warnings)
+    app.command("sys-info")(sys_info)
+    bench.command("protocol")(bench_protocol)
+    protocol_cli.register(app, bench)  # send
+    executor_cli.register(app, bench)  # executor, bench planner, bench robot
+    bench.command("video")(bench_video)
+    commander_cli.register(app, bench)  # video-view, commander, ..., replay, bench decode
+    app.command("demo")(demo)
+    bench.command("gui")(bench_gui)
+    bench.command("select")(bench_select)
+    bench.command("task")(bench_task)
+    app.add_typer(bench, name="bench")
+
+
+_register()
 
 
 def main() -> None:

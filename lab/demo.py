@@ -42,6 +42,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
+from telegrasp.commander.decoding.stopping import gaze_steps
 from telegrasp.commander.loop import MODES, LoopConfig, SessionResult, run_commander
 from telegrasp.commander.operator import SelectOperator, SimulatedOperator, task_from_scenario
 
@@ -239,12 +240,6 @@ def calibrate_virtual(virtual: Any, path: Path, trials: int = 60) -> Path:
                                      virtual.subject, cfg)
     cal.save(res, path)
     return path
-
-
-def gaze_steps(gaze_s: float) -> tuple[float, ...]:
-    """Dynamic-stopping steps up to ``gaze_s``: every 0.25 s from 0.5 s (and ``gaze_s``)."""
-    steps = [s / 4 for s in range(2, int(gaze_s * 4) + 1) if s / 4 < gaze_s - 1e-9]
-    return (*steps, gaze_s)
 
 
 def run_demo(opts: DemoOptions, progress: Any = None) -> dict[str, Any]:

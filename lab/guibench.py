@@ -36,14 +36,14 @@ from telegrasp.commander.gui.presenters import SoftwareVsyncPresenter
 from telegrasp.commander.gui.probe import ProbePresenter
 from telegrasp.commander.gui.runner import DemoScript, GuiRunner
 from telegrasp.commander.gui.sources import TestPattern
+from telegrasp.shared.stats import percentiles
 
 log = logging.getLogger(__name__)
 
 
 def _percentiles(ms: np.ndarray) -> dict[str, float]:
-    p50, p95, p99 = np.percentile(ms, [50, 95, 99])
-    return {"p50": round(float(p50), 3), "p95": round(float(p95), 3),
-            "p99": round(float(p99), 3), "max": round(float(ms.max()), 3), "n": int(ms.size)}
+    return {**percentiles(ms, (50, 95, 99), digits=3),
+            "max": round(float(ms.max()), 3), "n": int(ms.size)}
 
 
 def composite_times(width: int, height: int, n_frames: int = 640,

@@ -23,6 +23,7 @@ from telegrasp.protocol.config import NetworkConfig
 from telegrasp.protocol.envelope import Kind, Request, encode
 from telegrasp.protocol.robot_port import DoneCallback, ImmediateRobot, Outcome, RobotState
 from telegrasp.protocol.server_core import ServerCore
+from telegrasp.shared.stats import percentiles
 
 BENCH_KEY = b"telegrasp-bench-key-not-secret!!"
 
@@ -62,12 +63,7 @@ def _serve(key: bytes | None, port_out: Any, stop: Any) -> None:
 
 
 def _percentiles(values: list[float]) -> dict[str, float]:
-    v = sorted(values)
-
-    def q(p: float) -> float:
-        return v[min(len(v) - 1, int(round(p * (len(v) - 1))))]
-
-    return {"p50": round(q(0.5), 4), "p99": round(q(0.99), 4), "max": round(v[-1], 4)}
+    return {**percentiles(values, (50, 99), digits=4), "max": round(max(values), 4)}
 
 
 async def _round_trips(

@@ -36,6 +36,8 @@ import numpy as np
 from telegrasp.commander.video.probe import thumbnail
 from telegrasp.executor.video.config import VideoConfig
 from telegrasp.executor.video.encoder import HevcTsEncoder
+from telegrasp.shared.logs import setup_logging
+from telegrasp.shared.stats import percentiles
 
 log = logging.getLogger(__name__)
 
@@ -46,10 +48,7 @@ WARMUP_FRAMES = 10
 
 
 def _pct(values: list[float], qs: tuple[int, ...] = (50, 95)) -> dict[str, float] | None:
-    if not values:
-        return None
-    arr = np.asarray(values, float)
-    return {f"p{q}": round(float(np.percentile(arr, q)), 3) for q in qs}
+    return percentiles(values, qs, digits=3) if values else None
 
 
 # --------------------------------------------------------------------------- executor side
@@ -192,9 +191,7 @@ def executor_main(
     conn: Any, thumbs: Any, port: int, scene: str, render: tuple[int, int], log_level: int
 ) -> None:
     """Executor process: scene + camera + encoder + server (multiprocessing, spawn)."""
-    logging.basicConfig(
-        level=log_level, format="%(created).3f executor %(levelname)s %(name)s: %(message)s"
-    )
+    setup_logging(log_level, prefix="executor")
     from telegrasp.executor.video.config import CameraConfig, VideoConfig
     from telegrasp.executor.video.pipeline import VideoPipeline
 

@@ -1,4 +1,7 @@
-"""``telegrasp send`` and ``telegrasp bench protocol``."""
+"""The protocol's command: ``telegrasp send``, for driving an executor by hand.
+
+:func:`register` adds it to the root app (:mod:`telegrasp.lab.cli`).
+"""
 
 from __future__ import annotations
 
@@ -8,7 +11,6 @@ from typing import TYPE_CHECKING
 
 import typer
 from telegrasp.shared.config import ConfigError, load_config, parse_host_port
-from telegrasp.shared.report import emit_json
 
 if TYPE_CHECKING:
     from telegrasp.protocol.aio import CommandClient
@@ -17,7 +19,17 @@ if TYPE_CHECKING:
     from telegrasp.protocol.state import RobotState
 
 
-def _network(config: Path | None, key_file: Path | None) -> tuple[NetworkConfig, bytes | None]:
+def load_network(config: Path | None,
+                 key_file: Path | None) -> tuple[NetworkConfig, bytes | None]:
+    """The ``[network]`` settings (``config``: a TOML file) and the key they name.
+
+    ``key_file`` overrides the file's key file (else ``TELEGRASP_KEY``).
+
+    Raises
+    ------
+    ConfigError, ValueError
+        A bad settings file or key.
+    """
     from telegrasp.protocol.config import NetworkConfig
 
     overrides = {"key_file": str(key_file)} if key_file else {}
@@ -26,6 +38,9 @@ def _network(config: Path | None, key_file: Path | None) -> tuple[NetworkConfig,
 
 
 def register(app: typer.Typer, bench: typer.Typer) -> None:
+    """Add ``send`` to ``app`` (``bench protocol`` is the lab's: :mod:`telegrasp.lab.cli`)."""
+    del bench
+
     @app.command("send")
     def send(
         target: str = typer.Argument(..., help="Executor HOST:PORT, e.g. 127.0.0.1:47800."),
@@ -54,7 +69,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         try:
             host, port = parse_host_port(target)
             commands = [parse_body(b) for b in bodies]
-            net, key = _network(config, key_file)
+            net, key = load_network(config, key_file)
         except (BodyError, ValueError, ConfigError) as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(2) from None
@@ -111,32 +126,3 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                 return None
 
         raise typer.Exit(asyncio.run(main()))
-
-    @bench.command("protocol")
-    def bench_protocol(
-        json_path: Path | None = typer.Option(None, "--json", help="Also write the JSON here."),
-        commands: int = typer.Option(
-            2000, "--commands", "-n", min=10, help="Round trips per mode."
-        ),
-        executor: str | None = typer.Option(
-            None, "--executor", help="Measure against a live executor HOST:PORT ([S] only) instead."
-        ),
-        key_file: Path | None = typer.Option(None, "--key-file", help="Key of the live executor."),
-    ) -> None:
-        """Round trip command -> acknowledgement (p50/p99/max, plain and HMAC) and parse rate."""
-        from telegrasp.lab import protocolbench as pb
-        from tqdm import tqdm
-
-        key = None
-        target = None
-        if executor is not None:
-            target = parse_host_port(executor)
-            key = _network(None, key_file)[1]
-        total = commands * (1 if target else 2)
-        with tqdm(total=total, desc="round trips", unit="cmd", leave=False) as bar:
-            result = pb.run(commands, target, key, progress=bar.update)
-        typer.echo(
-            f"command -> ack over loopback: p50 {result['rtt_ms']['p50']} ms, "
-            f"p99 {result['rtt_ms']['p99']} ms; parse {result['parse_per_s']}/s"
-        )
-        emit_json(result, json_path)

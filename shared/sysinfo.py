@@ -1,14 +1,11 @@
-"""``telegrasp sys-info``: versions and which optional adapters import."""
+"""What ``telegrasp sys-info`` reports: versions and which optional adapters import."""
 
 from __future__ import annotations
 
 import importlib
-import json
 import platform
 import sys
 from typing import Any
-
-import typer
 
 #: Optional packages and what needs them.
 OPTIONAL = {
@@ -59,20 +56,13 @@ def collect() -> dict[str, Any]:
     return info
 
 
-def register(app: typer.Typer, bench: typer.Typer) -> None:
-    @app.command("sys-info")
-    def sys_info(
-        as_json: bool = typer.Option(False, "--json", help="Print one JSON object only."),
-    ) -> None:
-        """Print versions of Python, numpy, pybullet, av/FFmpeg and the optional adapters."""
-        info = collect()
-        if as_json:
-            typer.echo(json.dumps(info))
-            return
-        for key, value in info.items():
-            if isinstance(value, dict):
-                typer.echo(f"{key}:")
-                for k, v in value.items():
-                    typer.echo(f"  {k:<10} {v}")
-            else:
-                typer.echo(f"{key:<18} {value}")
+def text_lines(info: dict[str, Any]) -> list[str]:
+    """:func:`collect`'s result for people: one ``name  value`` line each, sections indented."""
+    lines = []
+    for key, value in info.items():
+        if isinstance(value, dict):
+            lines.append(f"{key}:")
+            lines.extend(f"  {k:<10} {v}" for k, v in value.items())
+        else:
+            lines.append(f"{key:<18} {value}")
+    return lines

@@ -249,7 +249,7 @@ def test_the_terminal_report_asks_until_it_gets_a_block(monkeypatch: pytest.Monk
                                                         capsys: pytest.CaptureFixture) -> None:
     import io
 
-    from telegrasp.commander.signal_cli import _ask_block
+    from telegrasp.commander.calibration_live import ask_block as _ask_block
 
     monkeypatch.setattr("sys.stdin", io.StringIO("left\n9\n 3 \n0\n"))
     assert _ask_block(6, 4) == 2

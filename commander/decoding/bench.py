@@ -18,6 +18,7 @@ usable window: the eyes move and the response builds up).
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -243,3 +244,60 @@ def spread_over_subjects(per_subject: dict[str, dict[str, Any]]) -> dict[str, An
 def load_subjects(path: Path) -> list[tuple[str, dict[str, Any]]]:
     """``(file name, contents)`` for each npz at ``path``."""
     return [(f.name, load_npz_epochs(f)) for f in dataset_files(path)]
+
+
+def simulated_subjects(n: int, seed: int) -> list[tuple[str, dict[str, Any]]]:
+    """``n`` virtual subjects of the paper preset, as ``(name, contents)`` like files."""
+    from telegrasp.commander.virtual.config import PAPER, PopulationConfig
+    from telegrasp.commander.virtual.dataset import simulate_subject
+    from tqdm import tqdm
+
+    return [(f"sim-paper-{i:02d}", simulate_subject(PAPER, PopulationConfig(), seed, i))
+            for i in tqdm(range(n), desc="simulating", file=sys.stderr)]
+
+
+def run_bench(subjects: list[tuple[str, dict[str, Any]]], source: str, names: list[str],
+              windows: list[float], start: float | None, gaze_shift: float,
+              dynamic: list[str], target_accuracy: float) -> dict[str, Any]:
+    """Every decoder on every subject (progress on stderr); the report ``bench decode`` emits.
+
+    ``source`` says where the subjects came from (it is the report's ``dataset``).
+    """
+    from tqdm import tqdm
+
+    per = {}
+    for name, data in tqdm(subjects, desc="subjects", file=sys.stderr):
+        per[name] = evaluate(data, names, windows, start, gaze_shift,
+                             target_accuracy=target_accuracy, dynamic=dynamic)
+        line = "  ".join(f"{d}@{w}s={per[name]['decoders'][d][f'{w:.1f}']['accuracy']:.2f}"
+                         for d in names[:3] for w in windows[-1:])
+        tqdm.write(f"{name}: {line}", file=sys.stderr)
+    mean = mean_over_subjects(per)
+    return {
+        "dataset": source,
+        "windows_s": windows,
+        "start_s": start if start is not None else "file window_start, else 1.0",
+        "itr_gaze_shift_s": gaze_shift,
+        "cv": "leave-one-block-out over the file's session index (calibrated decoders)",
+        "decoders": mean["decoders"],
+        "dynamic": mean["dynamic"],
+        "no_control": mean["no_control"],
+        "spread": spread_over_subjects(per),
+        "per_subject": {k: v["decoders"] for k, v in per.items()},
+        "per_subject_dynamic": {k: v["dynamic"] for k, v in per.items()},
+    }
+
+
+def summary_lines(report: dict[str, Any], names: list[str]) -> list[str]:
+    """The human-readable table of :func:`run_bench`'s means: accuracy per window, and
+    each dynamic-stopping decoder's accuracy, mean window and ITR."""
+    lines = []
+    for d in names:
+        row = "  ".join(f"{w}: {100 * report['decoders'][d][w]['accuracy']:5.1f}%"
+                        for w in report["decoders"][d])
+        lines.append(f"{d:13s} {row}")
+    for d, v in report["dynamic"].items():
+        if "accuracy" in v:
+            lines.append(f"{d:13s} dynamic stopping: {100 * v['accuracy']:5.1f}% in "
+                         f"{v['mean_window_s']:.2f} s on average, {v['itr_bpm']:.1f} bits/min")
+    return lines

@@ -25,6 +25,12 @@ import numpy as np
 from telegrasp.commander.decoding.base import Decision, Decoder, Outcome, margin
 
 
+def gaze_steps(gaze_s: float) -> tuple[float, ...]:
+    """Dynamic-stopping steps up to ``gaze_s``: every 0.25 s from 0.5 s (and ``gaze_s``)."""
+    steps = [s / 4 for s in range(2, int(gaze_s * 4) + 1) if s / 4 < gaze_s - 1e-9]
+    return (*steps, gaze_s)
+
+
 @dataclass(frozen=True)
 class StoppingRule:
     """Learned thresholds of a :class:`DynamicStopper`.

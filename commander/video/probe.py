@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 from telegrasp.commander.video.config import VideoReceiverConfig
 from telegrasp.commander.video.receiver import DecodedFrame, VideoReceiver
+from telegrasp.shared.logs import setup_logging
 
 THUMB = (32, 24)
 
@@ -56,9 +57,7 @@ def _join_once(host: str, port: int, timeout: float) -> dict[str, Any]:
 
 def run(conn: Any, host: str, port: int, log_level: int = logging.WARNING) -> None:
     """Process entry point (multiprocessing, spawn)."""
-    logging.basicConfig(
-        level=log_level, format="%(created).3f commander %(levelname)s %(name)s: %(message)s"
-    )
+    setup_logging(log_level, prefix="commander")
     records: list[tuple[Any, ...]] = []
     lock = threading.Lock()
 

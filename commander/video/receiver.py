@@ -53,6 +53,7 @@ from telegrasp.commander.video.gate import FrameGate
 from telegrasp.commander.video.ts import AccessUnit, Gap, TsDemuxer
 from telegrasp.protocol.video_auth import NONCE_BYTES, ClientHandshake, Role, VideoAuthError
 from telegrasp.protocol.video_stamp import Stamp, find_stamp, is_irap
+from telegrasp.shared.stats import percentiles
 
 log = logging.getLogger(__name__)
 
@@ -199,13 +200,10 @@ class ReceiverStats:
 
 
 def _percentiles(values: deque[float], qs: tuple[int, ...]) -> dict[str, float] | None:
-    if not values:
-        return None
-    arr = np.fromiter(values, float)
-    return {f"p{q}": float(np.percentile(arr, q)) for q in qs}
+    return percentiles(values, qs) if values else None
 
 
-def _new_decoder() -> av.CodecContext:
+def _new_decoder() -> av.VideoCodecContext:
     ctx = av.CodecContext.create("hevc", "r")
     ctx.thread_count = 1  # frame threads would add a frame of delay each
     ctx.flags |= av.codec.context.Flags.low_delay
@@ -497,7 +495,7 @@ class VideoReceiver:
             self._connected = True
             self._connects += 1
             self._gate.restart()
-        decoder: av.CodecContext | None = None
+        decoder: av.VideoCodecContext | None = None
         last_bytes = self._clock()
         why = "closed"
         try:
@@ -588,7 +586,9 @@ class VideoReceiver:
                 return rest
         return "closed"
 
-    def _handle(self, event: object, decoder: av.CodecContext | None) -> av.CodecContext | None:
+    def _handle(
+        self, event: object, decoder: av.VideoCodecContext | None
+    ) -> av.VideoCodecContext | None:
         if isinstance(event, Gap):
             with self._lock:
                 self._gate.gap(event.reason)

@@ -10,6 +10,9 @@ and t = 0 is the gaze onset, where the flicker phase restarts.  Epochs span
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import numpy as np
 from telegrasp.commander.virtual.config import PopulationConfig, PresetConfig
 from telegrasp.commander.virtual.stimulus import StimulusGenerator
@@ -97,3 +100,16 @@ def simulate_subject(preset: PresetConfig, pop: PopulationConfig, seed: int,
         "window_start": np.array(preset.window_start_s),
         "phase_locked": np.array(preset.phase_locked),
     }
+
+
+def write_dataset(out: Path, preset: PresetConfig, subjects: int, seed: int) -> list[Path]:
+    """Simulate ``subjects`` subjects into ``out``/subjectNN.npz (progress on stderr)."""
+    from tqdm import tqdm
+
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for i in tqdm(range(subjects), desc="subjects", file=sys.stderr):
+        d = simulate_subject(preset, PopulationConfig(), seed, i)
+        paths.append(out / f"subject{i + 1:02d}.npz")
+        np.savez_compressed(paths[-1], **d)  # type: ignore[arg-type]
+    return paths

@@ -32,6 +32,7 @@ import av
 import numpy as np
 from telegrasp.executor.video.config import VideoConfig
 from telegrasp.protocol.video_stamp import build_sei, insert_stamp
+from telegrasp.shared.stats import percentile
 
 log = logging.getLogger(__name__)
 
@@ -171,6 +172,8 @@ class HevcTsEncoder:
         return out
 
     def _mux(self, packet: av.Packet, t0: float) -> EncodedFrame:
+        if packet.pts is None:
+            raise RuntimeError("the encoder returned a packet without a timestamp")
         pts = int(packet.pts)
         capture_time = pts / PTS_HZ
         key = bool(packet.is_keyframe)
@@ -419,11 +422,11 @@ class EncoderThread:
         """A snapshot of the counters and encode-time percentiles."""
         with self._cond:
             counts = dict(self._counts)
-            ms = np.array(self._encode_ms) if self._encode_ms else None
+            ms = list(self._encode_ms)
         return EncoderStats(
             **counts,
-            encode_ms_p50=None if ms is None else float(np.percentile(ms, 50)),
-            encode_ms_p95=None if ms is None else float(np.percentile(ms, 95)),
+            encode_ms_p50=percentile(ms, 50) if ms else None,
+            encode_ms_p95=percentile(ms, 95) if ms else None,
         )
 
     def _wants(self) -> bool:

@@ -34,6 +34,7 @@ from telegrasp.executor.video.encoder import EncoderThread, HevcTsEncoder
 from telegrasp.executor.video.rtsp import RtspPusher
 from telegrasp.executor.video.server import TsServer
 from telegrasp.executor.video.worker import EncoderProcess
+from telegrasp.shared.stats import percentiles
 
 log = logging.getLogger(__name__)
 
@@ -47,10 +48,7 @@ class PeriodicHost(Protocol):
 
 
 def _pct(values: deque[float]) -> dict[str, float] | None:
-    if not values:
-        return None
-    arr = np.fromiter(values, float)
-    return {"p50": float(np.percentile(arr, 50)), "p95": float(np.percentile(arr, 95))}
+    return percentiles(values, (50, 95)) if values else None
 
 
 class _InProcess:

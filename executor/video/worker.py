@@ -33,6 +33,7 @@ from telegrasp.executor.video.config import VideoConfig
 from telegrasp.executor.video.encoder import EncoderThread, HevcTsEncoder, _check_frame
 from telegrasp.executor.video.rtsp import RtspPusher
 from telegrasp.executor.video.server import TsServer
+from telegrasp.shared.logs import setup_logging
 
 log = logging.getLogger(__name__)
 
@@ -43,9 +44,11 @@ _HEADER = 16  # u64 generation, f64 capture time
 
 
 def _slot_views(
-    buf: memoryview, size: int, width: int, height: int
+    buf: memoryview | None, size: int, width: int, height: int
 ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """(generation (1,) u64, capture time (1,) f64, frame (H, W, 3) u8) views per slot."""
+    if buf is None:  # the segment was closed
+        raise ValueError("shared memory segment has no buffer")
     views = []
     for k in range(SLOTS):
         base = k * size
@@ -71,7 +74,7 @@ def _child(
     # Ctrl-C reaches the whole process group; the parent shuts the child down
     # in order (closing the pipes), so the child itself ignores SIGINT.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    logging.basicConfig(level=log_level, format="video-encoder %(levelname)s %(name)s: %(message)s")
+    setup_logging(log_level, prefix="video-encoder")
     shm = shared_memory.SharedMemory(name=shm_name)
     size = _HEADER + config.width * config.height * 3
     views = _slot_views(shm.buf, size, config.width, config.height)

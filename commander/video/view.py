@@ -1,0 +1,42 @@
+"""Watching an executor's stream without the GUI (``telegrasp video-view``).
+
+A :class:`~telegrasp.commander.video.receiver.VideoReceiver` (a viewer, with
+the key when there is one) decodes the stream; its statistics are handed out
+as one dict every few seconds, and a :class:`~telegrasp.commander.video.relay.TsRelay`
+may re-serve the received bytes to standard tools.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any, Callable
+
+from telegrasp.commander.video.config import VideoReceiverConfig
+from telegrasp.commander.video.receiver import VideoReceiver
+from telegrasp.commander.video.relay import TsRelay
+from telegrasp.protocol.video_auth import Role
+
+
+def watch(cfg: VideoReceiverConfig, key: bytes | None, relay: TsRelay | None, seconds: float,
+          every: float, emit: Callable[[dict[str, Any]], None]) -> None:
+    """Receive for ``seconds`` (0: until Ctrl-C), calling ``emit(stats)`` every ``every`` s.
+
+    ``relay`` (not started yet) gets every byte received and is started here;
+    the receiver and the relay are closed on the way out.
+    """
+    rx = VideoReceiver(cfg, key=key, role=Role.VIEWER)
+    if relay is not None:
+        rx.add_stream_listener(relay.feeder())
+        relay.start()
+    rx.start()
+    end = time.monotonic() + seconds if seconds else float("inf")
+    try:
+        while time.monotonic() < end:
+            time.sleep(min(every, max(0.0, end - time.monotonic())))
+            emit(rx.stats().as_dict())
+    except KeyboardInterrupt:
+        pass
+    finally:
+        rx.close()
+        if relay is not None:
+            relay.close()
