@@ -39,6 +39,7 @@ from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+from telegrasp.commander.blocks import to_block
 from telegrasp.commander.decoding.bench import itr_bpm
 from telegrasp.commander.decoding.cca import CCADecoder, WeightedCCADecoder, correlation_weights
 from telegrasp.commander.decoding.registry import make_decoder
@@ -372,7 +373,7 @@ def run_session(source: EEGSource, freqs: np.ndarray, config: CalibrationConfig,
             on_cue(target, t_cue)
         advance_to(t_on - 0.1)
         mark(f"onset trial={n} substep=calibration "
-             f"intended={target + 1 if target >= 0 else None}", t_on)
+             f"intended={to_block(target) if target >= 0 else None}", t_on)
         if on_onset:
             on_onset(target, t_on)
         advance_to(t_end - 0.1)
@@ -393,7 +394,7 @@ def run_session(source: EEGSource, freqs: np.ndarray, config: CalibrationConfig,
                 raise CalibrationError(f"trial {n}: the report {got!r} is not a block "
                                        f"0..{K - 1} (or None for no block)")
             t_fb = max(t_end, buf.latest)  # a person's answer takes time
-            mark(f"report trial={n} block={'none' if got is None else int(got) + 1}", t_fb)
+            mark(f"report trial={n} block={'none' if got is None else to_block(int(got))}", t_fb)
             if got is None:
                 discarded += 1
                 advance_to(t0 + trial_s)
@@ -408,9 +409,9 @@ def run_session(source: EEGSource, freqs: np.ndarray, config: CalibrationConfig,
             windows.append(win)
             onsets.append(t_on)
             labels.append(label)
-        mark(f"feedback trial={n} target={_block(label)} chosen={chosen + 1}", t_fb)
-        mark(f"decision trial={n} outcome=selected block={chosen + 1} "
-             f"intended={label + 1 if label >= 0 else None} gaze_s={config.gaze_s:.3f}", t_fb)
+        mark(f"feedback trial={n} target={_block(label)} chosen={to_block(chosen)}", t_fb)
+        mark(f"decision trial={n} outcome=selected block={to_block(chosen)} "
+             f"intended={to_block(label) if label >= 0 else None} gaze_s={config.gaze_s:.3f}", t_fb)
         if on_feedback:
             on_feedback(label, chosen, t_fb)
         advance_to(t0 + trial_s)

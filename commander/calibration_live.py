@@ -15,6 +15,7 @@ from typing import Any, Callable
 
 import numpy as np
 from telegrasp.commander import calibration as cal
+from telegrasp.commander.blocks import to_block
 
 
 def ask_block(n_blocks: int, trial: int) -> int | None:
@@ -128,7 +129,7 @@ def run_live(cfg: cal.CalibrationConfig, source: str, freqs: str, lsl_name: str 
         if target == cal.FREE:
             what = "any block you choose (remember which)"
         else:
-            what = f"block {target + 1} ({fr[target]:g} Hz)" if target >= 0 else "no block"
+            what = f"block {to_block(target)} ({fr[target]:g} Hz)" if target >= 0 else "no block"
         tqdm.write(f"look at {what}", file=sys.stderr)
 
     def onset(target: int, t: float) -> None:

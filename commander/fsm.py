@@ -72,7 +72,7 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, replace
-from typing import Final, Mapping, Union, overload
+from typing import Final, Mapping, Union
 
 from telegrasp.protocol.commands import Axis, Command, Grasp, Posture, Release, Translate
 
@@ -80,27 +80,6 @@ from telegrasp.protocol.commands import Axis, Command, Grasp, Posture, Release, 
 N_BLOCKS: Final[int] = 6
 BLOCKS: Final[tuple[int, ...]] = tuple(range(1, N_BLOCKS + 1))
 
-
-# The one place where block numbers change base: the screen, the GUI, the FSMs and
-# PROTOCOL.md count blocks 1..N_BLOCKS; the decoder, the stimulus and the virtual
-# subject count classes 0..N_BLOCKS-1.
-
-@overload
-def to_index(block: int) -> int: ...
-@overload
-def to_index(block: None) -> None: ...
-def to_index(block: int | None) -> int | None:
-    """The decoder's class index (0-based) of screen block ``block`` (1-based); None stays."""
-    return None if block is None else block - 1
-
-
-@overload
-def to_block(index: int) -> int: ...
-@overload
-def to_block(index: None) -> None: ...
-def to_block(index: int | None) -> int | None:
-    """The screen block (1-based) of the decoder's class ``index`` (0-based); None stays."""
-    return None if index is None else index + 1
 
 #: Step sizes of Kim et al. §2.3.1: 5 cm to reach the object, 10 cm to the box.
 APPROACH_STEP_MM: Final[int] = 50

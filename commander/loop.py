@@ -35,8 +35,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from telegrasp.commander.blocks import to_index
 from telegrasp.commander.config import LoopSettings
-from telegrasp.commander.fsm import initial_state, to_index
+from telegrasp.commander.fsm import initial_state
 from telegrasp.commander.modes import MODES, Mode, make_mode
 from telegrasp.commander.session import (
     CommanderSession,

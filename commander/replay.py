@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any, Optional
 
 import numpy as np
+from telegrasp.commander.blocks import to_block
 from telegrasp.commander.decoding.base import Outcome
 from telegrasp.commander.decoding.config import DecoderConfig, build_stopper
 from telegrasp.commander.decoding.online import GazeDecider
@@ -144,7 +145,7 @@ def replay(
                 intended,
                 rec_block,
                 rec_outcome,
-                None if d.block is None else d.block + 1,
+                to_block(d.block),
                 d.outcome.value,
                 d.window_s,
             )

@@ -42,6 +42,7 @@ from dataclasses import dataclass
 from typing import Generic, TypeVar, Union
 
 from telegrasp.commander import fsm
+from telegrasp.commander.blocks import to_block, to_index
 from telegrasp.commander.config import LoopSettings
 from telegrasp.commander.decoding.base import Outcome
 from telegrasp.commander.decoding.online import GazeDecider
@@ -397,11 +398,11 @@ class CommanderSession(Generic[S]):
 
     def _ask_decoder(self, now: float) -> list[Effect[S]]:
         st = self.state
-        costly = frozenset(fsm.to_index(b) for b in self.mode.costly(st.fsm))
+        costly = frozenset(to_index(b) for b in self.mode.costly(st.fsm))
         d = self.decider.decide(st.onset, now, costly)
         if d.outcome is Outcome.UNDECIDED:
             return []
-        return self._apply(Decided(st.trial, d.outcome.value, fsm.to_block(d.block), d.reason),
+        return self._apply(Decided(st.trial, d.outcome.value, to_block(d.block), d.reason),
                            now)
 
     def _apply(self, event: LoopInput, now: float) -> list[Effect[S]]:

@@ -60,6 +60,7 @@ from typing import Any
 
 import numpy as np
 from telegrasp.commander import fsm
+from telegrasp.commander.blocks import to_index
 from telegrasp.commander.fsm import Substep
 from telegrasp.commander.modes import SubstepMode
 from telegrasp.commander.session import CommanderSession, LookAt, ShowOnset, Submit, TrialDone
@@ -350,10 +351,10 @@ class SimulatedSession:
     def _perform(self, effects: list[Any]) -> None:
         for e in effects:
             if isinstance(e, LookAt):
-                self.subject.look_at(fsm.to_index(e.block), self.now)
+                self.subject.look_at(to_index(e.block), self.now)
             elif isinstance(e, ShowOnset):
                 t = (math.floor(self.now * self.refresh_hz) + 1) / self.refresh_hz
-                self.stim.onset(t, -1 if e.intended is None else fsm.to_index(e.intended))
+                self.stim.onset(t, -1 if e.intended is None else to_index(e.intended))
                 self._perform(self.core.frame_shown(e.trial, t, self.now))
             elif isinstance(e, Submit):
                 self._start(e.command)

@@ -41,6 +41,7 @@ from typing import Callable
 import cv2
 import numpy as np
 from telegrasp.commander import select
+from telegrasp.commander.blocks import to_index
 from telegrasp.commander.fsm import FsmState, PreShape, Substep, assignments, block_table
 from telegrasp.commander.gui.config import GuiConfig
 from telegrasp.commander.gui.layout import CanvasLayout, luminance_to_value, resolve_layout
@@ -344,7 +345,7 @@ class Compositor:
                               max(1, int(4 * lay.scale)), cv2.LINE_AA)
         # The decided block: a green ring (Fig. 4F).
         if trial.phase is TrialPhase.RESULT and trial.decided is not None:
-            b = lay.blocks[trial.decided - 1]
+            b = lay.blocks[to_index(trial.decided)]
             ring = int(round(b.radius + 0.1 * u))
             cv2.circle(img, (b.cx, b.cy), ring, ink(GREEN), max(2, int(round(10 * lay.scale))),
                        cv2.LINE_AA)

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 from scipy.optimize import minimize_scalar
+from telegrasp.commander.blocks import to_block
 from telegrasp.commander.gui.framelog import FrameLog
 
 #: Default pass limits (the issue's acceptance criteria).
@@ -204,7 +205,7 @@ def check_flicker(log: FrameLog, segment_s: float = 1.0,
         seg_phase = np.unwrap([fit_at(tau[i], y[i], f0).phase_rad for i in segments])
         drift = float(np.rad2deg(np.ptp(seg_phase))) if len(seg_phase) else float("nan")
         blocks.append(BlockFlicker(
-            block=k + 1,
+            block=to_block(k),
             nominal_hz=f0,
             fitted_hz=free.freq_hz,
             freq_error_hz=free.freq_hz - f0,

@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from telegrasp.commander.blocks import to_block
 from telegrasp.commander.virtual.config import PopulationConfig, PresetConfig
 from telegrasp.commander.virtual.stimulus import StimulusGenerator
 from telegrasp.commander.virtual.subject import make_subject
@@ -87,7 +88,7 @@ def simulate_subject(preset: PresetConfig, pop: PopulationConfig, seed: int,
         epochs.append(data[:, i0:i0 + n_ep])
     freqs = np.array(([np.nan] if preset.rest_class else []) + list(preset.freqs), np.float32)
     if not preset.rest_class:
-        labels = [lab + 1 for lab in labels]
+        labels = [to_block(lab) for lab in labels]
         freqs = np.concatenate([[np.nan], freqs]).astype(np.float32)
     return {
         "X": np.stack(epochs).astype(np.float32),

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from typing import Callable
 
+from telegrasp.commander.blocks import to_index
 from telegrasp.commander.virtual.config import PopulationConfig, PresetConfig
 
 
@@ -33,7 +34,7 @@ def publish_lsl(preset: PresetConfig, subject: int, seed: int, name: str, target
     vs = make_subject(p, PopulationConfig(), seed, subject, t0=t0)
     stim = StimulusGenerator(p.freqs, p.refresh_hz, phase_locked=p.phase_locked, seed=seed)
     if target is not None:
-        vs.look_at(target - 1, t0)
+        vs.look_at(to_index(target), t0)
     src = VirtualSource(vs, stim, chunk_s=0.02, realtime=True, clock=local_clock, name=name)
     outlet = LSLOutlet(src.info, source_id=f"{name}-{seed}-{subject}")
     say(f"publishing LSL stream {name!r}: {len(p.ch_names)} channels at {p.rate} Hz "
