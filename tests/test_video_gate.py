@@ -6,7 +6,7 @@ import pytest
 from telegrasp.commander.video.gate import FrameGate
 from telegrasp.commander.video.receiver import is_stale, reconnect_delay, unwrap_pts
 from telegrasp.executor.video.encoder import KeyframeLimiter
-from telegrasp.executor.video.server import Drop, Fanout
+from telegrasp.executor.video.fanout import Drop, Fanout
 from telegrasp.protocol.video_stamp import Stamp
 
 

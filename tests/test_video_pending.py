@@ -15,7 +15,8 @@ from typing import Iterator
 
 import pytest
 from telegrasp.executor.video.config import VideoConfig
-from telegrasp.executor.video.server import PendingTable, TsServer, source_of
+from telegrasp.executor.video.fanout import PendingTable, source_of
+from telegrasp.executor.video.server import TsServer
 from telegrasp.protocol.video_auth import ClientHandshake, Role
 
 KEY = b"Video-Link-Test-Key-0123456789abcdef"
