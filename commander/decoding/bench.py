@@ -78,6 +78,10 @@ def evaluate(data: dict[str, Any], decoders: Iterable[str] = DEFAULT_DECODERS,
              progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Benchmark one subject.
 
+    One function (about 140 lines) on purpose: every decoder and window is
+    scored on the same cross-validation folds, filtered signals and rest
+    trials, prepared once at the top and shared by the loops below.
+
     Parameters
     ----------
     data : the npz contents (``X, y, freqs, session, sfreq, tmin``, optional ``window_start``)
