@@ -304,10 +304,11 @@ class GraspPlanner:
              q0: NDArray[np.float64]) -> Generator[None, None, Plan]:
         """Plan a grasp of ``model``; a generator yielding after every frame.
 
-        One function (about 140 lines) on purpose: the phases (approach, pole
-        attraction, closure checks, retreat) run in sequence on shared local
-        state (the twin, the plan, the wall-clock budget) and yield between
-        frames; split, each part would be a sub-generator threading that state.
+        One function (about 140 lines) on purpose: the approach, then the
+        attraction iterations (trust-region step, collision retries, repulsion,
+        closure checks) run on shared local state (the twin, the plan, the
+        wall-clock budget) and yield between frames; split, each part would be
+        a sub-generator threading that state through.
 
         Parameters
         ----------
