@@ -307,7 +307,7 @@ class GraspPlanner:
         One function (about 140 lines) on purpose: the approach, then the
         attraction iterations (trust-region step, collision retries, repulsion,
         closure checks) run on shared local state (the twin, the plan, the
-        wall-clock budget) and yield between frames; split, each part would be
+        planning wall time) and yield between frames; split, each part would be
         a sub-generator threading that state through.
 
         Parameters
