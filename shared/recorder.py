@@ -271,7 +271,7 @@ class SessionRecorder:
                 raise ValueError(f"unknown stream id {stream_id}")
             s = self._streams[stream_id - 1]
             if s.info.channel_format == "string":
-                rows = [list(r) for r in values]  # type: ignore[union-attr]
+                rows = [list(r) for r in values]  # type: ignore[attr-defined]
                 if len(rows) != len(ts) or any(len(r) != s.info.channel_count for r in rows):
                     raise ValueError(
                         f"{s.info.name}: expected {len(ts)} rows of {s.info.channel_count} strings"
@@ -369,7 +369,7 @@ class SessionRecorder:
                 rows = [row for block in s.pending_v for row in block]  # type: ignore[attr-defined]
                 parts.append(samples_chunk(sid, "string", ts, rows))
             else:
-                vals = np.concatenate(s.pending_v)  # type: ignore[arg-type]
+                vals: np.ndarray = np.concatenate(s.pending_v)  # type: ignore[arg-type]
                 parts.append(samples_chunk(sid, s.info.channel_format, ts, vals))
         ok = True
         if parts:

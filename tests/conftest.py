@@ -4,6 +4,10 @@
   need the real recordings skip with a clear reason when it is absent.
 - an autouse leak check: a test that leaves a non-daemon thread running or a
   PyBullet client connected fails, so resource leaks show up where they start.
+- ``@pytest.mark.realtime`` tests (they hold real-time margins: a physics thread paced
+  by the wall clock, short link timeouts) run alone: while one runs, the other
+  pytest-xdist workers wait (``cpu_share.py``).  They run first, so that waiting for
+  the test a worker has begun (some take minutes) is rare.
 """
 
 from __future__ import annotations
@@ -12,6 +16,7 @@ import os
 import threading
 import time
 from pathlib import Path
+from typing import Iterator
 
 import pytest
 
@@ -21,6 +26,26 @@ ROOT = Path(__file__).resolve().parents[1]
 # subprocesses the tests start inherit it.
 os.environ.setdefault("LSLAPICFG", str(ROOT / "configs" / "lsl_api.cfg"))
 SHARED_DATA = Path(os.environ.get("TELEGRASP_DATA_DIR", ROOT.parent / "shared" / "data"))
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """The ``realtime`` tests first, the others in their order."""
+    items.sort(key=lambda item: item.get_closest_marker("realtime") is None)
+
+
+@pytest.fixture(autouse=True)
+def _realtime_runs_alone(
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[None]:
+    """Under pytest-xdist: a ``realtime`` test holds the CPU alone, the others share it."""
+    if os.environ.get("PYTEST_XDIST_WORKER") is None:
+        yield
+        return
+    from cpu_share import cpu_share
+
+    alone = request.node.get_closest_marker("realtime") is not None
+    with cpu_share(tmp_path_factory.getbasetemp().parent, alone):
+        yield
 
 
 @pytest.fixture(scope="session")

@@ -39,6 +39,8 @@ WATCHDOG_S = 0.4
 ENV = {"TELEGRASP_EXECUTOR__VIDEO_ENABLED": "false",
        "TELEGRASP_EXECUTOR__NETWORK__WATCHDOG_S": str(WATCHDOG_S)}
 NET = NetworkConfig(lost_after_s=0.6, command_deadline_s=0.6)
+# the executor's physics is paced by the wall clock, the watchdog and link timeouts are short
+pytestmark = pytest.mark.realtime
 
 
 @contextmanager
@@ -59,6 +61,16 @@ async def _state(client: CommandClient, timeout: float = 3.0) -> RobotState:
             raise AssertionError("no reply from the executor")
         await asyncio.sleep(0.02)
     return client.core.state
+
+
+async def _idle(client: CommandClient, timeout: float) -> RobotState:
+    """The newest reported state once the robot is not busy (waits for that)."""
+    t0 = time.monotonic()
+    while (state := await _state(client, timeout)).busy:
+        if time.monotonic() - t0 > timeout:
+            raise AssertionError(f"the robot is still busy after {timeout} s: {state}")
+        await asyncio.sleep(0.05)
+    return state
 
 
 async def _do(client: CommandClient, command) -> RobotState:  # noqa: ANN001
@@ -202,7 +214,10 @@ def test_the_commander_across_an_executor_kill_and_restart(tmp_path: Path) -> No
             await aloop.run_in_executor(None, ex2.wait_ready, 60.0)
             t_up = time.perf_counter()
             result = await run
-            # a command after the restart works (the commander has stopped: no BUSY)
+            # a command after the restart works, once the commander has stopped and the
+            # motion it began last has ended (on a busy machine the commander's last
+            # command can come just before its time limit)
+            await _idle(watcher, 10.0)
             done = await watcher.request(Translate(Axis.Z, -50), until_done=True)
             return result, events, epoch1, watcher.core.epoch, t_kill, t_up, done
         finally:

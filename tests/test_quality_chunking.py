@@ -166,7 +166,9 @@ def test_a_clock_that_steps_back_drops_the_history_before_the_step() -> None:
         assert isinstance(buf.window(0.5, 1.0), BadWindow)  # before the kept history now
 
 
-@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+# 20 examples: each feeds 13 s of samples (a list of small sizes, the likeliest, costs
+# seconds); a run-state slip that only one-sample reads show was found within 10.
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(sizes=st.lists(st.integers(1, 80), min_size=1, max_size=40),
        rate=st.sampled_from([250.0, 500.0]))
 def test_window_verdicts_do_not_depend_on_the_chunking(sizes: list[int], rate: float) -> None:

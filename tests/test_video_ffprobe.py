@@ -54,6 +54,9 @@ def stream_port() -> Iterator[int]:
         srv.close()
 
 
+# A 30 frames/s stream encoded here and decoded by ffprobe and ffmpeg at once: beside
+# another busy test it took 72 s instead of 14 s.
+@pytest.mark.realtime
 def test_ffprobe_and_ffmpeg_read_the_stream(stream_port: int, tmp_path: Path) -> None:
     url = f"tcp://127.0.0.1:{stream_port}"
     probe = subprocess.run(

@@ -50,6 +50,10 @@ def test_frames_go_through_the_encoder_process() -> None:
         for i in range(20):
             proc.submit(frame(i), t0 + i / 30)
             time.sleep(1 / 30)
+            # The next frame waits for the child to take this one: a busy child drops
+            # what it cannot encode in time (the newest frame wins), and on a loaded
+            # machine an encode took 0.2-0.7 s.
+            wait_for(lambda i=i: proc.stats()["encoder"]["encoded"] > i, 5.0)
         assert wait_for(lambda: len(shown) >= 15, 10.0)
         st = proc.stats()
         assert st["encoder"]["encoded"] >= 15 and st["torn_frames"] == 0

@@ -55,7 +55,7 @@ class _History:
     def __init__(self, rows: int | None, keep: int, dtype: type) -> None:
         self.keep = max(1, int(keep))
         shape = (2 * self.keep,) if rows is None else (rows, 2 * self.keep)
-        self._buf = np.zeros(shape, dtype)
+        self._buf: np.ndarray = np.zeros(shape, dtype)
         self._n = 0
 
     def append(self, x: np.ndarray) -> None:

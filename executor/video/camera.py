@@ -22,8 +22,8 @@ fell to 0.89 of real time and the latency p50 rose from 28 to 46 ms.
 
 from __future__ import annotations
 
+import importlib.util
 import logging
-import pkgutil
 
 import cv2
 import numpy as np
@@ -40,12 +40,10 @@ def load_egl(client_id: int) -> int | None:
     the plugin cannot be loaded (no EGL), a warning says so and rendering falls
     back to PyBullet's TinyRenderer.
     """
-    loader = pkgutil.get_loader("eglRenderer")
+    spec = importlib.util.find_spec("eglRenderer")
     plugin = -1
-    if loader is not None:
-        plugin = p.loadPlugin(
-            loader.get_filename(), "_eglRendererPlugin", physicsClientId=client_id
-        )
+    if spec is not None and spec.origin is not None:
+        plugin = p.loadPlugin(spec.origin, "_eglRendererPlugin", physicsClientId=client_id)
     else:
         plugin = p.loadPlugin("eglRendererPlugin", physicsClientId=client_id)
     if plugin < 0:
