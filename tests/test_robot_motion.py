@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from telegrasp.executor.robot.config import RobotConfig
-from telegrasp.executor.robot.sim import REASONS, Simulation
+from telegrasp.executor.robot.reasons import REASONS
+from telegrasp.executor.robot.sim import Simulation
 from telegrasp.protocol.commands import Axis, Grasp, Posture, Release, Stop, Translate
 from telegrasp.protocol.robot_port import Outcome
 from telegrasp.shared.scenario import Scenario

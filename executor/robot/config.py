@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
-from telegrasp.shared.scenario import SCENARIO_DIR  # noqa: F401  (re-exported)
+from telegrasp.shared.scenario import SCENARIO_DIR
 
 
 class PerceptionConfig(BaseModel):

@@ -43,7 +43,6 @@ from telegrasp.executor.robot.plant import (
     Segment,
     Task,
 )
-from telegrasp.executor.robot.reasons import REASONS  # noqa: F401  (re-exported)
 from telegrasp.executor.robot.scene import ObjectBody, Scene
 from telegrasp.executor.robot.sensing import Sensing
 from telegrasp.executor.robot.urdf import FINGERS
