@@ -125,7 +125,8 @@ def _add_commander(app: typer.Typer) -> None:
 
         from telegrasp.commander.config import CommanderConfig
         from telegrasp.commander.decoding.stopping import gaze_steps
-        from telegrasp.commander.loop import MODES, LoopConfig, run_commander
+        from telegrasp.commander.loop import LoopConfig, run_commander
+        from telegrasp.commander.modes import MODES
         from telegrasp.shared.config import ConfigError, load_config
         from telegrasp.shared.logs import setup_logging
 

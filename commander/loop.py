@@ -18,8 +18,7 @@ what came in and calls its ``handle_timer``.
 
 The values of the trial loop (:class:`LoopConfig`, ...) live in
 :mod:`telegrasp.commander.trials`, the modes in :mod:`telegrasp.commander.modes`;
-``LoopConfig`` and ``MODES`` are importable from here too, for the callers of
-:func:`run_commander`.
+``LoopConfig`` is importable from here too, for the callers of :func:`run_commander`.
 """
 
 from __future__ import annotations
@@ -38,7 +37,7 @@ import numpy as np
 from telegrasp.commander.blocks import to_index
 from telegrasp.commander.config import LoopSettings
 from telegrasp.commander.fsm import initial_state
-from telegrasp.commander.modes import MODES, Mode, make_mode
+from telegrasp.commander.modes import Mode, make_mode
 from telegrasp.commander.session import (
     CommanderSession,
     CommandRecord,
@@ -56,7 +55,7 @@ from telegrasp.commander.trials import LoopConfig
 from telegrasp.protocol.state import RobotState
 
 # what callers import from here: the shell, its result, and the settings it takes
-__all__ = ["MODES", "CommandRecord", "LoopConfig", "SessionResult", "TrialRecord",
+__all__ = ["CommandRecord", "LoopConfig", "SessionResult", "TrialRecord",
            "run_commander"]
 
 log = logging.getLogger(__name__)

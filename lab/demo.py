@@ -43,7 +43,8 @@ from pathlib import Path
 from typing import Any, Callable
 
 from telegrasp.commander.decoding.stopping import gaze_steps
-from telegrasp.commander.loop import MODES, LoopConfig, SessionResult, run_commander
+from telegrasp.commander.loop import LoopConfig, SessionResult, run_commander
+from telegrasp.commander.modes import MODES
 from telegrasp.commander.operator import SelectOperator, SimulatedOperator, task_from_scenario
 
 log = logging.getLogger(__name__)
