@@ -1,9 +1,27 @@
 """The EEG source interface, its values, and gap detection.
 
 Every acquisition backend delivers :class:`Chunk` values: float32 samples
-``(n_channels, n_samples)`` with one float64 timestamp per sample, in seconds
-on the source's clock (for LSL: the local ``pylsl.local_clock`` after time
-correction; for the virtual subject and replay: the clock they were given).
+``(n_channels, n_samples)`` in volts (a source scales its own unit, see
+:attr:`SourceInfo.unit_in`), with one float64 timestamp per sample in seconds.
+
+The clock
+---------
+Live sources stamp samples on the commander's flip and onset clock,
+:func:`time.perf_counter`, which on Linux is ``CLOCK_MONOTONIC``, the clock of
+``pylsl.local_clock`` too.  How close the newest sample's timestamp is to
+``time.perf_counter()`` when its chunk is received (``tests/test_eeg_clocks.py``
+holds each source to its bound on a quiet machine):
+
+- ``virtual`` in real time: samples are generated up to the clock's now, so within
+  one chunk plus a sample (20 ms);
+- ``lsl``: the sender's stamps, time-corrected to ``pylsl.local_clock`` and smoothed
+  (:class:`TimestampSmoother`); on loopback within 20 ms of receipt plus however
+  late the sender stamps its samples (an amplifier's own latency is not seen);
+- ``brainflow``: BrainFlow's wall-clock stamps mapped onto ``perf_counter`` and
+  rebuilt from the package counter, within 20 ms;
+- ``npz`` / ``xdf`` replay in real time: the file's timeline moved onto
+  ``perf_counter`` at the first read, within 20 ms.  Replayed as fast as possible
+  (``realtime = false``), the file's own timestamps are kept.
 """
 
 from __future__ import annotations
@@ -29,12 +47,24 @@ class SourceInfo:
     ch_names : channel labels, one per row of a chunk
     rate : nominal sampling rate in Hz
     source_id : stable identity of the sender where the backend has one ("" otherwise)
+    unit_in : the unit the source delivered its samples in, before they were scaled to
+        volts: a canonical name of :mod:`~telegrasp.commander.eeg.units` (``"microvolts"``),
+        or ``"mixed:"`` and one canonical name per channel, comma-separated, when the
+        channels differ (``"mixed:microvolts,millivolts"``)
+    header_xml : the source's own description of the stream (an LSL stream's full
+        ``StreamInfo.as_xml()``, a small XML naming a BrainFlow board), for the recording;
+        "" where the source has none
+    ch_types : per-channel type from the source's description (``"EEG"``, ``"EOG"``, ...);
+        empty when the source says nothing (then every channel is taken for EEG)
     """
 
     name: str
     ch_names: tuple[str, ...]
     rate: float
     source_id: str = ""
+    unit_in: str = "volts"
+    header_xml: str = ""
+    ch_types: tuple[str, ...] = ()
 
     @property
     def n_channels(self) -> int:

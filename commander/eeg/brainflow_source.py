@@ -8,11 +8,19 @@ board's package counter is the truth about drops, so timestamps here are
 rebuilt from it: ``t = offset + n / rate`` with ``n`` the unwrapped counter and
 ``offset`` following BrainFlow's wall-clock stamps slowly (it tracks clock
 drift, not jitter).  A dropped package makes ``n`` jump, hence a real gap.
+
+BrainFlow's stamps are wall-clock time (``time.time``); the commander's clock is
+``time.perf_counter``.  The offset between the two is measured at :meth:`open`
+(:func:`wall_to_perf`, the best of a few readings) and again every
+``CLOCK_CHECK_S`` while reading: a change smaller than ``CLOCK_STEP_S`` is followed
+slowly (it is reading noise or drift), a larger one is taken at once (the wall clock
+was set).  Stamps are mapped onto ``perf_counter`` before the counter rebuild.
 """
 
 from __future__ import annotations
 
 import time
+import xml.etree.ElementTree as ET
 from typing import Any
 
 import numpy as np
@@ -22,6 +30,49 @@ try:
     from brainflow.board_shim import BoardShim, BrainFlowError, BrainFlowInputParams
 except ImportError as exc:
     raise ImportError("the BrainFlow source needs brainflow (pip install brainflow)") from exc
+
+#: How often the wall-clock offset is measured again while reading, seconds.
+CLOCK_CHECK_S = 1.0
+#: A change of the offset larger than this is a step of the wall clock, taken at once, s.
+CLOCK_STEP_S = 0.01
+#: Share of a smaller change followed at each check.
+CLOCK_FOLLOW = 0.1
+
+
+def wall_to_perf(readings: int = 5) -> float:
+    """``time.perf_counter() - time.time()`` now, seconds.
+
+    Of ``readings`` tries, the one whose two ``perf_counter`` readings around
+    ``time.time`` lie closest together (the least disturbed by the scheduler).
+    """
+    best, offset = float("inf"), 0.0
+    for _ in range(max(1, readings)):
+        a = time.perf_counter()
+        wall = time.time()
+        b = time.perf_counter()
+        if b - a < best:
+            best, offset = b - a, (a + b) / 2 - wall
+    return offset
+
+
+def board_header(board_id: int, names: list[str], rows: list[int], rate: float) -> str:
+    """A small XML description of the board, for the recording."""
+    root = ET.Element("brainflow")
+    ET.SubElement(root, "board_id").text = str(board_id)
+    try:
+        name = str(BoardShim.get_board_descr(board_id).get("name", ""))
+    except (BrainFlowError, ValueError, TypeError):
+        name = ""
+    ET.SubElement(root, "board_name").text = name
+    ET.SubElement(root, "sampling_rate").text = f"{rate:g}"
+    chans = ET.SubElement(root, "channels")
+    for label, row in zip(names, rows, strict=True):
+        ch = ET.SubElement(chans, "channel")
+        ET.SubElement(ch, "label").text = label
+        ET.SubElement(ch, "row").text = str(row)
+        ET.SubElement(ch, "unit").text = "microvolts"
+        ET.SubElement(ch, "type").text = "EEG"
+    return ET.tostring(root, encoding="unicode")
 
 
 class BrainFlowSource(EEGSource):
@@ -63,7 +114,12 @@ class BrainFlowSource(EEGSource):
         self._n: int | None = None  # unwrapped counter of the last sample
         self._last_pkg = 0
         self._offset: float | None = None
-        self._info = SourceInfo(f"brainflow-{board_id}", tuple(names), self.rate, str(board_id))
+        self._wall_offset = 0.0  # perf_counter - time.time (set at open)
+        self._next_check = float("inf")
+        self._info = SourceInfo(f"brainflow-{board_id}", tuple(names), self.rate, str(board_id),
+                                unit_in="microvolts",
+                                header_xml=board_header(self.board_id, names, rows, self.rate),
+                                ch_types=("EEG",) * len(names))
         self._board = BoardShim(self.board_id, params)
         self._open = False
 
@@ -84,7 +140,18 @@ class BrainFlowSource(EEGSource):
             self._board.start_stream()
         except BrainFlowError as exc:
             raise SourceError(f"BrainFlow board {self.board_id} did not start: {exc}") from exc
+        self._wall_offset = wall_to_perf()
+        self._next_check = time.perf_counter() + CLOCK_CHECK_S
         self._open = True
+
+    def _follow_wall_clock(self) -> None:
+        """Measure the wall-clock offset again when it is due (see module docs)."""
+        now = time.perf_counter()
+        if now < self._next_check:
+            return
+        self._next_check = now + CLOCK_CHECK_S
+        change = wall_to_perf() - self._wall_offset
+        self._wall_offset += change if abs(change) > CLOCK_STEP_S else CLOCK_FOLLOW * change
 
     def read(self, timeout: float = 1.0) -> Chunk | None:
         if not self._open:
@@ -93,15 +160,16 @@ class BrainFlowSource(EEGSource):
         while True:
             if self._board.get_board_data_count() > 0:
                 d = self._board.get_board_data()
+                self._follow_wall_clock()
                 return make_chunk(d[self.rows] * 1e-6, self._timestamps(d))
             if time.monotonic() >= deadline:
                 return None
             time.sleep(min(0.01, max(deadline - time.monotonic(), 0)))
 
     def _timestamps(self, d: np.ndarray) -> np.ndarray:
-        """Timestamps from the package counter (see module docs)."""
+        """Timestamps on ``perf_counter`` from the package counter (see module docs)."""
         pkg = d[self.pkg_row].astype(np.int64)
-        raw = d[self.ts_row]
+        raw = d[self.ts_row] + self._wall_offset
         prev = self._last_pkg if self._n is not None else int(pkg[0]) - 1
         steps = np.diff(np.concatenate([[prev], pkg])) % 256  # counters wrap at 256
         steps[steps == 0] = 256

@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
+from telegrasp.commander.eeg.units import canonical_unit
 from telegrasp.commander.signal.config import FilterConfig, QualityConfig
 from telegrasp.commander.virtual.config import VirtualSubjectConfig
 
@@ -35,6 +36,17 @@ class LSLConfig(BaseModel):
         0.05, gt=0, description="A timestamp this far from the smoothed prediction (lost "
         "samples, a clock step) restarts the smoothing, so it shows up as a gap, seconds."
     )
+    unit: str | None = Field(
+        None, description="Unit of the samples for channels whose stream description names "
+        "none (volts, millivolts, microvolts, nanovolts; uV, \u00b5V and mV are read too); "
+        "None = the stream must name every channel's unit. A stream that names a different "
+        "unit is refused."
+    )
+
+    @field_validator("unit")
+    @classmethod
+    def _known_unit(cls, v: str | None) -> str | None:
+        return None if v is None else canonical_unit(v)
 
 
 class BrainFlowConfig(BaseModel):

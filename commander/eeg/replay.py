@@ -10,6 +10,7 @@ so no decoding window ever spans two epochs.  Each epoch's cue (t = 0) is a
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +30,11 @@ class ArrayReplay(EEGSource):
 
     Parameters
     ----------
-    realtime : pace chunks by the wall clock (else as fast as they are read)
+    realtime : pace chunks by ``time.perf_counter`` (else as fast as they are read).  In
+        real time the file's timeline is moved onto that clock, the commander's flip
+        clock, at the first read (the first sample is stamped then, markers move with the
+        samples), so a replay can stand in for a live source; else the file's own
+        timestamps are kept
     """
 
     kind = "array"
@@ -49,6 +54,7 @@ class ArrayReplay(EEGSource):
         self._pos = 0
         self._mpos = 0
         self._t_start: float | None = None
+        self._shift = 0.0  # file timeline -> perf_counter, in real time
         self.exhausted = False
 
     @property
@@ -62,19 +68,21 @@ class ArrayReplay(EEGSource):
         end = min(self._pos + self.chunk, self.data.shape[1])
         if self.realtime:
             if self._t_start is None:
-                self._t_start = time.monotonic()
+                self._t_start = time.perf_counter()
+                self._shift = self._t_start - float(self.timestamps[0])
             due = self._t_start + (self.timestamps[end - 1] - self.timestamps[0])
-            wait = due - time.monotonic()
+            wait = due - time.perf_counter()
             if wait > timeout:
                 time.sleep(timeout)
                 return None
             if wait > 0:
                 time.sleep(wait)
-        ts = self.timestamps[self._pos:end]
+        ts = self.timestamps[self._pos:end] + self._shift
         t_next = self.timestamps[end] if end < self.timestamps.size else np.inf
         mk = []
         while self._mpos < len(self.markers) and self.markers[self._mpos].time < t_next:
-            mk.append(self.markers[self._mpos])
+            m = self.markers[self._mpos]
+            mk.append(replace(m, time=m.time + self._shift) if self._shift else m)
             self._mpos += 1
         chunk = make_chunk(self.data[:, self._pos:end], ts, tuple(mk))
         self._pos = end

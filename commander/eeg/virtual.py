@@ -3,11 +3,11 @@
 In simulated time each :meth:`read` advances the clock by one chunk and
 returns it at once (tests and the calibration run hundreds of times faster
 than real time).  In real time, chunks are generated up to the clock's
-``now`` (default :func:`time.monotonic`; the LSL publisher passes
-``pylsl.local_clock``), so frames presented by a live GUI are seen as they
-come.  When a :class:`StimulusGenerator` is attached, the source drives it
-(presents every frame up to the chunk end before generating); when the GUI
-presents frames itself, pass ``stimulus=None``.
+``now`` (default :func:`time.perf_counter`, the commander's flip clock; the LSL
+publisher passes ``pylsl.local_clock``, the same clock on Linux), so frames
+presented by a live GUI are seen as they come.  When a :class:`StimulusGenerator`
+is attached, the source drives it (presents every frame up to the chunk end
+before generating); when the GUI presents frames itself, pass ``stimulus=None``.
 """
 
 from __future__ import annotations
@@ -38,7 +38,8 @@ class VirtualSource(EEGSource):
 
     def __init__(self, subject: VirtualSubject, stimulus: StimulusGenerator | None = None,
                  chunk_s: float = 0.04, realtime: bool = False,
-                 clock: Callable[[], float] = time.monotonic, name: str = "telegrasp-virtual"):
+                 clock: Callable[[], float] = time.perf_counter,
+                 name: str = "telegrasp-virtual"):
         self.subject = subject
         self.stimulus = stimulus
         self.chunk_s = float(chunk_s)
@@ -54,7 +55,7 @@ class VirtualSource(EEGSource):
         vc = config.virtual
         preset: PresetConfig = PRESETS[vc.preset]
         realtime = overrides.pop("realtime", False)
-        clock = overrides.pop("clock", time.monotonic)
+        clock = overrides.pop("clock", time.perf_counter)
         t0 = clock() if realtime else 0.0
         subject = make_subject(preset, vc.population, vc.seed, vc.subject, t0=t0)
         stim = overrides.pop("stimulus", "default")
