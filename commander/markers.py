@@ -160,9 +160,9 @@ def read_layout(desc: Any) -> ScreenLayout:
         spots = []
         b = el.child("blocks").child("block")
         while not b.empty():
-            spots.append(BlockSpot(*(int(b.child_value(k)) for k in
-                                     ("number", "cx", "cy", "radius", "probe_half")),
-                                   float(b.child_value("freq_hz")),
+            n, cx, cy, r, half = (int(b.child_value(k)) for k in
+                                  ("number", "cx", "cy", "radius", "probe_half"))
+            spots.append(BlockSpot(n, cx, cy, r, half, float(b.child_value("freq_hz")),
                                    float(b.child_value("phase_rad"))))
             b = b.next_sibling()
         layout = ScreenLayout(int(el.child_value("width")), int(el.child_value("height")),
