@@ -629,6 +629,99 @@ def video_view(
     watch(cfg, key, relay, seconds, every, emit=lambda stats: typer.echo(json.dumps(stats)))
 
 
+def eeg_check(
+    source: Annotated[str, typer.Option(
+        "--source", help="lsl, brainflow, or virtual (the built-in virtual subject in real "
+        "time, for trying it out).")],
+    lsl_name: Annotated[str | None, typer.Option(
+        "--lsl-name", help="LSL stream name (default: eeg.lsl.name, any stream of type "
+        "EEG).")] = None,
+    board_id: Annotated[int | None, typer.Option(
+        "--board-id", help="BrainFlow board id (default: eeg.brainflow.board_id, -1 = the "
+        "synthetic board).")] = None,
+    seconds: Annotated[float, typer.Option("--seconds", help="How long to record, s.")] = 10.0,
+    line_hz: Annotated[float, typer.Option(
+        "--line-hz", help="Mains frequency, Hz (50 or 60).")] = 50.0,
+    json_path: Annotated[str | None, typer.Option(
+        "--json", help="Write the result as JSON to this file ('-': stdout, the table then "
+        "goes to stderr).")] = None,
+    png: Annotated[Path | None, typer.Option(
+        "--png", help="Write a figure: the last 5 s of traces and the spectra.")] = None,
+    unit: Annotated[str | None, typer.Option(
+        "--unit", help="LSL: unit of the channels whose unit the stream does not name "
+        "(eeg.lsl.unit), e.g. microvolts.")] = None,
+    config: Annotated[Path | None, typer.Option(
+        "--config", "-c", help="Commander TOML, for its eeg settings (LSL, BrainFlow, "
+        "quality thresholds).")] = None,
+) -> None:
+    """Check the EEG signal before a session.
+
+    Records --seconds from the source, then prints per channel: the RMS of the signal
+    with its mean removed (µV); the line noise, the peak amplitude of the mains component
+    at --line-hz (µV; from a Welch spectrum with 2 s Hann segments: the power within
+    ±1 Hz less the background 2 to 5 Hz either side); flat and saturated (the thresholds
+    of the commander's eeg.quality settings). For the stream: the measured rate
+    (samples per second as they arrived), the unit the source sent, the clock offset
+    (median over chunks of perf_counter at receipt minus the newest sample's timestamp,
+    s: the delivery delay, since timestamps are on that clock) and the gaps. Exit 0: no
+    channel flat or saturated; 1: some are, or no samples came; 2: a usage error
+    (unknown source, stream not found).
+    """
+    from telegrasp.commander.config import CommanderConfig
+    from telegrasp.commander.eeg import check
+    from telegrasp.commander.eeg.base import SourceError
+    from telegrasp.commander.eeg.registry import open_source
+    from telegrasp.shared.config import ConfigError, load_config
+
+    if source not in ("lsl", "brainflow", "virtual"):
+        _exit_error(f"--source {source!r} is not one of lsl, brainflow, virtual")
+    if not seconds > 0 or not line_hz > 0:
+        _exit_error("--seconds and --line-hz must be above 0")
+    overrides = {"eeg": {"source": source, "lsl": {"name": lsl_name, "unit": unit},
+                         "brainflow": {"board_id": board_id}}}
+    try:
+        cfg = load_config(CommanderConfig, "commander", path=config,
+                          overrides=_prune(overrides)).eeg
+    except ConfigError as exc:
+        _exit_error("; ".join(line.strip() for line in str(exc).splitlines()))
+        return
+    try:
+        src = open_source(cfg, realtime=True) if source == "virtual" else open_source(cfg)
+        src.open()
+    except SourceError as exc:
+        _exit_error(str(exc))
+        return
+    try:
+        if line_hz >= src.info.rate / 2:
+            _exit_error(f"--line-hz {line_hz:g} must be below Nyquist ({src.info.rate / 2:g} "
+                        "Hz)")
+        capture = check.collect(src, seconds)
+    except SourceError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from None
+    finally:
+        src.close()
+    try:
+        result = check.summarise(capture, line_hz, cfg.quality, source=source)
+    except ValueError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from None
+    to_stdout = json_path == "-"
+    typer.echo(check.format_table(result), err=to_stdout)
+    try:
+        if to_stdout:
+            typer.echo(json.dumps(result, indent=2))
+        elif json_path is not None:
+            out = Path(json_path)
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+        if png is not None:
+            typer.echo(f"wrote {check.plot(capture, result, png)}", err=to_stdout)
+    except OSError as exc:
+        _exit_error(f"cannot write: {exc}")
+    raise typer.Exit(0 if result["ok"] else 1)
+
+
 def register(app: typer.Typer, bench: typer.Typer) -> None:
     """Add the commander's commands to ``app`` and ``bench decode`` to ``bench``."""
     app.command("video-view")(video_view)
@@ -642,4 +735,5 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     app.command("gui-snapshots")(gui_snapshots)
     app.command("fsm-diagram")(fsm_diagram)
     app.command("replay")(replay_cmd)
+    app.command("eeg-check")(eeg_check)
     bench.command("decode")(bench_decode)
