@@ -83,7 +83,20 @@ def _add_commander(app: typer.Typer) -> None:
             None, "--gaze-s", min=0.25, max=10.0, help="Longest gaze window, s (paper: 4); "
             "dynamic stopping may decide earlier."),
         record: Path | None = typer.Option(  # noqa: B008
-            None, "--record", help="Folder for session.xdf, gui.mkv and gui.framelog.csv."),
+            None, "--record", help="Folder for the run's XDF recording, GUI video, frame log "
+            "and summary: sub-ID_ses-N_task-grasp_run-K_eeg.xdf (…_gui.mkv, …_framelog.csv, "
+            "…_summary.json) with --subject and --session, else session.xdf (gui.mkv, "
+            "gui.framelog.csv, summary.json); K is the next free run there, nothing is "
+            "overwritten (session-2.xdf, ...)."),
+        subject: str | None = typer.Option(
+            None, "--subject", help="With --record and --session: the subject label (BIDS: "
+            "letters and digits, e.g. 01)."),
+        session_label: str | None = typer.Option(
+            None, "--session", help="With --record and --subject: the session label (BIDS: "
+            "letters and digits, e.g. 1)."),
+        json_out: str | None = typer.Option(
+            None, "--json", help="Write the summary (success, completion_s, commands, "
+            "wrong_decisions, trials, files, ...) as JSON to this file; - for stdout."),
         video: str | None = typer.Option(
             None, "--video", help="Video stream tcp://HOST:PORT (default: executor port + 1)."),
         no_video: bool = typer.Option(False, "--no-video", help="Run without the video."),
@@ -94,11 +107,15 @@ def _add_commander(app: typer.Typer) -> None:
         scenario: Path | None = typer.Option(  # noqa: B008
             None, "--scenario", help="With --operator: the scenario the executor runs."),
         operator_object: str | None = typer.Option(
-            None, "--operator", help="With the virtual EEG source: let the simulated "
-            "operator take this object of --scenario to its box."),
+            None, "--operator", help="Let the simulated operator take this object of "
+            "--scenario to its box: it chooses the block of each trial, which the virtual EEG "
+            "source's subject looks at; with another source it only publishes its choice as "
+            "an `intent` marker (for a virtual subject outside this process)."),
         width: int | None = typer.Option(None, "--width", help="GUI canvas width, px."),
         height: int | None = typer.Option(None, "--height", help="GUI canvas height, px."),
-        max_s: float | None = typer.Option(None, "--max-s", help="Stop after this long, s."),
+        max_s: float | None = typer.Option(
+            None, "--max-s", min=0.0, help="Stop after this long, s (exit 1 unless the task "
+            "was completed by then)."),
         display: str = typer.Option(
             "auto", "--display", help="window (vsync-locked, for a person), headless (software "
             "vsync) or auto: a window when DISPLAY/WAYLAND_DISPLAY is set and pygame is there."),
@@ -117,9 +134,20 @@ def _add_commander(app: typer.Typer) -> None:
 
         Joins the EEG source, decoder, substep FSM, augmented GUI (headless:
         software vsync; recorded with --record), video receiver and command
-        client. While the executor, the video or the EEG is lost, the GUI says
-        so and nothing is sent. Precedence: defaults < TOML < TELEGRASP_COMMANDER__*
-        environment < these flags. Ctrl-C stops.
+        client, and publishes the session's markers as the LSL stream
+        telegrasp-markers (setting commander.markers.enabled). While the
+        executor, the video or the EEG is lost, the GUI says so and nothing is
+        sent.
+        Precedence: defaults < TOML < TELEGRASP_COMMANDER__* environment < these
+        flags. Ctrl-C stops.
+
+        Exit status: 0 when the task was completed, 1 when it was not (or the
+        executor never answered), 2 for a usage or configuration error. With
+        --operator the simulated operator says whether its object went down in
+        its box; without one (a person) the task counts as completed when a
+        grasp and, after it, a release (or place) were both completed ok by the
+        executor (neither mode has a final state: the machine goes back to its
+        start for the next object).
         """
         import asyncio
 
@@ -127,12 +155,24 @@ def _add_commander(app: typer.Typer) -> None:
         from telegrasp.commander.decoding.stopping import gaze_steps
         from telegrasp.commander.loop import LoopConfig, run_commander
         from telegrasp.commander.modes import MODES
+        from telegrasp.commander.summary import format_summary, summary
         from telegrasp.shared.config import ConfigError, load_config
         from telegrasp.shared.logs import setup_logging
+        from telegrasp.shared.naming import RunLabels
 
         setup_logging(log_level)
         if mode is not None and mode not in MODES:
             _exit_error(f"--mode {mode!r} is not one of {', '.join(MODES)}")
+        labels = None
+        if (subject is None) != (session_label is None):
+            _exit_error("--subject and --session go together")
+        if subject is not None and session_label is not None:
+            if record is None:
+                _exit_error("--subject and --session name a recording: give --record too")
+            try:
+                labels = RunLabels(subject, session_label)
+            except ValueError as exc:
+                _exit_error(f"--subject/--session: {exc}")
         dec: dict[str, Any] = {"method": decoder,
                                "calibration": str(calibration) if calibration else None}
         if gaze_s is not None:
@@ -159,9 +199,6 @@ def _add_commander(app: typer.Typer) -> None:
                 SimulatedOperator,
                 task_from_scenario,
             )
-
-            if cfg.eeg.source != "virtual":
-                _exit_error("--operator needs the virtual EEG source (--eeg virtual)")
             from telegrasp.shared.scenario import SCENARIO_DIR
 
             sc = scenario or SCENARIO_DIR / "default.toml"
@@ -187,7 +224,7 @@ def _add_commander(app: typer.Typer) -> None:
             return await run_commander(
                 cfg, key, loop_config=LoopConfig(gaze_s=cfg.decoder.steps_s[-1]),
                 operator=operator, record_dir=record, stop=stop, max_s=max_s,
-                use_video=not no_video, **shown)
+                use_video=not no_video, labels=labels, **shown)
 
         try:
             result = asyncio.run(main())
@@ -197,10 +234,20 @@ def _add_commander(app: typer.Typer) -> None:
         finally:
             if "display" in shown:
                 shown["display"].close()
-        typer.echo(f"{len(result.trials)} trials, {len(result.commands)} commands, "
-                   f"{result.wrong_decisions} wrong decisions")
-        for k, v in result.files.items():
-            typer.echo(f"wrote {k}: {v}")
+        report = summary(result, operator, cfg)
+        if result.run is not None:
+            report["files"]["summary"] = str(result.run.summary)
+            result.run.summary.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+        if json_out == "-":
+            typer.echo(json.dumps(report))
+        elif json_out is not None:
+            out = Path(json_out)
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+        typer.echo(format_summary(report), err=json_out == "-")
+        if not report["success"]:
+            typer.echo(f"error: task not completed: {report['outcome']}", err=True)
+            raise typer.Exit(1)
 
 
 # -- the signal path: virtual subjects, calibration, the decoding benchmark -----------------

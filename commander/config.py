@@ -36,6 +36,18 @@ class LoopSettings(BaseModel):
         "and the video receiver are looked at on every wake.")
 
 
+class MarkerSettings(BaseModel):
+    """The LSL marker stream (``[commander.markers]``, :mod:`telegrasp.commander.markers`)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    enabled: bool = Field(
+        True, description="Publish the session's markers (the same texts and times as the "
+        "recording's markers and commands streams) as the LSL stream telegrasp-markers, "
+        "with the screen layout in its description, for LabRecorder, eye trackers and "
+        "rehearsal rigs; false: no LSL stream (the recording is unchanged).")
+
+
 class CommanderConfig(BaseModel):
     """Settings of ``telegrasp commander`` (``[commander]`` in ``configs/commander.toml``)."""
 
@@ -56,6 +68,8 @@ class CommanderConfig(BaseModel):
     gui: GuiConfig = Field(default_factory=GuiConfig, description="Augmented GUI and stimulus.")
     recorder: RecorderConfig = Field(default_factory=RecorderConfig, description="GUI recording.")
     loop: LoopSettings = Field(default_factory=LoopSettings, description="The live session.")
+    markers: MarkerSettings = Field(default_factory=MarkerSettings,
+                                    description="The LSL marker stream.")
 
     @field_validator("executor")
     @classmethod

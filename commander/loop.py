@@ -1,10 +1,15 @@
 """The live commander: a thin asyncio shell around :class:`~.session.CommanderSession`.
 
 :func:`run_commander` opens the parts that do I/O — the EEG source (read in
-its own thread), the session recording (``session.xdf``), the command client,
-the video receiver and the GUI thread (pacing, probe and recorder presenters)
-— and moves their inputs into the session and the session's effects out to
-them.  All of the trial loop's logic (quality gating, decoding, link health,
+its own thread), the session recording (named by :mod:`telegrasp.shared.naming`:
+``session.xdf``, ``session-2.xdf``, ... or BIDS names), the LSL marker stream,
+the command client, the video receiver and the GUI thread (pacing, probe and
+recorder presenters) — and moves their inputs into the session and the
+session's effects out to them.  Every marker the session writes (its
+``markers`` and ``commands`` streams) goes, with the same text and time, to
+the recording and to the LSL stream (:mod:`telegrasp.commander.markers`),
+framed by a ``session …`` marker at the start and an ``end …`` one at the
+end.  All of the trial loop's logic (quality gating, decoding, link health,
 the mode's machine, the records) is the session's; the lab's lockstep
 simulation drives the very same object in simulated time
 (:class:`telegrasp.lab.taskbench.SimulatedSession`).
@@ -53,6 +58,7 @@ from telegrasp.commander.session import (
 )
 from telegrasp.commander.trials import LoopConfig
 from telegrasp.protocol.state import RobotState
+from telegrasp.shared.naming import RunFiles, RunLabels
 
 # what callers import from here: the shell, its result, and the settings it takes
 __all__ = ["CommandRecord", "LoopConfig", "SessionResult", "TrialRecord",
@@ -82,6 +88,11 @@ class SessionResult:
     dropped_frames: int = 0
     files: dict[str, str] = field(default_factory=dict)
     error: str | None = None
+    mode: str = ""
+    #: The run's file names (with ``record_dir``), e.g. for the summary beside them.
+    run: RunFiles | None = None
+    #: Why the session ended: operator_done, time_limit, stopped, display_closed or error.
+    ended_by: str = ""
 
     @property
     def wrong_decisions(self) -> int:
@@ -194,6 +205,7 @@ class _Shell:
         self.receiver: Any = None
         self.source: Any = None
         self.subject: Any = None
+        self.outlet: Any = None
         self.on_status: Callable[[str | None], None] | None = None
         self._last_scene: Any = None
         self._last_robot_push = -1.0
@@ -222,6 +234,9 @@ class _Shell:
         self.closers.append(src.close)
         self.src = src
         self.subject = getattr(src, "subject", None)
+        info = src.info
+        log.info("EEG source: %s (%r, %d channels at %g Hz, sent in %s)", cfg.eeg.source,
+                 info.name, info.n_channels, info.rate, getattr(info, "unit_in", "volts"))
         buffer = SignalBuffer(src.info, cfg.eeg.filters, cfg.eeg.quality,
                               expected_channels=cfg.eeg.expected_channels,
                               expected_rate=cfg.eeg.expected_rate_hz)
@@ -229,26 +244,48 @@ class _Shell:
         stopper = build_stopper(cfg.decoder, freqs, buffer.rate, src.info.ch_names)
         return GazeDecider(buffer, stopper, latency_s=cfg.decoder.latency_s)
 
-    def open_recording(self, record_dir: Path) -> None:
-        """``session.xdf``: the EEG, markers, commands and the robot state."""
-        from telegrasp.shared.recorder import SessionRecorder, StreamInfo
+    def open_recording(self, record_dir: Path, labels: RunLabels | None) -> None:
+        """The run's XDF file (the next free run in ``record_dir``): the EEG, markers,
+        commands and the robot state."""
+        from telegrasp.shared.naming import claim_run
+        from telegrasp.shared.recorder import SessionRecorder, StreamInfo, eeg_stream_info
 
-        record_dir.mkdir(parents=True, exist_ok=True)
-        xdf = record_dir / "session.xdf"
-        self.rec = rec = SessionRecorder(xdf, uuid.uuid4().hex[:16], clock=self.clock)
+        session_id = uuid.uuid4().hex[:16]
+        files, rec = claim_run(record_dir, lambda path: SessionRecorder(
+            path, session_id, clock=self.clock), labels)
+        self.rec = rec
         self.closers.append(rec.close)
-        self.result.files["session"] = str(xdf)
-        info = self.src.info
-        self.streams["eeg"] = rec.add_stream(StreamInfo(
-            info.name or "EEG", "EEG", info.n_channels, info.rate, "float32",
-            tuple(info.ch_names), "volts", info.source_id))
+        self.result.run = files
+        self.result.files["session"] = str(files.xdf)
+        self.streams["eeg"] = rec.add_stream(eeg_stream_info(self.src.info))
         self.streams["markers"] = rec.add_stream(StreamInfo(
-            "telegrasp-markers", "Markers", 1, 0.0, "string"))
+            "telegrasp-markers", "Markers", 1, 0.0, "string", ("event",), types=("Markers",)))
         self.streams["commands"] = rec.add_stream(StreamInfo(
-            "telegrasp-commands", "Commands", 1, 0.0, "string"))
+            "telegrasp-commands", "Commands", 1, 0.0, "string", ("command",),
+            types=("Markers",)))
         self.streams["robot"] = rec.add_stream(StreamInfo(
             "telegrasp-robot", "RobotState", 7, 0.0, "float32",
-            ("x_mm", "y_mm", "z_mm", "grip", "holding", "crushed", "busy"), "mm"))
+            ("x_mm", "y_mm", "z_mm", "grip", "holding", "crushed", "busy"),
+            units=("millimetres",) * 3 + ("level",) + ("boolean",) * 3))
+        log.info("recording to %s", files.xdf)
+
+    def open_markers(self) -> None:
+        """The LSL marker stream, unless ``[commander.markers] enabled = false``."""
+        from telegrasp.commander import markers
+
+        settings = getattr(self.config, "markers", None)
+        enabled = settings.enabled if settings is not None else True
+        self.outlet = markers.open_marker_outlet(markers.screen_layout(self.config.gui),
+                                                 "commander", enabled=enabled)
+        if self.outlet is not None:
+            self.closers.append(self.outlet.close)
+
+    def mark(self, stream: str, text: str, t: float) -> None:
+        """One marker, to the recording's ``stream`` and to the LSL stream."""
+        if self.rec is not None:
+            self.rec.marker(self.streams[stream], text, t)
+        if self.outlet is not None:
+            self.outlet.push(text, t)
 
     def open_video(self) -> None:
         from telegrasp.commander.gui.sources import ReceiverSource
@@ -260,7 +297,7 @@ class _Shell:
         self.closers.append(self.receiver.close)
         self.source = ReceiverSource(self.receiver)
 
-    def open_gui(self, display: Any, record_dir: Path | None, first: Any) -> None:
+    def open_gui(self, display: Any, run: RunFiles | None, first: Any) -> None:
         """The GUI thread: software vsync (or ``display``), the virtual subject's eyes,
         the recording; it shows ``first`` (the mode's state) until the session speaks."""
         from telegrasp.commander.gui.compositor import TrialView
@@ -279,18 +316,16 @@ class _Shell:
 
             presenters.append(ProbePresenter(self.config.gui, self.subject))
         logw = None
-        if record_dir is not None:
+        if run is not None:
             from telegrasp.commander.gui.recorder import RecorderPresenter
 
-            recorder = RecorderPresenter(self.config.gui, record_dir / "gui.mkv",
-                                         self.config.recorder)
+            recorder = RecorderPresenter(self.config.gui, run.gui_video, self.config.recorder)
             presenters.append(recorder)
             self.closers.append(recorder.close)
-            logw = FrameLogWriter(record_dir / "gui.framelog.csv",
-                                  framelog_meta(self.comp, "recorder"))
+            logw = FrameLogWriter(run.frame_log, framelog_meta(self.comp, "recorder"))
             self.closers.append(logw.close)
-            self.result.files["gui_video"] = str(record_dir / "gui.mkv")
-            self.result.files["frame_log"] = str(record_dir / "gui.framelog.csv")
+            self.result.files["gui_video"] = str(run.gui_video)
+            self.result.files["frame_log"] = str(run.frame_log)
         self.presenters = presenters
         self.runner = GuiRunner(self.comp, presenters, logw, t0=self.clock() + 0.05)
         self.gui = GuiThread(self.runner, Scene(first, TrialView(), "starting"), self.source)
@@ -336,8 +371,7 @@ class _Shell:
                 now: float) -> None:
         for e in effects:
             if isinstance(e, Mark):
-                if self.rec is not None:
-                    self.rec.marker(self.streams[e.stream], e.text, e.t)
+                self.mark(e.stream, e.text, e.t)
             elif isinstance(e, LookAt):
                 if self.subject is not None:
                     self.subject.look_at(to_index(e.block), e.t)
@@ -381,21 +415,25 @@ class _Shell:
         inputs = _Inputs({"eeg": self.eeg, "link": self.client.events, "onsets": self.onsets},
                          stop)
         deadline = float("inf") if max_s is None else self.clock() + max_s
+        self.result.ended_by = "stopped"
         try:
             while not stop.is_set():
                 now = self.clock()
                 if now > deadline:
                     self.result.error = f"time limit of {max_s} s reached"
+                    self.result.ended_by = "time_limit"
                     break
                 self.intake(session, inputs.take(), now)
                 self.perform(session, session.handle_timer(now), now)
                 if session.finished:
+                    self.result.ended_by = "operator_done"
                     break
                 if self.gui.error is not None:
                     raise RuntimeError(f"display loop failed: {self.gui.error}")
                 if getattr(self.presenters[0], "closed", False):
                     log.info("the display was closed: ending the session")
                     self.result.error = "display closed"
+                    self.result.ended_by = "display_closed"
                     break
                 wake = min(session.next_deadline(), deadline) - self.clock() + _SLACK_S
                 await inputs.wait(min(wake, self.settings.watch_s))
@@ -427,6 +465,7 @@ async def run_commander(
     on_status: Callable[[str | None], None] | None = None,
     mode: Mode[Any] | str | None = None,
     display: Any = None,
+    labels: RunLabels | None = None,
 ) -> SessionResult:
     """Run the commander until ``stop`` is set, ``max_s`` has passed or the operator is done.
 
@@ -439,9 +478,14 @@ async def run_commander(
     loop_config : LoopConfig, optional
         Trial timing (default: ``gaze_s`` = the decoder's longest step).
     operator : Operator, optional
-        Chooses the gaze of a virtual subject (with ``eeg.source = "virtual"``).
+        Chooses the gaze before each trial: the in-process virtual subject looks
+        there (``eeg.source = "virtual"``), and the choice is published as an
+        ``intent`` marker (with any source: a virtual subject outside the
+        process, watching the screen, follows it).
     record_dir : Path, optional
-        Folder for ``session.xdf``, ``gui.mkv`` and ``gui.framelog.csv``.
+        Folder for the run's recording, GUI video and frame log: the next free
+        run there (:func:`telegrasp.shared.naming.claim_run`; ``session.xdf``,
+        ``gui.mkv`` and ``gui.framelog.csv`` for the first without ``labels``).
     use_video : bool
         Receive and show the executor's video (and require it to be live).
     eeg_stale_s, video_lost_s : float, optional
@@ -462,6 +506,8 @@ async def run_commander(
         :func:`telegrasp.commander.gui.presenters.make_display_presenter`); default: the
         headless software-vsync pacer.  When it reports ``closed`` (the person
         closed the window or pressed Escape) the session ends.
+    labels : RunLabels, optional
+        With ``record_dir``: BIDS names, ``sub-…_ses-…_task-…_run-K_eeg.xdf`` etc.
 
     Returns
     -------
@@ -477,16 +523,25 @@ async def run_commander(
     chosen = mode if mode is not None else settings.mode
     mode_ = make_mode(chosen, shell.comp.table) if isinstance(chosen, str) else chosen
     timing = loop_config or LoopConfig(gaze_s=config.decoder.steps_s[-1])
+    result.mode = mode_.name
     session: CommanderSession[Any] | None = None
+    started = False
     try:
         decider = shell.open_eeg()
         if record_dir is not None:
-            shell.open_recording(record_dir)
+            shell.open_recording(record_dir, labels)
+        shell.open_markers()
+        lay = shell.comp.layout
+        shell.mark("markers", f"session mode={mode_.name} decoder={config.decoder.method} "
+                   f"eeg={config.eeg.source} canvas={lay.width}x{lay.height} "
+                   f"refresh_hz={config.gui.refresh_hz:g} operator="
+                   f"{'simulated' if operator is not None else 'none'}", clock())
+        started = True
         host, port = parse_host_port(config.executor)
         shell.client = await CommandClient.connect(host, port, config.network, key)
         if use_video:
             shell.open_video()
-        shell.open_gui(display, record_dir, mode_.initial_state())
+        shell.open_gui(display, result.run, mode_.initial_state())
         session = CommanderSession(mode_, decider, timing, settings, operator=operator,
                                    video=use_video, now=clock())
         shell.start_pump()
@@ -494,13 +549,22 @@ async def run_commander(
         result.robot = shell.client.core.state
         result.frames = shell.runner.presented
         result.dropped_frames = shell.presenters[0].dropped_frames
+    except BaseException:
+        result.ended_by = "error"
+        raise
     finally:
         result.ended = clock()
         if session is not None:
             result.fsm = session.state.fsm
             result.trials, result.commands = session.trials, session.commands
             result.status_seen, result.waited_s = session.status_seen, session.waited_s
-        if shell.client is not None:
-            await shell.client.close()
-        shell.close_all()
+        try:
+            if started:
+                shell.mark("markers", f"end by={result.ended_by or 'error'} trials="
+                           f"{len(result.trials)} commands={len(result.commands)} "
+                           f"session_s={result.ended - result.started:.1f}", result.ended)
+        finally:
+            if shell.client is not None:
+                await shell.client.close()
+            shell.close_all()
     return result

@@ -333,10 +333,10 @@ class CommanderSession(Generic[S]):
             return []
         if isinstance(ev, ExecutorLost):
             self._lost = True
-            return [Mark("markers", f"executor lost (silent {ev.silent_s:.1f} s)", now)]
+            return [Mark("markers", f"link_lost link=executor silent_s={ev.silent_s:.1f}", now)]
         if isinstance(ev, ExecutorBack):
             self._lost = False
-            return [Mark("markers", f"executor back (restarted={ev.restarted})", now)]
+            return [Mark("markers", f"link_back link=executor restarted={ev.restarted}", now)]
         return self._answered(ev, now)
 
     def handle_timer(self, now: float) -> list[Effect[S]]:
@@ -419,7 +419,7 @@ class CommanderSession(Generic[S]):
             choice = self.operator.choose(out.fsm, self.robot, now) if self.operator else None
             self._intended[out.trial] = choice
             self._label[out.trial] = self.mode.label(out.fsm)
-            return [LookAt(choice, now)]
+            return [LookAt(choice, now), *self._intent(out.trial, choice, now)]
         if isinstance(out, BeginTrial):
             return [ShowOnset(out.trial, out.fsm, self._intended.get(out.trial))]
         if isinstance(out, SendCommand):
@@ -437,10 +437,18 @@ class CommanderSession(Generic[S]):
         log.info("trial %d (%s): looked at %s, decided %s %s in %.2f s", out.trial,
                  record.substep, record.intended, out.outcome, out.block, out.gaze_s)
         return [LookAt(None, now),  # watch the robot move
+                *self._intent(out.trial, None, now),
                 TrialDone(out, record),
                 Mark("markers", f"decision trial={out.trial} outcome={out.outcome} "
                      f"block={out.block} intended={record.intended} gaze_s={out.gaze_s:.3f}",
                      now)]
+
+    def _intent(self, trial: int, block: int | None, now: float) -> list[Effect[S]]:
+        """The simulated operator's intention as a marker (none without an operator)."""
+        if self.operator is None:
+            return []
+        return [Mark("markers", f"intent trial={trial} block="
+                     f"{'none' if block is None else block}", now)]
 
     def _status(self, status: str | None, now: float) -> list[Effect[S]]:
         if status is not None:

@@ -46,6 +46,8 @@ from telegrasp.commander.decoding.stopping import gaze_steps
 from telegrasp.commander.loop import LoopConfig, SessionResult, run_commander
 from telegrasp.commander.modes import MODES
 from telegrasp.commander.operator import SelectOperator, SimulatedOperator, task_from_scenario
+from telegrasp.commander.summary import format_summary as format_session_summary
+from telegrasp.commander.summary import summary as session_summary
 
 log = logging.getLogger(__name__)
 
@@ -328,61 +330,37 @@ def run_demo(opts: DemoOptions, progress: Any = None) -> dict[str, Any]:
     finally:
         code = ex.stop()
     return summary(result, operator, opts, t_cal, t_ready, code, opts.out / "executor.log",
-                   failure=died)
+                   failure=died, config=cfg)
 
 
 def summary(result: SessionResult, operator: SimulatedOperator | SelectOperator,
             opts: DemoOptions,
             t_cal: float, t_ready: float, executor_code: int | None,
-            executor_log: Path, failure: str | None = None) -> dict[str, Any]:
-    """The demo's summary as a JSON-ready dict; ``failure`` (the executor died) overrides."""
-    trials = result.trials
-    first = min((t.onset for t in trials), default=result.started)
-    done_at = max((c.t_done or c.t for c in result.commands), default=result.ended)
-    decided = [t for t in trials if t.outcome == "block"]
-    return {
-        "success": bool(operator.success) and failure is None,
-        "outcome": failure or operator.outcome or (result.error or "not finished"),
+            executor_log: Path, failure: str | None = None,
+            config: Any = None) -> dict[str, Any]:
+    """The demo's summary as a JSON-ready dict; ``failure`` (the executor died) overrides.
+
+    The commander's summary (:func:`telegrasp.commander.summary.summary`) and the
+    demo's own keys: ``calibration_s``, ``executor_start_s``, ``executor_exit``
+    and the executor's log among the ``files``.
+    """
+    s = session_summary(result, operator, config, failure=failure)
+    s.update({
         "mode": opts.mode,
-        "object": operator.task.object_name,
-        "box": operator.task.box_name,
-        "completion_s": round(done_at - first, 2) if operator.success else None,
-        "session_s": round(result.ended - result.started, 2),
-        "trials": len(trials),
-        "commands": len(result.commands),
-        "command_list": [c.command for c in result.commands],
-        "wrong_decisions": result.wrong_decisions,
-        "no_decision_trials": len(trials) - len(decided),
-        "mean_gaze_s": round(sum(t.gaze_s for t in trials) / len(trials), 3) if trials else None,
         "decoder": opts.decoder,
         "gaze_s": opts.gaze_s,
         "calibration_s": round(t_cal, 2),
         "executor_start_s": round(t_ready, 2),
         "executor_exit": executor_code,
-        "waited_s": round(result.waited_s, 2),
-        "status_seen": result.status_seen,
-        "frames": result.frames,
-        "dropped_frames": result.dropped_frames,
-        "robot": None if result.robot is None else {
-            "x_mm": result.robot.x_mm, "y_mm": result.robot.y_mm, "z_mm": result.robot.z_mm,
-            "holding": result.robot.holding, "crushed": result.robot.crushed},
-        "files": {**result.files, "executor_log": str(executor_log)},
-    }
+        "files": {**s["files"], "executor_log": str(executor_log)},
+    })
+    return s
 
 
 def format_summary(s: dict[str, Any]) -> str:
     """The summary for people."""
-    lines = [
-        f"task ({s.get('mode', 'substep')} mode): {s['object']} to the {s['box']} box -> "
-        f"{'SUCCESS' if s['success'] else 'FAILED'} ({s['outcome']})",
-        f"completion time: {s['completion_s']} s" if s["success"] else
-        f"session time: {s['session_s']} s",
-        f"trials: {s['trials']}, commands: {s['commands']}, wrong decisions: "
-        f"{s['wrong_decisions']}, trials with no decision: {s['no_decision_trials']}",
-        f"decoder {s['decoder']}, gaze up to {s['gaze_s']} s (mean {s['mean_gaze_s']} s); "
-        f"calibration {s['calibration_s']} s, executor start {s['executor_start_s']} s",
-        f"GUI frames: {s['frames']} presented, {s['dropped_frames']} dropped",
-        "commands: " + " ".join(s["command_list"]),
-    ]
-    lines += [f"wrote {k}: {v}" for k, v in s["files"].items()]
-    return "\n".join(lines)
+    return "\n".join([
+        format_session_summary(s),
+        f"calibrating took {s['calibration_s']} s, the executor's start "
+        f"{s['executor_start_s']} s",
+    ])

@@ -18,6 +18,18 @@ first, so markers outlive EEG), and is written when the disk takes it again.
 The failure is logged once and readable as :attr:`SessionRecorder.failure`,
 for a status line.
 
+Every stream gets ClockOffset chunks as LabRecorder writes them (the time of
+the measurement and the offset to add to the stream's timestamps): one with
+its header, then every ``offset_every_s`` with the flushes, and one at close.
+All streams of a session are stamped on this host's clock, so the offset is
+always 0; with them pyxdf's ``synchronize_clocks`` (its default) has what it
+expects and does not warn that segments and clock segments differ.
+
+A stream's header carries, per channel, its label, type and unit, and may
+carry more description (``StreamInfo.desc_xml``): the EEG stream
+(:func:`eeg_stream_info`) keeps the unit the amplifier sent and the
+source's own stream header beside the volts it stores.
+
 The chunk encoders (:func:`chunk`, :func:`samples_chunk`, ...) are pure
 functions of their arguments; :class:`SessionRecorder` adds the file, a lock
 (EEG threads and the event loop push concurrently) and the flush timer.
@@ -34,7 +46,8 @@ import time
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Literal, Optional, Sequence, Union
+from typing import Any, Callable, Literal, Optional, Sequence, Union
+from xml.etree import ElementTree
 from xml.sax.saxutils import escape
 
 import numpy as np
@@ -55,6 +68,8 @@ MAX_PENDING_BYTES = 64 * 2**20
 #: While writes fail, the flush timer retries this often at most, s (a retry
 #: encodes everything pending again).
 RETRY_S = 2.0
+#: ClockOffset chunks are written this often (with a flush), s; LabRecorder measures every 5 s.
+OFFSET_EVERY_S = 5.0
 
 
 def varlen(n: int) -> bytes:
@@ -108,9 +123,23 @@ def samples_chunk(
     return chunk(SAMPLES, b"".join(out))
 
 
+def clock_offset_chunk(stream_id: int, collection_time: float, offset: float = 0.0) -> bytes:
+    """A ClockOffset chunk: when the offset was measured and the offset, s (as LabRecorder)."""
+    return chunk(CLOCK_OFFSET, struct.pack("<Idd", stream_id, collection_time, offset))
+
+
 @dataclass(frozen=True)
 class StreamInfo:
-    """A stream's header fields (the ``<info>`` of its StreamHeader)."""
+    """A stream's header fields (the ``<info>`` of its StreamHeader).
+
+    Attributes
+    ----------
+    labels, types, units : tuple of str
+        Per channel (each empty, or one entry per channel); ``unit`` is every
+        channel's unit where ``units`` is empty.
+    desc_xml : str
+        Well-formed XML elements appended inside ``<desc>``, after ``<channels>``.
+    """
 
     name: str
     type: str
@@ -120,14 +149,45 @@ class StreamInfo:
     labels: tuple[str, ...] = ()
     unit: str = ""
     source_id: str = ""
+    types: tuple[str, ...] = ()
+    units: tuple[str, ...] = ()
+    desc_xml: str = ""
+
+    def check(self) -> None:
+        """Refuse per-channel fields of the wrong length and a malformed ``desc_xml``.
+
+        Raises
+        ------
+        ValueError
+            Naming the stream and what is wrong.
+        """
+        for what, values in (("labels", self.labels), ("types", self.types),
+                             ("units", self.units)):
+            if values and len(values) != self.channel_count:
+                raise ValueError(f"{self.name}: {len(values)} {what} for "
+                                 f"{self.channel_count} channels")
+        if self.desc_xml:
+            try:
+                ElementTree.fromstring(f"<desc>{self.desc_xml}</desc>")
+            except ElementTree.ParseError as exc:
+                raise ValueError(f"{self.name}: desc_xml is not well-formed XML ({exc})") from None
+
+    def channels_xml(self) -> str:
+        """The ``<channel>`` elements: one per channel where any per-channel field is given."""
+        if not (self.labels or self.types or self.units or self.unit):
+            return ""
+        out = []
+        for i in range(self.channel_count):
+            unit = self.units[i] if self.units else self.unit
+            out.append(
+                "<channel>"
+                + (f"<label>{escape(self.labels[i])}</label>" if self.labels else "")
+                + (f"<type>{escape(self.types[i])}</type>" if self.types else "")
+                + (f"<unit>{escape(unit)}</unit>" if unit else "")
+                + "</channel>")
+        return "".join(out)
 
     def header_xml(self, session_id: str, created_at: float) -> str:
-        channels = "".join(
-            f"<channel><label>{escape(label)}</label>"
-            + (f"<unit>{escape(self.unit)}</unit>" if self.unit else "")
-            + "</channel>"
-            for label in self.labels
-        )
         return (
             '<?xml version="1.0"?><info>'
             f"<name>{escape(self.name)}</name><type>{escape(self.type)}</type>"
@@ -138,8 +198,49 @@ class StreamInfo:
             f"<version>1.1</version><created_at>{created_at}</created_at>"
             f"<uid>{uuid.uuid4()}</uid><session_id>{escape(session_id)}</session_id>"
             f"<hostname>{escape(socket.gethostname())}</hostname>"
-            f"<desc><channels>{channels}</channels></desc></info>"
+            f"<desc><channels>{self.channels_xml()}</channels>{self.desc_xml}</desc></info>"
         )
+
+
+def source_header_xml(header: str) -> str:
+    """``<source_header>`` holding a source's own stream header (e.g. pylsl ``as_xml()``).
+
+    A well-formed header is nested as XML (without its ``<?xml?>`` declaration),
+    so readers see its fields; anything else is kept as escaped text.
+    """
+    try:
+        root = ElementTree.fromstring(header.strip())
+    except ElementTree.ParseError:
+        return f"<source_header>{escape(header)}</source_header>"
+    return f"<source_header>{ElementTree.tostring(root, encoding='unicode')}</source_header>"
+
+
+def eeg_stream_info(source: Any) -> StreamInfo:
+    """The recording's EEG stream for an EEG source's description: volts, float32.
+
+    Parameters
+    ----------
+    source : SourceInfo-like
+        ``name``, ``ch_names``, ``rate`` and ``source_id``, and where the source
+        has them ``unit_in`` (the unit the amplifier sent, e.g. ``"microvolts"``;
+        the samples reach the recording scaled to volts), ``header_xml`` (the
+        source's own stream header) and ``ch_types`` (per channel; ``EEG`` by default).
+
+    Returns
+    -------
+    StreamInfo
+        Every channel labelled ``volts``; ``<unit_in>`` and ``<source_header>``
+        (when the source has a header) in the description.
+    """
+    names = tuple(source.ch_names)
+    n = len(names)
+    types = tuple(getattr(source, "ch_types", ()) or ()) or ("EEG",) * n
+    unit_in = getattr(source, "unit_in", "") or "volts"
+    header = getattr(source, "header_xml", "") or ""
+    desc = f"<unit_in>{escape(unit_in)}</unit_in>" + (source_header_xml(header) if header else "")
+    return StreamInfo(source.name or "EEG", "EEG", n, float(source.rate), "float32", names,
+                      source_id=source.source_id, types=types, units=("volts",) * n,
+                      desc_xml=desc)
 
 
 @dataclass
@@ -171,6 +272,8 @@ class SessionRecorder:
     max_pending_bytes : int
         Most bytes of samples kept in memory while writes fail; beyond it the
         oldest samples of the largest stream are dropped (and counted).
+    offset_every_s : float
+        How often every stream gets a ClockOffset chunk (offset 0: one clock), s.
 
     Raises
     ------
@@ -185,15 +288,19 @@ class SessionRecorder:
         flush_s: float = 1.0,
         clock: Callable[[], float] = time.monotonic,
         max_pending_bytes: int = MAX_PENDING_BYTES,
+        offset_every_s: float = OFFSET_EVERY_S,
     ) -> None:
         if flush_s <= 0:
             raise ValueError(f"flush_s must be > 0, got {flush_s}")
+        if offset_every_s <= 0:
+            raise ValueError(f"offset_every_s must be > 0, got {offset_every_s}")
         if max_pending_bytes <= 0:
             raise ValueError(f"max_pending_bytes must be > 0, got {max_pending_bytes}")
         self.path = Path(path)
         self.session_id = session_id
         self.flush_s = flush_s
         self.max_pending_bytes = max_pending_bytes
+        self.offset_every_s = offset_every_s
         self._clock = clock
         self._lock = threading.Lock()
         self._streams: list[_Stream] = []
@@ -218,6 +325,7 @@ class SessionRecorder:
             raise OSError(exc.errno, f"cannot write the recording {self.path}: "
                           f"{exc.strerror or exc}") from exc
         self._last_flush = clock()
+        self._last_offsets = clock()  # when the streams' clock offsets were last written
         self._timer_stop = threading.Event()
         self._timer = threading.Thread(target=self._flush_loop, name="xdf-flush", daemon=True)
         self._timer.start()
@@ -240,16 +348,15 @@ class SessionRecorder:
 
         Its header is written at once (or, while the disk refuses, with the next batch).
         """
-        if info.labels and len(info.labels) != info.channel_count:
-            raise ValueError(
-                f"{info.name}: {len(info.labels)} labels for {info.channel_count} channels"
-            )
+        info.check()
         with self._lock:
             self._check_open()
             sid = len(self._streams) + 1
             self._streams.append(_Stream(info))
-            xml = info.header_xml(self.session_id, self._clock()).encode("utf-8")
-            self._headers.append(chunk(STREAM_HEADER, struct.pack("<I", sid) + xml))
+            now = self._clock()
+            xml = info.header_xml(self.session_id, now).encode("utf-8")
+            self._headers.append(chunk(STREAM_HEADER, struct.pack("<I", sid) + xml)
+                                 + clock_offset_chunk(sid, now))
             self._flush_locked()
         return sid
 
@@ -334,7 +441,8 @@ class SessionRecorder:
                 os.close(self._fd)
                 self._closed = True
                 return
-            footers = []
+            now = self._clock()
+            footers = [clock_offset_chunk(sid, now) for sid in range(1, len(self._streams) + 1)]
             for sid, s in enumerate(self._streams, 1):
                 xml = (
                     '<?xml version="1.0"?><info>'
@@ -361,6 +469,8 @@ class SessionRecorder:
     # internals -------------------------------------------------------------------
     def _flush_locked(self) -> bool:
         parts = list(self._headers)
+        now = self._clock()
+        offsets_due = now - self._last_offsets >= self.offset_every_s
         for sid, s in enumerate(self._streams, 1):
             if not s.pending_t:
                 continue
@@ -372,9 +482,11 @@ class SessionRecorder:
                 vals: np.ndarray = np.concatenate(s.pending_v)  # type: ignore[arg-type]
                 parts.append(samples_chunk(sid, s.info.channel_format, ts, vals))
         ok = True
+        if len(parts) > len(self._headers):
+            parts.append(chunk(BOUNDARY, BOUNDARY_UUID))
+        if offsets_due:
+            parts += [clock_offset_chunk(sid, now) for sid in range(1, len(self._streams) + 1)]
         if parts:
-            if len(parts) > len(self._headers):
-                parts.append(chunk(BOUNDARY, BOUNDARY_UUID))
             try:
                 self._commit(b"".join(parts))
             except OSError as exc:
@@ -382,6 +494,8 @@ class SessionRecorder:
                 ok = False
             else:
                 self._written()
+                if offsets_due:
+                    self._last_offsets = now
         self._last_flush = self._clock()
         return ok
 
