@@ -12,8 +12,11 @@ calibrated decoders).
 The session loop is driven by the source's own clock: the time is the newest
 sample's timestamp, so the same code runs in simulated time against the
 virtual subject (as fast as the CPU allows) and in real time against any
-source.  ``on_cue`` / ``on_onset`` hooks let a display (or the virtual
-subject's gaze) follow the protocol.
+source.  ``on_rest`` / ``on_cue`` / ``on_onset`` / ... hooks let a display (or
+the virtual subject's gaze) follow the protocol.  A hook that shows its phase
+on a screen returns the flip time of the frame that showed it (the onset: the
+frame on which the flicker phase restarts); the markers, the gaze window and
+the next phase's schedule then use that time instead of the planned one.
 
 Selection.  *Cued* (the paper's): the cue shows the target.  *Free* (Reichert
 et al. 2015 found it made their system most reliable): the cue asks the
@@ -32,6 +35,7 @@ calibration trials again from the recording.
 from __future__ import annotations
 
 import json
+import numbers
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -78,6 +82,10 @@ class CalibrationConfig(BaseModel):
 
 #: ``target`` given to the hooks of a free-selection trial before its report: any block.
 FREE = -2
+
+#: A session hook: ``(target or trial, t)`` -> the time its phase really began on the
+#: source's clock (a display's flip time), or None for the planned ``t``.
+Hook = Callable[[int, float], float | None]
 
 
 class CalibrationError(ValueError):
@@ -201,7 +209,9 @@ def analyse(X: np.ndarray, y: np.ndarray, freqs: np.ndarray, rate: float,
 class CalibrationRecording:
     """The calibration session's EEG and markers, written to one XDF file as they happen.
 
-    Two streams: the raw EEG (as the source delivered it, volts, on its clock)
+    Two streams: the raw EEG (as the source delivered it, scaled to volts, on
+    its clock; its description keeps the unit the amplifier sent and the
+    source's own stream header: :func:`~telegrasp.shared.recorder.eeg_stream_info`)
     and ``telegrasp-markers`` (strings on the same clock, blocks numbered from 1):
 
     ``calibration selection=… trials=… rest_trials=… blocks=… freqs=… …``
@@ -242,15 +252,14 @@ class CalibrationRecording:
     def start(self, info: SourceInfo, freqs: np.ndarray, config: CalibrationConfig,
               t: float) -> None:
         """Declare the streams and write the protocol marker at ``t`` (EEG clock)."""
-        from telegrasp.shared.recorder import StreamInfo
+        from telegrasp.shared.recorder import StreamInfo, eeg_stream_info
 
         if self._eeg is not None:
             raise ValueError(f"recording {self.path} has already started")
-        self._eeg = self._rec.add_stream(StreamInfo(
-            info.name or "EEG", "EEG", info.n_channels, info.rate, "float32",
-            tuple(info.ch_names), "volts", info.source_id))
+        self._eeg = self._rec.add_stream(eeg_stream_info(info))
         self._markers = self._rec.add_stream(StreamInfo(
-            "telegrasp-markers", "Markers", 1, 0.0, "string", source_id="telegrasp-calibration"))
+            "telegrasp-markers", "Markers", 1, 0.0, "string", ("event",),
+            source_id="telegrasp-calibration", types=("Markers",)))
         self.marker(
             f"calibration selection={config.selection} trials={config.n_trials} "
             f"rest_trials={config.rest_trials} blocks={len(freqs)} "
@@ -287,20 +296,49 @@ def _block(k: int) -> str:
     return "none" if k == -1 else "free" if k == FREE else str(k + 1)
 
 
+def protocol_marker(freqs: np.ndarray, config: CalibrationConfig) -> str:
+    """The session's first marker: ``calibration selection=… trials=… …`` (its protocol)."""
+    return (f"calibration selection={config.selection} trials={config.n_trials} "
+            f"rest_trials={config.rest_trials} blocks={len(freqs)} "
+            f"freqs={','.join(f'{f:g}' for f in freqs)} rest_s={config.rest_s:g} "
+            f"cue_s={config.cue_s:g} gaze_s={config.gaze_s:g} feedback_s={config.feedback_s:g} "
+            f"latency_s={config.latency_s:g} seed={config.seed}")
+
+
+def _happened(shown: object, planned: float) -> float:
+    """When a phase began: the hook's flip time (a real number), else the planned time
+    (a hook that returns anything else, e.g. None, keeps the plan)."""
+    if isinstance(shown, numbers.Real) and not isinstance(shown, bool):
+        return float(shown)
+    return planned
+
+
 def run_session(source: EEGSource, freqs: np.ndarray, config: CalibrationConfig,
                 filters: FilterConfig | None = None, quality: QualityConfig | None = None,
-                on_cue: Callable[[int, float], None] | None = None,
-                on_onset: Callable[[int, float], None] | None = None,
-                on_gaze_end: Callable[[int, float], None] | None = None,
-                on_feedback: Callable[[int, int, float], None] | None = None,
+                on_cue: Hook | None = None,
+                on_onset: Hook | None = None,
+                on_gaze_end: Hook | None = None,
+                on_feedback: Callable[[int, int, float], float | None] | None = None,
                 on_report: Callable[[int, float], int | None] | None = None,
                 progress: Callable[[int, int], None] | None = None,
                 recording: CalibrationRecording | None = None,
-                max_stall_s: float = 5.0) -> CalibrationResult:
+                max_stall_s: float = 5.0,
+                on_rest: Hook | None = None,
+                on_marker: Callable[[str, float], None] | None = None,
+                watch: Callable[[], None] | None = None) -> CalibrationResult:
     """Run the session on an open ``source``.
+
+    Every hook but ``on_report`` may return the time its phase really began on
+    the source's clock (a display returns the flip time of the frame that shows
+    it), or None for the planned ``t``; what follows is scheduled from that time,
+    and its marker carries it.  The cue, onset and gaze-end hooks are called
+    about 0.1 s (of the source's samples) before their planned time, so a display
+    can wait for the frame nearest to it; the rest and feedback hooks when their
+    phase is due (the feedback once the gaze window has arrived).
 
     Parameters
     ----------
+    on_rest(trial, t) : trial ``trial`` (0-based) begins: the rest, from ``t``
     on_cue(target, t) : the target is shown at ``t`` (EEG clock)
     on_onset(target, t) : gaze onset: flicker phase restarts at ``t``
     on_gaze_end(target, t) : gaze ends at ``t``
@@ -314,6 +352,10 @@ def run_session(source: EEGSource, freqs: np.ndarray, config: CalibrationConfig,
     recording : where the EEG and the markers go as they happen (see
         :class:`CalibrationRecording`); the caller closes it
     max_stall_s : a source that delivers nothing for this long aborts the session
+    on_marker(text, t) : every marker as it is written (the protocol marker at the
+        first sample included), e.g. to publish it on the LSL marker stream
+    watch() : called between reads of the source; raises to end the session (a
+        closed window)
 
     Raises
     ------
@@ -337,6 +379,8 @@ def run_session(source: EEGSource, freqs: np.ndarray, config: CalibrationConfig,
     def advance_to(t: float) -> None:
         stall = 0
         while buf.latest < t or buf.latest == -np.inf:
+            if watch is not None:
+                watch()
             chunk = source.read(timeout=0.5)
             if chunk is None:
                 stall += 1
@@ -345,6 +389,8 @@ def run_session(source: EEGSource, freqs: np.ndarray, config: CalibrationConfig,
                                       f"{max_stall_s} s during calibration")
                 continue
             stall = 0
+            if buf.latest == -np.inf and on_marker is not None and chunk.n_samples:
+                on_marker(protocol_marker(freqs, config), float(chunk.timestamps[0]))
             if recording is not None:
                 if not recording.started:
                     recording.start(info, freqs, config, float(chunk.timestamps[0]))
@@ -354,6 +400,8 @@ def run_session(source: EEGSource, freqs: np.ndarray, config: CalibrationConfig,
     def mark(text: str, t: float) -> None:
         if recording is not None:
             recording.marker(text, t)
+        if on_marker is not None:
+            on_marker(text, t)
 
     advance_to(-1e300)  # the first chunk
     advance_to(buf.latest + 1.0)  # let the filters settle
@@ -364,24 +412,26 @@ def run_session(source: EEGSource, freqs: np.ndarray, config: CalibrationConfig,
         target = int(target)
         n = i + 1
         t0 = buf.latest
+        if on_rest:
+            t0 = _happened(on_rest(i, t0), t0)
         t_cue = t0 + config.rest_s
-        t_on = t_cue + config.cue_s
-        t_end = t_on + config.gaze_s
         advance_to(t_cue - 0.1)
-        mark(f"cue trial={n} target={_block(target)}", t_cue)
         if on_cue:
-            on_cue(target, t_cue)
+            t_cue = _happened(on_cue(target, t_cue), t_cue)
+        mark(f"cue trial={n} target={_block(target)}", t_cue)
+        t_on = t_cue + config.cue_s
         advance_to(t_on - 0.1)
+        if on_onset:
+            t_on = _happened(on_onset(target, t_on), t_on)
         mark(f"onset trial={n} substep=calibration "
              f"intended={to_block(target) if target >= 0 else None}", t_on)
-        if on_onset:
-            on_onset(target, t_on)
+        t_end = t_on + config.gaze_s
         advance_to(t_end - 0.1)
-        mark(f"gaze_end trial={n}", t_end)
         if on_gaze_end:
-            on_gaze_end(target, t_end)
+            t_end = _happened(on_gaze_end(target, t_end), t_end)
+        mark(f"gaze_end trial={n}", t_end)
         # the response lags the stimulus: the window is the gaze shifted by the latency
-        advance_to(t_end + config.latency_s + 0.1)
+        advance_to(t_on + config.gaze_s + config.latency_s + 0.1)
         win = buf.window(t_on + config.latency_s, config.gaze_s)
         if isinstance(win, BadWindow):
             raise SourceError(f"trial {n}: no usable gaze window ({win.reason})")
@@ -393,7 +443,8 @@ def run_session(source: EEGSource, freqs: np.ndarray, config: CalibrationConfig,
             if got is not None and not (isinstance(got, (int, np.integer)) and 0 <= got < K):
                 raise CalibrationError(f"trial {n}: the report {got!r} is not a block "
                                        f"0..{K - 1} (or None for no block)")
-            t_fb = max(t_end, buf.latest)  # a person's answer takes time
+            advance_to(buf.latest + 0.5 / buf.rate)  # a person's answer takes time
+            t_fb = max(t_end, buf.latest)
             mark(f"report trial={n} block={'none' if got is None else to_block(int(got))}", t_fb)
             if got is None:
                 discarded += 1
@@ -409,12 +460,12 @@ def run_session(source: EEGSource, freqs: np.ndarray, config: CalibrationConfig,
             windows.append(win)
             onsets.append(t_on)
             labels.append(label)
+        if on_feedback:
+            t_fb = _happened(on_feedback(label, chosen, t_fb), t_fb)
         mark(f"feedback trial={n} target={_block(label)} chosen={to_block(chosen)}", t_fb)
         mark(f"decision trial={n} outcome=selected block={to_block(chosen)} "
              f"intended={to_block(label) if label >= 0 else None} gaze_s={config.gaze_s:.3f}", t_fb)
-        if on_feedback:
-            on_feedback(label, chosen, t_fb)
-        advance_to(t0 + trial_s)
+        advance_to(max(t0 + trial_s, t_fb + config.feedback_s))
         if progress:
             progress(n, len(targets))
     mark(f"end trials={len(targets)}", buf.latest)
@@ -438,6 +489,47 @@ def run_session(source: EEGSource, freqs: np.ndarray, config: CalibrationConfig,
 
 class CalibrationMismatch(ValueError):
     """A calibration file made for another montage, frequency set or rate."""
+
+
+class VirtualGaze:
+    """The virtual subject's part in a calibration session: its eyes and its reports.
+
+    Its eyes reach the cued block 0.5 s after the cue (and no block in a rest
+    trial) and leave at the end of the gaze.  In free selection it chooses the
+    block itself (each block equally often over the session, as far as the
+    trial count allows, in an order of its own) and reports it truthfully.
+
+    Parameters
+    ----------
+    subject : has ``look_at(block or None, t)`` (a ``VirtualSubject``)
+    n_blocks, n_trials : the session's blocks and (block) trials
+    seed, index : the subject's population seed and index (its own order of choices)
+    """
+
+    #: From the cue to the eyes on the block, s.
+    REACTION_S = 0.5
+
+    def __init__(self, subject: Any, n_blocks: int, n_trials: int, seed: int,
+                 index: int) -> None:
+        self.subject = subject
+        self._choices = list(np.random.default_rng([seed, index, 17]).permutation(
+            np.resize(np.arange(n_blocks), n_trials)))
+        self._chosen: int | None = None
+
+    def cue(self, target: int, t: float) -> None:
+        """The cue was shown at ``t``: look at the target (a free choice for :data:`FREE`)."""
+        if target == FREE:
+            target = int(self._choices.pop(0))
+            self._chosen = target
+        self.subject.look_at(target if target >= 0 else None, t + self.REACTION_S)
+
+    def gaze_end(self, target: int, t: float) -> None:
+        """The gaze ended at ``t``: look away."""
+        self.subject.look_at(None, t)
+
+    def report(self, trial: int, t: float) -> int | None:
+        """The block chosen in this free trial."""
+        return self._chosen
 
 
 def run_virtual_session(preset: str, population: Any, seed: int, subject: int,
@@ -474,32 +566,20 @@ def run_virtual_session(preset: str, population: Any, seed: int, subject: int,
     vs = make_subject(p, population, seed, subject)
     stim = StimulusGenerator(p.freqs, p.refresh_hz, phase_locked=True, seed=seed)
     src = VirtualSource(vs, stim, chunk_s=0.1)
-    K = len(p.freqs)
-    # the free chooser's own order: balanced, shuffled apart from the session's schedule
-    choices = list(np.random.default_rng([seed, subject, 17]).permutation(
-        np.resize(np.arange(K), config.n_trials)))
-    chosen: dict[str, int | None] = {"now": None}
-
-    def cue(target: int, t: float) -> None:
-        if target == FREE:
-            target = int(choices.pop(0))
-            chosen["now"] = target
-        vs.look_at(target if target >= 0 else None, t + 0.5)  # -1: look at no block
+    gaze = VirtualGaze(vs, len(p.freqs), config.n_trials, seed, subject)
 
     def onset(target: int, t: float) -> None:
         stim.onset(t, target)
 
     def end(target: int, t: float) -> None:
-        vs.look_at(None, t)
+        gaze.gaze_end(target, t)
         src.mark(Marker(t, "gaze_end", target))
-
-    def report(trial: int, t: float) -> int | None:
-        return chosen["now"]
 
     freqs = np.array(p.freqs)
     with src:
-        result = run_session(src, freqs, config, on_cue=cue, on_onset=onset, on_gaze_end=end,
-                             on_report=report, progress=progress, recording=recording)
+        result = run_session(src, freqs, config, on_cue=gaze.cue, on_onset=onset,
+                             on_gaze_end=end, on_report=gaze.report, progress=progress,
+                             recording=recording)
     return result, freqs
 
 
@@ -591,5 +671,6 @@ def plot(result: CalibrationResult, path: Path) -> Path:
 
 
 __all__ = ["CalibrationConfig", "CalibrationResult", "CalibrationMismatch", "CalibrationError",
-           "CalibrationRecording", "FREE", "run_session", "run_virtual_session",
-           "schedule", "analyse", "save", "load", "plot", "itr_bpm"]
+           "CalibrationRecording", "FREE", "Hook", "VirtualGaze", "protocol_marker",
+           "run_session", "run_virtual_session", "schedule", "analyse", "save", "load", "plot",
+           "itr_bpm"]

@@ -307,29 +307,69 @@ def calibrate(
     selection: str = typer.Option(
         "cued", "--selection", help="cued: the cue shows the target; free: choose any "
         "block, then report which (the report is the label)."),
-    lsl_name: str | None = typer.Option(None, "--lsl-name", help="LSL stream name."),
-    freqs: str = typer.Option("5,6,7,8,9,11", "--freqs",
-                              help="Block frequencies (Hz) for a real source."),
+    lsl_name: str | None = typer.Option(
+        None, "--lsl-name", help="LSL stream name [default: [commander.eeg.lsl]]."),
+    config: Path | None = typer.Option(  # noqa: B008
+        None, "--config", "-c", help="TOML file with a [commander] table (default "
+        "configs/commander.toml): the GUI's canvas, refresh rate and blocks (their "
+        "frequencies are the session's), the EEG source's settings and filters."),
+    width: int | None = typer.Option(None, "--width", help="GUI canvas width, px."),
+    height: int | None = typer.Option(None, "--height", help="GUI canvas height, px."),
+    executor: str | None = typer.Option(
+        None, "--executor", help="HOST:PORT of an executor: its video under the blocks "
+        "(port + 1; needs --key-file). Default: a neutral background."),
+    key_file: Path | None = typer.Option(  # noqa: B008
+        None, "--key-file", help="File with the pre-shared HMAC key (or TELEGRASP_KEY)."),
+    fullscreen: bool = typer.Option(False, "--fullscreen", help="Window: cover the screen."),
+    screen: int | None = typer.Option(
+        None, "--screen", min=0, help="Window: which display (0-based)."),
+    no_markers: bool = typer.Option(
+        False, "--no-markers", help="Do not publish the LSL marker stream."),
+    marker_wait: float = typer.Option(
+        0.0, "--marker-wait", min=0, help="Wait up to this long for a consumer of the LSL "
+        "marker stream (a recorder, a rig following the cues) before starting, s."),
     plot_path: Annotated[Path | None, typer.Option(
         "--plot", help="PNG report (default: beside --out).")] = None,
     xdf: Annotated[Path | None, typer.Option(
         "--xdf", help="XDF recording of the session's EEG and markers (default: beside "
         "--out, numbered if one is there already).")] = None,
     no_xdf: bool = typer.Option(False, "--no-xdf", help="Do not record the session."),
+    json_out: Annotated[Path | None, typer.Option(
+        "--json", help="Write a JSON summary here (- for standard output, the report then "
+        "goes to standard error): trials, files, cross-validated accuracy by window of "
+        "each calibrated decoder.")] = None,
 ) -> None:
     """The paper's calibration session: 1 s rest, 2 s cue, 4 s gaze, 1 s feedback.
 
+    With lsl or brainflow (or virtual with --display) the six blocks are shown
+    as in the commander (its [commander.gui] settings): steady, the target
+    ringed in yellow with "look at block N" during the cue, flickering during
+    the gaze (the phase restarts at the onset frame, whose flip time is the
+    onset), the block standard CCA chose ringed in green as feedback. The
+    markers go to the XDF and to the LSL stream telegrasp-markers, with the
+    flip times. Escape or closing the window ends the session.
+
     Writes the per-user file (--out), its PNG report and an XDF recording of
-    the raw EEG and the markers (cue, onset, gaze end, report, feedback),
-    written as the session runs. With --selection free no target is cued:
-    choose any block during the cue, look at it, and type its number when
-    asked (0: I did not keep to one block; the trial is left out).
+    the raw EEG and the markers, written as the session runs. With --selection
+    free no target is cued: choose any block during the cue, look at it, and
+    press its number when asked (in the window; in the terminal when
+    headless; 0: I did not keep to one block, the trial is left out).
     """
+    import json as json_
+
     from telegrasp.commander import calibration as cal
-    from telegrasp.commander.calibration_live import CalibrationFailed, run_calibration
+    from telegrasp.commander.calibration_live import (
+        CalibrationFailed,
+        run_calibration,
+        screen_options,
+    )
+    from telegrasp.commander.virtual.config import PRESETS
 
     if source not in ("virtual", "lsl", "brainflow"):
         raise typer.BadParameter("--source must be virtual, lsl or brainflow")
+    if source == "virtual" and preset not in PRESETS:
+        raise typer.BadParameter(f"--preset must be one of {', '.join(sorted(PRESETS))}, "
+                                 f"got {preset!r}")
     if selection not in ("cued", "free"):
         raise typer.BadParameter(f"--selection must be cued or free, got {selection!r}")
     try:
@@ -337,16 +377,44 @@ def calibrate(
                                     selection=selection)
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
+    if display is None and source != "virtual":
+        display = "auto"
+    shown = None
+    if display is None:
+        given = [flag for flag, v in (("--executor", executor), ("--screen", screen),
+                                      ("--width", width), ("--height", height))
+                 if v is not None] + (["--fullscreen"] if fullscreen else [])
+        if given:
+            raise typer.BadParameter(f"{', '.join(given)} need --display: the virtual "
+                                     "session without one runs in simulated time, unseen")
+    else:
+        try:
+            shown = screen_options(display, config, width=width, height=height,
+                                   executor=executor, key_file=key_file,
+                                   fullscreen=fullscreen, screen=screen,
+                                   markers=not no_markers, marker_wait_s=marker_wait)
+        except ValueError as exc:
+            raise typer.BadParameter(str(exc)) from None
     xdf_path = None if no_xdf else _recording_path(xdf, out)
     try:
-        lines = run_calibration(cfg, source, out, plot_path, xdf_path, preset=preset,
-                                subject=subject, seed=seed, freqs=freqs, lsl_name=lsl_name,
-                                board_id=board_id)
+        run = run_calibration(cfg, source, out, plot_path, xdf_path, preset=preset,
+                              subject=subject, seed=seed, lsl_name=lsl_name,
+                              board_id=board_id, screen=shown,
+                              cross_validation=json_out is not None)
     except CalibrationFailed as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None
-    for line in lines:
-        print(line)
+    to_stdout = json_out is not None and str(json_out) == "-"
+    for line in run.lines:
+        typer.echo(line, err=to_stdout)
+    if json_out is not None:
+        text = json_.dumps(run.summary, indent=None if to_stdout else 2)
+        if to_stdout:
+            typer.echo(text)
+        else:
+            json_out.parent.mkdir(parents=True, exist_ok=True)
+            json_out.write_text(text + "\n", encoding="utf-8")
+            typer.echo(f"wrote the summary to {json_out}")
 
 
 def _recording_path(xdf: Path | None, out: Path) -> Path:

@@ -21,7 +21,12 @@ Layers, bottom to top:
    substep's colour and caption, the trial phase), any notice;
 4. six opaque discs whose value comes from the flip time alone (DESIGN §4):
    ``L = ½(1 + sin(2π f (t_flip − t_onset) + φ))``, written as
-   ``round(255 · L^(1/γ))`` in all three channels.
+   ``round(255 · L^(1/γ))`` in all three channels; a *steady* trial view
+   (:attr:`TrialView.steady`) shows the flicker's mean, ``L = ½``, instead.
+
+The calibration session's screen (a ``CalibrationState`` in place of the
+mode's state) replaces layers 2 and 3 by the block numbers, the cue and the
+feedback (:mod:`telegrasp.commander.gui.calibration_view`).
 
 Because the discs are painted last and opaque, the video under them cannot
 change their luminance: every pixel of a disc has exactly the value the
@@ -43,6 +48,11 @@ import numpy as np
 from telegrasp.commander import select
 from telegrasp.commander.blocks import to_index
 from telegrasp.commander.fsm import FsmState, PreShape, Substep, assignments, block_table
+from telegrasp.commander.gui.calibration_view import (
+    CalibrationState,
+    calibration_layer,
+    state_name,
+)
 from telegrasp.commander.gui.config import GuiConfig
 from telegrasp.commander.gui.layout import CanvasLayout, luminance_to_value, resolve_layout
 from telegrasp.commander.gui.symbols import (
@@ -59,8 +69,12 @@ from telegrasp.commander.gui.symbols import (
     symbol_layer,
 )
 
-#: What the GUI draws: the substep FSM's state or the selection mode's.
-ModeState = FsmState | select.SelectState
+#: What the GUI draws: the substep FSM's state or the selection mode's (or the
+#: calibration session's screen).
+ModeState = FsmState | select.SelectState | CalibrationState
+
+#: The luminance of a steady block (:attr:`TrialView.steady`): the flicker's mean.
+STEADY_LUMINANCE = 0.5
 
 #: The executor's video frame size that marker pixel positions refer to when no
 #: frame has been shown yet (PROTOCOL.md §4.1).
@@ -71,6 +85,8 @@ def state_label(state: ModeState) -> str:
     """The substep's or selection screen's name (frame logs, markers)."""
     if isinstance(state, select.SelectState):
         return f"select_{state.screen.value}"
+    if isinstance(state, CalibrationState):
+        return state_name(state)
     return state.substep.value
 
 
@@ -96,11 +112,15 @@ class TrialView:
     decided : int or None
         The decided block (1..6) while ``phase`` is ``RESULT``; ``None`` there
         means "no control".
+    steady : bool
+        Show the blocks steady at the flicker's mean luminance (no flicker), as the
+        calibration session does outside its gaze periods.
     """
 
     onset: float = 0.0
     phase: TrialPhase = TrialPhase.IDLE
     decided: int | None = None
+    steady: bool = False
 
     def caption(self) -> str:
         """The indicator's trial text: "on", "ing", "3", "-" or ""."""
@@ -165,10 +185,14 @@ class Compositor:
     ----------
     config : GuiConfig
         Canvas size, video opacity and fit, gamma, block layout.
+    placeholder : str or None
+        Written on the background while there is no video frame (None: a plain
+        neutral background, as the calibration session shows without video).
     """
 
-    def __init__(self, config: GuiConfig) -> None:
+    def __init__(self, config: GuiConfig, placeholder: str | None = "no video") -> None:
         self.config = config
+        self.placeholder = placeholder
         self.layout = resolve_layout(config)
         #: The block table for the configured camera view (what the symbols show).
         self.table = block_table(config.screen_axes())
@@ -247,7 +271,8 @@ class Compositor:
         canvas = self._video_canvas
         if frame is None:
             canvas[:] = 24
-            put_text(canvas, "no video", (w / 2, h / 2), 0.05 * h, (150, 150, 150))
+            if self.placeholder:
+                put_text(canvas, self.placeholder, (w / 2, h / 2), 0.05 * h, (150, 150, 150))
             self._video_rect = None
             self._video_size = None
         else:
@@ -285,6 +310,8 @@ class Compositor:
 
     def _static_entry(self, state: ModeState, trial: TrialView, status: str | None
                       ) -> tuple[np.ndarray, np.ndarray, tuple[slice, ...], int]:
+        if isinstance(state, CalibrationState):
+            return self._calibration_entry(state, status)
         if isinstance(state, select.SelectState):
             geometry = self._marker_geometry()
             key: object = ("select", state, trial.phase, trial.decided, status, geometry)
@@ -299,6 +326,26 @@ class Compositor:
         rgb, mask = sym.rgb.copy(), sym.mask.copy()
         self._draw_overlay(rgb, state, trial, status, lambda c: c)
         self._draw_overlay(mask, state, trial, status, lambda c: (255, 255, 255))
+        return self._store(key, rgb, mask)
+
+    def _calibration_entry(self, state: CalibrationState, status: str | None
+                           ) -> tuple[np.ndarray, np.ndarray, tuple[slice, ...], int]:
+        """The calibration screen's layer (cached by what it draws, so cue, gaze and
+        hold share one entry: the onset frame builds nothing)."""
+        key = ("calibration", state.drawing(), status)
+        hit = self._static.get(key)
+        if hit is not None:
+            return hit
+        layer = calibration_layer(state, self.layout)
+        rgb, mask = layer.rgb, layer.mask
+        lines = [ln for s in (status, state.notice) if s for ln in s.splitlines()]
+        self._draw_notices(rgb, lines, lambda c: c)
+        self._draw_notices(mask, lines, lambda c: (255, 255, 255))
+        return self._store(key, rgb, mask)
+
+    def _store(self, key: object, rgb: np.ndarray, mask: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, tuple[slice, ...], int]:
+        """Cache one static layer under ``key`` with its row bands and a new serial."""
         # Row bands that hold drawn pixels: the masked copy skips empty rows.
         rows = np.flatnonzero(np.diff(np.r_[0, mask.any(axis=1).astype(np.int8), 0]))
         bands = tuple(slice(int(a), int(b)) for a, b in zip(rows[::2], rows[1::2], strict=True))
@@ -325,8 +372,8 @@ class Compositor:
         self._bg_key = key
         return bg
 
-    def _draw_overlay(self, img: np.ndarray, state: ModeState, trial: TrialView,
-                      status: str | None, ink: Callable[[RGB], RGB]) -> None:
+    def _draw_overlay(self, img: np.ndarray, state: FsmState | select.SelectState,
+                      trial: TrialView, status: str | None, ink: Callable[[RGB], RGB]) -> None:
         # Drawn twice: into the layer's image with ``ink`` = identity, and into
         # its mask with every colour mapped to 255.
         lay = self.layout
@@ -366,6 +413,12 @@ class Compositor:
         # Notices (refusals, failures) and link status, lower left.
         mode_status = select.status(state) if isinstance(state, select.SelectState) else None
         lines = [ln for s in (status, mode_status, state.notice) if s for ln in s.splitlines()]
+        self._draw_notices(img, lines, ink)
+
+    def _draw_notices(self, img: np.ndarray, lines: list[str], ink: Callable[[RGB], RGB]
+                      ) -> None:
+        """``lines`` in red at the lower left, the first at the bottom."""
+        lay = self.layout
         for k, s in enumerate(lines):
             put_text(img, s, None, 0.028 * lay.height, ink(RED), ink,
                      left=(int(0.02 * lay.width), int(lay.height * (0.96 - 0.045 * k))))
@@ -402,8 +455,9 @@ class Compositor:
             ``(H, W, 3)`` uint8 RGB, a new array.
         """
         out = self.background(video_frame, state, trial, status).copy()
-        values = luminance_to_value(self.luminance(t_flip, trial.onset),
-                                    self.config.display_gamma)
+        lum = np.full(len(self.layout.blocks), STEADY_LUMINANCE) if trial.steady else \
+            self.luminance(t_flip, trial.onset)
+        values = luminance_to_value(lum, self.config.display_gamma)
         for b, v in zip(self.layout.blocks, values, strict=True):
             # Opaque, no anti-aliasing: exactly the pixels of b.disc get value v.
             g = int(v)

@@ -5,7 +5,9 @@ loop run at different rates; :class:`GuiThread` keeps them apart.  The loop
 owns the runner; other threads only hand over a new :class:`Scene` (under a
 lock: taking the handed-over scene and clearing the slot must be one step, or
 a scene set in between is lost), or a function of the flip time that builds
-it, so a trial's onset is exactly the flip time of its first frame.
+it, so a trial's onset is exactly the flip time of its first frame.  A scene
+may wait for a flip time (``not_before``): the calibration session schedules
+its cue and onset frames so, on the display's own grid.
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ class GuiThread:
         self.runner = runner
         self._scene = scene
         self._pending: Scene | Callable[[float], Scene] | None = None
+        self._not_before: float | None = None
         self._pending_lock = threading.Lock()
         self._source = source
         self._on_frame = on_frame
@@ -51,16 +54,22 @@ class GuiThread:
         self._thread = threading.Thread(target=self._run, name="gui-display", daemon=False)
         self.error: BaseException | None = None
 
-    def set_scene(self, scene: Scene | Callable[[float], Scene]) -> None:
+    def set_scene(self, scene: Scene | Callable[[float], Scene],
+                  not_before: float | None = None) -> None:
         """Show ``scene`` from the next frame on (any thread).
 
         Pass a callable to start a trial: the display thread calls it with the
         flip time of the first frame that will show it, so that frame is the
         trial's onset exactly (``lambda t: Scene(state, TrialView(t, ONSET))``;
         record ``t`` there as the onset marker).
+
+        With ``not_before`` (flip clock, s) the scene waits for the first frame
+        planned for that time or later (within half a refresh period: the frame
+        nearest to it); a scene set meanwhile replaces it.
         """
         with self._pending_lock:
             self._pending = scene
+            self._not_before = not_before
 
     @property
     def next_flip(self) -> float:
@@ -78,7 +87,12 @@ class GuiThread:
         try:
             while not self._stop.is_set() and not pacing.closed:
                 with self._pending_lock:
-                    pending, self._pending = self._pending, None
+                    pending = self._pending
+                    if pending is not None and self._not_before is not None and \
+                            self.runner.plan() < self._not_before - 0.5 * self.runner.period:
+                        pending = None  # its time has not come
+                    elif pending is not None:
+                        self._pending = self._not_before = None
                 if pending is not None:
                     # The flip the frame will really be composed for: a trial's onset
                     # is the first frame shown, even when the loop was held up.

@@ -7,10 +7,23 @@ Timing: the window is created with ``vsync=1`` (SDL renderer, ``SCALED``), so
 ``pygame.display.flip()`` returns when the frame has been swapped in at the
 display's refresh; the time read right after it is the frame's flip time.  A
 flip interval of about two or more refresh periods is a dropped frame and is
-counted.  Where the driver offers no vsync (SDL's ``dummy`` driver in tests and
+counted.  A display that accepts ``vsync=1`` but does not wait for a vertical
+blank (a virtual X server such as Xvfb) is found out by its flips returning
+well before their target: after :data:`EARLY_FLIPS` of them the presenter
+falls back to software pacing and logs it.  Where the driver offers no vsync
+(SDL's ``dummy`` driver in tests and
 CI, some remote desktops) the presenter says so in the log and paces the
 frames itself by sleeping until each target time; flip times are then those
 targets, not the display's.
+
+Keys: the keys pressed in the window (other than Escape, which closes it)
+are queued as their text (``"3"``) for :meth:`WindowPresenter.take_keys`; the
+calibration session reads the operator's report from them.
+
+Scaling: by default the window is created ``SCALED`` (SDL may show the canvas
+enlarged on a large desktop); ``scaled=False`` shows it pixel for pixel, so
+block positions in canvas pixels are window pixels (what the marker stream's
+layout says).
 
 Threads: SDL wants a window and its renderer used from the thread that made
 them.  The commander presents from its display thread, so it constructs the
@@ -23,6 +36,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import queue
 import time
 from typing import Callable
 
@@ -38,6 +52,9 @@ except ImportError as exc:  # raised as PresenterUnavailable by the registry
         from exc
 
 log = logging.getLogger(__name__)
+
+#: Flips returning this many times more than a quarter period early mean no real vsync.
+EARLY_FLIPS = 8
 
 
 class WindowPresenter(Presenter):
@@ -56,6 +73,9 @@ class WindowPresenter(Presenter):
     open_now : bool
         Open the window now (True), or at the first :meth:`present`, on the
         thread that presents (False).
+    scaled : bool
+        Let SDL scale the canvas to the desktop (True), or show it pixel for
+        pixel (False).
 
     Raises
     ------
@@ -69,18 +89,22 @@ class WindowPresenter(Presenter):
     def __init__(self, config: GuiConfig, fullscreen: bool = False,
                  clock: Callable[[], float] = time.perf_counter,
                  sleep: Callable[[float], None] = time.sleep,
-                 screen: int | None = None, open_now: bool = True) -> None:
+                 screen: int | None = None, open_now: bool = True,
+                 scaled: bool = True) -> None:
         if screen is not None and screen < 0:
             raise ValueError(f"screen must be >= 0, got {screen}")
         self.size = (config.width, config.height)
         self.period = 1.0 / config.refresh_hz
         self.fullscreen = fullscreen
         self.display_index = screen
+        self.scaled = scaled
+        self._keys: queue.SimpleQueue[str] = queue.SimpleQueue()
         self._clock, self._sleep = clock, sleep
         self.screen: pygame.Surface | None = None
         self.vsync = False
         self._last: float | None = None
         self._dropped = 0
+        self._early = 0
         self._closed = False
         if open_now:
             self.open()
@@ -95,7 +119,8 @@ class WindowPresenter(Presenter):
             pygame.display.quit()
             raise ValueError(f"screen {self.display_index} does not exist: this system has "
                              f"{n} display(s), 0..{n - 1}")
-        flags = pygame.SCALED | (pygame.FULLSCREEN if self.fullscreen else 0)
+        flags = (pygame.SCALED if self.scaled else 0) | \
+            (pygame.FULLSCREEN if self.fullscreen else 0)
         where = {} if self.display_index is None else {"display": self.display_index}
         try:
             self.screen = pygame.display.set_mode(self.size, flags, vsync=1, **where)
@@ -112,6 +137,14 @@ class WindowPresenter(Presenter):
                      "default" if self.display_index is None else self.display_index,
                      pygame.display.get_driver())
         pygame.display.set_caption("telegrasp")
+        if pygame.display.get_window_size() != self.size:
+            log.warning("the window is %dx%d, the canvas %dx%d: window pixels are not canvas "
+                        "pixels", *pygame.display.get_window_size(), *self.size)
+
+    @property
+    def window_size(self) -> tuple[int, int] | None:
+        """The window's size on the desktop, px (None before it opens)."""
+        return None if self.screen is None else pygame.display.get_window_size()
 
     @property
     def dropped_frames(self) -> int:
@@ -140,6 +173,13 @@ class WindowPresenter(Presenter):
                 self._sleep(wait)
         pygame.display.flip()
         now = self._clock()
+        if self.vsync and now < t_flip - 0.25 * self.period:
+            self._early += 1  # the flip did not wait for the vertical blank
+            if self._early >= EARLY_FLIPS:
+                log.warning("display driver %r accepted vsync but its flips do not wait for "
+                            "the display: frames are paced in software from now on",
+                            pygame.display.get_driver())
+                self.vsync = False
         if not self.vsync:
             # Software pacing: on the target's grid, like SoftwareVsyncPresenter.
             late = now - t_flip
@@ -154,7 +194,18 @@ class WindowPresenter(Presenter):
                 event.type == pygame.KEYDOWN and event.key == pygame.K_ESCAPE
             ):
                 self._closed = True
+            elif event.type == pygame.KEYDOWN:
+                self._keys.put(event.unicode or pygame.key.name(event.key))
         return now
+
+    def take_keys(self) -> list[str]:
+        """The keys pressed since the last call, oldest first, as their text (any thread)."""
+        keys = []
+        while True:
+            try:
+                keys.append(self._keys.get_nowait())
+            except queue.Empty:
+                return keys
 
     def screen_pixels(self) -> np.ndarray:
         """What the window shows now, ``(H, W, 3)`` uint8 RGB (for tests)."""
