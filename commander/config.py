@@ -76,3 +76,17 @@ class CommanderConfig(BaseModel):
     def _check_executor(cls, value: str) -> str:
         parse_host_port(value)
         return value
+
+
+#: The first lines of the generated ``configs/commander.toml``
+#: (:mod:`telegrasp.shared.config_example`).
+EXAMPLE_TITLE = (
+    "telegrasp commander settings: every key there is, commented out with its default, so "
+    "this file changes nothing until a line is uncommented. Precedence: defaults < this "
+    "file (or --config FILE) < TELEGRASP_COMMANDER__SECTION__KEY environment variables < "
+    "command-line flags. Generated from telegrasp.commander.config.CommanderConfig: python "
+    "-m telegrasp.shared.config_example telegrasp.commander.config:CommanderConfig "
+    "commander > configs/commander.toml")
+#: Settings the example leaves to another file.
+EXAMPLE_SKIP = {"gui.blocks": "the block layout (place, size, frequency and phase of each "
+                "block) is in configs/blocks.toml."}
