@@ -254,6 +254,7 @@ class CommanderSession(Generic[S]):
         self._sent: dict[int, CommandRecord] = {}
         self._last_status: str | None = "starting"
         self._waiting_since: float | None = None
+        self._links_up = {"eeg": True, "video": True}  # as last marked, once connected
 
     # -- what the caller reads --------------------------------------------------------
     @property
@@ -348,6 +349,7 @@ class CommanderSession(Generic[S]):
         if self.state.phase is Phase.GAZE:
             effects += self._ask_decoder(now)
         effects += self._status(health.status(), now)
+        effects += self._link_marks(health, now)
         if self.state.phase is not Phase.STARTING:  # the onset's own scene is on its way
             effects.append(ShowScreen(self.state.fsm, trial_view(self.state, now, self.timing),
                                       health.status()))
@@ -449,6 +451,25 @@ class CommanderSession(Generic[S]):
             return []
         return [Mark("markers", f"intent trial={trial} block="
                      f"{'none' if block is None else block}", now)]
+
+    def _link_marks(self, health: Health, now: float) -> list[Effect[S]]:
+        """``link_lost`` / ``link_back`` markers for the EEG and the video (the
+        executor's come with its link events), once every link has been up."""
+        if not health.connected:
+            return []
+        marks: list[Effect[S]] = []
+        for link, up, seen in (("eeg", health.eeg, self._last_chunk),
+                               ("video", health.video, self._video_seen)):
+            if up == self._links_up[link]:
+                continue
+            self._links_up[link] = up
+            if up:
+                marks.append(Mark("markers", f"link_back link={link} restarted=False", now))
+            else:
+                silent = now - seen if seen is not None else float("nan")
+                marks.append(Mark("markers", f"link_lost link={link} silent_s={silent:.1f}",
+                                  now))
+        return marks
 
     def _status(self, status: str | None, now: float) -> list[Effect[S]]:
         if status is not None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import uuid
 
+import numpy as np
 import pytest
 from robot_double import RecordingRobot
 from telegrasp.commander import markers
@@ -149,3 +150,34 @@ def test_intents_are_marked_only_with_an_operator_and_link_events_have_codes():
         back = s.handle_link_event(ExecutorBack(restarted=True), 2.0)
         assert [m.text for m in lost + back if isinstance(m, Mark)] == [
             "link_lost link=executor silent_s=1.2", "link_back link=executor restarted=True"]
+
+
+def test_the_eeg_and_the_video_links_are_marked_lost_and_back():
+    """Once every link was up, a silent EEG or video gives link_lost, its return link_back."""
+    from telegrasp.commander.config import LoopSettings
+    from telegrasp.commander.eeg.base import Chunk
+    from telegrasp.commander.modes import SubstepMode
+    from telegrasp.commander.session import CommanderSession, Mark
+    from telegrasp.commander.trials import LoopConfig as Timing
+    from telegrasp.protocol.client_core import StateUpdate
+    from telegrasp.protocol.state import RobotState
+
+    s = CommanderSession(SubstepMode(), _Decider(), Timing(gaze_s=1.0),  # type: ignore[arg-type]
+                         LoopSettings(eeg_stale_s=1.0, video_lost_s=1.0), video=True)
+    chunk = Chunk(np.zeros((9, 1), np.float32), np.zeros(1))
+
+    def links(effects: list[object]) -> list[str]:
+        return [e.text for e in effects if isinstance(e, Mark) and e.text.startswith("link_")]
+
+    s.handle_link_event(StateUpdate(RobotState()), 0.0)
+    s.receive_eeg(chunk, 0.0)
+    s.video_frame(0.0)
+    assert links(s.handle_timer(0.1)) == []  # all up: nothing to mark
+    s.video_frame(1.0)
+    assert links(s.handle_timer(1.5)) == ["link_lost link=eeg silent_s=1.5"]
+    assert links(s.handle_timer(1.6)) == []  # marked once
+    s.receive_eeg(chunk, 2.0)
+    assert links(s.handle_timer(2.1)) == ["link_back link=eeg restarted=False",
+                                          "link_lost link=video silent_s=1.1"]
+    s.video_frame(2.2)
+    assert links(s.handle_timer(2.3)) == ["link_back link=video restarted=False"]
