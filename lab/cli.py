@@ -35,10 +35,13 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    # plain help text: rich markup would eat "[commander.gui]" and "[default: ...]"
+    rich_markup_mode=None,
 )
 bench = typer.Typer(
     help="Benchmarks. Each prints human-readable progress, then JSON as its last line.",
     no_args_is_help=True,
+    rich_markup_mode=None,
 )
 
 
