@@ -86,6 +86,8 @@ class SessionResult:
     status_seen: list[str] = field(default_factory=list)
     frames: int = 0
     dropped_frames: int = 0
+    #: Presented frames the GUI recording left out (its encoder was behind).
+    recorder_dropped_frames: int = 0
     files: dict[str, str] = field(default_factory=dict)
     error: str | None = None
     mode: str = ""
@@ -206,6 +208,7 @@ class _Shell:
         self.source: Any = None
         self.subject: Any = None
         self.outlet: Any = None
+        self.recorder: Any = None
         self.on_status: Callable[[str | None], None] | None = None
         self._last_scene: Any = None
         self._last_robot_push = -1.0
@@ -321,6 +324,7 @@ class _Shell:
 
             recorder = RecorderPresenter(self.config.gui, run.gui_video, self.config.recorder)
             presenters.append(recorder)
+            self.recorder = recorder
             self.closers.append(recorder.close)
             logw = FrameLogWriter(run.frame_log, framelog_meta(self.comp, "recorder"))
             self.closers.append(logw.close)
@@ -549,6 +553,8 @@ async def run_commander(
         result.robot = shell.client.core.state
         result.frames = shell.runner.presented
         result.dropped_frames = shell.presenters[0].dropped_frames
+        if shell.recorder is not None:
+            result.recorder_dropped_frames = shell.recorder.dropped
     except BaseException:
         result.ended_by = "error"
         raise

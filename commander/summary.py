@@ -77,6 +77,7 @@ def summary(result: SessionResult, operator: Operator[Any] | None = None,
         ``decoder``, ``gaze_s``, ``calibration`` (path or None), ``operator``
         (whether one was simulated), ``object`` and ``box`` (its task),
         ``waited_s``, ``status_seen``, ``frames``, ``dropped_frames``,
+        ``recorder_dropped_frames`` (left out of the GUI video, never from the screen),
         ``robot`` (the last reported state) and ``files`` (the recordings).
     """
     trials, commands = result.trials, result.commands
@@ -125,6 +126,7 @@ def summary(result: SessionResult, operator: Operator[Any] | None = None,
         "status_seen": list(result.status_seen),
         "frames": result.frames,
         "dropped_frames": result.dropped_frames,
+        "recorder_dropped_frames": result.recorder_dropped_frames,
         "robot": None if robot is None else {
             "x_mm": robot.x_mm, "y_mm": robot.y_mm, "z_mm": robot.z_mm,
             "holding": robot.holding, "crushed": robot.crushed},
@@ -146,7 +148,9 @@ def format_summary(s: dict[str, Any]) -> str:
         f"EEG {s['eeg_source']}, decoder {s['decoder']}, gaze up to {s['gaze_s']} s"
         + (f" (mean {s['mean_gaze_s']} s)" if s["mean_gaze_s"] is not None else "")
         + f", calibration {s['calibration'] or 'none'}",
-        f"GUI frames: {s['frames']} presented, {s['dropped_frames']} dropped",
+        f"GUI frames: {s['frames']} presented, {s['dropped_frames']} dropped"
+        + (f", {s['recorder_dropped_frames']} left out of the recording"
+           if s.get("recorder_dropped_frames") else ""),
     ]
     if s["command_list"]:
         lines.append("commands: " + " ".join(s["command_list"]))

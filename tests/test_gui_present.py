@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import threading
+import time
 from pathlib import Path
 
 import av
@@ -426,3 +428,55 @@ def test_a_scene_set_while_the_display_thread_takes_the_last_one_is_not_lost() -
     assert gui.raced
     # Before, the display thread cleared the slot after b landed in it: b was never shown.
     assert Substep.POSTURE in shown and Substep.GRIP_FORCE in shown
+
+
+class _StalledStream:
+    """An encoder stream that waits for ``go`` before each frame (a slow encoder)."""
+
+    def __init__(self, stream: object, go: threading.Event) -> None:
+        self._stream, self._go = stream, go
+
+    def encode(self, frame: object = None) -> object:
+        if frame is not None:
+            self._go.wait(10)
+        return self._stream.encode(frame)  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize("drop", [True, False])
+def test_a_recorder_behind_drops_its_own_frames_never_a_flip(tmp_path: Path, drop: bool,
+                                                            caplog: pytest.LogCaptureFixture
+                                                            ) -> None:
+    """A live recorder whose encoder is stuck returns at once and leaves frames out; an
+    offline one (gui-record) waits and keeps every frame."""
+    go = threading.Event()
+    out = tmp_path / "rec.mkv"
+    frame = np.zeros((180, 320, 3), np.uint8)
+    rec = RecorderPresenter(CFG, out, RecorderConfig(codec="libx264rgb", queue_frames=2),
+                            drop_when_behind=drop)
+    rec._stream = _StalledStream(rec._stream, go)  # type: ignore[assignment]
+    if drop:
+        t0 = time.perf_counter()
+        for k in range(20):
+            assert rec.present(frame, k / 64, k) == k / 64
+        assert time.perf_counter() - t0 < 2.0  # nothing waited for the stuck encoder
+        assert rec.dropped >= 17 and rec.frames + rec.dropped == 20
+        assert "frames are left out of the recording" in caplog.text
+    else:
+        done = threading.Event()
+
+        def feed() -> None:
+            for k in range(6):
+                rec.present(frame, k / 64, k)
+            done.set()
+
+        feeder = threading.Thread(target=feed)
+        feeder.start()
+        assert not done.wait(0.5)  # blocked behind the stuck encoder
+        go.set()
+        assert done.wait(10)
+        feeder.join()
+        assert rec.dropped == 0 and rec.frames == 6
+    go.set()
+    rec.close()
+    with av.open(str(out)) as c:
+        assert sum(1 for _ in c.decode(video=0)) == rec.frames

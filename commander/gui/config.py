@@ -165,8 +165,10 @@ class RecorderConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     codec: Literal["ffv1", "libx264rgb"] = Field(
-        "ffv1",
-        description="Lossless codec: FFV1 (RGB, gbrp) or x264 in RGB with qp 0.",
+        "libx264rgb",
+        description="Lossless codec: x264 in RGB with qp 0 (about 6 ms a 960x540 frame on "
+        "one core) or FFV1 (RGB, bgr0; archival, but about 32 ms a 960x540 frame: too slow "
+        "for a live 64 Hz display on one thread).",
     )
     threads: int = Field(1, ge=1, le=16, description="Encoder threads.")
     queue_frames: int = Field(

@@ -3,11 +3,20 @@
 One video frame per display frame, at the display rate: a frame's timestamp is
 its display frame number (``pts = index − first index`` in units of one refresh
 period), so a dropped frame leaves a gap of one period in the file, as it did
-on the screen.  Encoding runs in a worker thread behind a bounded queue; the
-queue blocks when full rather than dropping (a recording must be complete).
+on the screen.  Encoding runs in a worker thread behind a bounded queue.
+
+When the encoder cannot keep up and the queue is full, a live session's
+recorder (``drop_when_behind=True``, the commander's) drops the frame from
+the recording — never a flip: a stalled presentation would be a flicker phase
+error the operator's EEG sees.  The drops are counted (:attr:`dropped`), said
+once when they start and again at close; the frame log beside the video still
+lists every presented frame.  An offline recording (``gui-record``, where the
+recording is the point) blocks instead and stays complete.
 
 Codecs (both lossless in RGB, no colour conversion): ``libx264rgb`` with qp 0
-(default; about 10 ms per 1080p frame here) or ``ffv1`` (``bgr0``; slower).
+(default; about 6 ms per 960x540 frame here, 4 kB) or ``ffv1`` (``bgr0``; about
+32 ms and 115 kB per 960x540 frame: too slow for a live 64 Hz display on one
+thread).
 The container is Matroska (``.mkv``), whose timestamps have 1 ms resolution;
 the exact flip times are in the frame log beside it.
 """
@@ -45,12 +54,15 @@ class RecorderPresenter(Presenter):
         The video file (Matroska; ``.mkv`` recommended).
     recorder : RecorderConfig, optional
         Codec, threads, queue length.
+    drop_when_behind : bool
+        With a full queue: drop the frame from the recording (live presentation
+        never waits) instead of blocking until the encoder has room.
     """
 
     name = "recorder"
 
     def __init__(self, config: GuiConfig, path: Path,
-                 recorder: RecorderConfig | None = None) -> None:
+                 recorder: RecorderConfig | None = None, drop_when_behind: bool = True) -> None:
         rc = recorder or RecorderConfig()
         self.path = Path(path)
         self.rate = Fraction(config.refresh_hz).limit_denominator(1001)
@@ -65,6 +77,9 @@ class RecorderPresenter(Presenter):
         self._first: int | None = None
         self._last_pts = -1
         self.frames = 0
+        #: Presented frames left out of the recording because the encoder was behind.
+        self.dropped = 0
+        self.drop_when_behind = drop_when_behind
         self._queue: queue.Queue[object] = queue.Queue(maxsize=rc.queue_frames)
         self._error: BaseException | None = None
         self._closed = False
@@ -84,11 +99,15 @@ class RecorderPresenter(Presenter):
         if pts <= self._last_pts:
             raise ValueError(f"frame index {index} does not increase")
         self._last_pts = pts
-        if self._queue.full() and not self._warned:
-            # Blocking keeps the recording complete; the display pays with missed flips.
-            log.warning("recorder %s: the encoder falls behind the display rate; "
-                        "presentation will wait for it", self.path)
-            self._warned = True
+        if self._queue.full():
+            if not self._warned:
+                log.warning("recorder %s: the encoder falls behind the display rate; %s",
+                            self.path, "frames are left out of the recording, the display "
+                            "goes on" if self.drop_when_behind else "presentation waits for it")
+                self._warned = True
+            if self.drop_when_behind:
+                self.dropped += 1
+                return t_flip
         self._queue.put((frame, pts))
         self.frames += 1
         return t_flip
@@ -124,5 +143,9 @@ class RecorderPresenter(Presenter):
         self._closed = True
         self._queue.put(_STOP)
         self._thread.join()
+        if self.dropped:
+            log.warning("recorder %s: %d of %d presented frames were left out (the encoder "
+                        "was behind; the frame log lists them all)", self.path, self.dropped,
+                        self.frames + self.dropped)
         if self._error is not None:
             raise RuntimeError(f"recording to {self.path} failed: {self._error}") from self._error

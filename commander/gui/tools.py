@@ -106,7 +106,7 @@ def record_gui(out: Path, seconds: float, refresh: float, width: int, height: in
     else:
         say("no live stream: recording over the test pattern (simulated time)")
         t0 = 0.0
-    recorder = RecorderPresenter(cfg, out, rc)
+    recorder = RecorderPresenter(cfg, out, rc, drop_when_behind=False)  # complete
     presenters.append(recorder)
     script = DemoScript(trial_s=trial_s, t_start=t0, table=comp.table)
     logw = FrameLogWriter(framelog_path(out), framelog_meta(comp, "recorder"))
