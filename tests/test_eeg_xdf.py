@@ -21,8 +21,11 @@ def _varlen(n: int) -> bytes:
     return struct.pack("<BI", 4, n)
 
 
-def _header(sid: int, name: str, typ: str, chans: list[str], rate: float, fmt: str) -> bytes:
-    ch = "".join(f"<channel><label>{c}</label><unit>microvolts</unit></channel>" for c in chans)
+def _header(sid: int, name: str, typ: str, chans: list[str], rate: float, fmt: str,
+            units: tuple[str, ...] = ()) -> bytes:
+    units = units or ("microvolts",) * len(chans)
+    ch = "".join(f"<channel><label>{c}</label>" + (f"<unit>{u}</unit>" if u else "")
+                 + "</channel>" for c, u in zip(chans, units, strict=True))
     xml = (f"<?xml version=\"1.0\"?><info><name>{name}</name><type>{typ}</type>"
            f"<channel_count>{len(chans)}</channel_count><nominal_srate>{rate}</nominal_srate>"
            f"<channel_format>{fmt}</channel_format><source_id>{name}-id</source_id>"
@@ -30,9 +33,10 @@ def _header(sid: int, name: str, typ: str, chans: list[str], rate: float, fmt: s
     return _chunk(2, struct.pack("<I", sid) + xml.encode())
 
 
-def write_xdf(path: Path, data_uv: np.ndarray, ts: np.ndarray, markers: list[tuple[float, str]]):
+def write_xdf(path: Path, data_uv: np.ndarray, ts: np.ndarray, markers: list[tuple[float, str]],
+              units: tuple[str, ...] = ()):
     out = b"XDF:" + _chunk(1, b"<?xml version=\"1.0\"?><info><version>1.0</version></info>")
-    out += _header(1, "amp", "EEG", ["Oz", "O1"], 100.0, "float32")
+    out += _header(1, "amp", "EEG", ["Oz", "O1"], 100.0, "float32", units)
     out += _header(2, "events", "Markers", ["m"], 0.0, "string")
     samples = b"".join(struct.pack("<Bd", 8, t) + struct.pack("<2f", *col)
                        for t, col in zip(ts, data_uv.T, strict=True))
@@ -83,3 +87,31 @@ def test_xdf_replay_keeps_a_short_loss_as_a_gap(tmp_path: Path) -> None:
     gaps = find_gaps(t, 100.0)
     assert len(gaps) == 1 and gaps[0][0] == 200 and gaps[0][1].missing == 20
     np.testing.assert_allclose(t, ts, atol=1e-9)
+
+
+@pytest.mark.parametrize(("units", "factors"), [
+    (("uV", "mV"), (1e-6, 1e-3)),  # each channel its own unit
+    (("µV", ""), (1e-6, 1.0)),  # a channel without a unit is in volts
+    (("microvolt", "nV"), (1e-6, 1e-9)),
+])
+def test_xdf_replay_scales_each_channel_by_its_own_unit(tmp_path: Path, units: tuple[str, ...],
+                                                         factors: tuple[float, ...]) -> None:
+    from telegrasp.commander.eeg.replay import XdfReplay
+
+    ts = 50.0 + np.arange(100) / 100.0
+    data = np.vstack([np.arange(100), np.arange(100)]).astype(np.float32)
+    path = tmp_path / "rec.xdf"
+    write_xdf(path, data, ts, [(51.0, "onset")], units)
+    x = np.concatenate([c.data for c in XdfReplay(path).chunks()], axis=1)
+    for row, factor in zip(x, factors, strict=True):
+        np.testing.assert_allclose(row, np.arange(100) * factor, rtol=1e-6)
+
+
+def test_xdf_replay_refuses_an_unknown_unit_naming_the_channel(tmp_path: Path) -> None:
+    from telegrasp.commander.eeg.replay import XdfReplay
+
+    path = tmp_path / "rec.xdf"
+    write_xdf(path, np.zeros((2, 10), np.float32), 50.0 + np.arange(10) / 100.0,
+              [(50.0, "onset")], ("uV", "furlongs"))
+    with pytest.raises(SourceError, match="channel O1: unknown voltage unit 'furlongs'"):
+        XdfReplay(path)

@@ -23,6 +23,7 @@ from telegrasp.commander.eeg.base import (
     SourceInfo,
     make_chunk,
 )
+from telegrasp.commander.eeg.units import scale_to_volts
 
 
 class ArrayReplay(EEGSource):
@@ -141,13 +142,25 @@ class NpzReplay(ArrayReplay):
         return cls(rc.path, **kw)
 
 
+def _channels(stream: dict[str, Any]) -> list[dict[str, Any]]:
+    """The ``<channel>`` entries of a pyxdf stream's description ([] when there are none)."""
+    try:
+        chans = stream["info"]["desc"][0]["channels"][0]["channel"]
+    except (KeyError, IndexError, TypeError):
+        return []
+    return [c for c in chans if isinstance(c, dict)]
+
+
 class XdfReplay(ArrayReplay):
     """Replays one EEG stream of an XDF file (pyxdf), with a marker stream if present.
+
+    Each channel is scaled to volts from its own ``<unit>`` (any spelling of
+    :mod:`~telegrasp.commander.eeg.units`; none: volts); an unknown unit is a
+    :class:`SourceError` that names the channel.
 
     Parameters
     ----------
     stream : name of the stream (default: the first stream of type EEG)
-    scale : factor from the file's unit to volts (default: from the channel unit; µV → 1e-6)
     """
 
     kind = "xdf"
@@ -177,14 +190,19 @@ class XdfReplay(ArrayReplay):
         data = np.asarray(s["time_series"], dtype=np.float64).T
         ts = np.asarray(s["time_stamps"], dtype=np.float64)
         rate = float(sinfo(s, "nominal_srate") or 0) or (len(ts) - 1) / (ts[-1] - ts[0])
-        names, scale = [], 1.0
-        try:
-            chans = s["info"]["desc"][0]["channels"][0]["channel"]
-            names = [c["label"][0] for c in chans]
-            unit = chans[0].get("unit", ["volts"])[0].lower()
-            scale = {"microvolts": 1e-6, "uv": 1e-6, "µv": 1e-6, "millivolts": 1e-3}.get(unit, 1.0)
-        except (KeyError, IndexError, TypeError):
-            pass
+        names: list[str] = []
+        scale = np.ones((data.shape[0], 1))
+        chans = _channels(s)
+        if len(chans) == data.shape[0]:
+            names = [str((c.get("label") or [f"ch{i + 1}"])[0]) for i, c in enumerate(chans)]
+            for i, c in enumerate(chans):
+                unit = (c.get("unit") or [None])[0]
+                if unit:  # a channel without a unit is taken as volts (as written here)
+                    try:
+                        scale[i] = scale_to_volts(str(unit))
+                    except ValueError as exc:
+                        raise SourceError(f"{path}: stream {sinfo(s, 'name')!r} channel "
+                                          f"{names[i]}: {exc}") from None
         if len(names) != data.shape[0]:
             names = [f"ch{i + 1}" for i in range(data.shape[0])]
         markers = []
