@@ -278,26 +278,83 @@ def simulate_eeg(
         None, "--target", help="Block the subject looks at (1-based; none = no block)."),
     duration: float = typer.Option(0.0, "--duration", help="Stop after this many s (0 = "
                                    "run until interrupted)."),
+    unit: str = typer.Option("volts", "--unit", help="Unit of the published samples: volts, "
+                             "millivolts, microvolts or nanovolts (each channel's <unit>)."),
+    watch_screen: str | None = typer.Option(
+        None, "--watch-screen", help="X11 display (e.g. :95) whose 'telegrasp' window the "
+        "subject watches: the luminance comes from its pixels, not from here."),
+    markers: str | None = typer.Option(
+        None, "--markers", help="With --watch-screen: the marker stream that says where the "
+        "subject looks and where the blocks are [default telegrasp-markers]."),
+    capture_hz: float = typer.Option(
+        0.0, "--capture-hz", help="With --watch-screen: screen captures per second (0 = twice "
+        "the window's refresh rate)."),
 ) -> None:
-    """Publish a virtual subject's EEG as a real LSL outlet (stimulus generated here)."""
+    """Publish a virtual subject's EEG as a real LSL outlet.
+
+    Without --watch-screen the stimulus is generated here and the subject looks
+    at --target. With --watch-screen DISPLAY the subject is a rehearsal rig's
+    stand-in for a person: it sees only the blocks' pixels on that X11 display
+    (the window titled 'telegrasp', found again when it closes and reopens) and
+    looks where the marker stream's cue and intent markers say. Free selection
+    cannot be answered this way (the report is a key press): the subject then
+    looks at blocks of its own choosing.
+    """
+    from telegrasp.commander.eeg.units import canonical_unit
+    from telegrasp.commander.markers import STREAM_NAME
     from telegrasp.commander.virtual.config import PRESETS
     from telegrasp.commander.virtual.outlet import publish_lsl
+    from telegrasp.commander.virtual.outlet import watch_screen as watch
 
     if preset not in PRESETS:
         raise typer.BadParameter(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
     p = PRESETS[preset]
     if target is not None and not 1 <= target <= len(p.freqs):
         raise typer.BadParameter(f"--target must be 1..{len(p.freqs)}")
-    publish_lsl(p, subject, seed, name, target, duration, say=print)
+    try:
+        unit = canonical_unit(unit)
+    except ValueError as exc:
+        raise typer.BadParameter(f"--unit: {exc}") from None
+    if watch_screen is None:
+        if markers is not None or capture_hz:
+            raise typer.BadParameter("--markers and --capture-hz need --watch-screen")
+        publish_lsl(p, subject, seed, name, target, duration, say=print, unit=unit)
+        return
+    if target is not None:
+        raise typer.BadParameter("--target and --watch-screen exclude each other: the "
+                                 "watching subject looks where the markers say")
+    if capture_hz < 0:
+        raise typer.BadParameter(f"--capture-hz must be >= 0, got {capture_hz}")
+    markers = markers or STREAM_NAME
+    if "'" in markers:
+        raise typer.BadParameter(f"--markers {markers!r} must not contain a quote")
+    import threading
+
+    from telegrasp.commander.virtual.screen import ScreenError
+
+    stop = threading.Event()
+    previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    try:
+        watch(p, subject, seed, name, watch_screen, markers, duration, say=print, unit=unit,
+              capture_hz=capture_hz, stop=stop)
+    except ScreenError as exc:
+        _exit_error(str(exc))
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def calibrate(
     out: Annotated[Path, typer.Option("--out", help="Per-user file to write.")] = Path(
         "calibration.npz"),
     source: str = typer.Option(
-        "virtual", "--source", help="virtual (simulated time), lsl or brainflow (real "
-        "time; the flicker must be shown by the GUI)."),
-    board_id: int = typer.Option(-1, "--board-id", help="BrainFlow board id."),
+        "virtual", "--source", help="virtual (simulated time without --display), lsl or "
+        "brainflow (real time, shown on --display)."),
+    display: str | None = typer.Option(
+        None, "--display", help="window (for a person: the blocks flicker there), headless "
+        "(software vsync) or auto [default for lsl and brainflow; none for virtual: "
+        "simulated time]."),
+    board_id: int | None = typer.Option(
+        None, "--board-id", help="BrainFlow board id [default: [commander.eeg.brainflow]]."),
     preset: str = typer.Option("paper", "--preset", help="Virtual subject preset."),
     subject: int = typer.Option(0, "--subject", help="Virtual subject index."),
     seed: int = typer.Option(0, "--seed", help="Population and target-order seed."),
