@@ -183,9 +183,9 @@ class XdfReplay(ArrayReplay):
         eeg = [s for s in streams if (stream is None and sinfo(s, "type").upper() == "EEG")
                or (stream is not None and sinfo(s, "name") == stream)]
         if not eeg:
-            names = [f"{sinfo(s, 'name')} ({sinfo(s, 'type')})" for s in streams]
+            found = [f"{sinfo(s, 'name')} ({sinfo(s, 'type')})" for s in streams]
             raise SourceError(f"{path}: no stream {'of type EEG' if stream is None else stream!r}"
-                              f"; streams are: {names}")
+                              f"; streams are: {found}")
         s = eeg[0]
         data = np.asarray(s["time_series"], dtype=np.float64).T
         ts = np.asarray(s["time_stamps"], dtype=np.float64)
