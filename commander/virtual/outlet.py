@@ -63,14 +63,20 @@ def publish_lsl(preset: PresetConfig, subject: int, seed: int, name: str, target
     say(f"publishing LSL stream {name!r}: {len(p.ch_names)} channels at {p.rate} Hz "
         f"in {unit} ({', '.join(p.ch_names)}); Ctrl-C to stop")
     try:
-        while duration <= 0 or local_clock() - t0 < duration:
+        _pump(src, outlet, lambda: duration <= 0 or local_clock() - t0 < duration)
+    finally:
+        outlet.close()
+
+
+def _pump(src: Any, outlet: Any, running: Callable[[], bool]) -> None:
+    """Move the source's chunks to the outlet while ``running()`` (Ctrl-C ends it too)."""
+    try:
+        while running():
             chunk = src.read(timeout=0.1)
             if chunk is not None:
                 outlet.push(chunk)
     except KeyboardInterrupt:
         pass
-    finally:
-        outlet.close()
 
 
 # -- the rehearsal rig: a subject that watches the screen ---------------------------------
@@ -331,12 +337,8 @@ def watch_screen(preset: PresetConfig, subject: int, seed: int, name: str, displ
     capture.start()
     watcher.start()
     try:
-        while not stop.is_set() and (duration <= 0 or local_clock() - t0 < duration):
-            chunk = src.read(timeout=0.1)
-            if chunk is not None:
-                outlet.push(chunk)
-    except KeyboardInterrupt:
-        pass
+        _pump(src, outlet, lambda: not stop.is_set() and (
+            duration <= 0 or local_clock() - t0 < duration))
     finally:
         stop.set()
         capture.join()
