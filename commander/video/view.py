@@ -19,7 +19,8 @@ from telegrasp.protocol.video_auth import Role
 
 def watch(cfg: VideoReceiverConfig, key: bytes | None, relay: TsRelay | None, seconds: float,
           every: float, emit: Callable[[dict[str, Any]], None]) -> None:
-    """Receive for ``seconds`` (0: until Ctrl-C), calling ``emit(stats)`` every ``every`` s.
+    """Receive for ``seconds`` (0: until Ctrl-C), calling ``emit(stats)`` every ``every`` s
+    and once more, with the last figures, when Ctrl-C ends it.
 
     ``relay`` (not started yet) gets every byte received and is started here;
     the receiver and the relay are closed on the way out.
@@ -35,7 +36,7 @@ def watch(cfg: VideoReceiverConfig, key: bytes | None, relay: TsRelay | None, se
             time.sleep(min(every, max(0.0, end - time.monotonic())))
             emit(rx.stats().as_dict())
     except KeyboardInterrupt:
-        pass
+        emit(rx.stats().as_dict())  # what was received, however soon it was stopped
     finally:
         rx.close()
         if relay is not None:
