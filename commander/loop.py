@@ -209,6 +209,7 @@ class _Shell:
         self.subject: Any = None
         self.outlet: Any = None
         self.recorder: Any = None
+        self._worker: Any = None  # the session's worker thread (filtering, decoding)
         self.on_status: Callable[[str | None], None] | None = None
         self._last_scene: Any = None
         self._last_robot_push = -1.0
@@ -348,16 +349,20 @@ class _Shell:
         self.closers.append(pump.close)
 
     # -- the session's inputs and effects -------------------------------------------------
-    def intake(self, session: CommanderSession[Any], got: dict[str, list[Any]],
-               now: float) -> None:
-        """Hand the session what came in: samples, link events, onset flips, video."""
-        for item in got["eeg"]:
+    def feed_eeg(self, session: CommanderSession[Any], chunks: list[Any], now: float) -> None:
+        """Hand the session the samples that came in (filtered and judged there: this is
+        the work :meth:`drive` runs off the event loop) and record them."""
+        for item in chunks:
             if isinstance(item, _SourceStopped):
                 session.eeg_failed(item.reason, now)
                 continue
             session.receive_eeg(item, now)
             if self.rec is not None and item.n_samples:
                 self.rec.push(self.streams["eeg"], item.data.T, item.timestamps)
+
+    def intake(self, session: CommanderSession[Any], got: dict[str, list[Any]],
+               now: float) -> None:
+        """Hand the session what came in but the samples: link events, onset flips, video."""
         for ev in got["link"]:
             self.perform(session, session.handle_link_event(ev, now), now)
         robot = self.client.core.state
@@ -413,6 +418,16 @@ class _Shell:
             self._last_scene = scene
 
     # -- the loop ------------------------------------------------------------------------
+    async def _off_loop(self, fn: Callable[..., Any], *args: Any) -> Any:
+        """``fn(*args)`` on the session's worker thread (one thread: calls stay in order)."""
+        if self._worker is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._worker = ThreadPoolExecutor(1, thread_name_prefix="commander-session")
+            self.closers.append(lambda: self._worker.shutdown(wait=True)
+                                if self._worker is not None else None)
+        return await self.aloop.run_in_executor(self._worker, fn, *args)
+
     async def drive(self, session: CommanderSession[Any], stop: asyncio.Event,
                     max_s: float | None) -> None:
         """Run until ``stop``, ``max_s``, the operator's end or the display's."""
@@ -427,8 +442,15 @@ class _Shell:
                     self.result.error = f"time limit of {max_s} s reached"
                     self.result.ended_by = "time_limit"
                     break
-                self.intake(session, inputs.take(), now)
-                self.perform(session, session.handle_timer(now), now)
+                got = inputs.take()
+                # Filtering and decoding run on the session's worker thread while this
+                # loop keeps the heartbeats and replies going; only this coroutine touches
+                # the session, and it waits for the worker, so the session is never used
+                # from two threads at once.
+                if got["eeg"]:
+                    await self._off_loop(self.feed_eeg, session, got["eeg"], now)
+                self.intake(session, got, now)
+                self.perform(session, await self._off_loop(session.handle_timer, now), now)
                 if session.finished:
                     self.result.ended_by = "operator_done"
                     break
