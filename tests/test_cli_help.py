@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
 from telegrasp.lab.cli import app
 from typer.testing import CliRunner
@@ -17,3 +19,29 @@ def test_brackets_in_help_are_kept(command: list[str], text: str) -> None:
     out = CliRunner().invoke(app, [*command, "--help"], terminal_width=400)
     assert out.exit_code == 0, out.output
     assert text in " ".join(out.output.split()), out.output
+
+
+def _commands() -> list[list[str]]:
+    from typer.main import get_command
+
+    def walk(cmd: object, path: list[str]) -> list[list[str]]:
+        subs = getattr(cmd, "commands", None)
+        if subs is None:
+            return [path]
+        return [p for name, sub in subs.items() for p in walk(sub, [*path, name])]
+
+    return walk(get_command(app), [])
+
+
+def test_every_commands_help_reads_whole() -> None:
+    """No command's help has a hole where bracketed text was eaten ('an  table', 'for
+    commands .', '( )')."""
+    commands = _commands()
+    assert len(commands) >= 20 and ["bench", "decode"] in commands
+    hole = re.compile(r"\w  +[.,;)]|\(\s*\)|\[\s*\]|\w \.(\s|$)| [a-z]+  +[a-z]")
+    for command in commands:
+        out = CliRunner().invoke(app, [*command, "--help"], terminal_width=200)
+        assert out.exit_code == 0, (command, out.output)
+        found = [out.output[max(0, m.start() - 40):m.end() + 10] for m in hole.finditer(
+            out.output)]
+        assert not found, (command, found)
