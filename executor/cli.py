@@ -56,6 +56,19 @@ def executor(
         help="Serve beyond loopback without a key: anyone who can reach the ports can move "
         "the robot and watch its camera. An isolated test network only.",
     ),
+    state: Path | None = typer.Option(
+        None,
+        "--state",
+        help="Keep the world in this JSON file: restored from it at start, written "
+        "atomically after every command and twice a second, so that after a crash the "
+        "executor goes on where it was (a held object still held). A damaged file, or "
+        "one of another scenario or robot, is refused.",
+    ),
+    state_reset: bool = typer.Option(
+        False,
+        "--state-reset",
+        help="With --state: discard the state file and begin a new world.",
+    ),
 ) -> None:
     """Run the executor: PyBullet robot, UDP command server and camera stream.
 
@@ -66,6 +79,17 @@ def executor(
     from telegrasp.executor.runner import run_executor
 
     setup_logging(log_level)
+    if state_reset and state is None:
+        typer.echo("error: --state-reset needs --state PATH (the state file to discard)",
+                   err=True)
+        raise typer.Exit(2)
+    if state is not None and state.is_dir():
+        typer.echo(f"error: --state {state} is a folder, not a file", err=True)
+        raise typer.Exit(2)
+    if state is not None and not state.parent.is_dir():
+        typer.echo(f"error: --state {state}: its folder {state.parent} does not exist",
+                   err=True)
+        raise typer.Exit(2)
     overrides: dict = {"bind": bind, "video_enabled": False if no_video else None}
     if video_bind is not None:
         overrides["video"] = {"bind": video_bind}
@@ -85,7 +109,11 @@ def executor(
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
-        await run_executor(cfg, key, stop, insecure_no_key=insecure_no_key)
+        if state is None:  # the state file's arguments only when one is asked for
+            await run_executor(cfg, key, stop, insecure_no_key=insecure_no_key)
+        else:
+            await run_executor(cfg, key, stop, insecure_no_key=insecure_no_key,
+                               state_path=state, state_reset=state_reset)
 
     try:
         asyncio.run(main())

@@ -11,7 +11,7 @@ import itertools
 import logging
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any, Callable, Mapping
 
 from telegrasp.protocol.client_core import Acked, ClientCore, Completed, Event, Lost, Refused
 from telegrasp.protocol.commands import Command
@@ -297,10 +297,22 @@ async def start_server(
     network: NetworkConfig,
     key: bytes | None = None,
     verdict_timeout_s: float = VERDICT_TIMEOUT_S,
+    *,
+    epoch: str | None = None,
+    marks: Mapping[str, tuple[int, int]] | None = None,
 ) -> ServerHandle:
-    """Bind the executor's UDP command server (``port`` 0 picks a free one)."""
+    """Bind the executor's UDP command server (``port`` 0 picks a free one).
+
+    ``epoch`` is this run's (random by default); ``marks`` are the sessions'
+    high-water marks of an earlier run whose world this one goes on with
+    (:meth:`ServerCore.remember`).
+    """
     loop = asyncio.get_running_loop()
     core = ServerCore(key=key, max_sessions=network.max_sessions, watchdog_s=network.watchdog_s)
+    if epoch is not None:
+        core.epoch = epoch
+    if marks:
+        core.remember(marks)
     transport, protocol = await loop.create_datagram_endpoint(
         lambda: CommandServer(core, robot, loop, verdict_timeout_s), local_addr=(host, port)
     )

@@ -31,7 +31,7 @@ from __future__ import annotations
 import secrets
 from collections import OrderedDict
 from dataclasses import dataclass, field, replace
-from typing import Final, Hashable, Union
+from typing import Final, Hashable, Mapping, Union
 
 from telegrasp.protocol.commands import BodyError, Command, parse_body
 from telegrasp.protocol.envelope import (
@@ -353,6 +353,41 @@ class ServerCore:
         return encode(
             Reply(Kind.DONE, sid, seq, self.epoch, state, result, done_seq, done_result), self.key
         )
+
+    # -- across a restart -------------------------------------------------------------
+    def high_water_marks(self) -> dict[str, tuple[int, int]]:
+        """Every session's last command and heartbeat sequence numbers, ``sid -> (cmd, hb)``.
+
+        Both tables, the retired sessions first and the least recently used
+        before the others: what an executor that keeps its world across a
+        restart hands to :meth:`remember` in its next run.
+        """
+        marks = {sid: (s.last_seq, s.last_hb) for sid, s in self._marks.items()}
+        for sid, s in self._sessions.items():
+            marks.pop(sid, None)
+            marks[sid] = (s.last_seq, s.last_hb)
+        return marks
+
+    def remember(self, marks: Mapping[str, tuple[int, int]]) -> None:
+        """Take the sessions' high-water marks of an earlier run (:meth:`high_water_marks`).
+
+        An executor that restores its world keeps the sequence numbers that
+        world has seen: a command its sessions sent before the restart, and
+        repeat after it with the new epoch (the commander answers an
+        ``EPOCH`` refusal so), is then a duplicate or stale, never run a
+        second time.  The marks go to the second table, with no cached reply;
+        with a key, beyond ``max_marks`` the oldest are left out.
+        """
+        limit = self.max_marks if self.max_marks is not None else (
+            MARKS_PER_SESSION * self.max_sessions
+        )
+        for sid, (seq, hb) in marks.items():
+            if sid in self._sessions:
+                continue
+            self._marks.pop(sid, None)
+            self._marks[sid] = _Session(last_seq=seq, last_hb=hb)
+        while self.key is not None and len(self._marks) > limit:
+            del self._marks[next(iter(self._marks))]
 
     # -- watchdog -----------------------------------------------------------------
     def watchdog_due(self, now: float) -> bool:

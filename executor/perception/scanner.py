@@ -147,6 +147,9 @@ class Scanner:
             self._shapes.append((vs[1], kind, dims, _pose(vs[5], vs[6])))
         self.candidates: list[Candidate] = []
         self.last_report: ScanReport | None = None
+        # ids and footprint centres (m) the next scan matches instead of the
+        # candidates' (an earlier run's, restored from a state file)
+        self._seed: dict[int, NDArray[np.float64]] | None = None
 
     def robot_shapes(self, extra: Sequence[Shape] = ()) -> list[Shape]:
         """The robot's shapes placed at its current joint state (plus ``extra``)."""
@@ -221,6 +224,8 @@ class Scanner:
         found.sort(key=lambda f: (f[1].centre[0], f[1].centre[1]))
         found = found[:cfg.max_candidates]
         previous = {c.id: np.array([c.x_mm, c.y_mm]) / 1000 for c in self.candidates}
+        if self._seed is not None:
+            previous, self._seed = self._seed, None
         ids = match_ids(previous, [m.centre for _, m in found], cfg.match_radius_mm / 1000)
         out = []
         for cid, (cloud, model) in zip(ids, found, strict=True):
@@ -287,6 +292,11 @@ class Scanner:
                 hidden |= other & (rng2[ni, nj] < rng2[i, j] - 2 * gap2[i, j])
             out.append(float(hidden.sum() / max(outline.sum(), 1)))
         return out
+
+    def seed_ids(self, previous: dict[int, tuple[float, float]]) -> None:
+        """Make the next scan keep these ids: candidate id -> footprint centre (x, y) mm
+        (the last candidates of an earlier run of this world)."""
+        self._seed = {cid: np.asarray(xy, dtype=float) / 1000 for cid, xy in previous.items()}
 
     def candidate(self, cid: int) -> Candidate | None:
         """The current candidate numbered ``cid``, if any."""

@@ -27,6 +27,13 @@ from telegrasp.executor.robot.motion import min_jerk
 from telegrasp.executor.robot.plant import FingerContact, RobotFacts, Segment
 from telegrasp.executor.robot.scene import Scene
 from telegrasp.executor.robot.urdf import FINGERS, FLEX_LIMITS, SPREAD_EFFORT
+from telegrasp.executor.robot.world import (
+    CrushState,
+    ForceWindowState,
+    GripSpecState,
+    HandState,
+    HeldFingerState,
+)
 from telegrasp.protocol.commands import Posture
 
 log = logging.getLogger(__name__)
@@ -344,6 +351,54 @@ class Hand:
         p.setJointMotorControlArray(
             self.scene.robot, joints, p.POSITION_CONTROL, targetPositions=targets,
             forces=forces, physicsClientId=self.scene.cid)
+
+    # -------------------------------------------------------------- state file
+
+    def snapshot(self, names: dict[int, str]) -> HandState:
+        """The controller's state; ``names`` maps joint ids to joint names."""
+        spec = self.grip_spec
+        grip_spec = None if spec is None else GripSpecState(
+            spread=spec.spread, open_shape=dict(spec.open_shape),
+            close_velocity=dict(spec.close_velocity), torque_share=dict(spec.torque_share),
+            grip_synergy=spec.grip_synergy)
+        return HandState(
+            mode=self.mode,
+            target={names[j]: float(a) for j, a in self.target.items()},
+            grip_spec=grip_spec,
+            grip_target_n=float(self.grip_target),
+            grip_gain=float(self._grip_gain),
+            grip_measured_n=float(self._grip_measured),
+            hold_angles=[HeldFingerState(finger=f, joints=[names[j] for j in js],
+                                         angles=[float(a) for a in angles])
+                         for (f, js), angles in self._hold_angles.items()],
+            force_windows={name: ForceWindowState(n=w.n, values=[float(v) for v in w.values])
+                           for name, w in self._force_windows.items()},
+            last_grip_force_n=float(self.last_grip_force),
+            crush_log=[CrushState(time_s=t, object=o, force_n=float(f))
+                       for t, o, f in self.crush_log],
+        )
+
+    def restore(self, state: HandState, ids: dict[str, int]) -> None:
+        """Take the controller's state back from :meth:`snapshot` and drive the motors
+        as it did (the joints themselves are set apart); ``ids`` maps joint names to ids."""
+        self.mode = state.mode
+        self.target = {ids[n]: a for n, a in state.target.items()}
+        g = state.grip_spec
+        self.grip_spec = None if g is None else PostureSpec(
+            spread=g.spread, open_shape=g.open_shape, close_velocity=g.close_velocity,
+            torque_share=g.torque_share, grip_synergy=g.grip_synergy)
+        self.grip_target = state.grip_target_n
+        self._grip_gain = state.grip_gain
+        self._grip_measured = state.grip_measured_n
+        self._hold_angles = {(h.finger, tuple(ids[n] for n in h.joints)): list(h.angles)
+                             for h in state.hold_angles}
+        self._force_windows = {name: ForceWindow(w.n, list(w.values))
+                               for name, w in state.force_windows.items()}
+        self.last_grip_force = state.last_grip_force_n
+        self.crush_log = [(c.time_s, c.object, c.force_n) for c in state.crush_log]
+        if self.mode == "shape" and self.target:
+            # motor targets persist in the engine: a shape is sent once, not every step
+            self._apply_shape(self.target)
 
     # ---------------------------------------------------------------- contacts
 

@@ -19,6 +19,7 @@ from telegrasp.executor.robot.config import RobotConfig
 from telegrasp.executor.robot.motion import line_point
 from telegrasp.executor.robot.plant import Segment, TaskAbort
 from telegrasp.executor.robot.scene import Scene
+from telegrasp.executor.robot.world import ArmState, BrakeState
 from telegrasp.protocol.reasons import Reason
 
 #: Time over which a failed task's motion is braked to rest, s.
@@ -196,6 +197,26 @@ class Arm:
         if tau >= BRAKE_S:
             self.brake = None
 
+    # ------------------------------------------------------------ state file
+
+    def snapshot(self) -> ArmState:
+        """The servo's targets, a braked stop in progress and the tool orientation."""
+        brake = None
+        if self.brake is not None:
+            q0, v0, t0 = self.brake
+            brake = BrakeState(position=_six(q0), velocity=_six(v0), since_s=float(t0))
+        return ArmState(target=_six(self.target), velocity=_six(self.velocity), brake=brake,
+                        tool_orientation=_four(self.tool_orn))
+
+    def restore(self, state: ArmState) -> None:
+        """Take the servo's state back from :meth:`snapshot` (the joints are set apart)."""
+        self.target = np.asarray(state.target, dtype=float)
+        self.velocity = np.asarray(state.velocity, dtype=float)
+        b = state.brake
+        self.brake = None if b is None else (np.asarray(b.position, dtype=float),
+                                             np.asarray(b.velocity, dtype=float), b.since_s)
+        self.tool_orn = np.asarray(state.tool_orientation, dtype=float)
+
     def move_line(self, start: NDArray[np.float64], target: NDArray[np.float64],
                   duration: float, orientation: NDArray[np.float64] | None = None,
                   guard: bool = False) -> Segment:
@@ -241,3 +262,13 @@ class Arm:
             self.velocity = v_from + (v_next - v_from) * s
             k += 1
             yield
+
+
+def _six(v: NDArray[np.float64]) -> tuple[float, float, float, float, float, float]:
+    a = [float(x) for x in v]
+    return (a[0], a[1], a[2], a[3], a[4], a[5])
+
+
+def _four(v: NDArray[np.float64]) -> tuple[float, float, float, float]:
+    a = [float(x) for x in v]
+    return (a[0], a[1], a[2], a[3])

@@ -29,6 +29,7 @@ from typing import Callable, Union
 
 from telegrasp.executor.robot.config import RobotConfig
 from telegrasp.executor.robot.sim import PeriodicFn, Simulation
+from telegrasp.executor.robot.world import WorldState
 from telegrasp.executor.video.config import CameraConfig
 from telegrasp.protocol.commands import Command, Stop
 from telegrasp.protocol.reasons import Reason
@@ -92,14 +93,20 @@ class PyBulletRobot(Robot):
         from it so that its marker pixels match the stream.
     stream_size : (int, int)
         (width, height) of the video stream the marker pixels refer to.
+    world : WorldState, optional
+        A world to go on with (a state file's): put into the scene before the
+        physics thread takes its first step
+        (:meth:`~telegrasp.executor.robot.sim.Simulation.restore_world`).
 
     The constructor returns once the scene is built and the physics thread
-    runs; a scene that cannot be built raises here.
+    runs; a scene that cannot be built, or a world that does not fit it,
+    raises here.
     """
 
     def __init__(self, config: RobotConfig, scenario: Scenario | None = None,
                  camera: CameraConfig | None = None,
-                 stream_size: tuple[int, int] = (640, 480)) -> None:
+                 stream_size: tuple[int, int] = (640, 480),
+                 world: WorldState | None = None) -> None:
         self.config = config
         self._requests: queue.SimpleQueue[_Request] = queue.SimpleQueue()
         self._stop = threading.Event()
@@ -114,10 +121,11 @@ class PyBulletRobot(Robot):
         self._wake = threading.Event()
         self._state = RobotState()
         self._sim_time = 0.0
+        self._sim_start = 0.0  # a restored world's clock does not start at 0
         self._wall_start = 0.0
         ready: Future[None] = Future()
         self._thread = threading.Thread(
-            target=self._run, args=(scenario, ready, camera, stream_size),
+            target=self._run, args=(scenario, ready, camera, stream_size, world),
             name="pybullet-physics",
             daemon=False
         )
@@ -196,15 +204,28 @@ class PyBulletRobot(Robot):
         For set-up and measurement (tests, benchmarks, a camera's first
         frame); not for anything the command protocol does.
         """
+        return self.post(fn).result(timeout=timeout_s)
+
+    def post(self, fn: Callable[[Simulation], object]) -> Future[object]:
+        """Run ``fn(simulation)`` on the physics thread; returns at once.
+
+        The future holds its result (or exception; ``RuntimeError`` once the
+        robot has closed).  ``fn`` runs after every command submitted before
+        this call has been decided, and before any submitted after it.
+        """
         answer: Future[object] = Future()
         self._requests.put(_Call(fn, answer))
         self._wake.set()
-        return answer.result(timeout=timeout_s)
+        return answer
+
+    def capture_world(self) -> Future[WorldState]:
+        """The world as the physics thread finds it next (see :meth:`post`); returns at once."""
+        return self.post(lambda sim: sim.capture_world())  # type: ignore[return-value]
 
     def realtime_factor(self) -> float:
         """Simulated seconds per wall-clock second since the thread started."""
         wall = time.monotonic() - self._wall_start
-        return self._sim_time / wall if wall > 0 else 0.0
+        return (self._sim_time - self._sim_start) / wall if wall > 0 else 0.0
 
     def close(self) -> None:
         """Stop the physics thread, cancel any motion, disconnect (idempotent)."""
@@ -217,14 +238,23 @@ class PyBulletRobot(Robot):
 
     def _run(self, scenario: Scenario | None, ready: Future[None],
              camera: CameraConfig | None = None,
-             stream_size: tuple[int, int] = (640, 480)) -> None:
+             stream_size: tuple[int, int] = (640, 480),
+             world: WorldState | None = None) -> None:
         try:
             sim = Simulation(self.config, scenario, camera, stream_size)
         except BaseException as exc:
             ready.set_exception(exc)
             return
+        if world is not None:
+            try:
+                sim.restore_world(world)
+            except BaseException as exc:
+                sim.close()
+                ready.set_exception(exc)
+                return
         try:
             self._state = sim.state()
+            self._sim_time = self._sim_start = sim.time
             dt = self.config.dt
             self._wall_start = time.monotonic()
             next_wall = self._wall_start

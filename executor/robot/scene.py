@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import pkgutil
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,6 +30,7 @@ from telegrasp.executor.robot.urdf import (
     THUMB_EFFORT,
     write_models,
 )
+from telegrasp.executor.robot.world import ObjectState
 from telegrasp.shared.scenario import BoxSpec, ObjectSpec, Scenario
 
 #: Collision group bit of the robot's links (Bullet uses 1 for dynamic and 2 for
@@ -43,6 +45,8 @@ class ObjectBody:
     spec: ObjectSpec
     body: int
     crushed: bool = False
+    #: the crushed shape's squash direction (object frame), to build it again
+    squash: NDArray[np.float64] | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -349,6 +353,32 @@ class Scene:
         ob.body = self.make_object(ob.spec, np.asarray(pos), tuple(orn), squash=d)
         p.resetBaseVelocity(ob.body, lin, ang, physicsClientId=c)
         ob.crushed = True
+        ob.squash = d
+
+    def object_state(self, name: str) -> ObjectState:
+        """Pose, velocity and crushed shape of object ``name`` (for a state file)."""
+        ob, c = self.objects[name], self.cid
+        pos, orn = p.getBasePositionAndOrientation(ob.body, physicsClientId=c)
+        lin, ang = p.getBaseVelocity(ob.body, physicsClientId=c)
+        squash = None if ob.squash is None else _vec3(ob.squash)
+        return ObjectState(position=_vec3(pos), orientation=_quat(orn),
+                           linear_velocity=_vec3(lin), angular_velocity=_vec3(ang),
+                           crushed=ob.crushed, squash=squash)
+
+    def restore_object(self, name: str, state: ObjectState) -> None:
+        """Put object ``name`` where ``state`` says, moving as it did; a crushed one
+        gets its crushed shape again (a new body)."""
+        ob, c = self.objects[name], self.cid
+        if state.crushed and not ob.crushed:
+            p.removeBody(ob.body, physicsClientId=c)
+            squash = np.asarray(state.squash if state.squash is not None else (1.0, 0.0, 0.0))
+            ob.body = self.make_object(ob.spec, np.asarray(state.position),
+                                       state.orientation, squash=squash)
+            ob.crushed, ob.squash = True, squash
+        p.resetBasePositionAndOrientation(ob.body, list(state.position),
+                                          list(state.orientation), physicsClientId=c)
+        p.resetBaseVelocity(ob.body, list(state.linear_velocity),
+                            list(state.angular_velocity), physicsClientId=c)
 
     def object_pose(self, name: str) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Position (3,) m and orientation (4,) of object ``name`` (current body)."""
@@ -370,6 +400,16 @@ class Scene:
             if cid >= 0 and p.isConnected(cid):
                 p.disconnect(cid)
         self.twin = self.cid = -1
+
+
+def _vec3(v: Iterable[float]) -> tuple[float, float, float]:
+    a = [float(x) for x in v]
+    return (a[0], a[1], a[2])
+
+
+def _quat(v: Iterable[float]) -> tuple[float, float, float, float]:
+    a = [float(x) for x in v]
+    return (a[0], a[1], a[2], a[3])
 
 
 def cup_vertices(top_r: float, bottom_r: float, height: float,

@@ -46,6 +46,13 @@ from telegrasp.executor.robot.plant import (
 from telegrasp.executor.robot.scene import ObjectBody, Scene
 from telegrasp.executor.robot.sensing import Sensing
 from telegrasp.executor.robot.urdf import FINGERS
+from telegrasp.executor.robot.world import (
+    CandidateState,
+    FactsState,
+    GraspReportState,
+    JointState,
+    WorldState,
+)
 from telegrasp.executor.video.config import CameraConfig
 from telegrasp.protocol.commands import (
     AutoGrasp,
@@ -111,6 +118,8 @@ class Simulation:
                                 self.grasp_centre)
         self._periodic: list[_Periodic] = []
         self._runner = tasks.TaskRunner(self, self._task_ended)
+        self._command: Command | None = None  # the running task's command
+        self._joint_names: dict[int, str] = {}
         self._state = RobotState()
         self._state_every = max(1, round(config.physics_hz / config.state_hz))
         try:
@@ -274,6 +283,133 @@ class Simulation:
         self.facts.rest_target_mm = np.asarray(position_mm, dtype=float).copy()
         self._update_state()
 
+    # ------------------------------------------------------------------ state file
+
+    def _names(self) -> dict[int, str]:
+        """Movable joint id -> joint name."""
+        if not self._joint_names:
+            sc = self._scene
+            self._joint_names = {
+                j: p.getJointInfo(sc.robot, j, physicsClientId=sc.cid)[1].decode()
+                for j in sc.joints.movable}
+        return self._joint_names
+
+    def capture_world(self) -> WorldState:
+        """Everything a state file keeps of this simulation now (:mod:`.world`).
+
+        Cheap (about 0.3 ms of PyBullet queries); call it on the thread that
+        steps the simulation.  Not kept: the running command's task (it
+        does not resume), the periodic hooks, the last autonomous plan.
+        """
+        sc, names = self._scene, self._names()
+        movable = sc.joints.movable
+        states = p.getJointStates(sc.robot, movable, physicsClientId=sc.cid)
+        facts = self.facts
+        g = facts.last_grasp
+        last_grasp = None if g is None else GraspReportState(
+            posture=g.posture, level=g.level, target_force_n=g.target_force_n,
+            contacts=g.contacts, fingers_touching=g.fingers_touching,
+            normal_force_n=float(g.normal_force_n), holding=g.holding, crushed=g.crushed)
+        rest = facts.rest_target_mm
+        scanner = self._sensing.scanner
+        return WorldState(
+            steps=self.steps, time_s=self.time,
+            running=None if self._command is None or not self._runner.busy
+            else str(self._command),
+            joints={names[j]: JointState(position=float(st[0]), velocity=float(st[1]))
+                    for j, st in zip(movable, states, strict=True)},
+            arm=self._arm.snapshot(),
+            hand=self._hand.snapshot(names),
+            facts=FactsState(
+                posture=facts.posture, grip=facts.grip, holding=facts.holding,
+                crushed=facts.crushed,
+                rest_target_mm=None if rest is None else (
+                    float(rest[0]), float(rest[1]), float(rest[2])),
+                grasp_z=float(facts.grasp_z), last_grasp=last_grasp),
+            objects={name: sc.object_state(name) for name in sc.objects},
+            held_object=self._held_object(),
+            candidates=None if scanner is None else [
+                CandidateState(id=c.id, x_mm=c.x_mm, y_mm=c.y_mm)
+                for c in scanner.candidates],
+            scan_failures=self._sensing.scan_failures,
+        )
+
+    def _held_object(self) -> str | None:
+        """The name of the object two or more fingers touch, if any."""
+        body = self._hand.held_body(self._hand.finger_contacts())
+        return next((n for n, ob in self._scene.objects.items() if ob.body == body), None)
+
+    def restore_world(self, world: WorldState) -> None:
+        """Put ``world`` (from :meth:`capture_world`) into this freshly built simulation.
+
+        Joints, objects (a crushed one in its crushed shape), the arm's servo,
+        the hand's mode and balancing law, the reported facts and the clock
+        come back as they were, so a held object is held again by the same
+        fingers at the same grip.  A command that was running does not resume:
+        the arm is braked to rest from the velocities it had and a grip keeps
+        gripping, as after a failed command, and the next translate measures
+        from where the arm comes to rest.  With the autonomous mode the table
+        is scanned at once, the candidates keeping their ids.
+
+        Raises
+        ------
+        ValueError
+            When ``world`` names a joint or an object this simulation lacks, or
+            lacks one it has (a world of another robot or scenario).
+        """
+        if self._runner.busy:
+            raise RuntimeError("restore_world needs an idle, freshly built simulation")
+        sc = self._scene
+        ids = {n: j for j, n in self._names().items()}
+        for what, theirs, ours in (("joint", world.joints, ids), ("object", world.objects,
+                                                                   sc.objects)):
+            extra, missing = sorted(set(theirs) - set(ours)), sorted(set(ours) - set(theirs))
+            parts = ([f"{', '.join(extra)} unknown here"] if extra else []) + (
+                [f"{', '.join(missing)} missing there"] if missing else [])
+            if parts:
+                raise ValueError(f"does not fit this world: {what}s " + "; ".join(parts))
+        for name in [*world.hand.target, *(n for h in world.hand.hold_angles for n in h.joints)]:
+            if name not in ids:
+                raise ValueError(f"does not fit this world: the hand names joint {name}, "
+                                 "unknown here")
+        for name, ob in world.objects.items():
+            sc.restore_object(name, ob)
+        for name, js in world.joints.items():
+            p.resetJointState(sc.robot, ids[name], js.position, js.velocity,
+                              physicsClientId=sc.cid)
+        self.steps, self.time = world.steps, world.time_s
+        self._arm.restore(world.arm)
+        self._hand.restore(world.hand, ids)
+        f, facts = world.facts, self.facts
+        facts.posture, facts.grip, facts.holding, facts.crushed = (
+            f.posture, f.grip, f.holding, f.crushed)
+        facts.rest_target_mm = None if f.rest_target_mm is None else np.asarray(
+            f.rest_target_mm, dtype=float)
+        facts.grasp_z = f.grasp_z
+        g = f.last_grasp
+        facts.last_grasp = None if g is None else GraspReport(
+            posture=g.posture, level=g.level, target_force_n=g.target_force_n,
+            contacts=g.contacts, fingers_touching=g.fingers_touching,
+            normal_force_n=g.normal_force_n, holding=g.holding, crushed=g.crushed)
+        if world.running is not None:
+            log.warning("%s was running: it does not resume; braking the arm to rest",
+                        world.running)
+            self.freeze(brake=True)
+            facts.rest_target_mm = None
+        elif self._hand.mode == "close":  # a close belongs to a command: hold the fingers
+            self._hand.freeze()
+        # contacts are found by a physics step; the state below needs them now
+        p.performCollisionDetection(physicsClientId=sc.cid)
+        self._sensing.scan_failures = world.scan_failures
+        scanner = self._sensing.scanner
+        if scanner is not None:
+            if world.candidates is not None:
+                scanner.seed_ids({c.id: (c.x_mm, c.y_mm) for c in world.candidates})
+            self._laser.update(self.grasp_centre())
+            self.rescan()
+            self._sensing.scan_due = self.time + self.config.autonomous.perception.settle_s
+        self._update_state()
+
     def rescan(self) -> None:
         """Perceive the table now (one depth render); the candidate list is replaced.
 
@@ -392,6 +528,7 @@ class Simulation:
             raise TypeError(f"not a command: {command!r}")
         self._arm.brake = None
         self._runner.start(task, done)
+        self._command = command
         self._update_state()
         return None
 
@@ -442,6 +579,7 @@ class Simulation:
 
     def _task_ended(self) -> None:
         """A command has ended: rescan once the scene settles; publish the state."""
+        self._command = None
         if self._sensing.scanner is not None:
             self._sensing.scan_due = self.time + self.config.autonomous.perception.settle_s
         self._update_state()
