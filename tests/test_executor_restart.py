@@ -4,8 +4,8 @@
   commander's client vanishes without a word, as a killed process does): the
   executor's watchdog halts the motion and keeps the grip; a fresh client
   finds the object still held and the hand still, well after the timeout.
-  (A killed *executor* loses its physics, so "the robot still holds what it
-  held" can only be asked of a link that dies, not of a simulator that does.)
+  (A killed executor started without ``--state`` loses its world; with one it
+  keeps it: tests/test_executor_state_restart.py.)
 - SIGTERM during a motion: the executor shuts down in order and exits 0.
 - kill -9 and a restart on the same port, under a running commander: the
   link is reported lost, then back with a new epoch; nothing is sent while
