@@ -33,6 +33,7 @@ import logging
 import threading
 import time
 import uuid
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -59,6 +60,9 @@ from telegrasp.commander.session import (
 from telegrasp.commander.trials import LoopConfig
 from telegrasp.protocol.state import RobotState
 from telegrasp.shared.naming import RunFiles, RunLabels
+
+#: Video frame latencies a session keeps for its result (about 50 min at 30 frames/s).
+VIDEO_LATENCIES = 100_000
 
 # what callers import from here: the shell, its result, and the settings it takes
 __all__ = ["CommandRecord", "LoopConfig", "SessionResult", "TrialRecord",
@@ -95,6 +99,12 @@ class SessionResult:
     run: RunFiles | None = None
     #: Why the session ended: operator_done, time_limit, stopped, display_closed or error.
     ended_by: str = ""
+    #: The command client's heartbeat gaps (``protocol.client_core.HeartbeatGaps``; None
+    #: when the client never started).
+    heartbeats: Any = None
+    #: Capture -> decoded latency of the video frames received, s (the newest
+    #: ``VIDEO_LATENCIES`` of them; frames without a capture time are left out).
+    video_latency_s: list[float] = field(default_factory=list)
 
     @property
     def wrong_decisions(self) -> int:
@@ -210,6 +220,7 @@ class _Shell:
         self.outlet: Any = None
         self.recorder: Any = None
         self._worker: Any = None  # the session's worker thread (filtering, decoding)
+        self._video_latencies: deque[float] = deque(maxlen=VIDEO_LATENCIES)
         self.on_status: Callable[[str | None], None] | None = None
         self._last_scene: Any = None
         self._last_robot_push = -1.0
@@ -297,6 +308,13 @@ class _Shell:
 
         cfg = self.config
         self.receiver = VideoReceiver(cfg.video, cfg.video.resolve(cfg.executor), key=self.key)
+        latencies = self._video_latencies
+
+        def note(frame: Any) -> None:  # on the receiver's thread: one append
+            if frame.latency_s == frame.latency_s:  # NaN: no capture time
+                latencies.append(frame.latency_s)
+
+        self.receiver.add_listener(note)
         self.receiver.start()
         self.closers.append(self.receiver.close)
         self.source = ReceiverSource(self.receiver)
@@ -582,6 +600,9 @@ async def run_commander(
         raise
     finally:
         result.ended = clock()
+        result.video_latency_s = list(shell._video_latencies)
+        if shell.client is not None:
+            result.heartbeats = shell.client.core.heartbeats
         if session is not None:
             result.fsm = session.state.fsm
             result.trials, result.commands = session.trials, session.commands

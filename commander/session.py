@@ -115,6 +115,10 @@ class TrialRecord:
     outcome: str
     decided: int | None
     gaze_s: float
+    #: When the decoder decided and where the window it decided on ended (onset +
+    #: latency + window length), s on the session's clock; None without a decision.
+    decided_at: float | None = None
+    window_end: float | None = None
 
 
 @dataclass
@@ -255,6 +259,7 @@ class CommanderSession(Generic[S]):
         self._last_status: str | None = "starting"
         self._waiting_since: float | None = None
         self._links_up = {"eeg": True, "video": True}  # as last marked, once connected
+        self._decided: dict[int, tuple[float, float]] = {}  # trial -> (when, window end)
 
     # -- what the caller reads --------------------------------------------------------
     @property
@@ -404,6 +409,7 @@ class CommanderSession(Generic[S]):
         d = self.decider.decide(st.onset, now, costly)
         if d.outcome is Outcome.UNDECIDED:
             return []
+        self._decided[st.trial] = (now, st.onset + self.decider.latency_s + d.window_s)
         return self._apply(Decided(st.trial, d.outcome.value, to_block(d.block), d.reason),
                            now)
 
@@ -431,8 +437,10 @@ class CommanderSession(Generic[S]):
         return self._ended(out, now)
 
     def _ended(self, out: TrialEnded, now: float) -> list[Effect[S]]:
+        decided_at, window_end = self._decided.pop(out.trial, (None, None))
         record = TrialRecord(out.trial, self.state.onset, self._label.get(out.trial, ""),
-                             self._intended.get(out.trial), out.outcome, out.block, out.gaze_s)
+                             self._intended.get(out.trial), out.outcome, out.block, out.gaze_s,
+                             decided_at, window_end)
         self.trials.append(record)
         if self.operator is not None:
             self.operator.observe(out, self.state.fsm, self.robot)

@@ -6,8 +6,8 @@ its own CLI module: :mod:`telegrasp.protocol.cli` (``send``),
 and :mod:`telegrasp.commander.cli` (``commander``, ``calibrate``, the GUI tools,
 ``replay``, ``video-view``, ``bench decode``, ...).  The lab adds what needs
 both sides or the whole install: ``demo``, ``sys-info`` and the benchmarks
-``bench protocol``, ``bench video``, ``bench gui``, ``bench task`` and
-``bench select``.
+``bench protocol``, ``bench video``, ``bench gui``, ``bench task``,
+``bench select`` and ``bench soak``.
 
 Every command logs through :func:`telegrasp.shared.logs.setup_logging`: the
 app sets it up at ``warning`` before the command runs, and a command with a
@@ -275,6 +275,61 @@ def bench_gui(
     emit_json(result, json_path)
 
 
+def bench_soak(
+    json_path: Annotated[Path | None, typer.Option(
+        "--json", help="Also write the report here.")] = None,
+    minutes: Annotated[float, typer.Option(
+        "--minutes", min=0.0, help="Start runs until this long has passed (a run that has "
+        "begun is finished; at least one run).")] = 10.0,
+    hog: Annotated[int, typer.Option(
+        "--hog", min=0, help="CPU-bound processes (Python spinning on arithmetic) running "
+        "all along; 0: none.")] = 1,
+    out: Annotated[Path, typer.Option(
+        "--out", help="Folder for the runs' recordings, calibration and executor log (each "
+        "run overwrites the last's).")] = Path("soak-out"),
+    runs: Annotated[int | None, typer.Option(
+        "--runs", min=1, help="At most this many runs (default: as many as --minutes "
+        "allow).")] = None,
+    gaze_s: Annotated[float, typer.Option(
+        "--gaze-s", min=0.5, max=10.0, help="Longest gaze window, s (as the demo's).")] = 2.0,
+    decoder: Annotated[str, typer.Option(
+        "--decoder", help="As the demo's --decoder.")] = "tdca",
+    target_accuracy: Annotated[float, typer.Option(
+        "--target-accuracy", min=0.5, max=1.0, help="As the demo's.")] = 0.95,
+    max_s: Annotated[float, typer.Option(
+        "--max-s", min=5.0, help="Give a run up after this long, s.")] = 300.0,
+    calibration: Annotated[Path | None, typer.Option(
+        "--calibration", help="Per-user file for every run (default: the first run "
+        "calibrates the virtual subject in simulated time).")] = None,
+    log_level: Annotated[str, typer.Option(
+        "--log-level", help="debug, info, warning (the commander's, in this process).")] =
+        "warning",
+) -> None:
+    """The live demo back to back for --minutes beside --hog CPU hogs, measured.
+
+    Each run is `telegrasp demo` with its settings (executor process, commander,
+    UDP, video, virtual subject, TDCA with dynamic stopping, GUI recorder).
+    Reports heartbeat gaps, the GUI's missed flips, decision and video
+    latency, the executor's physics real-time factor, tasks done, and the
+    growth of memory and open files, over all runs and per run (`runs`), with
+    the machine's CPUs and load (`machine`).
+    """
+    from telegrasp.lab.demo import DemoOptions
+    from telegrasp.lab.soak import SoakOptions, format_report, run_soak
+
+    setup_logging(log_level)
+    try:
+        opts = SoakOptions(minutes=minutes, hogs=hog, max_runs=runs, demo=DemoOptions(
+            out=out, gaze_s=gaze_s, decoder=decoder, calibration=calibration,
+            target_accuracy=target_accuracy, max_s=max_s))
+        report = run_soak(opts, progress=lambda s: typer.echo(s, err=True))
+    except (ValueError, OSError) as exc:
+        _exit_error(str(exc))
+        return
+    typer.echo(format_report(report), err=True)
+    emit_json(report, json_path)
+
+
 # -- the experiments, in simulated time -----------------------------------------------------
 
 
@@ -446,6 +501,7 @@ def _register() -> None:
     bench.command("gui")(bench_gui)
     bench.command("select")(bench_select)
     bench.command("task")(bench_task)
+    bench.command("soak")(bench_soak)
     app.add_typer(bench, name="bench")
 
 

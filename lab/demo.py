@@ -24,6 +24,11 @@ Without a calibration file the virtual subject is first calibrated in
 simulated time (the paper's session, a few seconds of computing), so the
 phase-locked decoders and dynamic stopping can be used; ``--decoder cca``
 needs no calibration.
+
+:func:`run_demo` is :func:`run_session` (one session, its parts kept in a
+:class:`DemoRun`) and its :meth:`DemoRun.summary`; ``telegrasp bench soak``
+(:mod:`telegrasp.lab.soak`) runs sessions back to back through
+:func:`run_session` and measures them.
 """
 
 from __future__ import annotations
@@ -63,11 +68,12 @@ def exit_description(code: int) -> str:
     return f"signal {-code}" if code < 0 else f"exit code {code}"
 
 
-def _die_with_parent() -> Callable[[], None] | None:
+def die_with_parent() -> Callable[[], None] | None:
     """A ``preexec_fn`` that has the kernel SIGKILL the child when this process dies (Linux).
 
     PR_SET_PDEATHSIG fires when the *thread* that forked the child ends, so the
-    child must be started from a thread that outlives it (run_demo waits for it).
+    child must be started from a thread that outlives it (run_demo waits for it;
+    the soak bench starts and kills its CPU hogs on one thread).
     Returns None where prctl is not available.
     """
     if not sys.platform.startswith("linux"):
@@ -135,7 +141,7 @@ class ExecutorProcess:
         self._log = open(log_path, "wb")  # noqa: SIM115 - closed in stop()
         self.proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT,
                                      env=child_env, process_group=0,
-                                     preexec_fn=_die_with_parent())
+                                     preexec_fn=die_with_parent())
 
     def wait_ready(self, timeout_s: float = 90.0) -> float:
         """Block until the executor logs that it listens; returns the seconds it took.
@@ -245,8 +251,53 @@ def calibrate_virtual(virtual: Any, path: Path, trials: int = 60) -> Path:
     return path
 
 
+@dataclass
+class DemoRun:
+    """One demo session, ended: what its summary is made of, for the demo and the benches."""
+
+    opts: DemoOptions
+    result: SessionResult
+    operator: SimulatedOperator | SelectOperator
+    #: The commander's settings (CommanderConfig).
+    config: Any
+    calibration_s: float
+    executor_start_s: float
+    #: The executor's exit code (Popen's returncode).
+    executor_exit: int | None
+    executor_log: Path
+    #: Why the session failed whatever happened in it (the executor died), or None.
+    failure: str | None = None
+
+    def summary(self) -> dict[str, Any]:
+        """The demo's summary (:func:`summary`): what ``telegrasp demo --json`` writes."""
+        return summary(self.result, self.operator, self.opts, self.calibration_s,
+                       self.executor_start_s, self.executor_exit, self.executor_log,
+                       failure=self.failure, config=self.config)
+
+
 def run_demo(opts: DemoOptions, progress: Any = None) -> dict[str, Any]:
     """Run the demo; returns the summary (what ``--json`` writes).
+
+    Raises
+    ------
+    RuntimeError
+        When the executor cannot be started.
+    """
+    return run_session(opts, progress).summary()
+
+
+def run_session(opts: DemoOptions, progress: Any = None, *,
+                before_stop: Callable[[ExecutorProcess], None] | None = None) -> DemoRun:
+    """One demo session: calibrate if needed, start the executor, run the commander, stop.
+
+    Parameters
+    ----------
+    opts : DemoOptions
+    progress : callable, optional
+        Called with a line for people at each stage.
+    before_stop : callable, optional
+        Called with the executor once the session has ended, before it is
+        stopped (the soak bench measures its memory there).
 
     Raises
     ------
@@ -327,10 +378,11 @@ def run_demo(opts: DemoOptions, progress: Any = None) -> dict[str, Any]:
         result, died = asyncio.run(session())
         if died is not None:
             result.error = died
+        if before_stop is not None:
+            before_stop(ex)
     finally:
         code = ex.stop()
-    return summary(result, operator, opts, t_cal, t_ready, code, opts.out / "executor.log",
-                   failure=died, config=cfg)
+    return DemoRun(opts, result, operator, cfg, t_cal, t_ready, code, ex.log_path, died)
 
 
 def summary(result: SessionResult, operator: SimulatedOperator | SelectOperator,

@@ -10,7 +10,10 @@ it jumps the queue at once and supersedes whatever was in flight or queued.
 Heartbeats go out every ``heartbeat_s`` and feed the executor's watchdog; their
 answers carry the robot state, and the last completed command, so a lost
 ``DONE`` is recovered.  No valid reply for ``lost_after_s`` reports the
-executor lost; the next valid reply reports it back.
+executor lost; the next valid reply reports it back.  :attr:`ClientCore.heartbeats`
+keeps the gaps between the heartbeats sent (:class:`HeartbeatGaps`): a starved
+event loop shows there as gaps longer than ``heartbeat_s``, before the
+executor's watchdog sees them.
 
 A reply is valid only when it answers something this session sent and still
 waits for (PROTOCOL.md §6): a heartbeat sent within ``lost_after_s`` and not
@@ -110,6 +113,62 @@ Event = Union[Acked, Refused, Completed, Lost, ExecutorLost, ExecutorBack, State
 
 #: Most heartbeats waiting for an answer at once (a bound on memory whatever the timings).
 MAX_OUTSTANDING_HEARTBEATS: Final[int] = 256
+#: Heartbeat gaps :class:`HeartbeatGaps` keeps by default (13.6 min at the default 5 Hz).
+HEARTBEAT_GAPS_KEPT: Final[int] = 4096
+
+
+class HeartbeatGaps:
+    """The time between consecutive heartbeats sent, on the core's clock (``now``), s.
+
+    Bounded and cheap whatever the session's length: the newest ``kept`` gaps
+    in a ring (for percentiles), and over the whole session the count of gaps
+    and the largest one.  The first heartbeat opens the record; each later one
+    adds the gap since the one before.
+
+    Parameters
+    ----------
+    kept : int
+        How many of the newest gaps :meth:`gaps` returns (>= 1).
+    """
+
+    __slots__ = ("_ring", "count", "max_s", "max_at", "last_sent")
+
+    def __init__(self, kept: int = HEARTBEAT_GAPS_KEPT) -> None:
+        if kept < 1:
+            raise ValueError(f"kept must be >= 1, got {kept}")
+        self._ring: deque[float] = deque(maxlen=kept)
+        #: Gaps recorded since the start (heartbeats sent less one).
+        self.count = 0
+        #: The largest gap since the start, s (0.0 before the second heartbeat).
+        self.max_s = 0.0
+        #: When the heartbeat that ended the largest gap went out, s (None: no gap yet).
+        self.max_at: float | None = None
+        #: When the latest heartbeat went out, s (None before the first).
+        self.last_sent: float | None = None
+
+    @property
+    def kept(self) -> int:
+        """How many of the newest gaps are kept."""
+        maxlen = self._ring.maxlen
+        assert maxlen is not None
+        return maxlen
+
+    def sent(self, now: float) -> None:
+        """A heartbeat went out at ``now``."""
+        if self.last_sent is not None:
+            gap = now - self.last_sent
+            self._ring.append(gap)
+            self.count += 1
+            if self.max_at is None or gap > self.max_s:
+                self.max_s, self.max_at = gap, now
+        self.last_sent = now
+
+    def gaps(self) -> list[float]:
+        """The newest gaps (at most :attr:`kept`), oldest first, s."""
+        return list(self._ring)
+
+    def __repr__(self) -> str:
+        return f"HeartbeatGaps(count={self.count}, max_s={self.max_s:.4f}, kept={self.kept})"
 
 
 @dataclass
@@ -136,6 +195,8 @@ class ClientCore:
         Timings in seconds, as in :class:`telegrasp.protocol.config.NetworkConfig`.
     sid : str
         This session's id (16 hex digits), random by default.
+    heartbeats : HeartbeatGaps
+        The gaps between the heartbeats this core has sent (filled by :meth:`poll`).
     """
 
     now: float
@@ -150,6 +211,7 @@ class ClientCore:
     epoch: str = "0"
     state: RobotState | None = None
     lost: bool = False
+    heartbeats: HeartbeatGaps = field(default_factory=HeartbeatGaps)
 
     def __post_init__(self) -> None:
         self._seq = 0
@@ -276,6 +338,7 @@ class ClientCore:
             out.append(encode(Request(Kind.HB, self.sid, self._hb_seq, self.epoch), self.key))
             self._next_hb = now + self.heartbeat_s
             self._hb_out[self._hb_seq] = now
+            self.heartbeats.sent(now)
             while self._hb_out and (
                 len(self._hb_out) > MAX_OUTSTANDING_HEARTBEATS
                 or now - next(iter(self._hb_out.values())) > self.lost_after_s

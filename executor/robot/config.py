@@ -248,6 +248,13 @@ class RobotConfig(BaseModel):
         description="Pace the physics thread against the wall clock (on/off); off runs "
         "as fast as the CPU allows (benchmarks).",
     )
+    clock_log_s: float = Field(
+        0.0,
+        ge=0.0,
+        description="Log the physics clock (simulated and wall-clock time, the real-time "
+        "factor since the last line) at info level this often, s; 0 = never. bench soak "
+        "reads it to measure the physics real-time factor under load.",
+    )
     scenario: Path = Field(
         SCENARIO_DIR / "default.toml",
         description="Scenario TOML file (path): table, objects, boxes.",

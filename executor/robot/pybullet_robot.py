@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import queue
+import re
 import threading
 import time
 from concurrent.futures import Future
@@ -77,6 +78,28 @@ class _Call:
 
 
 _Request = Union[_Execute, _Hold, _Periodic, _Call]
+
+
+#: The physics clock's log line (``[executor.robot] clock_log_s``): parse it with
+#: :data:`CLOCK_LINE`.
+CLOCK_FORMAT = "physics clock sim_s=%.4f wall_s=%.4f rtf=%.3f"
+CLOCK_LINE = re.compile(r"physics clock sim_s=(?P<sim>[0-9.]+) wall_s=(?P<wall>[0-9.]+)")
+
+
+class PhysicsClockLog:
+    """Logs the physics clock every ``every_s`` of wall time (0: never): simulated and
+    wall-clock (monotonic) time and the real-time factor since the last line."""
+
+    def __init__(self, every_s: float, sim_t: float, wall_t: float) -> None:
+        self.every_s = every_s
+        self._last = (sim_t, wall_t)
+
+    def tick(self, sim_t: float, wall_t: float) -> None:
+        if self.every_s <= 0 or wall_t - self._last[1] < self.every_s:
+            return
+        sim0, wall0 = self._last
+        log.info(CLOCK_FORMAT, sim_t, wall_t, (sim_t - sim0) / (wall_t - wall0))
+        self._last = (sim_t, wall_t)
 
 
 class PyBulletRobot(Robot):
@@ -259,11 +282,13 @@ class PyBulletRobot(Robot):
             self._wall_start = time.monotonic()
             next_wall = self._wall_start
             ready.set_result(None)
+            clock_log = PhysicsClockLog(self.config.clock_log_s, sim.time, self._wall_start)
             while not self._stop.is_set():
                 self._drain(sim)
                 sim.step()
                 self._state = sim.state()
                 self._sim_time = sim.time
+                clock_log.tick(sim.time, time.monotonic())
                 if self.config.realtime:
                     next_wall += dt
                     self._sleep_until(next_wall, sim)
