@@ -141,6 +141,12 @@ class GuiConfig(BaseModel):
         description="Table axis and sign of a move the camera shows going up the screen, "
         "i.e. away from the camera (+x, -x, +y or -y).",
     )
+    raise_priority: bool = Field(
+        True,
+        description="Run the display thread at real-time priority (SCHED_FIFO, else a "
+        "negative nice value) where the system allows it (CAP_SYS_NICE or an rtprio limit), "
+        "so a loaded machine misses fewer flips; the log says what it got.",
+    )
     blocks: BlockLayout = Field(default_factory=BlockLayout, description="The block layout.")
 
     def screen_axes(self) -> ScreenAxes:

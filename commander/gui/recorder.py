@@ -113,6 +113,9 @@ class RecorderPresenter(Presenter):
         return t_flip
 
     def _run(self) -> None:
+        from telegrasp.shared.priority import lower_priority
+
+        lower_priority("gui-recorder")  # the recording can wait; the display cannot
         tb = 1 / self.rate
         try:
             while True:

@@ -84,6 +84,10 @@ class GuiThread:
     def _run(self) -> None:
         pacing = self.runner.pacing
         assert pacing is not None
+        if self.runner.compositor.config.raise_priority:
+            from telegrasp.shared.priority import raise_priority
+
+            raise_priority("display")
         try:
             while not self._stop.is_set() and not pacing.closed:
                 with self._pending_lock:
