@@ -200,13 +200,34 @@ def bench_video(
         ),
     ] = "320x240",
     joins: Annotated[int, typer.Option("--joins", min=1, help="Mid-stream joins to time.")] = 5,
+    hog: Annotated[
+        int,
+        typer.Option("--hog", min=0, help="CPU-bound processes to run beside the bench (load)."),
+    ] = 0,
+    command_every: Annotated[
+        float,
+        typer.Option(
+            "--command-every",
+            min=0.0,
+            help="Have the robot translate 20 mm every this many seconds (0: never; "
+            "robot scene only).",
+        ),
+    ] = 0.0,
+    render_on_physics: Annotated[
+        bool,
+        typer.Option(
+            "--render-on-physics",
+            help="Render on the physics thread, as before the render process (to compare).",
+        ),
+    ] = False,
     verbose: Annotated[
         bool, typer.Option("--verbose", help="Log the two processes' video events (stderr).")
     ] = False,
 ) -> None:
     """Executor (scene, camera, HEVC encoder, TCP server) and commander receiver as two
-    processes on loopback: latency, render/encode/decode time, join, restart recovery,
-    frames lost, corrupt frames shown, CPU share."""
+    processes on loopback: latency and where it goes (stages_ms), render/encode/decode
+    time, physics real-time factor, join, restart recovery, frames lost, corrupt frames
+    shown, CPU share; optionally beside CPU hogs while the robot moves."""
     from telegrasp.lab.videobench import run_bench
     from tqdm import tqdm
 
@@ -225,6 +246,9 @@ def bench_video(
             joins=joins,
             progress=progress,
             log_level=logging.INFO if verbose else logging.WARNING,
+            hogs=hog,
+            command_every_s=command_every,
+            render_in_child=not render_on_physics,
         )
     finally:
         bar.close()
@@ -232,7 +256,9 @@ def bench_video(
     typer.echo(
         f"latency p50/p95/p99 {lat.get('p50')}/{lat.get('p95')}/{lat.get('p99')} ms, "
         f"join {result['join_ms']} ms, recovery {result['recovery_ms']} ms, "
-        f"lost {result['frames_lost']}, corrupt shown {result['corrupt_frames_shown']}"
+        f"lost {result['frames_lost']}, corrupt shown {result['corrupt_frames_shown']}, "
+        f"physics real-time factor {result['physics']['realtime_factor']} "
+        f"(unpaced {result['physics'].get('unpaced_realtime_factor')})"
     )
     emit_json(result, json_path)
 
@@ -242,17 +268,24 @@ def bench_gui(
     frames: int = typer.Option(640, min=64, help="Frames timed per canvas size."),
     seconds: float = typer.Option(10.0, min=1.0, help="Real-time deadline run length, s."),
     refresh: float = typer.Option(64.0, help="Display refresh rate, Hz."),
+    hog: int = typer.Option(0, "--hog", min=0, help="CPU-bound processes running beside "
+                            "the deadline runs."),
+    raise_priority: bool = typer.Option(
+        True, "--raise-priority/--no-raise-priority", help="Run the deadline loop at the "
+        "display thread's priority, as the commander does ([commander.gui] "
+        "raise_priority)."),
 ) -> None:
     """Compositing time per frame at 1920x1080 and 1280x720, and missed deadlines.
 
     The deadline run paces the GUI at --refresh on a software vsync for
     --seconds at each size while an HEVC decoder thread and the virtual
-    subject run.
+    subject run (and --hog CPU hogs).
     """
     import os
     import platform
 
     from telegrasp.lab.guibench import composite_times, deadline_run
+    from telegrasp.lab.soak import Hogs
     from tqdm import tqdm
 
     result: dict[str, Any] = {"composite_ms": {}, "deadline": {}}
@@ -260,11 +293,14 @@ def bench_gui(
     for w, h in sizes:
         typer.echo(f"compositing {frames} frames at {w}x{h} ...", err=True)
         result["composite_ms"][f"{w}x{h}"] = composite_times(w, h, frames, refresh)
-    for w, h in sizes:
-        n = int(round(seconds * refresh))
-        with tqdm(total=n, unit="frame", file=sys.stderr, desc=f"deadlines {w}x{h}") as bar:
-            result["deadline"][f"{w}x{h}"] = deadline_run(w, h, seconds, refresh,
-                                                          progress=bar.update)
+    with Hogs(hog):
+        for w, h in sizes:
+            n = int(round(seconds * refresh))
+            with tqdm(total=n, unit="frame", file=sys.stderr, desc=f"deadlines {w}x{h}") as bar:
+                result["deadline"][f"{w}x{h}"] = deadline_run(
+                    w, h, seconds, refresh, progress=bar.update, raise_priority=raise_priority)
+    result["hogs"] = hog
+    result["raise_priority"] = raise_priority
     result["missed_deadline_share"] = result["deadline"]["1920x1080"]["missed_deadline_share"]
     result["refresh_hz"] = refresh
     result["frame_budget_ms"] = round(1000.0 / refresh, 3)

@@ -287,8 +287,14 @@ class SubjectLoad:
 
 def deadline_run(width: int, height: int, seconds: float, refresh_hz: float = 64.0,
                  with_load: bool = True,
-                 progress: Callable[[int], None] | None = None) -> dict[str, Any]:
-    """Missed display deadlines in real time at ``refresh_hz`` (with decoder and subject)."""
+                 progress: Callable[[int], None] | None = None,
+                 raise_priority: bool = True) -> dict[str, Any]:
+    """Missed display deadlines in real time at ``refresh_hz`` (with decoder and subject).
+
+    The loop runs in a thread of its own, at the display thread's priority with
+    ``raise_priority`` (:func:`telegrasp.shared.priority.raise_priority`, as
+    :class:`~telegrasp.commander.gui.thread.GuiThread` does).
+    """
     cfg = GuiConfig(width=width, height=height, refresh_hz=refresh_hz)
     comp = Compositor(cfg)
     comp.prepare()
@@ -309,7 +315,8 @@ def deadline_run(width: int, height: int, seconds: float, refresh_hz: float = 64
             decoder.start()
         if subject is not None:
             subject.start()
-        times = runner.run(script.scene, decoder, n_frames, progress)
+        times, priority = _run_display(runner, script.scene, decoder, n_frames, progress,
+                                       raise_priority)
     finally:
         if decoder is not None:
             decoder.close()
@@ -327,4 +334,29 @@ def deadline_run(width: int, height: int, seconds: float, refresh_hz: float = 64
         "video_load": video_kind,
         "video_frames_decoded": decoder.decoded if decoder else 0,
         "eeg_samples": subject.samples if subject else 0,
+        "display_priority": priority,
     }
+
+
+def _run_display(runner: GuiRunner, scene: Callable[[float], Any], source: Any, n_frames: int,
+                 progress: Callable[[int], None] | None, raise_priority: bool
+                 ) -> tuple[list[float], str]:
+    """``runner.run`` on a thread of its own (raised or not); its times and its priority."""
+    from telegrasp.shared.priority import raise_priority as raise_
+
+    out: dict[str, Any] = {"priority": "unchanged"}
+
+    def run() -> None:
+        try:
+            if raise_priority:
+                out["priority"] = raise_("bench display")
+            out["times"] = runner.run(scene, source, n_frames, progress)
+        except BaseException as exc:  # re-raised on the caller's thread
+            out["error"] = exc
+
+    t = threading.Thread(target=run, name="bench-display")
+    t.start()
+    t.join()
+    if "error" in out:
+        raise out["error"]
+    return out["times"], out["priority"]
