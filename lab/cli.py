@@ -340,6 +340,10 @@ def bench_soak(
     log_level: Annotated[str, typer.Option(
         "--log-level", help="debug, info, warning (the commander's, in this process).")] =
         "warning",
+    width: Annotated[int, typer.Option("--width", min=160, help="GUI canvas width, px (as "
+                                       "the demo's).")] = 640,
+    height: Annotated[int, typer.Option("--height", min=90, help="GUI canvas height, px.")]
+    = 360,
 ) -> None:
     """The live demo back to back for --minutes beside --hog CPU hogs, measured.
 
@@ -357,7 +361,7 @@ def bench_soak(
     try:
         opts = SoakOptions(minutes=minutes, hogs=hog, max_runs=runs, demo=DemoOptions(
             out=out, gaze_s=gaze_s, decoder=decoder, calibration=calibration,
-            target_accuracy=target_accuracy, max_s=max_s))
+            target_accuracy=target_accuracy, max_s=max_s, width=width, height=height))
         report = run_soak(opts, progress=lambda s: typer.echo(s, err=True))
     except (ValueError, OSError) as exc:
         _exit_error(str(exc))
