@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import sys
 from pathlib import Path
 from typing import Annotated, Any
@@ -28,6 +29,9 @@ from telegrasp.executor import cli as executor_cli
 from telegrasp.protocol import cli as protocol_cli
 from telegrasp.shared.logs import setup_logging
 from telegrasp.shared.report import emit_json
+
+# pygame greets on standard output when imported; a command's output is its own
+os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 
 app = typer.Typer(
     name="telegrasp",
@@ -523,7 +527,19 @@ def bench_select(
 # -- the app ----------------------------------------------------------------------------------
 
 
-def _log_warnings() -> None:
+def _print_version(value: bool) -> None:
+    if value:
+        from telegrasp.shared.sysinfo import version
+
+        typer.echo(f"telegrasp {version()}")
+        raise typer.Exit(0)
+
+
+def _log_warnings(
+    show_version: bool = typer.Option(
+        False, "--version", is_eager=True, callback=_print_version,
+        help="Print telegrasp's version and exit."),
+) -> None:
     """Set every command's logging up (warnings and errors) before it runs."""
     setup_logging("warning")
 

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import importlib
+import os
 import platform
 import sys
+from collections.abc import Iterator
 from typing import Any
 
 #: Optional packages and what needs them.
@@ -16,9 +19,45 @@ OPTIONAL = {
 }
 
 
+def version() -> str:
+    """telegrasp's own version (the installed distribution's; "unknown" from a bare tree)."""
+    from importlib import metadata
+
+    try:
+        return metadata.version("telegrasp")
+    except metadata.PackageNotFoundError:
+        return "unknown"
+
+
+@contextlib.contextmanager
+def stdout_to_stderr() -> Iterator[None]:
+    """Send what C libraries print on import (pybullet's build time, pygame's greeting) to
+    standard error, so standard output carries only what the command prints."""
+    sys.stdout.flush()
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):  # captured, not a real file
+        yield
+        return
+    saved = os.dup(fd)
+    try:
+        os.dup2(sys.stderr.fileno(), fd)
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, fd)
+        os.close(saved)
+
+
 def collect() -> dict[str, Any]:
     """Versions of the runtime stack and the import status of optional adapters."""
+    with stdout_to_stderr():
+        return _collect()
+
+
+def _collect() -> dict[str, Any]:
     info: dict[str, Any] = {
+        "telegrasp": version(),
         "python": sys.version.split()[0],
         "platform": platform.platform(),
         "machine": platform.machine(),
@@ -46,10 +85,10 @@ def collect() -> dict[str, Any]:
     for mod, purpose in OPTIONAL.items():
         try:
             m = importlib.import_module(mod)
-            version = getattr(m, "__version__", None)
+            found = getattr(m, "__version__", None)
             if mod == "pylsl":
-                version = f"{version} (liblsl {m.library_version()})"
-            adapters[mod] = f"ok {version or ''}".strip()
+                found = f"{found} (liblsl {m.library_version()})"
+            adapters[mod] = f"ok {found or ''}".strip()
         except Exception as exc:
             adapters[mod] = f"missing ({type(exc).__name__}): {purpose}"
     info["optional"] = adapters

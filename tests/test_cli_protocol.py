@@ -37,10 +37,12 @@ def _free_udp_port() -> int:
 def test_sys_info_json():
     out = _run("sys-info", "--json")
     assert out.returncode == 0, out.stderr
-    info = json.loads(out.stdout.strip().splitlines()[-1])
-    for key in ("python", "numpy", "pybullet", "av", "optional"):
+    info = json.loads(out.stdout)  # the whole of standard output: no library's greeting
+    for key in ("telegrasp", "python", "numpy", "pybullet", "av", "optional"):
         assert key in info
     assert "pylsl" in info["optional"]
+    version = _run("--version")
+    assert version.returncode == 0 and version.stdout == f"telegrasp {info['telegrasp']}\n"
 
 
 def test_send_refuses_bad_body_locally():
