@@ -193,13 +193,13 @@ def run_calibration(cfg: cal.CalibrationConfig, source: str, out: Path, plot_pat
         For a live source without ``screen``.
     """
     from telegrasp.commander.virtual.config import PopulationConfig
-    from tqdm import tqdm
+    from telegrasp.shared.progress import progress
 
     if source != "virtual" and screen is None:
         raise ValueError(f"a {source} session must be shown on a display (ScreenOptions)")
     population = population or PopulationConfig()
     n = cfg.n_trials + cfg.rest_trials
-    bar = tqdm(total=n, desc="calibration", file=sys.stderr)
+    bar = progress(total=n, desc="calibration")
 
     def prog(done: int, total: int) -> None:
         bar.update(done - bar.n)

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import asyncio
 import signal
-import sys
 from pathlib import Path
 from typing import Annotated
 
@@ -179,7 +178,7 @@ def bench_robot(
     """
     from telegrasp.executor.robot.bench import MATRIX_OBJECTS, OFFSETS_MM, run_bench, summarise
     from telegrasp.executor.robot.config import RobotConfig
-    from tqdm import tqdm
+    from telegrasp.shared.progress import progress as progress_bar
 
     setup_logging("warning")
     updates: dict[str, object] = {}
@@ -190,7 +189,7 @@ def bench_robot(
     config = RobotConfig.model_validate(updates)
     n_off = 2 if quick else len(OFFSETS_MM)
     total = len(MATRIX_OBJECTS) * 4 * 3 * n_off + 2
-    bar = tqdm(total=total, file=sys.stderr, desc="bench robot", unit="trial")
+    bar = progress_bar(total=total, desc="bench robot", unit="trial")
 
     def progress(msg: str) -> None:
         bar.set_postfix_str(msg)

@@ -152,7 +152,7 @@ def bench_protocol(
     """Round trip command -> acknowledgement (p50/p99/max, plain and HMAC) and parse rate."""
     from telegrasp.lab import protocolbench as pb
     from telegrasp.shared.config import parse_host_port
-    from tqdm import tqdm
+    from telegrasp.shared.progress import progress
 
     key = None
     target = None
@@ -160,7 +160,7 @@ def bench_protocol(
         target = parse_host_port(executor)
         key = protocol_cli.load_network(None, key_file)[1]
     total = commands * (1 if target else 2)
-    with tqdm(total=total, desc="round trips", unit="cmd", leave=False) as bar:
+    with progress(total=total, desc="round trips", unit="cmd", leave=False) as bar:
         result = pb.run(commands, target, key, progress=bar.update)
     typer.echo(
         f"command -> ack over loopback: p50 {result['rtt_ms']['p50']} ms, "
@@ -233,11 +233,11 @@ def bench_video(
     time, physics real-time factor, join, restart recovery, frames lost, corrupt frames
     shown, CPU share; optionally beside CPU hogs while the robot moves."""
     from telegrasp.lab.videobench import run_bench
-    from tqdm import tqdm
+    from telegrasp.shared.progress import progress
 
     if scene not in (None, "robot", "dev"):
         raise typer.BadParameter(f"--scene {scene!r}: use 'robot' or 'dev'")
-    bar = tqdm(total=None, file=sys.stderr, bar_format="{desc}", leave=False)
+    bar = progress(total=None, bar_format="{desc}", leave=False)
 
     def progress(msg: str) -> None:
         bar.set_description_str(f"bench video: {msg}")
@@ -290,7 +290,7 @@ def bench_gui(
 
     from telegrasp.lab.guibench import composite_times, deadline_run
     from telegrasp.lab.soak import Hogs
-    from tqdm import tqdm
+    from telegrasp.shared.progress import progress
 
     result: dict[str, Any] = {"composite_ms": {}, "deadline": {}}
     sizes = [(1920, 1080), (1280, 720)]
@@ -300,7 +300,7 @@ def bench_gui(
     with Hogs(hog):
         for w, h in sizes:
             n = int(round(seconds * refresh))
-            with tqdm(total=n, unit="frame", file=sys.stderr, desc=f"deadlines {w}x{h}") as bar:
+            with progress(total=n, unit="frame", desc=f"deadlines {w}x{h}") as bar:
                 result["deadline"][f"{w}x{h}"] = deadline_run(
                     w, h, seconds, refresh, progress=bar.update, raise_priority=raise_priority)
     result["hogs"] = hog

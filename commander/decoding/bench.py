@@ -254,10 +254,10 @@ def simulated_subjects(n: int, seed: int) -> list[tuple[str, dict[str, Any]]]:
     """``n`` virtual subjects of the paper preset, as ``(name, contents)`` like files."""
     from telegrasp.commander.virtual.config import PAPER, PopulationConfig
     from telegrasp.commander.virtual.dataset import simulate_subject
-    from tqdm import tqdm
+    from telegrasp.shared.progress import progress
 
     return [(f"sim-paper-{i:02d}", simulate_subject(PAPER, PopulationConfig(), seed, i))
-            for i in tqdm(range(n), desc="simulating", file=sys.stderr)]
+            for i in progress(range(n), desc="simulating")]
 
 
 def run_bench(subjects: list[tuple[str, dict[str, Any]]], source: str, names: list[str],
@@ -267,15 +267,16 @@ def run_bench(subjects: list[tuple[str, dict[str, Any]]], source: str, names: li
 
     ``source`` says where the subjects came from (it is the report's ``dataset``).
     """
-    from tqdm import tqdm
+    from telegrasp.shared.progress import progress
 
     per = {}
-    for name, data in tqdm(subjects, desc="subjects", file=sys.stderr):
+    bar = progress(subjects, desc="subjects")
+    for name, data in bar:
         per[name] = evaluate(data, names, windows, start, gaze_shift,
                              target_accuracy=target_accuracy, dynamic=dynamic)
         line = "  ".join(f"{d}@{w}s={per[name]['decoders'][d][f'{w:.1f}']['accuracy']:.2f}"
                          for d in names[:3] for w in windows[-1:])
-        tqdm.write(f"{name}: {line}", file=sys.stderr)
+        bar.write(f"{name}: {line}", file=sys.stderr)
     mean = mean_over_subjects(per)
     return {
         "dataset": source,

@@ -11,7 +11,6 @@ window.  Both write a frame log and report its flicker check.
 from __future__ import annotations
 
 import logging
-import sys
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -90,7 +89,7 @@ def record_gui(out: Path, seconds: float, refresh: float, width: int, height: in
     from telegrasp.commander.gui.recorder import RecorderPresenter
     from telegrasp.commander.gui.runner import DemoScript, GuiRunner, framelog_meta
     from telegrasp.commander.gui.sources import ReceiverSource, TestPattern
-    from tqdm import tqdm
+    from telegrasp.shared.progress import progress
 
     cfg = GuiConfig(width=width, height=height, refresh_hz=refresh, blocks=load_block_layout())
     rc = RecorderConfig(codec=codec)  # type: ignore[arg-type]
@@ -115,7 +114,7 @@ def record_gui(out: Path, seconds: float, refresh: float, width: int, height: in
         source = TestPattern(lambda: runner.next_flip)
     n = int(round(seconds * refresh))
     try:
-        with tqdm(total=n, unit="frame", file=sys.stderr, desc="gui-record") as bar:
+        with progress(total=n, unit="frame", desc="gui-record") as bar:
             runner.run(with_status(script.scene, source), source, n, bar.update)
     finally:
         recorder.close()

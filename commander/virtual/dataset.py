@@ -10,7 +10,6 @@ and t = 0 is the gaze onset, where the flicker phase restarts.  Epochs span
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -105,11 +104,11 @@ def simulate_subject(preset: PresetConfig, pop: PopulationConfig, seed: int,
 
 def write_dataset(out: Path, preset: PresetConfig, subjects: int, seed: int) -> list[Path]:
     """Simulate ``subjects`` subjects into ``out``/subjectNN.npz (progress on stderr)."""
-    from tqdm import tqdm
+    from telegrasp.shared.progress import progress
 
     out.mkdir(parents=True, exist_ok=True)
     paths = []
-    for i in tqdm(range(subjects), desc="subjects", file=sys.stderr):
+    for i in progress(range(subjects), desc="subjects"):
         d = simulate_subject(preset, PopulationConfig(), seed, i)
         paths.append(out / f"subject{i + 1:02d}.npz")
         np.savez_compressed(paths[-1], **d)  # type: ignore[arg-type]
