@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from telegrasp.shared.report import emit_json
+from telegrasp.shared.report import emit_json, write_json
 
 log = logging.getLogger(__name__)
 
@@ -238,12 +238,11 @@ def _add_commander(app: typer.Typer) -> None:
         if result.run is not None:
             report["files"]["summary"] = str(result.run.summary)
             result.run.summary.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
-        if json_out == "-":
-            typer.echo(json.dumps(report))
-        elif json_out is not None:
-            out = Path(json_out)
-            out.parent.mkdir(parents=True, exist_ok=True)
-            out.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+        if json_out is not None:
+            try:
+                write_json(report, json_out)
+            except OSError as exc:
+                _exit_error(f"cannot write {json_out}: {exc.strerror or exc}")
         typer.echo(format_summary(report), err=json_out == "-")
         if not report["success"]:
             typer.echo(f"error: task not completed: {report['outcome']}", err=True)
@@ -412,7 +411,6 @@ def calibrate(
     press its number when asked (in the window; in the terminal when
     headless; 0: I did not keep to one block, the trial is left out).
     """
-    import json as json_
 
     from telegrasp.commander import calibration as cal
     from telegrasp.commander.calibration_live import (
@@ -465,12 +463,11 @@ def calibrate(
     for line in run.lines:
         typer.echo(line, err=to_stdout)
     if json_out is not None:
-        text = json_.dumps(run.summary, indent=None if to_stdout else 2)
-        if to_stdout:
-            typer.echo(text)
-        else:
-            json_out.parent.mkdir(parents=True, exist_ok=True)
-            json_out.write_text(text + "\n", encoding="utf-8")
+        try:
+            write_json(run.summary, json_out)
+        except OSError as exc:
+            _exit_error(f"cannot write {json_out}: {exc.strerror or exc}")
+        if not to_stdout:
             typer.echo(f"wrote the summary to {json_out}")
 
 
@@ -544,7 +541,9 @@ def check_flicker_cmd(
     segment_s: float = typer.Option(1.0, help="Segment length for phase drift, s."),
     max_freq_error_hz: float = typer.Option(0.01, help="Pass limit on |frequency error|, Hz."),
     max_drift_deg: float = typer.Option(10.0, help="Pass limit on phase drift, degrees."),
-    as_json: bool = typer.Option(False, "--json", help="Print the report as one JSON object."),
+    json_out: str | None = typer.Option(
+        None, "--json", help="Write the report as JSON to this file; - for standard output "
+        "(the text report then goes to standard error)."),
 ) -> None:
     """Fit each block's flicker frequency and phase from a frame log alone.
 
@@ -562,7 +561,14 @@ def check_flicker_cmd(
     except (FrameLogError, ValueError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
-    typer.echo(json.dumps(report.to_dict()) if as_json else format_report(report))
+    typer.echo(format_report(report), err=json_out == "-")
+    if json_out is not None:
+        from telegrasp.shared.report import write_json
+
+        try:
+            write_json(report.to_dict(), json_out)
+        except OSError as exc:
+            _exit_error(f"cannot write {json_out}: {exc.strerror or exc}")
     if not report.ok:
         raise typer.Exit(1)
 
@@ -881,12 +887,8 @@ def eeg_check(
     to_stdout = json_path == "-"
     typer.echo(check.format_table(result), err=to_stdout)
     try:
-        if to_stdout:
-            typer.echo(json.dumps(result, indent=2))
-        elif json_path is not None:
-            out = Path(json_path)
-            out.parent.mkdir(parents=True, exist_ok=True)
-            out.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+        if json_path is not None:
+            write_json(result, json_path)
         if png is not None:
             typer.echo(f"wrote {check.plot(capture, result, png)}", err=to_stdout)
     except OSError as exc:

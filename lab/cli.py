@@ -58,17 +58,24 @@ def _exit_error(msg: str) -> None:
 
 
 def sys_info(
-    as_json: bool = typer.Option(False, "--json", help="Print one JSON object only."),
+    json_out: str | None = typer.Option(
+        None, "--json", help="Write the versions as JSON to this file; - for standard output "
+        "(then nothing else is printed)."),
 ) -> None:
-    """Print versions of Python, numpy, pybullet, av/FFmpeg and the optional adapters."""
+    """Print versions of telegrasp, Python, numpy, pybullet, av/FFmpeg and the optional
+    adapters."""
+    from telegrasp.shared.report import write_json
     from telegrasp.shared.sysinfo import collect, text_lines
 
     info = collect()
-    if as_json:
-        typer.echo(json.dumps(info))
-        return
-    for line in text_lines(info):
-        typer.echo(line)
+    if json_out != "-":
+        for line in text_lines(info):
+            typer.echo(line)
+    if json_out is not None:
+        try:
+            write_json(info, json_out)
+        except OSError as exc:
+            _exit_error(f"cannot write {json_out}: {exc.strerror or exc}")
 
 
 def demo(

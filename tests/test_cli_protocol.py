@@ -35,7 +35,7 @@ def _free_udp_port() -> int:
 
 
 def test_sys_info_json():
-    out = _run("sys-info", "--json")
+    out = _run("sys-info", "--json", "-")
     assert out.returncode == 0, out.stderr
     info = json.loads(out.stdout)  # the whole of standard output: no library's greeting
     for key in ("telegrasp", "python", "numpy", "pybullet", "av", "optional"):

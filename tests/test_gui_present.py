@@ -244,10 +244,12 @@ def test_cli_fsm_diagram_check_flicker_and_gui_record(tmp_path: Path) -> None:
     assert out.stat().st_size > 0 and log_path.exists()
     with av.open(str(out)) as c:
         assert sum(1 for _ in c.decode(video=0)) == 120
-    r = cli.invoke(app, ["check-flicker", str(log_path), "--json"])
+    r = cli.invoke(app, ["check-flicker", str(log_path), "--json", "-"])
     assert r.exit_code == 0, r.output
-    report = json.loads(r.stdout.strip().splitlines()[-1])
+    report = json.loads(r.stdout)  # only the JSON on standard output
     assert report["n_frames"] == 120 and report["refresh_hz"] == pytest.approx(60.0)
+    r = cli.invoke(app, ["check-flicker", str(log_path), "--json", str(tmp_path / "f.json")])
+    assert r.exit_code == 0 and json.loads((tmp_path / "f.json").read_text()) == report
     bad = tmp_path / "bad.csv"
     bad.write_text("nonsense\n")
     r = cli.invoke(app, ["check-flicker", str(bad)])
