@@ -606,10 +606,21 @@ def load(path: Path, ch_names: tuple[str, ...] | None = None, freqs: Any = None,
     Raises
     ------
     CalibrationMismatch
-        Naming what differs (channels, frequencies, rate).
+        Naming what differs (channels, frequencies, rate), or why the file cannot be
+        read (missing, unreadable, not a calibration file).
     """
-    d = np.load(Path(path), allow_pickle=False)
-    if "format" not in d.files or str(d["format"]) != "telegrasp-calibration-1":
+    try:
+        d = np.load(Path(path), allow_pickle=False)
+    except FileNotFoundError:
+        raise CalibrationMismatch(f"calibration file {path} does not exist") from None
+    except OSError as exc:
+        raise CalibrationMismatch(f"cannot read calibration file {path}: "
+                                  f"{exc.strerror or exc}") from None
+    except ValueError:  # not an .npz (numpy takes other bytes for a pickle)
+        raise CalibrationMismatch(f"{path} is not a telegrasp calibration file (not an .npz "
+                                  "written by telegrasp calibrate)") from None
+    if not hasattr(d, "files") or "format" not in d.files or \
+            str(d["format"]) != "telegrasp-calibration-1":
         raise CalibrationMismatch(f"{path} is not a telegrasp calibration file")
     names = tuple(str(c) for c in d["ch_names"])
     f = np.asarray(d["freqs"], np.float64)

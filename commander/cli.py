@@ -450,6 +450,14 @@ def calibrate(
                                    markers=not no_markers, marker_wait_s=marker_wait)
         except ValueError as exc:
             raise typer.BadParameter(str(exc)) from None
+    # the blocks the session will have: the preset's in simulated time, else the screen's
+    from telegrasp.commander.fsm import N_BLOCKS
+
+    n_blocks = len(PRESETS[preset].freqs) if shown is None and source == "virtual" else N_BLOCKS
+    try:
+        cal.schedule(cfg.n_trials, n_blocks, cfg.seed, cfg.rest_trials, cfg.selection)
+    except ValueError as exc:
+        raise typer.BadParameter(f"--trials: {exc}") from None
     xdf_path = None if no_xdf else _recording_path(xdf, out)
     try:
         run = run_calibration(cfg, source, out, plot_path, xdf_path, preset=preset,
@@ -517,7 +525,11 @@ def bench_decode(
     )
 
     names = [d.strip() for d in decoders.split(",") if d.strip()]
-    wins = [float(w) for w in windows.split(",")]
+    try:
+        wins = [float(w) for w in windows.split(",")]
+    except ValueError:
+        raise typer.BadParameter(f"--windows {windows!r} is not a comma-separated list of "
+                                 "seconds, e.g. 0.5,1,2,4") from None
     if simulated > 0:
         subjects = simulated_subjects(simulated, seed)
         source = f"simulated paper preset, {simulated} subjects, seed {seed}"

@@ -167,8 +167,12 @@ def bench_protocol(
         target = parse_host_port(executor)
         key = protocol_cli.load_network(None, key_file)[1]
     total = commands * (1 if target else 2)
-    with progress(total=total, desc="round trips", unit="cmd", leave=False) as bar:
-        result = pb.run(commands, target, key, progress=bar.update)
+    try:
+        with progress(total=total, desc="round trips", unit="cmd", leave=False) as bar:
+            result = pb.run(commands, target, key, progress=bar.update)
+    except pb.NoExecutor as exc:
+        _exit_error(str(exc))
+        return
     typer.echo(
         f"command -> ack over loopback: p50 {result['rtt_ms']['p50']} ms, "
         f"p99 {result['rtt_ms']['p99']} ms; parse {result['parse_per_s']}/s"

@@ -66,6 +66,10 @@ def _percentiles(values: list[float]) -> dict[str, float]:
     return {**percentiles(values, (50, 99), digits=4), "max": round(max(values), 4)}
 
 
+class NoExecutor(RuntimeError):
+    """The executor to measure did not acknowledge the first command."""
+
+
 async def _round_trips(
     host: str,
     port: int,
@@ -76,7 +80,11 @@ async def _round_trips(
 ) -> tuple[list[float], int]:
     client = await CommandClient.connect(host, port, NetworkConfig(), key)
     try:
-        await client.request(Stop())  # learn the epoch, warm up
+        first = await client.request(Stop())  # learn the epoch, warm up
+        if not isinstance(first, Acked):
+            reason = getattr(first, "reason", type(first).__name__)
+            raise NoExecutor(f"no executor answers at {host}:{port} ({reason}): is it running, "
+                             "is the address right, and is the key the same on both sides?")
         rtts: list[float] = []
         failures = 0
         for i in range(n):
