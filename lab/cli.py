@@ -235,6 +235,14 @@ def bench_video(
             help="Render on the physics thread, as before the render process (to compare).",
         ),
     ] = False,
+    raise_priority: Annotated[
+        bool,
+        typer.Option(
+            "--raise-priority",
+            help="The executor's encoder process asks for real-time priority "
+            "(video.raise_priority).",
+        ),
+    ] = False,
     verbose: Annotated[
         bool, typer.Option("--verbose", help="Log the two processes' video events (stderr).")
     ] = False,
@@ -250,7 +258,7 @@ def bench_video(
         raise typer.BadParameter(f"--scene {scene!r}: use 'robot' or 'dev'")
     bar = progress(total=None, bar_format="{desc}", leave=False)
 
-    def progress(msg: str) -> None:
+    def report(msg: str) -> None:
         bar.set_description_str(f"bench video: {msg}")
 
     try:
@@ -259,11 +267,12 @@ def bench_video(
             scene=scene,
             render=_size(render),
             joins=joins,
-            progress=progress,
+            progress=report,
             log_level=logging.INFO if verbose else logging.WARNING,
             hogs=hog,
             command_every_s=command_every,
             render_in_child=not render_on_physics,
+            raise_priority=raise_priority,
         )
     finally:
         bar.close()
@@ -538,6 +547,58 @@ def bench_select(
 # -- the app ----------------------------------------------------------------------------------
 
 
+config_app = typer.Typer(help="The configuration in force.", no_args_is_help=True,
+                         rich_markup_mode=None)
+
+
+def config_show(
+    process: str = typer.Option(
+        "commander", "--process", help="commander, executor or network: whose settings."),
+    config: Path | None = typer.Option(  # noqa: B008
+        None, "--config", "-c", help="The TOML file to read instead of configs/PROCESS.toml."),
+    json_out: str | None = typer.Option(
+        None, "--json", help="Write the settings as JSON to this file; - for standard "
+        "output (then nothing else is printed)."),
+) -> None:
+    """Every setting of PROCESS as it would start now, and where its value comes from.
+
+    The layers, lowest first: the built-in default, the TOML file
+    (configs/PROCESS.toml or --config), the environment
+    (TELEGRASP_PROCESS__SECTION__KEY) and, when a command starts, its flags. A
+    setting that may be unset takes "none" in TOML and the environment.
+    """
+    from telegrasp.shared.config import ConfigError, show_config
+    from telegrasp.shared.report import write_json
+
+    models = _config_models()
+    if process not in models:
+        _exit_error(f"--process {process!r} is not one of {', '.join(models)}")
+    try:
+        rows = show_config(models[process], process, path=config)
+    except ConfigError as exc:
+        _exit_error("; ".join(line.strip() for line in str(exc).splitlines()))
+        return
+    if json_out != "-":
+        width = max(len(key) for key, _, _ in rows)
+        for key, value, source in rows:
+            shown = "none" if value is None else json.dumps(value, default=str)
+            typer.echo(f"{key:<{width}}  {shown:<24}  # {source}")
+    if json_out is not None:
+        try:
+            write_json([{"setting": k, "value": v, "source": src} for k, v, src in rows],
+                       json_out)
+        except (OSError, TypeError) as exc:
+            _exit_error(f"cannot write {json_out}: {exc}")
+
+
+def _config_models() -> dict[str, Any]:
+    from telegrasp.commander.config import CommanderConfig
+    from telegrasp.executor.config import ExecutorConfig
+    from telegrasp.protocol.config import NetworkConfig
+
+    return {"commander": CommanderConfig, "executor": ExecutorConfig, "network": NetworkConfig}
+
+
 def _print_version(value: bool) -> None:
     if value:
         from telegrasp.shared.sysinfo import version
@@ -569,6 +630,8 @@ def _register() -> None:
     bench.command("select")(bench_select)
     bench.command("task")(bench_task)
     bench.command("soak")(bench_soak)
+    config_app.command("show")(config_show)
+    app.add_typer(config_app, name="config")
     app.add_typer(bench, name="bench")
 
 

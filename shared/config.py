@@ -20,9 +20,10 @@ import os
 import tomllib
 from importlib import resources
 from pathlib import Path
-from typing import Any, Mapping, TypeVar
+from typing import Any, Mapping, TypeVar, get_args
 
 from pydantic import BaseModel, ValidationError
+from pydantic_core import to_jsonable_python
 
 ENV_PREFIX = "TELEGRASP_"
 M = TypeVar("M", bound=BaseModel)
@@ -144,6 +145,83 @@ def _sources(layers: list[tuple[str, Mapping[str, Any]]], loc: tuple[Any, ...]) 
     return "default"
 
 
+#: What a TOML file or an environment variable writes for "no value", where a setting
+#: may have none (TOML has no null): ``notch_hz = "none"``, ``..._NOTCH_HZ=none``.
+NONE_WORDS = frozenset({"none", "null"})
+
+
+def _allows_none(annotation: Any) -> bool:
+    return annotation is None or type(None) in get_args(annotation)
+
+
+def _nones(model: type[BaseModel], values: Mapping[str, Any]) -> dict[str, Any]:
+    """``values`` with "none" (any case) turned into None where the field may be None."""
+    out = dict(values)
+    for key, value in values.items():
+        field = model.model_fields.get(key)
+        if field is None:
+            continue
+        ann = field.annotation
+        if isinstance(value, Mapping) and isinstance(ann, type) and issubclass(ann, BaseModel):
+            out[key] = _nones(ann, value)
+        elif isinstance(value, str) and value.strip().lower() in NONE_WORDS and \
+                _allows_none(ann):
+            out[key] = None
+    return out
+
+
+def config_layers(name: str, *, path: Path | None = None,
+                  overrides: Mapping[str, Any] | None = None,
+                  environ: Mapping[str, str] | None = None
+                  ) -> list[tuple[str, Mapping[str, Any]]]:
+    """The layers :func:`load_config` merges, lowest first, each with its label: the TOML
+    file (its path), ``environment``, ``command line`` (the defaults are the model's).
+
+    Raises
+    ------
+    ConfigError
+        When an explicit ``path`` does not exist or a file is not valid TOML.
+    """
+    layers: list[tuple[str, Mapping[str, Any]]] = []
+    file = path if path is not None else default_config_dir() / f"{name}.toml"
+    if path is not None and not file.exists():
+        raise ConfigError(f"config file {file} does not exist")
+    if file.exists():
+        layers.append((str(file), _read_toml(file, name)))
+    layers.append(("environment", _env_layer(name, os.environ if environ is None else environ)))
+    layers.append(("command line", _without_none(overrides or {})))
+    return layers
+
+
+def show_config(model: type[BaseModel], name: str, *, path: Path | None = None,
+                environ: Mapping[str, str] | None = None) -> list[tuple[str, Any, str]]:
+    """``(setting, value, source)`` of every setting of the merged configuration (values as
+    JSON would have them), e.g.
+    ``("commander.decoder.method", "cca", "default")``: what ``telegrasp config show``
+    prints.
+
+    Raises
+    ------
+    ConfigError
+        As :func:`load_config`.
+    """
+    config = load_config(model, name, path=path, environ=environ)
+    layers = config_layers(name, path=path, environ=environ)
+    rows: list[tuple[str, Any, str]] = []
+
+    def walk(obj: BaseModel, loc: tuple[str, ...]) -> None:
+        for fname in type(obj).model_fields:
+            value = getattr(obj, fname)
+            if isinstance(value, BaseModel):
+                walk(value, (*loc, fname))
+            else:
+                rows.append((".".join((name, *loc, fname)), to_jsonable_python(value),
+                             _sources(layers, (*loc, fname))))
+
+    walk(config, ())
+    return rows
+
+
 def load_config(
     model: type[M],
     name: str,
@@ -174,18 +252,11 @@ def load_config(
     ConfigError
         Naming every bad field, its value, its source and what is allowed.
     """
-    layers: list[tuple[str, Mapping[str, Any]]] = []
-    file = path if path is not None else default_config_dir() / f"{name}.toml"
-    if path is not None and not file.exists():
-        raise ConfigError(f"config file {file} does not exist")
-    if file.exists():
-        layers.append((str(file), _read_toml(file, name)))
-    layers.append(("environment", _env_layer(name, os.environ if environ is None else environ)))
-    cli = _without_none(overrides or {})
-    layers.append(("command line", cli))
+    layers = config_layers(name, path=path, overrides=overrides, environ=environ)
     merged: dict[str, Any] = {}
     for _, layer in layers:
         merged = _deep_merge(merged, layer)
+    merged = _nones(model, merged)
     try:
         return model.model_validate(merged)
     except ValidationError as exc:
