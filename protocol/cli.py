@@ -90,8 +90,10 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                     ev = await client.request(cmd)
                     if isinstance(ev, Lost):
                         typer.echo(
-                            f"{cmd}: no answer from {target} within {net.command_deadline_s} s "
-                            "(executor down, wrong port or wrong key?)"
+                            f"{cmd}: no acknowledgement from {target} within the command "
+                            f"deadline of {net.command_deadline_s:g} s ([network] "
+                            "command_deadline_s; --timeout is the wait for the completion): "
+                            "executor down, wrong port or wrong key?"
                         )
                         return 3
                     if isinstance(ev, Refused):
@@ -104,7 +106,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                         continue
                     done = await _completion(client, ev.seq, timeout)
                     if done is None:
-                        typer.echo(f"{cmd}: no completion within {timeout} s")
+                        typer.echo(f"{cmd}: accepted, but no completion within --timeout "
+                                   f"{timeout:g} s")
                         return 3
                     verdict = "done" if done.ok else f"failed {done.reason}"
                     typer.echo(f"{cmd}: {verdict}; {show(done.state)}")

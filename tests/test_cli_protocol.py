@@ -51,8 +51,10 @@ def test_send_refuses_bad_body_locally():
 
 
 def test_send_reports_no_answer():
-    out = _run("send", f"127.0.0.1:{_free_udp_port()}", "[S]")
-    assert out.returncode == 3 and "no answer" in out.stdout
+    out = _run("send", f"127.0.0.1:{_free_udp_port()}", "[S]", "--timeout", "2")
+    # which deadline passed: the acknowledgement's, not --timeout (the completion's)
+    assert out.returncode == 3 and "no acknowledgement" in out.stdout
+    assert "within the command deadline of 1 s" in out.stdout
 
 
 @pytest.fixture
