@@ -34,9 +34,12 @@ def test_evaluate_shape_and_cross_validation() -> None:
             assert set(v) == {"accuracy", "itr_bpm", "decision_ms"}
             assert 0 <= v["accuracy"] <= 1 and v["decision_ms"] > 0
     assert "cca" in r["dynamic"] and "cca" in r["no_control"]
+    # one session: the decoders that need no training are reported, the others skipped
+    # with the reason (it raised, and bench decode crashed with a traceback)
     one_block = dict(d, session=np.zeros_like(d["session"]))
-    with pytest.raises(ValueError, match="at least 2 blocks"):
-        evaluate(one_block, ["dsf"], [1.0])
+    r1 = evaluate(one_block, ["cca", "dsf"], [1.0])
+    assert set(r1["decoders"]) == {"cca"} and "at least 2 blocks" in r1["skipped"]["dsf"]
+    assert "skipped" in r1["dynamic"]["cca"] and "skipped" in r1["no_control"]["cca"]
     with pytest.raises(ValueError, match="does not fit"):
         evaluate(d, ["cca"], [9.0])
 
@@ -63,6 +66,14 @@ def test_cli_simulate_dataset_then_bench(tmp_path: Path) -> None:
     assert set(last["decoders"]["cca"]) == {"0.5", "1.0"}
     assert set(last["per_subject"]) == {"subject01.npz", "subject02.npz"}
     assert last["itr_gaze_shift_s"] == 1.0
+    one = dict(np.load(files[0]))
+    one["session"] = np.zeros_like(one["session"])
+    np.savez(tmp_path / "one.npz", **one)
+    res = runner.invoke(app, ["bench", "decode", "--dataset", str(tmp_path / "one.npz"),
+                              "--decoders", "cca,trca", "--windows", "1"])
+    assert res.exit_code == 0, res.output
+    last = json.loads(res.stdout.strip().splitlines()[-1])
+    assert list(last["decoders"]) == ["cca"] and "trca" in last["skipped"]["one.npz"]
 
 
 @pytest.mark.needs_data

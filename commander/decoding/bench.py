@@ -111,7 +111,7 @@ def evaluate(data: dict[str, Any], decoders: Iterable[str] = DEFAULT_DECODERS,
     y = y_all[target]
     blocks = np.unique(sess[target])
     s0 = int(round((start_s - tmin) * rate))
-    out: dict[str, Any] = {"decoders": {}, "dynamic": {}, "no_control": {}}
+    out: dict[str, Any] = {"decoders": {}, "dynamic": {}, "no_control": {}, "skipped": {}}
     n_cls = len(freqs)
     n_max = int(round(max(windows) * rate))
     if s0 + n_max > X.shape[2]:
@@ -122,10 +122,13 @@ def evaluate(data: dict[str, Any], decoders: Iterable[str] = DEFAULT_DECODERS,
         res: dict[str, Any] = {}
         dec = make_decoder(name, freqs, rate)
         models: dict[int, Any] = {}
+        if dec.calibrated and len(blocks) < 2:
+            out["skipped"][name] = (f"needs at least 2 blocks (sessions) for leave-one-block-"
+                                    f"out validation; this recording has {len(blocks)}")
+            if progress:
+                progress(f"{name}: skipped, {out['skipped'][name]}")
+            continue
         if dec.calibrated:
-            if len(blocks) < 2:
-                raise ValueError(f"{name} needs at least 2 blocks (sessions) for "
-                                 "leave-one-block-out validation")
             # fitted on the training blocks' longest windows (as a calibration session
             # records them), then asked about every window length
             for b in blocks:
@@ -159,11 +162,15 @@ def evaluate(data: dict[str, Any], decoders: Iterable[str] = DEFAULT_DECODERS,
     Xmax = Xlong[target]
     bt = sess[target]
     for name in dynamic:
-        if name not in decoders:
+        if name not in out["decoders"]:
             continue
         probe = make_decoder(name, freqs, rate)
         if probe.calibrated and len(blocks) < 3:
             out["dynamic"][name] = {"skipped": "needs at least 3 blocks for nested validation"}
+            continue
+        if len(blocks) < 2:
+            out["dynamic"][name] = {"skipped": "needs at least 2 blocks: the margins are "
+                                               "learned on the other blocks"}
             continue
         steps = CALIBRATED_STEPS if probe.calibrated else UNCALIBRATED_STEPS
         steps = tuple(x for x in steps if x <= max(windows) + 1e-9)
@@ -197,7 +204,10 @@ def evaluate(data: dict[str, Any], decoders: Iterable[str] = DEFAULT_DECODERS,
         if progress:
             progress(f"{name} dynamic: {acc:.3f} in {mean_w:.2f} s")
     # no control: rest trials should be refused; threshold on CCA's top score from training blocks
-    if (~target).any() and "cca" in decoders:
+    if len(np.unique(sess)) < 2:
+        out["no_control"]["cca"] = {"skipped": "needs at least 2 blocks: the threshold is "
+                                               "learned on the other blocks"}
+    elif (~target).any() and "cca" in decoders:
         dec = make_decoder("cca", freqs, rate)
         res = {}
         for w in windows:
@@ -275,7 +285,7 @@ def run_bench(subjects: list[tuple[str, dict[str, Any]]], source: str, names: li
         per[name] = evaluate(data, names, windows, start, gaze_shift,
                              target_accuracy=target_accuracy, dynamic=dynamic)
         line = "  ".join(f"{d}@{w}s={per[name]['decoders'][d][f'{w:.1f}']['accuracy']:.2f}"
-                         for d in names[:3] for w in windows[-1:])
+                         for d in names[:3] for w in windows[-1:] if d in per[name]['decoders'])
         bar.write(f"{name}: {line}", file=sys.stderr)
     mean = mean_over_subjects(per)
     return {
@@ -290,6 +300,8 @@ def run_bench(subjects: list[tuple[str, dict[str, Any]]], source: str, names: li
         "spread": spread_over_subjects(per),
         "per_subject": {k: v["decoders"] for k, v in per.items()},
         "per_subject_dynamic": {k: v["dynamic"] for k, v in per.items()},
+        # decoders left out, per subject, and why (e.g. one session: nothing to validate on)
+        "skipped": {k: v["skipped"] for k, v in per.items() if v["skipped"]},
     }
 
 
@@ -297,7 +309,12 @@ def summary_lines(report: dict[str, Any], names: list[str]) -> list[str]:
     """The human-readable table of :func:`run_bench`'s means: accuracy per window, and
     each dynamic-stopping decoder's accuracy, mean window and ITR."""
     lines = []
+    why = {d: reason for skipped in report.get("skipped", {}).values()
+           for d, reason in skipped.items()}
     for d in names:
+        if d not in report["decoders"]:
+            lines.append(f"{d:13s} skipped: {why.get(d, 'no result')}")
+            continue
         row = "  ".join(f"{w}: {100 * report['decoders'][d][w]['accuracy']:5.1f}%"
                         for w in report["decoders"][d])
         lines.append(f"{d:13s} {row}")
