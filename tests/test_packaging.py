@@ -123,3 +123,12 @@ def test_an_installed_wheel_runs_executor_and_send_from_an_empty_folder(
         ex.terminate()
         ex.wait(timeout=30)
     assert list(empty.iterdir()) == []
+
+
+def test_the_license_file_matches_the_metadata() -> None:
+    import tomllib
+
+    meta = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    assert meta["license"] == "MIT"  # an SPDX expression (PEP 639), not the old table
+    assert meta["license-files"] == ["LICENSE"]
+    assert (ROOT / "LICENSE").read_text().startswith("MIT License")
