@@ -18,7 +18,16 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
+from telegrasp.shared.choices import LOG_LEVELS, choice
 from telegrasp.shared.report import emit_json, write_json
+
+#: The words of the choice options (tests/test_cli_help.py keeps them equal to the
+#: registries they name, which are not imported here to keep the command line quick).
+DECODERS = ("cca", "cca_weighted", "fbcca", "trca", "tdca", "dsf")
+EEG_SOURCES = ("virtual", "lsl", "brainflow", "npz", "xdf")
+DISPLAYS = ("auto", "window", "headless")
+MODE_NAMES = ("substep", "select")
+PRESET_NAMES = ("paper", "exo")
 
 log = logging.getLogger(__name__)
 
@@ -77,8 +86,8 @@ def _add_commander(app: typer.Typer) -> None:
         calibration: Path | None = typer.Option(  # noqa: B008
             None, "--calibration", help="Per-user file from `telegrasp calibrate`."),
         decoder: str | None = typer.Option(
-            None, "--decoder", help="cca, cca_weighted, fbcca, trca, tdca or dsf "
-            "(all but cca and fbcca need --calibration)."),
+            None, "--decoder", help="The decoder (all but cca and fbcca need --calibration).",
+            **choice(DECODERS)),
         gaze_s: float | None = typer.Option(
             None, "--gaze-s", min=0.25, max=10.0, help="Longest gaze window, s (paper: 4); "
             "dynamic stopping may decide earlier."),
@@ -101,7 +110,7 @@ def _add_commander(app: typer.Typer) -> None:
             None, "--video", help="Video stream tcp://HOST:PORT (default: executor port + 1)."),
         no_video: bool = typer.Option(False, "--no-video", help="Run without the video."),
         eeg_source: str | None = typer.Option(
-            None, "--eeg", help="EEG source: virtual, lsl, brainflow, npz or xdf."),
+            None, "--eeg", help="EEG source.", **choice(EEG_SOURCES)),
         key_file: Path | None = typer.Option(  # noqa: B008
             None, "--key-file", help="File with the pre-shared HMAC key (or TELEGRASP_KEY)."),
         scenario: Path | None = typer.Option(  # noqa: B008
@@ -118,7 +127,8 @@ def _add_commander(app: typer.Typer) -> None:
             "was completed by then)."),
         display: str = typer.Option(
             "auto", "--display", help="window (vsync-locked, for a person), headless (software "
-            "vsync) or auto: a window when DISPLAY/WAYLAND_DISPLAY is set and pygame is there."),
+            "vsync) or auto: a window when DISPLAY/WAYLAND_DISPLAY is set and pygame is there.",
+            **choice(DISPLAYS)),
         fullscreen: bool = typer.Option(False, "--fullscreen", help="Window: cover the screen."),
         screen: int | None = typer.Option(
             None, "--screen", min=0, help="Window: which display (0-based)."),
@@ -127,8 +137,9 @@ def _add_commander(app: typer.Typer) -> None:
             "posture, descend, grip force, to box); select: object selection (Reichert et al. "
             "2015), one block per object candidate the executor reports, which then grasps "
             "and places on its own ([A,G,id], [A,P,box]). Default: [commander.loop] mode, "
-            "substep."),
-        log_level: str = typer.Option("info", "--log-level", help="debug, info, warning, error."),
+            "substep.", **choice(MODE_NAMES)),
+        log_level: str = typer.Option("info", "--log-level", help="How much to log.",
+                                      **choice(LOG_LEVELS)),
     ) -> None:
         """Run the trial loop: gaze window, decision, command, robot motion, repeated.
 
@@ -254,7 +265,8 @@ def _add_commander(app: typer.Typer) -> None:
 
 def simulate_dataset(
     out: Annotated[Path, typer.Option("--out", help="Folder for subjectNN.npz files.")],
-    preset: str = typer.Option("paper", "--preset", help="paper or exo."),
+    preset: str = typer.Option("paper", "--preset", help="Virtual population preset.",
+                               **choice(PRESET_NAMES)),
     subjects: int = typer.Option(6, "--subjects", min=1, help="Number of subjects."),
     seed: int = typer.Option(0, "--seed", help="Population seed."),
 ) -> None:
@@ -269,7 +281,8 @@ def simulate_dataset(
 
 
 def simulate_eeg(
-    preset: str = typer.Option("paper", "--preset", help="paper or exo."),
+    preset: str = typer.Option("paper", "--preset", help="Virtual population preset.",
+                               **choice(PRESET_NAMES)),
     subject: int = typer.Option(0, "--subject", help="Subject index in the population."),
     seed: int = typer.Option(0, "--seed", help="Population seed."),
     name: str = typer.Option("telegrasp-virtual", "--name", help="LSL stream name."),
@@ -346,22 +359,25 @@ def calibrate(
     out: Annotated[Path, typer.Option("--out", help="Per-user file to write.")] = Path(
         "calibration.npz"),
     source: str = typer.Option(
-        "virtual", "--source", help="virtual (simulated time without --display), lsl or "
+        "virtual", "--source", **choice(("virtual", "lsl", "brainflow")),
+        help="virtual (simulated time without --display), lsl or "
         "brainflow (real time, shown on --display)."),
     display: str | None = typer.Option(
         None, "--display", help="window (for a person: the blocks flicker there), headless "
         "(software vsync) or auto [default for lsl and brainflow; none for virtual: "
-        "simulated time]."),
+        "simulated time].", **choice(DISPLAYS)),
     board_id: int | None = typer.Option(
         None, "--board-id", help="BrainFlow board id [default: [commander.eeg.brainflow]]."),
-    preset: str = typer.Option("paper", "--preset", help="Virtual subject preset."),
+    preset: str = typer.Option("paper", "--preset", help="Virtual subject preset.",
+                               **choice(PRESET_NAMES)),
     subject: int = typer.Option(0, "--subject", help="Virtual subject index."),
     seed: int = typer.Option(0, "--seed", help="Population and target-order seed."),
     trials: int = typer.Option(60, "--trials", help="Trials (multiple of the blocks)."),
     rest_trials: int = typer.Option(
         0, "--rest-trials", help="Extra trials looking at no block (for no control)."),
     selection: str = typer.Option(
-        "cued", "--selection", help="cued: the cue shows the target; free: choose any "
+        "cued", "--selection", **choice(("cued", "free")),
+        help="cued: the cue shows the target; free: choose any "
         "block, then report which (the report is the label)."),
     lsl_name: str | None = typer.Option(
         None, "--lsl-name", help="LSL stream name [default: [commander.eeg.lsl]]."),
@@ -694,7 +710,7 @@ def replay_cmd(
         ..., help="Session recording (.xdf) written by the commander or demo."
     ),
     decoder: str = typer.Option(
-        "cca", "--decoder", help="cca, fbcca, cca_weighted, trca, tdca or dsf."
+        "cca", "--decoder", help="The decoder.", **choice(DECODERS)
     ),
     calibration: Path | None = typer.Option(
         None, "--calibration", help="Per-user file (needed by all but cca and fbcca)."
@@ -822,7 +838,7 @@ def video_view(
 def eeg_check(
     source: Annotated[str, typer.Option(
         "--source", help="lsl, brainflow, or virtual (the built-in virtual subject in real "
-        "time, for trying it out).")],
+        "time, for trying it out).", **choice(("lsl", "brainflow", "virtual")))],
     lsl_name: Annotated[str | None, typer.Option(
         "--lsl-name", help="LSL stream name (default: eeg.lsl.name, any stream of type "
         "EEG).")] = None,

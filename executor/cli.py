@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from telegrasp.shared.choices import LOG_LEVELS, choice
 from telegrasp.shared.config import ConfigError, load_config
 from telegrasp.shared.logs import setup_logging
 from telegrasp.shared.report import emit_json
@@ -48,7 +49,8 @@ def executor(
     key_file: Path | None = typer.Option(
         None, "--key-file", help="File with the pre-shared HMAC key (or set TELEGRASP_KEY)."
     ),
-    log_level: str = typer.Option("info", "--log-level", help="debug, info, warning or error."),
+    log_level: str = typer.Option("info", "--log-level", help="How much to log.",
+                                  **choice(LOG_LEVELS)),
     insecure_no_key: bool = typer.Option(
         False,
         "--insecure-no-key",

@@ -25,8 +25,10 @@ from typing import Annotated, Any
 
 import typer
 from telegrasp.commander import cli as commander_cli
+from telegrasp.commander.cli import DECODERS, MODE_NAMES
 from telegrasp.executor import cli as executor_cli
 from telegrasp.protocol import cli as protocol_cli
+from telegrasp.shared.choices import LOG_LEVELS, choice
 from telegrasp.shared.logs import setup_logging
 from telegrasp.shared.report import emit_json
 
@@ -88,7 +90,7 @@ def demo(
         2.0, "--gaze-s", min=0.5, max=10.0, help="Longest gaze window, s (the paper used "
         "4 s with standard CCA); dynamic stopping decides earlier when it can."),
     decoder: str = typer.Option(
-        "tdca", "--decoder", help="cca, cca_weighted, fbcca, trca, tdca or dsf; the "
+        "tdca", "--decoder", **choice(DECODERS), help="The decoder; the "
         "calibrated ones use --calibration or a simulated calibration run first."),
     calibration: Path | None = typer.Option(  # noqa: B008
         None, "--calibration", help="Per-user file (default: calibrate the virtual "
@@ -110,8 +112,9 @@ def demo(
         "substep", "--mode", help="substep: the substeps of Kim et al. 2023 (translate, "
         "posture, descend, grip force, to box); select: object selection (Reichert et al. "
         "2015), one block per object candidate the executor reports, which then grasps "
-        "and places on its own ([A,G,id], [A,P,box])."),
-    log_level: str = typer.Option("warning", "--log-level", help="debug, info, warning."),
+        "and places on its own ([A,G,id], [A,P,box]).", **choice(MODE_NAMES)),
+    log_level: str = typer.Option("warning", "--log-level", help="How much to log.",
+                                  **choice(LOG_LEVELS)),
 ) -> None:
     """The whole task on this machine: executor subprocess, commander, virtual subject.
 
@@ -353,7 +356,7 @@ def bench_soak(
     gaze_s: Annotated[float, typer.Option(
         "--gaze-s", min=0.5, max=10.0, help="Longest gaze window, s (as the demo's).")] = 2.0,
     decoder: Annotated[str, typer.Option(
-        "--decoder", help="As the demo's --decoder.")] = "tdca",
+        "--decoder", help="As the demo's --decoder.", **choice(DECODERS))] = "tdca",
     target_accuracy: Annotated[float, typer.Option(
         "--target-accuracy", min=0.5, max=1.0, help="As the demo's.")] = 0.95,
     max_s: Annotated[float, typer.Option(
@@ -362,7 +365,7 @@ def bench_soak(
         "--calibration", help="Per-user file for every run (default: the first run "
         "calibrates the virtual subject in simulated time).")] = None,
     log_level: Annotated[str, typer.Option(
-        "--log-level", help="debug, info, warning (the commander's, in this process).")] =
+        "--log-level", help="The commander's, in this process.", **choice(LOG_LEVELS))] =
         "warning",
     width: Annotated[int, typer.Option("--width", min=160, help="GUI canvas width, px (as "
                                        "the demo's).")] = 640,

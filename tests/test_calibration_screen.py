@@ -474,7 +474,7 @@ def test_cli_refuses_what_cannot_work(tmp_path: Path) -> None:
     r = CliRunner().invoke(app, [*base, "--display", "headless", "--fullscreen"])
     assert r.exit_code == 2 and "need the window display" in r.output
     r = CliRunner().invoke(app, [*base, "--preset", "nobody"])
-    assert r.exit_code == 2 and "--preset must be one of" in r.output
+    assert r.exit_code == 2 and "'nobody' is not one of paper, exo" in r.output
 
 
 def test_cli_a_stream_not_found_is_one_line(tmp_path: Path) -> None:

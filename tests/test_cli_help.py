@@ -45,3 +45,19 @@ def test_every_commands_help_reads_whole() -> None:
         found = [out.output[max(0, m.start() - 40):m.end() + 10] for m in hole.finditer(
             out.output)]
         assert not found, (command, found)
+
+
+def test_choice_options_list_their_words_which_are_the_registries() -> None:
+    from telegrasp.commander import cli as commander_cli
+    from telegrasp.commander.decoding import DECODERS
+    from telegrasp.commander.eeg.registry import SOURCES
+    from telegrasp.commander.modes import MODES
+    from telegrasp.commander.virtual.config import PRESETS
+
+    assert set(commander_cli.DECODERS) == set(DECODERS)
+    assert set(commander_cli.EEG_SOURCES) == set(SOURCES)
+    assert set(commander_cli.MODE_NAMES) == set(MODES)
+    assert set(commander_cli.PRESET_NAMES) == set(PRESETS)
+    out = CliRunner().invoke(app, ["commander", "--help"], terminal_width=200)
+    assert "--decoder [cca|cca_weighted|fbcca|trca|tdca|dsf]" in out.output
+    assert "--log-level [debug|info|warning|error]" in out.output

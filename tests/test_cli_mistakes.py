@@ -39,8 +39,10 @@ CASES = [
     (["calibrate", "--trials", "7", "--no-xdf"], "not a multiple of the 6 blocks"),
     (["send", "127.0.0.1:9", "[X]"], "BAD_BODY"),
     (["simulate-eeg", "--target", "9"], "--target must be 1..6"),
-    (["demo", "--decoder", "nope"], "unknown decoder 'nope'"),
-    (["eeg-check", "--source", "nope"], "--source 'nope'"),
+    (["demo", "--decoder", "nope"], "'nope' is not one of cca, cca_weighted"),
+    (["eeg-check", "--source", "nope"], "'nope' is not one of lsl, brainflow, virtual"),
+    (["commander", "--display", "wall"], "'wall' is not one of auto, window, headless"),
+    (["executor", "--log-level", "loud"], "'loud' is not one of debug, info"),
 ]
 
 

@@ -491,7 +491,7 @@ def test_the_cli_takes_a_mode_and_names_a_wrong_one():
     for cmd in (["commander", "--no-video", "--max-s", "0.1"], ["demo", "--out", "x"]):
         out = CliRunner().invoke(app, [*cmd, "--mode", "teleport"])
         assert out.exit_code == 2, out.output
-        assert "mode 'teleport' is not one of substep, select" in out.output
+        assert "'teleport' is not one of substep, select" in out.output
     helped = CliRunner().invoke(app, ["demo", "--help"])
     assert "--mode" in helped.output and "select" in helped.output
 
