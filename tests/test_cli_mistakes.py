@@ -52,8 +52,9 @@ def test_a_mistake_is_one_line_and_exit_2(files: dict[str, Path], args: list[str
                                           says: str) -> None:
     argv = [a.format(**files) for a in args]
     env = dict(os.environ, LSLAPICFG=str(ROOT / "configs" / "lsl_api.cfg"))
+    # in a folder of its own: a command that gets further than it should writes nothing here
     out = subprocess.run([sys.executable, "-m", "telegrasp.lab", *argv], capture_output=True,
-                         text=True, timeout=120, env=env, cwd=ROOT)
+                         text=True, timeout=120, env=env, cwd=files["bad"].parent)
     text = out.stdout + out.stderr
     assert "Traceback" not in text, text
     assert out.returncode == 2, (out.returncode, text[-2000:])
