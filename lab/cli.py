@@ -39,7 +39,7 @@ app = typer.Typer(
     name="telegrasp",
     help="Hands-free tele-grasping: SSVEP commander and PyBullet executor.",
     no_args_is_help=True,
-    add_completion=False,
+    add_completion=True,
     pretty_exceptions_enable=False,
     # plain help text: rich markup would eat "[commander.gui]" and "[default: ...]"
     rich_markup_mode=None,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 import pytest
 from telegrasp.lab.cli import app
@@ -61,3 +62,22 @@ def test_choice_options_list_their_words_which_are_the_registries() -> None:
     out = CliRunner().invoke(app, ["commander", "--help"], terminal_width=200)
     assert "--decoder [cca|cca_weighted|fbcca|trca|tdca|dsf]" in out.output
     assert "--log-level [debug|info|warning|error]" in out.output
+
+
+@pytest.mark.parametrize(("words", "offered"), [
+    ("telegrasp commander --decoder t", ["trca", "tdca"]),
+    ("telegrasp calibrate --source b", ["brainflow"]),
+    ("telegrasp demo --mode s", ["substep", "select"]),
+])
+def test_shell_completion_offers_the_choices(words: str, offered: list[str]) -> None:
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, _TELEGRASP_COMPLETE="complete_bash", COMP_WORDS=words,
+               COMP_CWORD=str(len(words.split()) - 1))
+    script = Path(sys.executable).parent / "telegrasp"  # the installed command
+    if not script.exists():
+        pytest.skip(f"no installed telegrasp command beside {sys.executable}")
+    out = subprocess.run([str(script)], capture_output=True, text=True, env=env, timeout=60)
+    assert out.stdout.split() == offered, (out.stdout, out.stderr)
