@@ -550,12 +550,21 @@ def bench_decode(
         subjects = simulated_subjects(simulated, seed)
         source = f"simulated paper preset, {simulated} subjects, seed {seed}"
     elif dataset is not None:
-        subjects = load_subjects(dataset)
+        from telegrasp.commander.eeg.base import SourceError
+
+        try:
+            subjects = load_subjects(dataset)
+        except SourceError as exc:
+            _exit_error(str(exc))
         source = str(dataset)
     else:
         raise typer.BadParameter("give --dataset PATH or --simulated N")
-    result = run_bench(subjects, source, names, wins, start, gaze_shift,
-                       [d.strip() for d in dynamic.split(",") if d.strip()], target_accuracy)
+    try:
+        result = run_bench(subjects, source, names, wins, start, gaze_shift,
+                           [d.strip() for d in dynamic.split(",") if d.strip()],
+                           target_accuracy)
+    except ValueError as exc:  # e.g. a window that does not fit the recording's epochs
+        _exit_error(str(exc))
     for line in summary_lines(result, names):
         print(line)
     emit_json(result, json_out)

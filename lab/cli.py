@@ -642,8 +642,19 @@ _register()
 
 
 def main() -> None:
-    """Console-script entry point."""
-    app()
+    """Console-script entry point.
+
+    A file or folder the system refuses (missing, unwritable, a full disk) ends any
+    command with one line naming it, exit status 2: it is the user's to fix, not a
+    traceback to read.
+    """
+    try:
+        app()
+    except OSError as exc:
+        where = f" {exc.filename}" if getattr(exc, "filename", None) else ""
+        typer.echo(f"error:{where}: {exc.strerror or exc}" if where else f"error: {exc}",
+                   err=True)
+        sys.exit(2)
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -22,7 +23,9 @@ def files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     bad.write_text("nonsense\n")
     toml = d / "bad.toml"
     toml.write_text("[commander.decoder]\nsteps_s = 'soon'\n")
-    return {"bad": bad, "missing": d / "nope.npz", "toml": toml}
+    layout = d / "layout.npz"
+    np.savez(layout, a=np.zeros(3))  # an .npz, but not of the SSVEP-Exo layout
+    return {"bad": bad, "missing": d / "nope.npz", "toml": toml, "layout": layout}
 
 
 CASES = [
@@ -40,6 +43,12 @@ CASES = [
     (["send", "127.0.0.1:9", "[X]"], "BAD_BODY"),
     (["simulate-eeg", "--target", "9"], "--target must be 1..6"),
     (["demo", "--decoder", "nope"], "'nope' is not one of cca, cca_weighted"),
+    (["bench", "decode", "--dataset", "{bad}"], "is not an .npz file"),
+    (["bench", "decode", "--dataset", "{layout}"], "lacks keys"),
+    (["bench", "decode", "--dataset", "{missing}"], "no .npz files at"),
+    (["simulate-dataset", "--subjects", "1", "--out", "{bad}/sim"], "Not a directory"),
+    (["gui-record", "--seconds", "1", "--no-live", "--out", "{bad}/gui.mkv"],
+     "Not a directory"),
     (["eeg-check", "--source", "nope"], "'nope' is not one of lsl, brainflow, virtual"),
     (["commander", "--display", "wall"], "'wall' is not one of auto, window, headless"),
     (["executor", "--log-level", "loud"], "'loud' is not one of debug, info"),

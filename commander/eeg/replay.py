@@ -94,8 +94,10 @@ def load_npz_epochs(path: Path) -> dict[str, Any]:
     """Read an SSVEP-Exo-layout file and check its keys; raises SourceError naming what is off."""
     try:
         d = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as exc:
-        raise SourceError(f"cannot read {path}: {exc}") from exc
+    except OSError as exc:
+        raise SourceError(f"cannot read {path}: {exc.strerror or exc}") from exc
+    except ValueError:  # numpy takes bytes that are not an .npz for a pickle
+        raise SourceError(f"{path} is not an .npz file") from None
     need = {"X", "y", "freqs", "ch_names", "sfreq", "tmin"}
     missing = need - set(d.files)
     if missing:
