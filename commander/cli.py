@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
+from telegrasp.commander.gui.config import RECORD_GUI, recorder_settings
 from telegrasp.shared.choices import LOG_LEVELS, choice
 from telegrasp.shared.report import emit_json, write_json
 
@@ -140,6 +141,11 @@ def _add_commander(app: typer.Typer) -> None:
             "substep.", **choice(MODE_NAMES)),
         log_level: str = typer.Option("info", "--log-level", help="How much to log.",
                                       **choice(LOG_LEVELS)),
+        record_gui: str | None = typer.Option(
+            None, "--record-gui", help="With --record, the GUI video: compact (x264, about 14 "
+            "MB a minute at 640x360, the flicker as on screen), lossless (RGB, about 140 MB a "
+            "minute) or off (only the frame log) [default: [commander.recorder], compact].",
+            **choice(RECORD_GUI)),
     ) -> None:
         """Run the trial loop: gaze window, decision, command, robot motion, repeated.
 
@@ -192,6 +198,7 @@ def _add_commander(app: typer.Typer) -> None:
             "executor": executor, "decoder": dec,
             "video": {"url": video}, "gui": {"width": width, "height": height},
             "eeg": {"source": eeg_source}, "loop": {"mode": mode},
+            "recorder": recorder_settings(record_gui),
         }
         if key_file is not None:
             overrides["network"] = {"key_file": str(key_file)}
@@ -581,6 +588,9 @@ def check_flicker_cmd(
     json_out: str | None = typer.Option(
         None, "--json", help="Write the report as JSON to this file; - for standard output "
         "(the text report then goes to standard error)."),
+    video: Path | None = typer.Option(  # noqa: B008
+        None, "--video", help="Fit from this GUI recording's pixels instead (the video "
+        "written beside the log): does the recording show the flicker the screen showed?"),
 ) -> None:
     """Fit each block's flicker frequency and phase from a frame log alone.
 
@@ -594,6 +604,10 @@ def check_flicker_cmd(
 
     try:
         framelog = read_framelog(log_file)
+        if video is not None:
+            from telegrasp.commander.gui.videolog import framelog_from_video
+
+            framelog = framelog_from_video(video, framelog)
         report = check_flicker(framelog, segment_s, max_freq_error_hz, max_drift_deg)
     except (FrameLogError, ValueError) as exc:
         typer.echo(f"error: {exc}", err=True)
@@ -616,7 +630,8 @@ def gui_record(
     out: Path = typer.Option(Path("gui.mkv"), help="Video file to write (Matroska)."),  # noqa: B008
     width: int = typer.Option(1920, help="Canvas width, px."),
     height: int = typer.Option(1080, help="Canvas height, px."),
-    codec: str = typer.Option("libx264rgb", help="Lossless codec: libx264rgb or ffv1."),
+    codec: str = typer.Option("libx264rgb", help="libx264rgb or ffv1 (lossless) or libx264 "
+                              "(compact).", **choice(("libx264rgb", "ffv1", "libx264"))),
     trial_s: float = typer.Option(5.0, min=1.0, help="Length of one scripted trial, s."),
     executor: str = typer.Option(
         "127.0.0.1:47800", help="Executor command HOST:PORT (its video is on PORT+1)."

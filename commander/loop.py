@@ -341,13 +341,15 @@ class _Shell:
         if run is not None:
             from telegrasp.commander.gui.recorder import RecorderPresenter
 
-            recorder = RecorderPresenter(self.config.gui, run.gui_video, self.config.recorder)
-            presenters.append(recorder)
-            self.recorder = recorder
-            self.closers.append(recorder.close)
+            if self.config.recorder.enabled:
+                recorder = RecorderPresenter(self.config.gui, run.gui_video,
+                                             self.config.recorder)
+                presenters.append(recorder)
+                self.recorder = recorder
+                self.closers.append(recorder.close)
+                self.result.files["gui_video"] = str(run.gui_video)
             logw = FrameLogWriter(run.frame_log, framelog_meta(self.comp, "recorder"))
             self.closers.append(logw.close)
-            self.result.files["gui_video"] = str(run.gui_video)
             self.result.files["frame_log"] = str(run.frame_log)
         self.presenters = presenters
         self.runner = GuiRunner(self.comp, presenters, logw, t0=self.clock() + 0.05)

@@ -26,6 +26,7 @@ from typing import Annotated, Any
 import typer
 from telegrasp.commander import cli as commander_cli
 from telegrasp.commander.cli import DECODERS, MODE_NAMES
+from telegrasp.commander.gui.config import RECORD_GUI
 from telegrasp.executor import cli as executor_cli
 from telegrasp.protocol import cli as protocol_cli
 from telegrasp.shared.choices import LOG_LEVELS, choice
@@ -115,6 +116,10 @@ def demo(
         "and places on its own ([A,G,id], [A,P,box]).", **choice(MODE_NAMES)),
     log_level: str = typer.Option("warning", "--log-level", help="How much to log.",
                                   **choice(LOG_LEVELS)),
+    record_gui: str = typer.Option(
+        "compact", "--record-gui", help="The GUI video: compact (x264, about 14 MB a minute "
+        "at 640x360, the flicker as on screen), lossless (RGB, about 140 MB a minute) or off "
+        "(only the frame log).", **choice(RECORD_GUI)),
 ) -> None:
     """The whole task on this machine: executor subprocess, commander, virtual subject.
 
@@ -132,7 +137,8 @@ def demo(
         opts = DemoOptions(out=out, gaze_s=gaze_s, decoder=decoder, calibration=calibration,
                            object_name=object_name, scenario=scenario, subject=subject,
                            seed=seed, width=width, height=height, max_s=max_s,
-                           target_accuracy=target_accuracy, mode=mode)
+                           target_accuracy=target_accuracy, mode=mode,
+                           record_gui=record_gui)
         summary = run_demo(opts, progress=lambda s: typer.echo(s, err=True))
     except (KeyError, ValueError, OSError, RuntimeError) as exc:
         _exit_error(str(exc))
@@ -242,8 +248,16 @@ def bench_video(
         bool,
         typer.Option(
             "--raise-priority",
-            help="The executor's encoder process asks for real-time priority "
+            help="The executor's encoder process runs at a raised priority "
             "(video.raise_priority).",
+        ),
+    ] = False,
+    raise_physics_priority: Annotated[
+        bool,
+        typer.Option(
+            "--raise-physics-priority",
+            help="The physics thread asks for real-time priority, as the display thread "
+            "does.",
         ),
     ] = False,
     verbose: Annotated[
@@ -276,6 +290,7 @@ def bench_video(
             command_every_s=command_every,
             render_in_child=not render_on_physics,
             raise_priority=raise_priority,
+            raise_physics_priority=raise_physics_priority,
         )
     finally:
         bar.close()

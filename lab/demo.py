@@ -48,6 +48,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from telegrasp.commander.decoding.stopping import gaze_steps
+from telegrasp.commander.gui.config import recorder_settings
 from telegrasp.commander.loop import LoopConfig, SessionResult, run_commander
 from telegrasp.commander.modes import MODES
 from telegrasp.commander.operator import SelectOperator, SimulatedOperator, task_from_scenario
@@ -226,6 +227,7 @@ class DemoOptions:
     video_fps: float = 15.0
     target_accuracy: float = 0.95
     mode: str = "substep"  # or "select": object selection, the executor grasps on its own
+    record_gui: str = "compact"  # the GUI video: compact, lossless or off (commander's flag)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -340,6 +342,7 @@ def run_session(opts: DemoOptions, progress: Any = None, *,
                     "calibration": str(calibration) if calibration else None,
                     "dynamic": True, "target_accuracy": opts.target_accuracy},
         "gui": {"width": opts.width, "height": opts.height},
+        "recorder": recorder_settings(opts.record_gui),
     })
     say(f"starting the executor on udp://127.0.0.1:{port} (video tcp {port + 1}) ...")
     ex = ExecutorProcess(port, key, opts.out / "executor.log", scenario,

@@ -10,7 +10,7 @@ smaller of the two factors).
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 from telegrasp.commander.fsm import N_BLOCKS, ScreenAxes
@@ -170,17 +170,41 @@ class RecorderConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    codec: Literal["ffv1", "libx264rgb"] = Field(
-        "libx264rgb",
-        description="Lossless codec: x264 in RGB with qp 0 (about 6 ms a 960x540 frame on "
-        "one core) or FFV1 (RGB, bgr0; archival, but about 32 ms a 960x540 frame: too slow "
-        "for a live 64 Hz display on one thread).",
+    codec: Literal["libx264", "libx264rgb", "ffv1"] = Field(
+        "libx264",
+        description="libx264: compact (x264, YUV 4:2:0 at crf, about 14 MB a minute at "
+        "640x360, the blocks' flicker as on screen within 0.0001 Hz and 0.1 degrees); "
+        "libx264rgb: lossless x264 in RGB with qp 0 (about 140 MB a minute at 640x360, 6 ms a "
+        "960x540 frame on one core); ffv1: lossless FFV1 (archival, about 32 ms a 960x540 "
+        "frame: too slow for a live 64 Hz display on one thread).",
     )
+    crf: int = Field(23, ge=0, le=51, description="libx264: the constant rate factor (lower "
+                     "is better and bigger; 23 is x264's default).")
+    enabled: bool = Field(True, description="With --record: write the GUI video (false: "
+                          "only its frame log, which has every frame's flip time and "
+                          "luminance).")
     threads: int = Field(1, ge=1, le=16, description="Encoder threads.")
     queue_frames: int = Field(
         32, ge=1, le=4096,
         description="Frames buffered between presentation and encoder (6 MB each at 1080p)."
     )
+
+
+#: What ``--record-gui`` takes: the GUI video's kind.
+RECORD_GUI = ("compact", "lossless", "off")
+
+
+def recorder_settings(record_gui: str | None) -> dict[str, Any]:
+    """``[commander.recorder]`` overrides for ``--record-gui compact|lossless|off`` (none for
+    None: the configured recorder)."""
+    if record_gui is None:
+        return {}
+    if record_gui not in RECORD_GUI:
+        raise ValueError(f"record_gui {record_gui!r} is not one of {', '.join(RECORD_GUI)}")
+    if record_gui == "off":
+        return {"enabled": False}
+    return {"enabled": True,
+            "codec": {"compact": "libx264", "lossless": "libx264rgb"}[record_gui]}
 
 
 def default_blocks_path() -> Path:

@@ -13,10 +13,13 @@ once when they start and again at close; the frame log beside the video still
 lists every presented frame.  An offline recording (``gui-record``, where the
 recording is the point) blocks instead and stays complete.
 
-Codecs (both lossless in RGB, no colour conversion): ``libx264rgb`` with qp 0
-(default; about 6 ms per 960x540 frame here, 4 kB) or ``ffv1`` (``bgr0``; about
-32 ms and 115 kB per 960x540 frame: too slow for a live 64 Hz display on one
-thread).
+Codecs: ``libx264`` (the default, compact: YUV 4:2:0 at crf 23, about 14 MB a
+minute at 640x360; fitted from its pixels, the blocks flicker at the frame
+log's frequencies and phases within 0.0001 Hz and 0.1 degrees,
+:mod:`~telegrasp.commander.gui.videolog`), or lossless in RGB: ``libx264rgb``
+with qp 0 (about 140 MB a minute at 640x360, 6 ms per 960x540 frame) or
+``ffv1`` (``bgr0``; about 32 ms per 960x540 frame: too slow for a live 64 Hz
+display on one thread).
 The container is Matroska (``.mkv``), whose timestamps have 1 ms resolution;
 the exact flip times are in the frame log beside it.
 """
@@ -37,6 +40,7 @@ from telegrasp.commander.gui.presenters import Presenter
 log = logging.getLogger(__name__)
 
 _CODEC = {
+    "libx264": ("yuv420p", {"preset": "ultrafast"}),  # + crf
     "libx264rgb": ("rgb24", {"qp": "0", "preset": "ultrafast"}),
     "ffv1": ("bgr0", {}),
 }
@@ -67,6 +71,8 @@ class RecorderPresenter(Presenter):
         self.path = Path(path)
         self.rate = Fraction(config.refresh_hz).limit_denominator(1001)
         pix_fmt, options = _CODEC[rc.codec]
+        if rc.codec == "libx264":
+            options = {**options, "crf": str(rc.crf)}
         self._container = av.open(str(self.path), "w", format="matroska")
         self._stream = self._container.add_stream(
             rc.codec, rate=self.rate, options={**options, "threads": str(rc.threads)}

@@ -91,6 +91,7 @@ def record_gui(out: Path, seconds: float, refresh: float, width: int, height: in
     from telegrasp.commander.gui.sources import ReceiverSource, TestPattern
     from telegrasp.shared.progress import progress
 
+    out.parent.mkdir(parents=True, exist_ok=True)
     cfg = GuiConfig(width=width, height=height, refresh_hz=refresh, blocks=load_block_layout())
     rc = RecorderConfig(codec=codec)  # type: ignore[arg-type]
     comp = Compositor(cfg)
