@@ -247,11 +247,11 @@ def bench_video(
     raise_priority: Annotated[
         bool,
         typer.Option(
-            "--raise-priority",
-            help="The executor's encoder process runs at a raised priority "
-            "(video.raise_priority).",
+            "--raise-priority/--no-raise-priority",
+            help="The executor's encoder process runs at nice -10 (video.raise_priority, "
+            "on in the executor too).",
         ),
-    ] = False,
+    ] = True,
     raise_physics_priority: Annotated[
         bool,
         typer.Option(

@@ -64,9 +64,10 @@ class RecordingEncoder(HevcTsEncoder):
     def encode(self, rgb: np.ndarray, capture_time: float, force_key: bool = False) -> list[Any]:
         started = time.time()
         frames = super().encode(rgb, capture_time, force_key)
+        ended = time.time()
         thumb = thumbnail(rgb)
         for ef in frames:
-            self._thumbs.put((self.stream_id, ef.seq, thumb, started))
+            self._thumbs.put((self.stream_id, ef.seq, thumb, started, ended))
         return frames
 
 
@@ -160,11 +161,23 @@ def _compare_renders(client_id: int, sizes: list[tuple[int, int]]) -> dict[str, 
 
 
 class _RobotHost:
-    """The robot's own real-time shell (``telegrasp.executor.robot.pybullet_robot``)."""
+    """The robot's own real-time shell (``telegrasp.executor.robot.pybullet_robot``).
 
-    def __init__(self, sizes: list[tuple[int, int]]) -> None:
+    With ``command_every_s`` a thread has the robot translate 20 mm back and forth along
+    x every that many seconds (each command waits for the previous one to end).
+    """
+
+    def __init__(self, sizes: list[tuple[int, int]], command_every_s: float = 0.0,
+                 raise_physics_priority: bool = False) -> None:
         self._sizes = sizes
+        self._every = command_every_s
+        self._raise_physics = raise_physics_priority
+        self.physics_priority: str | None = None
         self.render_compare_ms: dict[str, float] = {}
+        self.commands_sent = 0
+        self.commands_done = 0
+        self._stop = threading.Event()
+        self._commander: threading.Thread | None = None
 
     def start(self) -> None:
         from telegrasp.executor.robot.config import RobotConfig
@@ -175,20 +188,79 @@ class _RobotHost:
         self.render_compare_ms = self.robot.call(  # type: ignore[assignment]
             lambda sim: _compare_renders(sim.client_id, self._sizes), 60.0
         )
+        if self._raise_physics:
+            from telegrasp.shared.priority import raise_priority
+
+            self.physics_priority = self.robot.call(  # type: ignore[assignment]
+                lambda _sim: raise_priority("physics")
+            )
+        if self._every > 0:
+            self._commander = threading.Thread(
+                target=self._command_loop, name="bench-commands", daemon=True
+            )
+            self._commander.start()
+
+    def _command_loop(self) -> None:
+        from telegrasp.protocol.commands import Axis, Translate
+
+        sign = 1
+        while not self._stop.wait(self._every):
+            done = threading.Event()
+
+            def finished(_outcome: Any, done: threading.Event = done) -> None:
+                self.commands_done += 1
+                done.set()
+
+            self.robot.submit(Translate(Axis.X, 20 * sign), lambda _v: None, finished)
+            self.commands_sent += 1
+            sign = -sign
+            done.wait(10 * self._every)
+
+    def physics_cpu_s(self) -> float | None:
+        """CPU seconds the physics thread has used (None where psutil cannot tell)."""
+        return _thread_cpu_s(self.robot._thread.native_id)
 
     def add_periodic(self, hz: float, fn: Callable[[int, float], None]) -> None:
         self.robot.add_periodic(hz, fn)
+
+    def render_source(self) -> Any:
+        """What renders the stream in the encoder process (see ``VideoPipeline.attach``)."""
+        return self.robot.render_source()
 
     @property
     def sim_time(self) -> float:
         return self.robot.sim_time
 
     def close(self) -> None:
+        self._stop.set()
+        if self._commander is not None:
+            self._commander.join(5.0)
         self.robot.close()
 
 
+def _thread_cpu_s(native_id: int | None) -> float | None:
+    """CPU seconds (user + system) of thread ``native_id`` of this process."""
+    import psutil
+
+    if native_id is None:
+        return None
+    for t in psutil.Process().threads():
+        if t.id == native_id:
+            return float(t.user_time + t.system_time)
+    return None
+
+
 def executor_main(
-    conn: Any, thumbs: Any, port: int, scene: str, render: tuple[int, int], log_level: int
+    conn: Any,
+    thumbs: Any,
+    port: int,
+    scene: str,
+    render: tuple[int, int],
+    log_level: int,
+    command_every_s: float = 0.0,
+    render_in_child: bool = True,
+    raise_priority: bool = True,
+    raise_physics_priority: bool = False,
 ) -> None:
     """Executor process: scene + camera + encoder + server (multiprocessing, spawn)."""
     setup_logging(log_level, prefix="executor")
@@ -196,10 +268,13 @@ def executor_main(
     from telegrasp.executor.video.pipeline import VideoPipeline
 
     sizes = sorted({(640, 480), (320, 240), render}, reverse=True)
-    runner: Any = _RobotHost(sizes) if scene == "robot" else _SceneRunner(scene, sizes)
+    runner: Any = (
+        _RobotHost(sizes, command_every_s, raise_physics_priority) if scene == "robot"
+        else _SceneRunner(scene, sizes)
+    )
     runner.start()
     pipe = VideoPipeline(
-        VideoConfig(),
+        VideoConfig(render_process=render_in_child, raise_priority=raise_priority),
         CameraConfig(render_width=render[0], render_height=render[1]),
         ("127.0.0.1", port),
         encoder_factory=functools.partial(RecordingEncoder, thumbs=thumbs),
@@ -209,23 +284,43 @@ def executor_main(
     pipe.attach(runner)
     assert pipe.address is not None
     conn.send(("ready", pipe.address[1], t_listen, runner.render_compare_ms))
-    mark = (runner.sim_time, time.monotonic())
+    def physics_cpu() -> float | None:
+        fn = getattr(runner, "physics_cpu_s", None)
+        return None if fn is None else fn()
+
+    mark = (runner.sim_time, time.monotonic(), physics_cpu())
     try:
         while True:
             cmd = conn.recv()
             if cmd == "mark":
-                mark = (runner.sim_time, time.monotonic())
+                mark = (runner.sim_time, time.monotonic(), physics_cpu())
                 conn.send(("mark",))
             elif cmd == "report":
                 stats = pipe.stats()
                 sim_dt = runner.sim_time - mark[0]
                 wall_dt = time.monotonic() - mark[1]
+                cpu_now, cpu0 = physics_cpu(), mark[2]
+                cpu_dt = None if cpu_now is None or cpu0 is None else cpu_now - cpu0
                 stats["physics"] = {
                     "sim_s": round(sim_dt, 3),
                     "wall_s": round(wall_dt, 3),
                     "realtime_factor": round(sim_dt / wall_dt, 4) if wall_dt > 0 else None,
+                    # The physics thread sleeps to keep to real time, so the factor above
+                    # stays near 1 while it keeps up; how much faster it could run is
+                    # simulated time per CPU second the thread used.
+                    "thread_cpu_s": None if cpu_dt is None else round(cpu_dt, 3),
+                    "thread_cpu_share": None if cpu_dt is None or wall_dt <= 0
+                    else round(cpu_dt / wall_dt, 3),
+                    "unpaced_realtime_factor": None if not cpu_dt
+                    else round(sim_dt / cpu_dt, 3),
+                    "commands_sent": getattr(runner, "commands_sent", 0),
+                    "commands_done": getattr(runner, "commands_done", 0),
+                    "thread_priority": getattr(runner, "physics_priority", None),
                 }
                 stats["render_samples_ms"] = pipe.render_samples_ms()
+                stats["snapshot_samples_ms"] = pipe.snapshot_samples_ms()
+                stats["renderer"] = pipe.renderer_stats()
+                stats["render_where"] = pipe.render_where
                 stats["encode_samples_ms"] = pipe.encode_samples_ms()
                 conn.send(("report", stats))
             elif cmd == "stop":
@@ -311,27 +406,71 @@ def run_bench(
     joins: int = 5,
     progress: Callable[[str], None] = lambda msg: None,
     log_level: int = logging.WARNING,
+    hogs: int = 0,
+    command_every_s: float = 0.0,
+    render_in_child: bool = True,
+    raise_priority: bool = True,
+    raise_physics_priority: bool = False,
 ) -> dict[str, Any]:
-    """Run the two-process benchmark; returns the result dict (see module docstring)."""
+    """Run the two-process benchmark; returns the result dict (see module docstring).
+
+    ``hogs`` CPU-bound processes run throughout (``telegrasp.lab.soak.Hogs``), and
+    with ``command_every_s`` the robot executes a translation that often.
+    ``render_in_child`` False renders on the physics thread (the in-process camera)
+    instead of in the encoder process.  ``raise_priority``: the encoder process asks
+    for a raised priority (``VideoConfig.raise_priority``); ``raise_physics_priority``:
+    the physics thread asks for real-time priority
+    (:func:`telegrasp.shared.priority.raise_priority`, as the display thread does).
+    """
+    from telegrasp.lab.soak import Hogs
+
+    with Hogs(hogs) as load:
+        result = _run_bench(frames, scene, render, joins, progress, log_level,
+                            command_every_s, render_in_child, raise_priority,
+                            raise_physics_priority)
+        result["load"] = {
+            "hogs": hogs,
+            "hog_cpu_cores": load.cpu_share(),
+            "command_every_s": command_every_s or None,
+            "video_raise_priority": raise_priority,
+            "physics_raise_priority": raise_physics_priority,
+        }
+    return result
+
+
+def _run_bench(
+    frames: int,
+    scene: str | None,
+    render: tuple[int, int],
+    joins: int,
+    progress: Callable[[str], None],
+    log_level: int,
+    command_every_s: float,
+    render_in_child: bool,
+    raise_priority: bool,
+    raise_physics_priority: bool,
+) -> dict[str, Any]:
     from telegrasp.commander.video import probe
 
     scene = scene or default_scene()
     ctx = mp.get_context("spawn")
     thumbs_q = ctx.Queue()
     source: dict[tuple[int, int], bytes] = {}
-    encode_started: dict[tuple[int, int], float] = {}
+    encode_started: dict[tuple[int, int], tuple[float, float]] = {}
 
     def drain() -> None:
         while True:
             try:
-                sid, seq, thumb, started = thumbs_q.get_nowait()
+                sid, seq, thumb, started, ended = thumbs_q.get_nowait()
             except queue.Empty:
                 return
             source[(sid, seq)] = thumb
-            encode_started[(sid, seq)] = started
+            encode_started[(sid, seq)] = (started, ended)
 
     progress(f"starting executor ({scene} scene, rendering {render[0]}x{render[1]})")
-    ex = _Proc(ctx, executor_main, thumbs_q, 0, scene, render, log_level)
+    args = (scene, render, log_level, command_every_s, render_in_child, raise_priority,
+            raise_physics_priority)
+    ex = _Proc(ctx, executor_main, thumbs_q, 0, *args)
     _, port, _, render_compare = ex.expect(120)
     progress(f"executor serving on 127.0.0.1:{port}; starting commander")
     cm = _Proc(ctx, probe.run, "127.0.0.1", port, log_level)
@@ -374,7 +513,7 @@ def run_bench(
     t_kill = time.time()
     ex.proc.kill()
     ex.proc.join()
-    ex2 = _Proc(ctx, executor_main, thumbs_q, port, scene, render, log_level)
+    ex2 = _Proc(ctx, executor_main, thumbs_q, port, *args)
     _, port2, t_listen, _ = ex2.expect(120)
     ex2.ask("mark")
     if port2 != port:
@@ -414,11 +553,48 @@ def run_bench(
     )
 
 
+def _stages(
+    steady: list[tuple[Any, ...]],
+    encode_times: dict[tuple[int, int], tuple[float, float]],
+    ex_report: dict[str, Any],
+) -> dict[str, Any]:
+    """Where a frame's capture-to-decoded time goes, p50/p95/p99 per stage, ms.
+
+    Per frame (all in wall-clock time, one host): ``capture_to_encode`` from the
+    capture stamp to the encoder taking the frame (snapshot, hand-over, render and
+    the wait for the encoder), ``encode``, ``transport`` (the encoder's output to the
+    receiver starting to decode: server send, TCP, parsing) and ``decode``.  The
+    executor's own samples split ``capture_to_encode``: ``snapshot`` (the physics
+    thread's state capture, or its render where it renders), ``transfer`` (the
+    capture stamp to the render process taking the state) and ``render``.
+    """
+    cap_enc, enc, transport = [], [], []
+    for r in steady:
+        t = encode_times.get((r[0], r[1]))
+        if t is None:
+            continue
+        cap_enc.append((t[0] - r[2]) * 1e3)
+        enc.append((t[1] - t[0]) * 1e3)
+        transport.append((r[3] - r[4] - t[1]) * 1e3)
+    qs = (50, 95, 99)
+    out: dict[str, Any] = {
+        "capture_to_encode": _pct(cap_enc, qs),
+        "encode": _pct(enc, qs),
+        "transport": _pct(transport, qs),
+        "decode": _pct([r[4] * 1e3 for r in steady], qs),
+    }
+    child = ex_report.get("renderer") or {}
+    out["snapshot"] = _pct(ex_report.get("snapshot_samples_ms") or [], qs)
+    out["transfer"] = _pct(child.get("transfer_samples_ms") or [], qs)
+    out["render"] = _pct(child.get("render_samples_ms") or ex_report["render_samples_ms"], qs)
+    return out
+
+
 def _summarise(
     records: list[tuple[Any, ...]],
     rx_stats: dict[str, Any],
     source: dict[tuple[int, int], bytes],
-    encode_started: dict[tuple[int, int], float],
+    encode_started: dict[tuple[int, int], tuple[float, float]],
     ex_report: dict[str, Any],
     ex2_report: dict[str, Any],
     render_compare: dict[str, float],
@@ -440,11 +616,12 @@ def _summarise(
     latency = [(r[3] - r[2]) * 1e3 for r in steady]
     # From the encoder taking the frame (after render and hand-over) to shown.
     from_encoder = [
-        (r[3] - encode_started[(r[0], r[1])]) * 1e3
+        (r[3] - encode_started[(r[0], r[1])][0]) * 1e3
         for r in steady
         if (r[0], r[1]) in encode_started
     ]
     decode = [r[4] * 1e3 for r in steady]
+    stages = _stages(steady, encode_started, ex_report)
     after = [r for r in records if r[0] != first_sid]
     recovery_ms = (after[0][3] - t_listen) * 1e3 if after else None
     outage_ms = (after[0][3] - t_kill) * 1e3 if after else None
@@ -486,7 +663,10 @@ def _summarise(
         "latency_ms_max": round(max(latency), 2) if latency else None,
         "latency_note": "capture (before rendering) to decoded RGB in the commander process",
         "encoder_to_shown_ms": _pct(from_encoder, (50, 95, 99)),
-        "render_ms": _pct(ex_report["render_samples_ms"]),
+        "render_ms": _pct((ex_report.get("renderer") or {}).get("render_samples_ms")
+                          or ex_report["render_samples_ms"]),
+        "render_where": ex_report.get("render_where", "physics thread"),
+        "stages_ms": stages,
         "render_compare_ms": render_compare,
         "encode_ms": _pct(ex_report["encode_samples_ms"]),
         "decode_ms": _pct(decode),

@@ -39,6 +39,11 @@ class Laser:
             physicsClientId=cid,
         )
 
+    @property
+    def body(self) -> int:
+        """The dot's body id (a visual sphere without collision)."""
+        return self._body
+
     def update(self, gc: NDArray[np.float64]) -> None:
         """Cast the ray from the palm above the grasp centre ``gc`` (m) and move the dot."""
         palm_bottom = gc[2] + GRASP_CENTRE_DEPTH - PALM_SIZE[2] - 0.001

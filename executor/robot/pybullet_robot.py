@@ -32,6 +32,7 @@ from telegrasp.executor.robot.config import RobotConfig
 from telegrasp.executor.robot.sim import PeriodicFn, Simulation
 from telegrasp.executor.robot.world import WorldState
 from telegrasp.executor.video.config import CameraConfig
+from telegrasp.executor.video.render import RenderSource
 from telegrasp.protocol.commands import Command, Stop
 from telegrasp.protocol.reasons import Reason
 from telegrasp.protocol.robot_port import (
@@ -244,6 +245,12 @@ class PyBulletRobot(Robot):
     def capture_world(self) -> Future[WorldState]:
         """The world as the physics thread finds it next (see :meth:`post`); returns at once."""
         return self.post(lambda sim: sim.capture_world())  # type: ignore[return-value]
+
+    def render_source(self) -> RenderSource:
+        """The simulation's video render source (see
+        :meth:`~telegrasp.executor.robot.sim.Simulation.render_source`); its ``capture``
+        runs only on the physics thread (from a periodic hook)."""
+        return self.call(lambda sim: sim.render_source())  # type: ignore[return-value]
 
     def realtime_factor(self) -> float:
         """Simulated seconds per wall-clock second since the thread started."""

@@ -54,6 +54,7 @@ from telegrasp.executor.robot.world import (
     WorldState,
 )
 from telegrasp.executor.video.config import CameraConfig
+from telegrasp.executor.video.render import RenderSource
 from telegrasp.protocol.commands import (
     AutoGrasp,
     AutoPlace,
@@ -84,6 +85,86 @@ class _Periodic:
     next_time: float
     fn: PeriodicFn
     failures: int = 0
+
+
+#: Floats per object in :meth:`Simulation.visual_state`.
+_OBJECT_FLOATS = 11
+
+
+@dataclass(frozen=True)
+class RobotViewSpec:
+    """Picklable recipe of a :class:`RobotView` (the scene of ``config`` and ``scenario``)."""
+
+    config: RobotConfig
+    scenario: Scenario
+
+    def build(self) -> RobotView:
+        """Build the replica on the calling thread (it renders there)."""
+        return RobotView(self.config, self.scenario)
+
+
+class RobotView:
+    """The robot's scene without its physics, posed from :meth:`Simulation.visual_state`.
+
+    Built as :class:`Simulation` builds its scene (:meth:`Scene.build` with the
+    EGL plugin, then the laser dot), so that it looks the same, and never
+    stepped: :meth:`apply` resets joint angles and body poses, and swaps an
+    object crushed in the simulation for its crushed shape, as
+    :meth:`Simulation.restore_world` does.
+    """
+
+    def __init__(self, config: RobotConfig, scenario: Scenario) -> None:
+        self._scene = Scene()
+        try:
+            self._scene.build(config.model_copy(update={"render": True}), scenario)
+            self._laser = Laser(self._scene.cid)
+        except BaseException:
+            self.close()
+            raise
+        self._movable = list(self._scene.joints.movable)
+        self.size = len(self._movable) + _OBJECT_FLOATS * len(self._scene.objects) + 3
+
+    @property
+    def client_id(self) -> int:
+        """The replica's PyBullet client."""
+        return self._scene.cid
+
+    def apply(self, state: NDArray[np.float64]) -> None:
+        """Pose the replica as ``state`` says.
+
+        Raises
+        ------
+        ValueError
+            A state of another robot or scenario (its length differs).
+        """
+        if state.shape != (self.size,):
+            raise ValueError(f"a visual state of {state.shape} values, expected {self.size}")
+        sc = self._scene
+        c = sc.cid
+        for j, q in zip(self._movable, state, strict=False):
+            p.resetJointState(sc.robot, j, float(q), physicsClientId=c)
+        k = len(self._movable)
+        for ob in sc.objects.values():
+            v = state[k:k + _OBJECT_FLOATS]
+            k += _OBJECT_FLOATS
+            pos, orn = v[:3].tolist(), v[3:7].tolist()
+            if v[7] > 0.5 and not ob.crushed:
+                squash = v[8:11].copy()
+                p.removeBody(ob.body, physicsClientId=c)
+                ob.body = sc.make_object(ob.spec, v[:3].copy(), tuple(orn), squash=squash)
+                ob.crushed, ob.squash = True, squash
+            p.resetBasePositionAndOrientation(ob.body, pos, orn, physicsClientId=c)
+        p.resetBasePositionAndOrientation(self._laser.body, state[k:k + 3].tolist(),
+                                          [0, 0, 0, 1], physicsClientId=c)
+
+    def object_crushed(self, name: str) -> bool:
+        """Whether the replica shows object ``name`` crushed."""
+        return self._scene.objects[name].crushed
+
+    def close(self) -> None:
+        """Unload the renderer and disconnect (idempotent)."""
+        self._scene.unload_renderer()
+        self._scene.disconnect()
 
 
 class Simulation:
@@ -422,6 +503,37 @@ class Simulation:
         """The marker of something at (x, y) mm seen at pixel (u, v), see
         :meth:`telegrasp.executor.robot.sensing.Sensing.marker`."""
         return self._sensing.marker(mid, u, v, x_mm, y_mm)
+
+    # ------------------------------------------------------------------ video
+
+    def visual_state(self) -> NDArray[np.float64]:
+        """What the camera sees of the world now, as one float64 vector (:class:`RobotView`).
+
+        The robot's movable joint angles (PyBullet's order), then per scenario
+        object its position (3), orientation (4), crushed (0/1) and squash
+        direction (3), then the laser dot's position (3).  A few hundred bytes,
+        read in tens of microseconds; call it on the stepping thread.
+        """
+        sc = self._scene
+        c = sc.cid
+        q = [st[0] for st in p.getJointStates(sc.robot, sc.joints.movable, physicsClientId=c)]
+        out = np.empty(len(q) + _OBJECT_FLOATS * len(sc.objects) + 3)
+        out[:len(q)] = q
+        k = len(q)
+        for ob in sc.objects.values():
+            pos, orn = p.getBasePositionAndOrientation(ob.body, physicsClientId=c)
+            out[k:k + 3] = pos
+            out[k + 3:k + 7] = orn
+            out[k + 7] = float(ob.crushed)
+            out[k + 8:k + 11] = ob.squash if ob.squash is not None else 0.0
+            k += _OBJECT_FLOATS
+        out[k:k + 3] = p.getBasePositionAndOrientation(self._laser.body, physicsClientId=c)[0]
+        return out
+
+    def render_source(self) -> RenderSource:
+        """The video's render source: a replica recipe and :meth:`visual_state`, so that
+        the encoder process renders the stream instead of the stepping thread."""
+        return RenderSource(RobotViewSpec(self.config, self.scenario), self.visual_state)
 
     # ------------------------------------------------------------------ stepping
 

@@ -106,6 +106,17 @@ class VideoConfig(BaseModel):
         description="Encode and serve in a child process (on/off); PyBullet holds the GIL "
         "through every render and physics step, which starves an encoder thread.",
     )
+    render_process: bool = Field(
+        True,
+        description="Render the camera in the encoder process from the world's visual "
+        "state (needs encoder_process); off: render on the physics thread.",
+    )
+    raise_priority: bool = Field(
+        True,
+        description="The encoder process (render, encode, serve) runs at nice -10, ahead "
+        "of ordinary work and behind real-time threads (needs CAP_SYS_NICE or a nice "
+        "limit; else it runs as before and the log says so), on/off.",
+    )
     encode_when_idle: bool = Field(
         False,
         description="Encode even when no viewer and no RTSP push is connected (otherwise "

@@ -350,6 +350,7 @@ class EncoderThread:
         self._encode_ms: deque[float] = deque(maxlen=1000)
         self._thread: threading.Thread | None = None
         self._encoder: HevcTsEncoder | None = None
+        self._busy = False  # a frame is being encoded or handed to the sinks
         self.stream_id: int | None = None
 
     def add_sink(self, sink: FrameSink) -> None:
@@ -429,6 +430,12 @@ class EncoderThread:
             encode_ms_p95=percentile(ms, 95) if ms else None,
         )
 
+    def idle(self) -> bool:
+        """No frame waits and none is being encoded (a renderer sharing this process's
+        GIL starts its next frame then, so as not to stall the encoder)."""
+        with self._cond:
+            return self._slot is None and not self._busy
+
     def _wants(self) -> bool:
         return self.config.encode_when_idle or any(s.wants_frames() for s in self._sinks)
 
@@ -469,50 +476,55 @@ class EncoderThread:
                     now = self._clock()
                     force = self._limiter.should_force(now)
                     generation = self._limiter.generation
-                if not self._wants():
-                    with self._cond:
-                        self._counts["skipped_idle"] += 1
-                        # The viewer that asked for a keyframe left before it was made:
-                        # the request is moot, and left pending it would make the wait
-                        # above break out again at once, forever (a busy loop).
-                        self._limiter.cancel(generation)
-                    continue
-                last = (rgb, capture_time)
+                    self._busy = True
                 try:
-                    frames = encoder.encode(rgb, capture_time, force_key=force)
-                except Exception:
-                    # One bad frame must not end the stream; the next one is tried.
-                    log.exception(
-                        "HEVC encoding failed for the frame captured at %.3f", capture_time
-                    )
-                    with self._cond:
-                        self._counts["errors"] += 1
-                        if force:
-                            # Retrying the repeat at once would fail the same way, in a
-                            # busy loop; wait out the keyframe interval first.
-                            self._limiter.failed(now)
-                    continue
-                for ef in frames:
-                    with self._cond:
-                        self._counts["encoded"] += 1
-                        self._counts["bytes_out"] += len(ef.ts)
-                        self._encode_ms.append(ef.encode_s * 1e3)
-                        if ef.key:
+                    if not self._wants():
+                        with self._cond:
+                            self._counts["skipped_idle"] += 1
+                            # The viewer that asked for a keyframe left before it was made:
+                            # the request is moot, and left pending it would make the wait
+                            # above break out again at once, forever (a busy loop).
+                            self._limiter.cancel(generation)
+                        continue
+                    last = (rgb, capture_time)
+                    try:
+                        frames = encoder.encode(rgb, capture_time, force_key=force)
+                    except Exception:
+                        # One bad frame must not end the stream; the next one is tried.
+                        log.exception(
+                            "HEVC encoding failed for the frame captured at %.3f", capture_time
+                        )
+                        with self._cond:
+                            self._counts["errors"] += 1
                             if force:
-                                log.info(
-                                    "video: keyframe forced (seq %d, %s, %.1f ms)",
-                                    ef.seq,
-                                    "last frame again" if repeat else "new frame",
-                                    ef.encode_s * 1e3,
-                                )
-                            self._counts["keyframes"] += 1
-                            self._counts["forced_keyframes"] += int(force)
-                            self._limiter.keyframe_sent(now, forced=force)
-                    for sink in self._sinks:
-                        try:
-                            sink.on_frame(ef)
-                        except Exception:
-                            log.exception("video output %r failed", sink)
+                                # Retrying the repeat at once would fail the same way, in a
+                                # busy loop; wait out the keyframe interval first.
+                                self._limiter.failed(now)
+                        continue
+                    for ef in frames:
+                        with self._cond:
+                            self._counts["encoded"] += 1
+                            self._counts["bytes_out"] += len(ef.ts)
+                            self._encode_ms.append(ef.encode_s * 1e3)
+                            if ef.key:
+                                if force:
+                                    log.info(
+                                        "video: keyframe forced (seq %d, %s, %.1f ms)",
+                                        ef.seq,
+                                        "last frame again" if repeat else "new frame",
+                                        ef.encode_s * 1e3,
+                                    )
+                                self._counts["keyframes"] += 1
+                                self._counts["forced_keyframes"] += int(force)
+                                self._limiter.keyframe_sent(now, forced=force)
+                        for sink in self._sinks:
+                            try:
+                                sink.on_frame(ef)
+                            except Exception:
+                                log.exception("video output %r failed", sink)
+                finally:
+                    with self._cond:
+                        self._busy = False
         finally:
             encoder.close()
 

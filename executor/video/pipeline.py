@@ -6,17 +6,22 @@ Usage from the executor process::
         video_cfg, camera_cfg, bind=video_cfg.resolve_bind(cfg.bind), key=key
     )
     pipeline.start()
-    pipeline.attach(simulation)     # renders on the physics thread at video_cfg.fps
+    pipeline.attach(simulation)     # a periodic hook on the physics thread at video_cfg.fps
     ...
     pipeline.close()
 
-The camera renders on the physics thread (PyBullet is single-threaded); by
-default the encoder, TCP server and RTSP push run in a child process
+By default the encoder, TCP server and RTSP push run in a child process
 (:mod:`telegrasp.executor.video.worker`), because PyBullet keeps the GIL through every
-render and step and would starve an encoder thread.  ``encoder_process=False``
-keeps them in threads of this process (tests, or a process that does not step
-PyBullet).  Rendering is skipped while nobody watches (no viewer, no RTSP
-push, ``encode_when_idle`` off), so an unwatched executor spends nothing on video.
+render and step and would starve an encoder thread.  Where the simulation
+offers a :class:`~telegrasp.executor.video.render.RenderSource` (``render_source()``)
+and ``render_process`` is on, the child renders too: the physics thread only
+captures the world's visual state at each tick and hands it over
+(:mod:`telegrasp.executor.video.render`).  Otherwise -- ``encoder_process=False``
+(tests, or a process that does not step PyBullet), a host without a render
+source, or a child that could not build the scene -- the camera renders on the
+physics thread (PyBullet is single-threaded).  Nothing is captured or rendered
+while nobody watches (no viewer, no RTSP push, ``encode_when_idle`` off), so an
+unwatched executor spends nothing on video.
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ import numpy as np
 from telegrasp.executor.video.camera import Camera
 from telegrasp.executor.video.config import CameraConfig, VideoConfig
 from telegrasp.executor.video.encoder import EncoderThread, HevcTsEncoder
+from telegrasp.executor.video.render import RenderSource
 from telegrasp.executor.video.rtsp import RtspPusher
 from telegrasp.executor.video.server import TsServer
 from telegrasp.executor.video.worker import EncoderProcess
@@ -155,6 +161,10 @@ class VideoPipeline:
         )
         self._camera: Camera | None = None
         self._render_ms: deque[float] = deque(maxlen=1000)
+        self._snapshot_ms: deque[float] = deque(maxlen=1000)
+        self._source: RenderSource | None = None
+        self._fallback_logged = False
+        self._states = 0
         self._rendered = 0
         self._skipped = 0
         self._render_errors = 0
@@ -170,8 +180,27 @@ class VideoPipeline:
         self._backend.start()
 
     def attach(self, sim: PeriodicHost) -> None:
-        """Render on ``sim``'s physics thread at ``video.fps``."""
+        """Hook onto ``sim``'s physics thread at ``video.fps``.
+
+        With ``render_process`` (and the encoder process) and a host that has
+        ``render_source()``, the encoder process renders from the states the
+        hook captures; otherwise the hook renders.
+        """
+        source_fn = getattr(sim, "render_source", None)
+        if (self.video.render_process and isinstance(self._backend, EncoderProcess)
+                and source_fn is not None):
+            source = source_fn()
+            if source is not None:
+                self._source = source
+                self._backend.set_scene(source.spec, self.camera_config)
         sim.add_periodic(self.video.fps, self.on_tick)
+
+    @property
+    def render_where(self) -> str:
+        """Where frames are rendered now: "encoder process" or "physics thread"."""
+        if self._source is not None and self._backend.renders() >= 0:
+            return "encoder process"
+        return "physics thread"
 
     def wants_frames(self) -> bool:
         """True when a rendered frame would be encoded."""
@@ -182,6 +211,15 @@ class VideoPipeline:
         if not self.wants_frames():
             self._skipped += 1
             return
+        if self._source is not None:
+            renders = self._backend.renders()
+            if renders >= 0:
+                self._send_state(renders)
+                return
+            if not self._fallback_logged:
+                self._fallback_logged = True
+                log.warning("video: the encoder process cannot render the scene; "
+                            "rendering on the physics thread")
         if self._camera is None or self._camera.client_id != client_id:
             self._camera = Camera(
                 client_id, self.camera_config, (self.video.width, self.video.height)
@@ -199,14 +237,36 @@ class VideoPipeline:
             self._rendered += 1
         self._backend.submit(rgb, capture)
 
+    def _send_state(self, renders: int) -> None:
+        """Capture the visual state and hand it to the render process (physics thread)."""
+        assert self._source is not None
+        capture = self._wall()  # the instant whose world the frame shows
+        t0 = time.perf_counter()
+        try:
+            state = self._source.capture()
+        except Exception:
+            self._render_errors += 1
+            log.exception("video: capturing the visual state failed")
+            return
+        self._backend.submit_state(state, capture)
+        with self._lock:
+            self._snapshot_ms.append((time.perf_counter() - t0) * 1e3)
+            self._states += 1
+
     def submit(self, rgb: np.ndarray, capture_time: float) -> None:
         """Stream a frame rendered elsewhere: (height, width, 3) uint8 RGB; never blocks."""
         self._backend.submit(rgb, capture_time)
 
     def render_samples_ms(self) -> list[float]:
-        """The last (up to 1000) render times, ms."""
+        """The last (up to 1000) render times on the physics thread, ms."""
         with self._lock:
             return list(self._render_ms)
+
+    def snapshot_samples_ms(self) -> list[float]:
+        """The last (up to 1000) visual-state captures and hand-overs on the physics
+        thread, ms."""
+        with self._lock:
+            return list(self._snapshot_ms)
 
     def stats(self) -> dict[str, Any]:
         """Render, encoder, server and RTSP counters as plain data."""
@@ -216,11 +276,23 @@ class VideoPipeline:
                 "skipped_unwatched": self._skipped,
                 "errors": self._render_errors,
                 "render_ms": _pct(self._render_ms),
+                "states_sent": self._states,
+                "snapshot_ms": _pct(self._snapshot_ms),
+                "where": self.render_where,
             }
         out = dict(self._backend.stats())
         out.pop("encode_samples_ms", None)
+        renderer = out.get("renderer")
+        if renderer is not None:
+            out["renderer"] = {k: v for k, v in renderer.items() if not k.endswith("_samples_ms")}
         out["render"] = render
         return out
+
+    def renderer_stats(self) -> dict[str, Any] | None:
+        """The encoder process's renderer, with its last per-frame times (None: none)."""
+        if self._source is None:
+            return None
+        return self._backend.stats().get("renderer")  # type: ignore[no-any-return]
 
     def encode_samples_ms(self) -> list[float]:
         """The encoder's last (up to 1000) per-frame times, ms."""

@@ -221,6 +221,11 @@ class TsServer:
         """True while any viewer is connected."""
         return self._n_viewers > 0
 
+    def flushed(self) -> bool:
+        """No frame waits for the I/O thread."""
+        with self._lock:
+            return not self._inbox
+
     def on_frame(self, frame: EncodedFrame) -> None:
         """Queue an encoded frame for the viewers; never blocks."""
         self.publish(frame.ts, frame.key)

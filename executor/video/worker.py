@@ -14,6 +14,15 @@ detected and discarded, never encoded torn) and sends a ~40-byte notice over a
 pipe.  A reader thread in the child copies the slot out and hands it to the
 usual :class:`~telegrasp.executor.video.encoder.EncoderThread`.  A shared flag tells the
 parent whether anyone watches, so it can skip rendering.
+
+Rendering here: given a scene (:meth:`EncoderProcess.set_scene`, a picklable
+:class:`~telegrasp.executor.video.render.SceneSpec`), the child builds a replica
+of it and renders on its own thread
+(:class:`~telegrasp.executor.video.render.StateRenderer`); the physics thread then
+sends the world's visual state (a float64 vector, :meth:`EncoderProcess.submit_state`)
+through the same ring instead of frames, and never renders.  A second shared
+flag says whether the child renders (1), is still building the replica (0) or
+could not (-1, the parent renders again).
 """
 
 from __future__ import annotations
@@ -29,8 +38,10 @@ from multiprocessing import shared_memory
 from typing import Any, Callable
 
 import numpy as np
-from telegrasp.executor.video.config import VideoConfig
+from numpy.typing import NDArray
+from telegrasp.executor.video.config import CameraConfig, VideoConfig
 from telegrasp.executor.video.encoder import EncoderThread, HevcTsEncoder, _check_frame
+from telegrasp.executor.video.render import SceneSpec, StateRenderer
 from telegrasp.executor.video.rtsp import RtspPusher
 from telegrasp.executor.video.server import TsServer
 from telegrasp.shared.logs import setup_logging
@@ -59,6 +70,28 @@ def _slot_views(
     return views
 
 
+def _raise_nice() -> str:
+    """Give the calling thread (and the threads it starts) a negative nice value.
+
+    Not ``SCHED_FIFO``: the commander's display thread asks for that on the same
+    machine, and its flips come first; a raised nice value puts the stream ahead
+    of ordinary (CPU-hog) work and behind real-time threads.  Returns what it got.
+    """
+    from telegrasp.shared.priority import RAISED_NICE
+
+    got = "unchanged"
+    if hasattr(os, "setpriority"):
+        try:
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), RAISED_NICE)
+            got = f"nice {RAISED_NICE}"
+        except OSError:
+            pass
+    log.info("video encoder process priority: %s%s", got,
+             "" if got != "unchanged" else " (raising it needs CAP_SYS_NICE or a nice "
+             "limit; see docs/lab.md)")
+    return got
+
+
 def _child(
     config: VideoConfig,
     bind: tuple[str, int] | None,
@@ -69,12 +102,17 @@ def _child(
     encoder_factory: Callable[[VideoConfig], HevcTsEncoder],
     log_level: int,
     key: bytes | None = None,
+    renders: Any = None,
 ) -> None:
     """Child process entry point (spawn); ``key`` comes over the spawn pipe, never argv."""
     # Ctrl-C reaches the whole process group; the parent shuts the child down
     # in order (closing the pipes), so the child itself ignores SIGINT.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     setup_logging(log_level, prefix="video-encoder")
+    if config.raise_priority:
+        # before any thread starts: the encoder's, the server's, the renderer's (and
+        # x265's and llvmpipe's own) inherit it
+        _raise_nice()
     shm = shared_memory.SharedMemory(name=shm_name)
     size = _HEADER + config.width * config.height * 3
     views = _slot_views(shm.buf, size, config.width, config.height)
@@ -82,6 +120,8 @@ def _child(
     server = None
     rtsp = None
     torn = 0
+    renderer: StateRenderer | None = None
+    codes = {"starting": 0, "rendering": 1, "failed": -1}
     try:
         if bind is not None:
             server = TsServer(
@@ -118,20 +158,33 @@ def _child(
         nonlocal torn
         while not stop.is_set():
             wants.value = int(watching())
+            r = renderer
+            if r is not None and renders is not None:
+                renders.value = codes[r.state]
             try:
                 if not frames_conn.poll(0.05):
                     continue
-                slot, gen_sent = frames_conn.recv()
+                notice = frames_conn.recv()
             except (EOFError, OSError):
                 return
+            slot, gen_sent = notice[0], notice[1]
             gen, t, frame = views[slot]
             g0 = int(gen[0])
             capture = float(t[0])
-            copy = frame.copy()
+            if len(notice) == 3:  # a visual state of notice[2] float64 values
+                state = np.ndarray((notice[2],), np.float64, shm.buf, slot * size + _HEADER)
+                copy = state.copy()
+                del state
+            else:
+                copy = frame.copy()
             if g0 != gen_sent or int(gen[0]) != gen_sent:
                 torn += 1  # overwritten while we copied: a newer frame is on its way
                 continue
-            encoder.submit(copy, capture)
+            if len(notice) == 3:
+                if r is not None:
+                    r.offer(copy, capture)
+            else:
+                encoder.submit(copy, capture)
 
     reader = threading.Thread(target=read_frames, name="video-worker-reader", daemon=True)
     reader.start()
@@ -143,12 +196,21 @@ def _child(
                 # The parent is gone (even SIGKILLed: the kernel closes its pipe end), so
                 # stop and free the port for a restarted executor.
                 break
-            if cmd == "stats":
+            if isinstance(cmd, tuple) and cmd[0] == "scene":
+                if renderer is None:
+                    renderer = StateRenderer(
+                        cmd[1], cmd[2], (config.width, config.height), encoder.submit,
+                        ready=lambda: encoder.idle() and (server is None or server.flushed()),
+                    )
+                    renderer.start()
+            elif cmd == "stats":
                 out: dict[str, Any] = {
                     "encoder": encoder.stats().__dict__,
                     "torn_frames": torn,
                     "encode_samples_ms": encoder.encode_samples_ms(),
                 }
+                if renderer is not None:
+                    out["renderer"] = renderer.stats(samples=True)
                 if server is not None:
                     out["server"] = server.stats().__dict__
                 if rtsp is not None:
@@ -159,6 +221,8 @@ def _child(
     finally:
         stop.set()
         reader.join()
+        if renderer is not None:
+            renderer.close()
         if rtsp is not None:
             rtsp.close()
         encoder.close()
@@ -183,6 +247,7 @@ class _Child:
     control: Any
     wants: Any
     address: tuple[str, int] | None
+    renders: Any = None
 
     def close(self, timeout: float) -> None:
         if self.proc.is_alive():
@@ -246,6 +311,8 @@ class EncoderProcess:
         self._restarter: threading.Thread | None = None
         self._last_restart = float("-inf")
         self._closed = False
+        self._scene: tuple[SceneSpec, CameraConfig] | None = None
+        self._dropped_state_too_big = 0
         self.address: tuple[str, int] | None = None
 
     def _spawn(self, bind: tuple[str, int] | None, timeout: float) -> _Child:
@@ -255,6 +322,7 @@ class EncoderProcess:
         frames_r, frames_w = ctx.Pipe(duplex=False)
         control_parent, control_child = ctx.Pipe()
         wants = ctx.Value("i", 0, lock=False)
+        renders = ctx.Value("i", 0, lock=False)
         proc = ctx.Process(
             target=_child,
             args=(
@@ -267,11 +335,12 @@ class EncoderProcess:
                 self._factory,
                 logging.getLogger().getEffectiveLevel(),
                 self._key,
+                renders,
             ),
             name="video-encoder",
             daemon=True,
         )
-        child = _Child(proc, shm, views, frames_w, control_parent, wants, None)
+        child = _Child(proc, shm, views, frames_w, control_parent, wants, None, renders)
         try:
             proc.start()
         except BaseException:
@@ -293,6 +362,9 @@ class EncoderProcess:
             child.close(1.0)
             raise RuntimeError(f"the video encoder process failed: {reply[1]}")
         child.address = reply[1]
+        scene = self._scene
+        if scene is not None:
+            control_parent.send(("scene", *scene))
         return child
 
     def start(self, timeout: float = 60.0) -> None:
@@ -307,13 +379,41 @@ class EncoderProcess:
         child = self._child
         return bool(child is not None and child.wants.value)
 
-    def submit(self, rgb: np.ndarray, capture_time: float) -> None:
-        """Hand a frame to the child: one copy into shared memory and a short notice.
+    def set_scene(self, spec: SceneSpec, camera: CameraConfig) -> None:
+        """Have the child (and every restarted one) replicate ``spec`` and render it.
 
-        Never blocks on the child.  Raises ValueError/TypeError for a frame of
-        the wrong shape or type.
+        From then on :meth:`submit_state` feeds it; :meth:`renders` says when it
+        renders.  ``spec`` must be picklable.
         """
-        _check_frame(rgb, self.config.width, self.config.height)
+        with self._lock:
+            self._scene = (spec, camera)
+            child = self._child
+            if child is not None and self._restarter is None and child.proc.is_alive():
+                try:
+                    child.control.send(("scene", spec, camera))
+                except OSError:
+                    pass
+
+    def renders(self) -> int:
+        """1 while the child renders the scene, 0 while it builds it (or has none),
+        -1 when it could not build it."""
+        child = self._child
+        if child is None or child.renders is None or self._restarter is not None:
+            return 0
+        return int(child.renders.value)
+
+    def submit_state(self, state: NDArray[np.float64], capture_time: float) -> None:
+        """Hand a visual state (1-D float64) to the child's renderer; never blocks."""
+        n = int(state.shape[0])
+        if n * 8 > self._size - _HEADER:
+            self._dropped_state_too_big += 1
+            return
+        self._write(lambda buf, base: np.copyto(
+            np.ndarray((n,), np.float64, buf, base), state), capture_time, n)
+
+    def _write(self, fill: Callable[[Any, int], None], capture_time: float,
+               n: int | None) -> None:
+        """Write one slot of the ring under its seqlock and send the notice."""
         with self._lock:
             child = self._child
             if child is None or self._closed:
@@ -324,23 +424,36 @@ class EncoderProcess:
                 return
             slot = self._next
             self._next = (slot + 1) % SLOTS
-            gen, t, frame = child.views[slot]
+            gen, t, _frame = child.views[slot]
             g = self._gens[slot] + 1
             gen[0] = g  # odd: being written
-            frame[...] = rgb
+            fill(child.shm.buf, slot * self._size + _HEADER)
             t[0] = capture_time
             g += 1
             gen[0] = g
             self._gens[slot] = g
             self._submitted += 1
             try:
-                child.frames.send((slot, g))
+                child.frames.send((slot, g) if n is None else (slot, g, n))
             except BlockingIOError:
                 # The child does not keep up with its notices: this frame is dropped
                 # (the slot is overwritten later; the seqlock guards a stale notice).
                 self._dropped_pipe_full += 1
             except OSError:
                 pass
+
+    def submit(self, rgb: np.ndarray, capture_time: float) -> None:
+        """Hand a frame to the child: one copy into shared memory and a short notice.
+
+        Never blocks on the child.  Raises ValueError/TypeError for a frame of
+        the wrong shape or type.
+        """
+        _check_frame(rgb, self.config.width, self.config.height)
+
+        def fill(buf: Any, base: int) -> None:
+            np.copyto(np.ndarray(rgb.shape, np.uint8, buf, base), rgb)
+
+        self._write(fill, capture_time, None)
 
     def _maybe_restart(self, dead: _Child) -> None:
         """(lock held) Start a restart thread unless one runs or one ran just now."""
@@ -385,6 +498,7 @@ class EncoderProcess:
             "submitted_to_process": self._submitted,
             "dropped_no_process": self._dropped_no_process,
             "dropped_pipe_full": self._dropped_pipe_full,
+            "dropped_state_too_big": self._dropped_state_too_big,
             "process_restarts": self._restarts,
         }
         with self._lock:
