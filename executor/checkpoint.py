@@ -54,8 +54,8 @@ PAST_EPOCHS: Final = 256
 #: Robot settings that do not change the world (pacing, rendering, the state
 #: report's rate, perception and planning), and the scenario's path (its
 #: contents are compared instead): a state file is not refused for these.
-NOT_THE_WORLD: Final = frozenset({"realtime", "clock_log_s", "render", "state_hz", "autonomous",
-                                   "scenario"})
+NOT_THE_WORLD: Final = frozenset({"realtime", "clock_log_s", "raise_priority", "render",
+                                   "state_hz", "autonomous", "scenario"})
 #: What to do about a refused file, the end of every refusal.
 RESET_HINT: Final = "start with --state-reset to discard it and begin a new world"
 

@@ -32,11 +32,16 @@ def _tid() -> int:
     return threading.get_native_id()
 
 
-def raise_priority(what: str) -> str:
+def raise_priority(what: str, fifo: bool = True) -> str:
     """Give the calling thread a real-time or raised priority; returns what it got:
-    ``"SCHED_FIFO 10"``, ``"nice -10"`` or ``"unchanged"`` (logged at info)."""
+    ``"SCHED_FIFO 10"``, ``"nice -10"`` or ``"unchanged"`` (logged at info).
+
+    ``fifo=False`` asks only for the nice value: for a thread that may run without
+    sleeping when it falls behind (a physics loop catching up), which at a real-time
+    policy would starve every ordinary thread on its core.
+    """
     got = "unchanged"
-    sched = getattr(os, "sched_setscheduler", None)
+    sched = getattr(os, "sched_setscheduler", None) if fifo else None
     if sched is not None:
         try:
             sched(0, os.SCHED_FIFO, os.sched_param(FIFO_PRIORITY))  # 0: this thread

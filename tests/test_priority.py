@@ -52,3 +52,9 @@ def test_refused_everywhere_the_thread_runs_as_before(monkeypatch: pytest.Monkey
     monkeypatch.setattr(os, "setpriority", refuse)
     assert raise_priority("test") == "unchanged"
     assert lower_priority("test") is None
+
+
+def test_without_fifo_only_the_nice_value_is_asked_for() -> None:
+    got = _in_thread(lambda: raise_priority("test", fifo=False))
+    assert got["got"] in ("nice -10", "unchanged")
+    assert got["policy"] == os.SCHED_OTHER

@@ -248,6 +248,12 @@ class RobotConfig(BaseModel):
         description="Pace the physics thread against the wall clock (on/off); off runs "
         "as fast as the CPU allows (benchmarks).",
     )
+    raise_priority: bool = Field(
+        True,
+        description="Run the physics thread at a raised priority (nice -10) where the "
+        "system allows it (CAP_SYS_NICE or a nice limit), so other work on the machine "
+        "takes less of its real time; the log says what it got.",
+    )
     clock_log_s: float = Field(
         0.0,
         ge=0.0,

@@ -288,6 +288,10 @@ class PyBulletRobot(Robot):
             dt = self.config.dt
             self._wall_start = time.monotonic()
             next_wall = self._wall_start
+            if self.config.raise_priority and self.config.realtime:
+                from telegrasp.shared.priority import raise_priority
+
+                raise_priority("physics", fifo=False)
             ready.set_result(None)
             clock_log = PhysicsClockLog(self.config.clock_log_s, sim.time, self._wall_start)
             while not self._stop.is_set():
