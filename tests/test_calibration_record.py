@@ -207,7 +207,7 @@ def test_cli_records_beside_the_file_and_never_overwrites(tmp_path: Path) -> Non
     assert not other.exists()  # refused before anything ran
     r4 = CliRunner().invoke(app, ["calibrate", "--out", str(other), "--trials", "6",
                                   "--no-xdf", "--selection", "sideways"])
-    assert r4.exit_code == 2 and "cued or free" in r4.output
+    assert r4.exit_code == 2 and "'sideways' is not one of cued, free" in r4.output
     r5 = CliRunner().invoke(app, ["calibrate", "--out", str(other), "--trials", "6", "--no-xdf"])
     assert r5.exit_code == 0, r5.output
     assert other.exists() and not other.with_suffix(".xdf").exists()
