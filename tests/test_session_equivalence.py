@@ -127,6 +127,8 @@ class _Decider:
         def feed(chunk: object) -> None:
             pass
 
+    latency_s = 0.14  # as GazeDecider: where its windows start after the onset
+
     def __init__(self) -> None:
         self.block: int | None = None
 
