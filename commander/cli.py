@@ -538,10 +538,18 @@ def bench_decode(
         help="Decoders also run with dynamic stopping (comma-separated; '' for none)."),
     target_accuracy: float = typer.Option(
         0.9, "--target-accuracy", help="Accuracy dynamic stopping aims for (0..1)."),
+    png: Annotated[Path | None, typer.Option(
+        "--png", help="Also save a PNG of accuracy and ITR against window length per "
+        "decoder.")] = None,
+    reference: bool = typer.Option(
+        False, "--reference", help="Also compare TRCA with meegkit's and TDCA with metabci's "
+        "(pip install 'telegrasp[reference]'), leave-one-block-out at each window; printed, "
+        "and in the JSON as 'reference'."),
 ) -> None:
     """Accuracy, ITR and time per decision of every decoder, per subject and mean."""
     from telegrasp.commander.decoding.bench import (
         load_subjects,
+        plot_report,
         run_bench,
         simulated_subjects,
         summary_lines,
@@ -574,6 +582,27 @@ def bench_decode(
         _exit_error(str(exc))
     for line in summary_lines(result, names):
         print(line)
+    if reference:
+        from telegrasp.commander.decoding.reference import compare, mean_comparison
+
+        try:
+            per_ref = [compare(data, wins) for _, data in subjects]
+        except ValueError as exc:
+            _exit_error(str(exc))
+        result["reference"] = mean_comparison(per_ref)
+        for ref, why in result["reference"]["skipped"].items():
+            print(f"{ref:13s} skipped: {why}")
+        for ref, by_w in result["reference"].items():
+            if ref == "skipped":
+                continue
+            row = "  ".join(f"{w}: {100 * v['reference']:5.1f}% vs {100 * v['ours_plain']:5.1f}%"
+                            f" ({v['diff_plain_points']:+.1f})" for w, v in by_w.items())
+            print(f"{ref:13s} reference vs ours without augmentation: {row}")
+    if png is not None:
+        try:
+            plot_report(result, png)
+        except OSError as exc:
+            _exit_error(f"cannot write {png}: {exc}")
     emit_json(result, json_out)
 
 

@@ -27,7 +27,7 @@ class _Fixed:
     def __init__(self, scores: list[float]) -> None:
         self.scores = np.asarray(scores, float)
 
-    def score(self, window: np.ndarray) -> np.ndarray:
+    def decision_function(self, window: np.ndarray) -> np.ndarray:
         return self.scores
 
 

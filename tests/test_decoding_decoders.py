@@ -71,8 +71,8 @@ def test_cca_and_fbcca_find_the_frequency_without_calibration() -> None:
     X, y = trials(4, 2.0, 0.6, phase_locked=False)
     for dec in (CCADecoder(FREQS, RATE), FBCCADecoder(FREQS, RATE)):
         assert np.mean(dec.predict(X) == y) > 0.9
-        single = dec.score(X[0])
-        np.testing.assert_allclose(single, dec.score(X[:1])[0])
+        single = dec.decision_function(X[0])
+        np.testing.assert_allclose(single, dec.decision_function(X[:1])[0])
 
 
 def test_eq5_weights() -> None:
@@ -106,8 +106,8 @@ def test_weights_use_each_blocks_own_target_count_when_unbalanced() -> None:
     X, y = trials(10, 1.0, 3.0, phase_locked=False, seed=5)
     X, y = np.concatenate([X, X[y == 0]]), np.concatenate([y, y[y == 0]])  # 20, 10, ..., 10
     dec = WeightedCCADecoder(FREQS, RATE).fit(X, y)
-    assert np.array_equal(dec.counts, np.bincount(y))  # perfectly decodable
-    np.testing.assert_allclose(dec.weights, np.ones(6))
+    assert np.array_equal(dec.counts_, np.bincount(y))  # perfectly decodable
+    np.testing.assert_allclose(dec.weights_, np.ones(6))
 
 
 def test_weighted_cca_corrects_a_biased_block() -> None:
@@ -117,8 +117,8 @@ def test_weighted_cca_corrects_a_biased_block() -> None:
     X = X + 0.5 * np.sin(2 * np.pi * 5.0 * t)[None, None]
     plain = CCADecoder(FREQS, RATE)
     wcca = WeightedCCADecoder(FREQS, RATE).fit(X, y)
-    assert wcca.counts[0] > 10
-    assert wcca.weights[0] < 1.0
+    assert wcca.counts_[0] > 10
+    assert wcca.weights_[0] < 1.0
     assert np.sum(wcca.predict(X) == 0) < np.sum(plain.predict(X) == 0)
 
 
@@ -148,13 +148,13 @@ def test_dsf_is_phase_independent_and_beats_cca_on_free_running_trials() -> None
 def test_calibrated_decoders_refit_per_window_length_and_refuse_unfitted() -> None:
     dec = make_decoder("trca", FREQS, RATE)
     with pytest.raises(NotFittedError):
-        dec.score(np.zeros((9, 250)))
+        dec.decision_function(np.zeros((9, 250)))
     X, y = trials(3, 2.0, 0.3, phase_locked=True)
     dec.fit(X, y)
-    assert dec.score(X[:2, :, :125]).shape == (2, 6)
-    assert dec.score(X[:2]).shape == (2, 6)
+    assert dec.decision_function(X[:2, :, :125]).shape == (2, 6)
+    assert dec.decision_function(X[:2]).shape == (2, 6)
     with pytest.raises(ValueError, match="longer than the training"):
-        dec.score(np.zeros((9, 1000)))
+        dec.decision_function(np.zeros((9, 1000)))
     with pytest.raises(ValueError, match="no training trials for classes"):
         make_decoder("tdca", FREQS, RATE).fit(X[y < 5], y[y < 5])
 
@@ -169,7 +169,7 @@ def test_dynamic_stopping_decides_early_on_clear_evidence() -> None:
     X, y = trials(6, 3.0, 0.45, phase_locked=False, seed=10)
     cca = CCADecoder(FREQS, RATE)
     steps = (0.5, 1.0, 2.0, 3.0)
-    scores = [cca.score(X[:, :, :int(s * RATE)]) for s in steps]
+    scores = [cca.decision_function(X[:, :, :int(s * RATE)]) for s in steps]
     rule = StoppingRule(steps, learn_margins(scores, y, 0.9))
     stopper = DynamicStopper(cca, rule)
     choice, when = stopper.simulate(X)
@@ -185,7 +185,7 @@ def test_no_control_when_looking_at_no_block() -> None:
     X, y = trials(4, 2.0, 0.6, phase_locked=False, seed=11)
     rest, _ = trials(4, 2.0, 0.0, phase_locked=False, seed=12)  # looking at no block
     cca = CCADecoder(FREQS, RATE)
-    thr = learn_no_control(cca.score(rest), rest_pass=0.1)
+    thr = learn_no_control(cca.decision_function(rest), rest_pass=0.1)
     stopper = DynamicStopper(cca, StoppingRule((2.0,), (np.inf,), thr))
     more_rest, _ = trials(4, 2.0, 0.0, phase_locked=False, seed=13)
     refused = [stopper.decide(r).outcome is Outcome.NO_CONTROL for r in more_rest]

@@ -402,7 +402,7 @@ def test_watching_subject_follows_the_intent_marker_over_the_screen() -> None:
     sos = signal.butter(4, [3.0, 45.0], btype="bandpass", fs=rate, output="sos")
     win = signal.sosfiltfilt(sos, signal.detrend(win, axis=1), axis=1)
     cca = CCADecoder(np.array([b.freq_hz for b in lay.blocks]), rate, 3)
-    scores = cca.score(win)
+    scores = cca.decision_function(win)
     assert int(np.argmax(scores)) == 2, f"CCA scores {np.round(scores, 3)}; {report}"
     captured = [line for line in report.splitlines() if "watched the screen" in line]
     print(captured[0])

@@ -66,7 +66,7 @@ def _decision_ms(dec: Any, X: np.ndarray, reps: int = 20) -> float:
     times = []
     for i in range(min(reps, len(X))):
         t0 = time.perf_counter()
-        dec.score(X[i])
+        dec.decision_function(X[i])
         times.append(time.perf_counter() - t0)
     return float(np.median(times) * 1e3)
 
@@ -187,12 +187,13 @@ def evaluate(data: dict[str, Any], decoders: Iterable[str] = DEFAULT_DECODERS,
                     d2 = make_decoder(name, freqs, rate).fit(Xmax[inner_tr], y[inner_tr])
                     for k, st in enumerate(steps):
                         n = int(round(st * rate))
-                        held[k][inner_te] = d2.score(Xmax[idx_tr[inner_te], :, :n])
+                        held[k][inner_te] = d2.decision_function(Xmax[idx_tr[inner_te], :, :n])
                 dec = make_decoder(name, freqs, rate).fit(Xmax[tr], y[tr])
                 scores_tr = held
             else:
                 dec = probe
-                scores_tr = [dec.score(Xmax[tr][:, :, :int(round(st * rate))]) for st in steps]
+                scores_tr = [dec.decision_function(Xmax[tr][:, :, :int(round(st * rate))])
+                             for st in steps]
             rule = StoppingRule(steps, learn_margins(scores_tr, y[tr], target_accuracy))
             c, t = DynamicStopper(dec, rule).simulate(Xmax[te])
             choice[te], when[te] = c, t
@@ -212,7 +213,7 @@ def evaluate(data: dict[str, Any], decoders: Iterable[str] = DEFAULT_DECODERS,
         res = {}
         for w in windows:
             n = int(round(w * rate))
-            s = dec.score(X[:, :, s0:s0 + n])
+            s = dec.decision_function(X[:, :, s0:s0 + n])
             top = s.max(axis=1)
             refused_rest, accepted_target = [], []
             for b in np.unique(sess):
@@ -293,6 +294,7 @@ def run_bench(subjects: list[tuple[str, dict[str, Any]]], source: str, names: li
         "windows_s": windows,
         "start_s": start if start is not None else "file window_start, else 1.0",
         "itr_gaze_shift_s": gaze_shift,
+        "n_classes": len(np.asarray(subjects[0][1]["freqs"])) - 1 if subjects else 0,
         "cv": "leave-one-block-out over the file's session index (calibrated decoders)",
         "decoders": mean["decoders"],
         "dynamic": mean["dynamic"],
@@ -323,3 +325,32 @@ def summary_lines(report: dict[str, Any], names: list[str]) -> list[str]:
             lines.append(f"{d:13s} dynamic stopping: {100 * v['accuracy']:5.1f}% in "
                          f"{v['mean_window_s']:.2f} s on average, {v['itr_bpm']:.1f} bits/min")
     return lines
+
+
+def plot_report(report: dict[str, Any], path: Path) -> None:
+    """Save a PNG of :func:`run_bench`'s means: accuracy (left) and ITR (right) against
+    window length, one line per decoder, chance level dashed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_acc, ax_itr) = plt.subplots(1, 2, figsize=(10, 4), constrained_layout=True)
+    n_cls = None
+    for name, by_w in report["decoders"].items():
+        ws = [float(w) for w in by_w]
+        ax_acc.plot(ws, [100 * by_w[w]["accuracy"] for w in by_w], "o-", label=name)
+        ax_itr.plot(ws, [by_w[w]["itr_bpm"] for w in by_w], "o-", label=name)
+    n_cls = report.get("n_classes")
+    if n_cls:
+        ax_acc.axhline(100 / n_cls, color="grey", ls="--", lw=1, label="chance")
+    ax_acc.set(xlabel="window, s", ylabel="accuracy, %", ylim=(0, 100),
+               title="accuracy by window")
+    ax_itr.set(xlabel="window, s", ylabel="ITR, bits/min",
+               title=f"ITR (+{report.get('itr_gaze_shift_s', 1.0)} s gaze shift)")
+    for ax in (ax_acc, ax_itr):
+        ax.grid(alpha=0.3)
+    ax_acc.legend(fontsize=8)
+    fig.suptitle(str(report.get("dataset", "")), fontsize=9)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

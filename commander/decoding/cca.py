@@ -5,15 +5,25 @@ references ``Y_k (2 N_h, N)`` is the largest singular value of ``Q_x^T Q_y``,
 where ``Q`` are orthonormal bases of the centred column spaces (QR).  The
 references' bases are cached per window length, and every window and every
 frequency is handled in one batched matrix product and one batched SVD.
+
+CCA and FBCCA need no calibration: ``fit`` only checks the arguments, and
+``decision_function`` works on an unfitted decoder too (scikit-learn's
+``requires_fit`` tag is False for them).
 """
 
 from __future__ import annotations
 
 from functools import lru_cache
+from typing import Any
 
 import numpy as np
 from scipy import signal
-from telegrasp.commander.decoding.base import Decoder, as_batch, check_labels
+from telegrasp.commander.decoding.base import (
+    Decoder,
+    as_batch,
+    check_labels,
+    harmonics_below_nyquist,
+)
 
 
 def references(freqs: np.ndarray, rate: float, n_samples: int, n_harmonics: int) -> np.ndarray:
@@ -78,20 +88,28 @@ class CCADecoder(Decoder):
 
     Parameters
     ----------
+    freqs, rate : see :class:`~telegrasp.commander.decoding.base.Decoder`
     n_harmonics
-        N_h, number of harmonics in the references (the paper uses 5).
+        N_h, number of harmonics in the references (the paper uses 5); fewer are used
+        where the top one would not be below Nyquist (:attr:`harmonics`).
     """
 
     name = "cca"
 
-    def __init__(self, freqs, rate: float, n_harmonics: int = 5) -> None:
+    def __init__(self, freqs: Any, rate: float, n_harmonics: int = 5) -> None:
         super().__init__(freqs, rate)
-        harmonics_ok = int(np.floor((rate / 2 - 1e-9) / self.freqs.max()))
-        self.n_harmonics = max(1, min(int(n_harmonics), harmonics_ok))
+        self.n_harmonics = n_harmonics
 
-    def score(self, X: np.ndarray) -> np.ndarray:
+    @property
+    def harmonics(self) -> int:
+        """The number of harmonics used: ``n_harmonics`` clamped below Nyquist."""
+        return harmonics_below_nyquist(self.n_harmonics, self.freqs_hz, float(self.rate))
+
+    def decision_function(self, X: np.ndarray) -> np.ndarray:
+        """Canonical correlations ``(n_windows, n_classes)`` (a single window gives
+        ``(n_classes,)``) of windows ``X (n_windows, n_channels, n_samples)``."""
         Xb, single = as_batch(X)
-        r = cca_correlations(Xb, self.freqs, self.rate, self.n_harmonics)
+        r = cca_correlations(Xb, self.freqs_hz, float(self.rate), self.harmonics)
         return r[0] if single else r
 
 
@@ -132,64 +150,126 @@ class WeightedCCADecoder(CCADecoder):
 
     ``fit`` learns ω from labelled trials as in the paper's calibration (Eqs. 4–5);
     the weights can also be given directly (loaded from a calibration file).
+
+    Parameters
+    ----------
+    weights : (n_classes,) ω to use until :meth:`fit` learns them (None: all ones)
+
+    Attributes
+    ----------
+    weights_ : (n_classes,) the learned ω
+    counts_ : (n_classes,) how often standard CCA chose each block on the training trials
     """
 
     name = "cca_weighted"
     calibrated = True
 
-    def __init__(self, freqs, rate: float, n_harmonics: int = 5,
+    def __init__(self, freqs: Any, rate: float, n_harmonics: int = 5,
                  weights: np.ndarray | None = None) -> None:
         super().__init__(freqs, rate, n_harmonics)
-        self.weights = np.ones(self.n_classes) if weights is None else np.asarray(weights, float)
-        if self.weights.shape != (self.n_classes,):
-            raise ValueError(f"weights has shape {self.weights.shape}, expected "
-                             f"({self.n_classes},)")
-        self.counts: np.ndarray | None = None
+        self.weights = weights
+
+    @property
+    def weights_used(self) -> np.ndarray:
+        """``(n_classes,)``: the learned ``weights_`` once fitted, else ``weights`` (or ones)."""
+        if hasattr(self, "weights_"):
+            return self.weights_
+        if self.weights is None:
+            return np.ones(self.n_classes)
+        w = np.asarray(self.weights, float)
+        if w.shape != (self.n_classes,):
+            raise ValueError(f"weights has shape {w.shape}, expected ({self.n_classes},)")
+        return w
 
     def fit(self, X: np.ndarray, y: np.ndarray,
             X_rest: np.ndarray | None = None) -> WeightedCCADecoder:
+        """Learn ω from trials ``X (n, C, N)`` with labels ``y (n,)`` (every class present).
+
+        Returns
+        -------
+        self
+        """
         Xb, _ = as_batch(X)
         y = check_labels(y, self.n_classes, len(Xb))
-        pred = np.argmax(super().score(Xb), axis=1)
-        self.counts = np.bincount(pred, minlength=self.n_classes)
+        pred = np.argmax(CCADecoder.decision_function(self, Xb), axis=1)
+        self.counts_ = np.bincount(pred, minlength=self.n_classes)
         # per-block target counts: Eq. 5's n_t assumes a balanced calibration
-        self.weights = correlation_weights(self.counts,
-                                           np.bincount(y, minlength=self.n_classes))
+        self.weights_ = correlation_weights(self.counts_,
+                                            np.bincount(y, minlength=self.n_classes))
+        self.classes_ = np.arange(self.n_classes)
         return self
 
-    def score(self, X: np.ndarray) -> np.ndarray:
-        return super().score(X) * self.weights
+    def decision_function(self, X: np.ndarray) -> np.ndarray:
+        """Weighted correlations ``ω_k rho_k``: ``(n_windows, n_classes)``."""
+        return super().decision_function(X) * self.weights_used
+
+    def __sklearn_tags__(self) -> Any:
+        tags = super().__sklearn_tags__()
+        # usable unfitted with given weights (a calibration file), as CCA with none
+        tags.requires_fit = False
+        return tags
 
 
-class FBCCADecoder(Decoder):
+@lru_cache(maxsize=32)
+def filter_bank(freqs: tuple[float, ...], rate: float,
+                n_bands: int) -> tuple[np.ndarray, ...]:
+    """Chebyshev type I band-passes ``[m f_0, f_top]`` of the FBCCA filter bank.
+
+    ``f_0`` is 2 Hz below the lowest stimulus (at least 1 Hz), ``f_top`` is
+    ``min(90, 0.45 rate)``; bands whose lower edge is within 4 Hz of the top are
+    dropped, so there may be fewer than ``n_bands``.
+
+    Returns
+    -------
+    one second-order-sections array ``(n_sections, 6)`` per band
+    """
+    top = min(90.0, 0.45 * rate)
+    base = max(min(freqs) - 2.0, 1.0)
+    edges = [m * base for m in range(1, int(n_bands) + 1) if m * base < top - 4.0]
+    # not made read-only: scipy's sosfilt wants writable coefficient buffers
+    return tuple(signal.cheby1(4, 0.5, [lo, top], "bandpass", fs=rate, output="sos")
+                 for lo in edges)
+
+
+def band_weights(n_bands: int, a: float = 1.25, b: float = 0.25) -> np.ndarray:
+    """Sub-band weights ``m^-a + b``, ``m = 1..n_bands`` (Chen et al. 2015)."""
+    m = np.arange(1, n_bands + 1)
+    return np.asarray(m ** (-float(a)) + float(b), dtype=np.float64)
+
+
+class FBCCADecoder(CCADecoder):
     """Filter-bank CCA (Chen et al. 2015): CCA in sub-bands ``[m f_0, f_top]``, combined
     as ``sum_m (m^-a + b) rho_m^2``.
 
     Parameters
     ----------
-    n_bands : number of sub-bands N_b
+    n_harmonics : N_h of each sub-band's CCA
+    n_bands : number of sub-bands N_b (at most; see :func:`filter_bank`)
     a, b : sub-band weight exponent and offset (1.25 and 0.25 in Chen et al.)
     """
 
     name = "fbcca"
 
-    def __init__(self, freqs, rate: float, n_harmonics: int = 5, n_bands: int = 5,
+    def __init__(self, freqs: Any, rate: float, n_harmonics: int = 5, n_bands: int = 5,
                  a: float = 1.25, b: float = 0.25) -> None:
-        super().__init__(freqs, rate)
-        self.cca = CCADecoder(freqs, rate, n_harmonics)
-        top = min(90.0, 0.45 * rate)
-        base = max(self.freqs.min() - 2.0, 1.0)
-        edges = [m * base for m in range(1, n_bands + 1) if m * base < top - 4.0]
-        self.sos = [signal.cheby1(4, 0.5, [lo, top], "bandpass", fs=rate, output="sos")
-                    for lo in edges]
-        m = np.arange(1, len(self.sos) + 1)
-        self.band_weights = m ** (-a) + b
+        super().__init__(freqs, rate, n_harmonics)
+        self.n_bands = n_bands
+        self.a = a
+        self.b = b
 
-    def score(self, X: np.ndarray) -> np.ndarray:
+    @property
+    def sos(self) -> tuple[np.ndarray, ...]:
+        """The sub-band filters (second-order sections)."""
+        return filter_bank(tuple(self.freqs_hz.tolist()), float(self.rate), int(self.n_bands))
+
+    def decision_function(self, X: np.ndarray) -> np.ndarray:
+        """``sum_m w_m rho_m^2``: ``(n_windows, n_classes)`` (or ``(n_classes,)``)."""
         Xb, single = as_batch(X)
+        sos_list = self.sos
+        weights = band_weights(len(sos_list), self.a, self.b)
         total = np.zeros((len(Xb), self.n_classes))
         pad = min(Xb.shape[2] - 1, 3 * 9)
-        for w, sos in zip(self.band_weights, self.sos, strict=True):
+        for w, sos in zip(weights, sos_list, strict=True):
             xf = signal.sosfiltfilt(sos, Xb, axis=2, padlen=pad)
-            total += w * self.cca.score(xf) ** 2
+            total += w * super().decision_function(xf) ** 2
         return total[0] if single else total

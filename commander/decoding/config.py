@@ -104,7 +104,7 @@ def build_stopper(config: DecoderConfig, freqs: np.ndarray, rate: float,
                              f"decoder's latency_s is {config.latency_s} s")
         X = c.X.astype(np.float64)
         if config.method == "cca_weighted":
-            dec.weights = np.asarray(c.weights, float)  # type: ignore[attr-defined]
+            dec.set_params(weights=np.asarray(c.weights, float))
         elif dec.calibrated:
             # rest trials are not shown to the decoder here: they set the no-control
             # threshold below, which must see them as new data
@@ -118,9 +118,9 @@ def build_stopper(config: DecoderConfig, freqs: np.ndarray, rate: float,
                     tr, te = folds != f, folds == f
                     d = make_decoder(config.method, freqs, rate, **kw).fit(X[tr], c.y[tr])
                     for k, s in enumerate(steps):
-                        scores[k][te] = d.score(X[te, :, :int(round(s * rate))])
+                        scores[k][te] = d.decision_function(X[te, :, :int(round(s * rate))])
             else:
-                scores = [dec.score(X[:, :, :int(round(s * rate))]) for s in steps]
+                scores = [dec.decision_function(X[:, :, :int(round(s * rate))]) for s in steps]
             margins = learn_margins(scores, c.y, config.target_accuracy)
             if config.costly_accuracy is not None:
                 strict = learn_margins(scores, c.y, max(config.costly_accuracy,
@@ -136,6 +136,6 @@ def build_stopper(config: DecoderConfig, freqs: np.ndarray, rate: float,
             raise ValueError("rest_pass needs a calibration with rest trials "
                              "(telegrasp calibrate --rest-trials N)")
         n = int(round(steps[-1] * rate))
-        no_control = learn_no_control(dec.score(c.X_rest[:, :, :n].astype(np.float64)),
+        no_control = learn_no_control(dec.decision_function(c.X_rest[:, :, :n].astype(np.float64)),
                                       config.rest_pass)
     return DynamicStopper(dec, StoppingRule(steps, margins, no_control, strict))

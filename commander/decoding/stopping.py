@@ -130,7 +130,7 @@ class DynamicStopper:
             return Decision(Outcome.UNDECIDED, None, np.zeros(0), 0.0, n_have / self.decoder.rate,
                             "window shorter than the first step")
         n = self._n[last]
-        s = self.decoder.score(window[:, :n])
+        s = self.decoder.decision_function(window[:, :n])
         m = float(margin(s))
         top = int(np.argmax(s))
         step_s = self.rule.steps_s[last]
@@ -165,7 +165,7 @@ class DynamicStopper:
             if not pending.any():
                 break
             idx = np.nonzero(pending)[0]
-            s = self.decoder.score(X[idx, :, :n])
+            s = self.decoder.decision_function(X[idx, :, :n])
             m = margin(s)
             top = np.argmax(s, axis=1)
             if i == len(self._n) - 1:
