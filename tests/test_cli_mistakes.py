@@ -48,7 +48,7 @@ CASES = [
     (["bench", "decode", "--dataset", "{missing}"], "no .npz files at"),
     (["simulate-dataset", "--subjects", "1", "--out", "{bad}/sim"], "Not a directory"),
     (["gui-record", "--seconds", "1", "--no-live", "--out", "{bad}/gui.mkv"],
-     "Not a directory"),
+     "bad.csv: File exists"),  # its folder would be a file that is there
     (["eeg-check", "--source", "nope"], "'nope' is not one of lsl, brainflow, virtual"),
     (["commander", "--display", "wall"], "'wall' is not one of auto, window, headless"),
     (["executor", "--log-level", "loud"], "'loud' is not one of debug, info"),

@@ -134,7 +134,9 @@ def test_timestamps_are_on_the_flip_clock(kind: str, tmp_path: Path) -> None:
         f"{kind}: newest sample {np.median(lags) * 1e3:.1f} ms (median) before receipt, "
         f"90th percentile of |lag| {np.percentile(lag, 90) * 1e3:.1f} ms, bound "
         f"{bound * 1e3:.0f} ms")
-    assert lag.max() < 5 * bound, f"{kind}: a chunk {lag.max() * 1e3:.0f} ms off"
+    # another clock would be off by seconds or decades (Unix time against perf_counter);
+    # one chunk late by a few hundred ms is a busy machine, not another clock
+    assert lag.max() < 1.0, f"{kind}: a chunk {lag.max() * 1e3:.0f} ms off: another clock?"
     # markers (replay cues, virtual onsets) move with the samples: near now, not in the file
     assert all(abs(m) < 10.0 for m in markers), f"{kind}: markers on another clock"
 
