@@ -225,8 +225,10 @@ def _add_commander(app: typer.Typer) -> None:
             except (KeyError, ValueError) as exc:
                 _exit_error(str(exc))
                 return
+            # like a person at the controls, it tries the grasp again a few more times
+            # than the benches' operator before it gives up
             operator = SelectOperator(task) if cfg.loop.mode == "select" else \
-                SimulatedOperator(task, Compositor(cfg.gui).table)
+                SimulatedOperator(task, Compositor(cfg.gui).table, max_grasps=5)
         shown: dict[str, Any] = {}
         try:
             shown = _display_option(cfg.gui, display, fullscreen, screen)
