@@ -13,6 +13,7 @@ import shutil
 import socket
 import subprocess
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +45,18 @@ def _listening(port: int) -> bool:
     return any(want in row.split()[1] + " " and row.split()[3] == "0A" for row in rows)
 
 
+def _feed(enc: EncoderThread, n: int, seed: int,
+          each: Callable[[int], None] | None = None) -> None:
+    """``n`` moving noise frames at 30 fps on a fixed grid (as a camera's clock)."""
+    base = np.random.default_rng(seed).integers(0, 255, (480, 640, 3), dtype=np.uint8)
+    t0 = time.monotonic()
+    for i in range(n):
+        enc.submit(np.roll(base, 4 * i, axis=1), time.time())
+        time.sleep(max(0.0, t0 + (i + 1) / 30 - time.monotonic()))
+        if each is not None:
+            each(i)
+
+
 def test_ffmpegs_own_rtsp_listener_receives_the_hevc_push(tmp_path: Path) -> None:
     port = _free_port()
     out = tmp_path / "out.ts"
@@ -63,12 +76,8 @@ def test_ffmpegs_own_rtsp_listener_receives_the_hevc_push(tmp_path: Path) -> Non
         enc.add_sink(pusher)
         enc.start()
         pusher.start()
-        base = np.random.default_rng(3).integers(0, 255, (480, 640, 3), dtype=np.uint8)
         try:
-            t0 = time.monotonic()
-            for i in range(90):  # 3 s at 30 fps, on a fixed grid (as the camera's clock)
-                enc.submit(np.roll(base, 4 * i, axis=1), time.time())
-                time.sleep(max(0.0, t0 + (i + 1) / 30 - time.monotonic()))
+            _feed(enc, 90, seed=3)  # 3 s
             assert pusher.stats().frames_sent > 60, pusher.stats()
         finally:
             pusher.close()
@@ -109,19 +118,18 @@ def test_mediamtx_serves_the_push_to_a_second_reader(tmp_path: Path) -> None:
         enc.add_sink(pusher)
         enc.start()
         pusher.start()
-        base = np.random.default_rng(4).integers(0, 255, (480, 640, 3), dtype=np.uint8)
-        reader = None
+        readers: list[subprocess.Popen[str]] = []
+
+        def join(i: int) -> None:
+            if i == 45:  # a viewer joins the running stream through the server
+                readers.append(subprocess.Popen(
+                    ["ffprobe", "-v", "error", "-rtsp_transport", "tcp", "-show_streams",
+                     "-of", "json", f"rtsp://127.0.0.1:{port}/cam"],
+                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+
         try:
-            t0 = time.monotonic()
-            for i in range(150):
-                enc.submit(np.roll(base, 4 * i, axis=1), time.time())
-                time.sleep(max(0.0, t0 + (i + 1) / 30 - time.monotonic()))
-                if i == 45:  # a viewer joins the running stream through the server
-                    reader = subprocess.Popen(
-                        ["ffprobe", "-v", "error", "-rtsp_transport", "tcp", "-show_streams",
-                         "-of", "json", f"rtsp://127.0.0.1:{port}/cam"],
-                        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-            assert reader is not None
+            _feed(enc, 150, seed=4, each=join)
+            (reader,) = readers
             out, err = reader.communicate(timeout=30)
         finally:
             pusher.close()
