@@ -299,7 +299,8 @@ class PyBulletRobot(Robot):
                 sim.step()
                 self._state = sim.state()
                 self._sim_time = sim.time
-                clock_log.tick(sim.time, time.monotonic())
+                if clock_log.every_s > 0:  # off by default: no clock read per step
+                    clock_log.tick(sim.time, time.monotonic())
                 if self.config.realtime:
                     next_wall += dt
                     self._sleep_until(next_wall, sim)
