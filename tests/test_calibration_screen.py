@@ -333,7 +333,10 @@ def test_a_session_on_screen_takes_its_onsets_from_the_flips(tmp_path: Path) -> 
     assert [ts for _, ts, _ in lsl] == pytest.approx([t for _, t in xdf], abs=1e-3)
     for text, ts, arrived in lsl:
         if text.split()[0] in ("cue", "onset", "gaze_end", "feedback"):
-            assert arrived - ts < 0.1, text  # published when its frame was shown
+            # published as its frame was shown, not batched at the trial's or session's end
+            # (a trial is 2.6 s here); the bound leaves room for a loaded 2-core machine,
+            # where a 230 ms delay was seen when LSL's data connection re-connected
+            assert arrived - ts < 1.0, text
     # every phase marker is a presented frame's flip time
     flips = np.array([t for t, _ in tape.frames])
     lums = np.array([lum for _, lum in tape.frames])
