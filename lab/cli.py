@@ -30,6 +30,7 @@ from telegrasp.commander.gui.config import RECORD_GUI
 from telegrasp.executor import cli as executor_cli
 from telegrasp.protocol import cli as protocol_cli
 from telegrasp.shared.choices import LOG_LEVELS, choice
+from telegrasp.shared.fanout_options import ResumeOption, SchedulerOption, WorkersOption
 from telegrasp.shared.logs import setup_logging
 from telegrasp.shared.report import emit_json
 
@@ -436,6 +437,29 @@ def _table(report: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _fanned(run: Any, out: Path, json_path: Path | None, name: str, workers: int,
+            scheduler: str | None, resume: Path | None, **kw: Any) -> dict[str, Any]:
+    """``run(out, ...)`` with its units fanned out; the journal beside ``--json`` (else in
+    ``out``); a journal or scheduler that cannot serve is one line, exit 2."""
+    from telegrasp.shared.fanout import FanOutError, journal_beside
+
+    journal = journal_beside(json_path, out, name)
+    where = (f"on the Dask cluster at {scheduler}" if scheduler else
+             f"in {workers} local worker processes" if workers > 1 else "in this process")
+    typer.echo(f"units run {where}; finished ones are journalled in {journal}", err=True)
+    try:
+        report: dict[str, Any] = run(out, progress=lambda s: typer.echo(s, err=True),
+                                     workers=workers, scheduler=scheduler, journal=journal,
+                                     resume=resume, **kw)
+    except FanOutError as exc:
+        raise typer.BadParameter(str(exc)) from None
+    if report.get("failed_units"):
+        typer.echo(f"{len(report['failed_units'])} unit(s) failed with an error, left out "
+                   f"of the figures: {', '.join(report['failed_units'])} (tracebacks in the "
+                   f"report's failed_units)", err=True)
+    return report
+
+
 def bench_task(
     json_path: Annotated[Path | None, typer.Option(
         "--json", help="Also write the report here.")] = None,
@@ -460,6 +484,9 @@ def bench_task(
         "--seed", min=0, help="Seed of the placements and of the virtual subjects.")] = 0,
     verbose: Annotated[bool, typer.Option(
         "--verbose", "-v", help="Log the loop's and the robot's progress.")] = False,
+    workers: WorkersOption = 1,
+    scheduler: SchedulerOption = None,
+    resume: ResumeOption = None,
 ) -> None:
     """Tasks 1-4 and the whole task with the virtual-subject population, in simulated time.
 
@@ -485,9 +512,9 @@ def bench_task(
     if bad or not names:
         raise typer.BadParameter(f"unknown setting(s) {bad}; choose from {list(known)}",
                                  param_hint="--settings")
-    report = run(out, runs=runs, tasks=chosen, settings=tuple(known[n] for n in names),
-                 subjects=subjects, seed=seed,
-                 progress=lambda s: typer.echo(s, err=True))
+    report = _fanned(run, out, json_path, "task-runs", workers, scheduler, resume,
+                     runs=runs, tasks=chosen, settings=tuple(known[n] for n in names),
+                     subjects=subjects, seed=seed)
     typer.echo(_table(report), err=True)
     if "goal" in report:
         g = report["goal"]
@@ -520,6 +547,9 @@ def bench_select(
     verbose: Annotated[bool, typer.Option(
         "--verbose", "-v", help="Log the loop's, the planner's and the robot's "
         "progress.")] = False,
+    workers: WorkersOption = 1,
+    scheduler: SchedulerOption = None,
+    resume: ResumeOption = None,
 ) -> None:
     """Object selection, autonomous grasp and place, beside the substep mode (simulated time).
 
@@ -548,8 +578,9 @@ def bench_select(
         if bad:
             raise typer.BadParameter(f"unknown object(s) {bad}; the scene has "
                                      f"{sorted(have)}", param_hint="--objects")
-    report = run(out, runs=runs, objects=names, setting=known[setting], seed=seed,
-                 substep=substep, progress=lambda s: typer.echo(s, err=True))
+    report = _fanned(run, out, json_path, "select-runs", workers, scheduler, resume,
+                     runs=runs, objects=names, setting=known[setting], seed=seed,
+                     substep=substep)
     typer.echo(f"selection mode: success {report['success_rate']}, "
                f"{report['select_grasp_place_s']} s select-grasp-place, selection "
                f"accuracy {report['selection_accuracy']} in {report['selection_s']} s, "

@@ -40,7 +40,7 @@ import logging
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -166,12 +166,45 @@ def _mean(v: list[float]) -> float | None:
     return round(float(np.mean(v)), 3) if v else None
 
 
+def select_unit(object_name: str, setting: tb.Setting, subject: int, scenario_path: str,
+                calibration: str | None, seed: int) -> dict[str, Any]:
+    """A unit: one run of the selection mode's whole task, as a JSON-ready record."""
+    stopper = tb.subject_stopper(setting, calibration, subject, seed)
+    r = run_select(object_name, setting, subject, Path(scenario_path),
+                   Path(calibration) if calibration else None, stopper, seed=seed)
+    return asdict(r)
+
+
+def _say_unit(say: Callable[[str], None]) -> Callable[[Any], None]:
+    def line(d: Any) -> None:
+        r = d.record
+        if not d.ok:
+            say(f"{d.key}: FAILED with an error ({d.error}); it is in failed_units")
+        elif "decided" in r:
+            say(f"select {r['object_name']} (subject {r['subject']}): "
+                f"{'ok' if r['success'] else 'FAILED'} "
+                f"{r['completion_s'] if r['success'] else r['outcome']} [{r['trials']} "
+                f"trials, {r['decided'] - r['correct']} wrong, {r['wall_s']:.1f} s wall]")
+        elif "skipped" in r:
+            say(f"substep {r['object']} (subject {r['subject']}): set-up failed "
+                f"({r['skipped']})")
+        else:
+            say(f"substep {r['object']} (subject {r['subject']}): "
+                f"{'ok' if r['success'] else 'FAILED'} "
+                f"{r['completion_s'] if r['success'] else r['outcome']} [{r['trials']} trials]")
+    return line
+
+
 def bench_select(out: Path, runs: int = 3, objects: tuple[str, ...] | None = None,
                  setting: tb.Setting | None = None, seed: int = 0,
                  scenario_path: Path | None = None, substep: bool = True,
                  calibration_trials: int = 60,
-                 progress: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """Every object ``runs`` times (virtual subjects 0..runs-1) in both modes."""
+                 progress: Callable[[str], None] | None = None, *, workers: int = 1,
+                 scheduler: str | None = None, journal: Path | None = None,
+                 resume: Path | None = None) -> dict[str, Any]:
+    """Every object ``runs`` times (virtual subjects 0..runs-1) in both modes; each run is
+    a unit of :func:`telegrasp.shared.fanout.fan_out` (see :func:`tb.bench_task`)."""
+    from telegrasp.shared.fanout import Unit, failures, fan_out, read_journal
     from telegrasp.shared.scenario import SCENARIO_DIR, load_scenario
 
     say = progress or (lambda s: None)
@@ -180,81 +213,96 @@ def bench_select(out: Path, runs: int = 3, objects: tuple[str, ...] | None = Non
     scenario = load_scenario(scenario_path)
     setting = setting or tb.default_settings()[1]
     names = objects or tuple(o.name for o in scenario.objects if o.box is not None)
-    decoders = tb.SubjectDecoders(out, setting, seed, calibration_trials, say)
     wall0 = time.perf_counter()
-
-    per_object: dict[str, Any] = {}
-    sel_runs: list[SelectRun] = []
-    sub_runs: list[tb.RunResult] = []
-    rows: list[dict[str, Any]] = []
+    header = {"bench": "select", "runs": runs, "objects": list(names), "seed": seed,
+              "scenario": str(scenario_path), "substep": substep,
+              "calibration_trials": calibration_trials,
+              "setting": {"name": setting.name, **tb._setting_json(setting)}}
+    if resume is not None:
+        read_journal(resume, header)
+    cals: dict[int, str | None] = {subj: None for subj in range(runs)}
+    if tb.needs_calibration(setting):
+        tb.calibrate_subjects(out, seed, list(range(runs)), calibration_trials,
+                              workers=workers, scheduler=scheduler, progress=say)
+        cals = {subj: str(tb.calibration_path(out, seed, subj)) for subj in range(runs)}
+    units = []
     for name in names:
         spec = scenario.object(name)
         box = next(b for b in scenario.boxes if b.name == spec.box)
-        mine: list[SelectRun] = []
-        theirs: list[tb.RunResult] = []
+        pl = tb.Placement(name, (float(spec.position_mm[0]), float(spec.position_mm[1])),
+                          (float(box.position_mm[0]), float(box.position_mm[1])))
         for subj in range(runs):
-            cal, stopper = decoders.get(subj)
-            r = run_select(name, setting, subj, scenario_path, cal, stopper, seed=seed)
-            mine.append(r)
-            rows.append({"mode": "select", "object": name, "subject": subj,
-                         "success": r.success, "completion_s": r.completion_s,
-                         "outcome": r.outcome, "trials": r.trials, "commands": r.commands,
-                         "planning_s": [round(p, 3) for p in r.planning_s],
-                         "wall_s": r.wall_s})
-            say(f"select {name} (subject {subj}): {'ok' if r.success else 'FAILED'} "
-                f"{r.completion_s if r.success else r.outcome} [{r.trials} trials, "
-                f"{r.decided - r.correct} wrong, {r.wall_s:.1f} s wall]")
+            units.append(Unit(f"select/{name}/{subj}", select_unit,
+                              (name, setting, subj, str(scenario_path), cals[subj], seed)))
             if substep:
-                pl = tb.Placement(name, (float(spec.position_mm[0]), float(spec.position_mm[1])),
-                                  (float(box.position_mm[0]), float(box.position_mm[1])))
-                try:
-                    s = tb.run_task("whole", setting, subj, pl, scenario_path, cal,
-                                    seed=seed, stopper=stopper)
-                except RuntimeError as e:
-                    say(f"substep {name} (subject {subj}): set-up failed ({e})")
-                    continue
-                theirs.append(s)
+                units.append(Unit(f"substep/{name}/{subj}", tb.task_unit,
+                                  ("whole", setting, subj, subj, pl, str(scenario_path),
+                                   cals[subj], seed)))
+    done = fan_out(units, workers=workers, scheduler=scheduler, journal=journal,
+                   resume=resume, header=header, on_done=_say_unit(say), desc="runs")
+    rec = {d.key: d.record for d in done if d.ok}
+
+    per_object: dict[str, Any] = {}
+    sel_runs: list[dict[str, Any]] = []
+    sub_runs: list[dict[str, Any]] = []
+    rows: list[dict[str, Any]] = []
+    for name in names:
+        mine = [rec[k] for subj in range(runs) if (k := f"select/{name}/{subj}") in rec]
+        theirs = [r for subj in range(runs)
+                  if (r := rec.get(f"substep/{name}/{subj}")) and "skipped" not in r]
+        for subj in range(runs):
+            r = rec.get(f"select/{name}/{subj}")
+            if r is not None:
+                rows.append({"mode": "select", "object": name, "subject": subj,
+                             "success": r["success"], "completion_s": r["completion_s"],
+                             "outcome": r["outcome"], "trials": r["trials"],
+                             "commands": r["commands"],
+                             "planning_s": [round(p, 3) for p in r["planning_s"]],
+                             "wall_s": r["wall_s"]})
+            s = rec.get(f"substep/{name}/{subj}")
+            if s is not None and "skipped" not in s:
                 rows.append({"mode": "substep", "object": name, "subject": subj,
-                             "success": s.success, "completion_s": s.completion_s,
-                             "outcome": s.outcome, "trials": s.trials,
-                             "commands": s.commands_sent, "wall_s": s.wall_s})
-                say(f"substep {name} (subject {subj}): {'ok' if s.success else 'FAILED'} "
-                    f"{s.completion_s if s.success else s.outcome} [{s.trials} trials]")
+                             "success": s["success"], "completion_s": s["completion_s"],
+                             "outcome": s["outcome"], "trials": s["trials"],
+                             "commands": s["commands"], "wall_s": s["wall_s"]})
         sel_runs += mine
         sub_runs += theirs
-        ok = [r.completion_s for r in mine if r.success and r.completion_s is not None]
-        aimed = sum(r.aimed_grasps for r in mine)
+        ok = [r["completion_s"] for r in mine if r["success"] and r["completion_s"] is not None]
+        aimed = sum(r["aimed_grasps"] for r in mine)
         per_object[name] = {
-            "select": {"runs": len(mine), "success_rate": round(len(ok) / len(mine), 3),
+            "select": {"runs": len(mine),
+                       "success_rate": round(len(ok) / len(mine), 3) if mine else None,
                        "select_grasp_place_s": _mean(ok),
-                       "grasp_success_rate": round(sum(r.lifted_grasps for r in mine) / aimed, 3)
-                       if aimed else None,
-                       "planning_s": _mean([p for r in mine for p in r.planning_s]),
-                       "failures": sorted({r.outcome for r in mine if not r.success})},
+                       "grasp_success_rate": round(sum(r["lifted_grasps"] for r in mine)
+                                                   / aimed, 3) if aimed else None,
+                       "planning_s": _mean([p for r in mine for p in r["planning_s"]]),
+                       "failures": sorted({r["outcome"] for r in mine if not r["success"]})},
             "substep": tb.summarise(theirs) if theirs else None,
         }
-    decided = sum(r.decided for r in sel_runs)
-    plans = [p for r in sel_runs for p in r.planning_s]
-    aimed = sum(r.aimed_grasps for r in sel_runs)
-    ok = [r.completion_s for r in sel_runs if r.success and r.completion_s is not None]
+    decided = sum(r["decided"] for r in sel_runs)
+    plans = [p for r in sel_runs for p in r["planning_s"]]
+    aimed = sum(r["aimed_grasps"] for r in sel_runs)
+    ok = [r["completion_s"] for r in sel_runs if r["success"] and r["completion_s"] is not None]
     report: dict[str, Any] = {
-        "setting": {"name": setting.name, "method": setting.method,
-                    "steps_s": list(setting.steps_s), "dynamic": setting.dynamic},
+        "setting": {"name": setting.name, **tb._setting_json(setting)},
         "runs_per_object": runs, "objects": list(names),
-        "selection_accuracy": round(sum(r.correct for r in sel_runs) / decided, 3)
+        "selection_accuracy": round(sum(r["correct"] for r in sel_runs) / decided, 3)
         if decided else None,
-        "selection_s": _mean([g for r in sel_runs for g in r.gaze_s]),
+        "selection_s": _mean([g for r in sel_runs for g in r["gaze_s"]]),
         "planning_s": round(float(np.median(plans)), 3) if plans else None,
         "planning_s_max": round(float(np.max(plans)), 3) if plans else None,
-        "grasp_success_rate": round(sum(r.lifted_grasps for r in sel_runs) / aimed, 3)
+        "grasp_success_rate": round(sum(r["lifted_grasps"] for r in sel_runs) / aimed, 3)
         if aimed else None,
         "select_grasp_place_s": _mean(ok),
         "success_rate": round(len(ok) / len(sel_runs), 3) if sel_runs else None,
-        "trials_mean": _mean([float(r.trials) for r in sel_runs]),
+        "trials_mean": _mean([float(r["trials"]) for r in sel_runs]),
         "substep": tb.summarise(sub_runs) if sub_runs else None,
         "per_object": per_object,
+        "failed_units": failures(done),
     }
     report["wall_s"] = round(time.perf_counter() - wall0, 1)
     (out / "select-runs.json").write_text(__import__("json").dumps(rows, indent=1))
     report["files"] = {"runs": str(out / "select-runs.json")}
+    if journal is not None:
+        report["files"]["journal"] = str(journal)
     return report

@@ -49,6 +49,7 @@ judged from the physics (ground truth), not from what the operator believes.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import logging
 import math
@@ -146,36 +147,64 @@ def build_subject_stopper(setting: Setting, calibration: Path | None, subject: i
                          src.info.ch_names)
 
 
-class SubjectDecoders:
-    """Per virtual subject: the calibration file (the paper's session, in simulated
-    time, written once to ``out/calibration-seedS-sNN.npz``) and the decoder built
-    from it, for one setting; shared by every run of that subject."""
+def calibration_path(out: Path, seed: int, subject: int) -> Path:
+    """Where the calibration of virtual subject ``subject`` lives (one per seed)."""
+    return out / f"calibration-seed{seed}-s{subject:02d}.npz"
 
-    def __init__(self, out: Path, setting: Setting, seed: int = 0,
-                 calibration_trials: int = 60,
-                 progress: Callable[[str], None] | None = None) -> None:
-        self.out, self.setting, self.seed = out, setting, seed
-        self.calibration_trials = calibration_trials
-        self.say = progress or (lambda s: None)
-        self._got: dict[int, tuple[Path | None, Any]] = {}
 
-    def get(self, subject: int) -> tuple[Path | None, Any]:
-        """``(calibration file or None, stopper)`` of ``subject``."""
-        if subject not in self._got:
-            from telegrasp.commander.virtual.config import VirtualSubjectConfig
-            from telegrasp.lab.demo import calibrate_virtual
+def calibrate_unit(out: str, seed: int, subject: int, trials: int) -> dict[str, Any]:
+    """A unit: the paper's calibration session for ``subject`` in simulated time, written
+    once (to a temporary name, then renamed: a killed worker leaves no half file)."""
+    import os
 
-            cal = None
-            if self.setting.method not in ("cca", "fbcca"):
-                cal = self.out / f"calibration-seed{self.seed}-s{subject:02d}.npz"
-                if not cal.exists():
-                    self.say(f"calibrating virtual subject {subject} "
-                             f"({self.calibration_trials} trials, simulated time)")
-                    calibrate_virtual(VirtualSubjectConfig(subject=subject, seed=self.seed),
-                                      cal, self.calibration_trials)
-            self._got[subject] = (cal, build_subject_stopper(self.setting, cal, subject,
-                                                             self.seed))
-        return self._got[subject]
+    from telegrasp.commander.virtual.config import VirtualSubjectConfig
+    from telegrasp.lab.demo import calibrate_virtual
+
+    path = calibration_path(Path(out), seed, subject)
+    if not path.exists():
+        tmp = path.with_name(f".{path.stem}-{os.getpid()}.npz")
+        calibrate_virtual(VirtualSubjectConfig(subject=subject, seed=seed), tmp, trials)
+        tmp.replace(path)
+    return {"subject": subject, "file": str(path)}
+
+
+def needs_calibration(setting: Setting) -> bool:
+    return setting.method not in ("cca", "fbcca")
+
+
+def calibrate_subjects(out: Path, seed: int, subjects: list[int], trials: int, *,
+                       workers: int = 1, scheduler: str | None = None,
+                       progress: Callable[[str], None] | None = None) -> None:
+    """Every missing calibration of ``subjects``, fanned out like the runs.
+
+    Raises
+    ------
+    RuntimeError
+        When a calibration failed (no run of that subject could use it).
+    """
+    from telegrasp.shared.fanout import Unit, failures, fan_out
+
+    say = progress or (lambda s: None)
+    missing = [s for s in subjects if not calibration_path(out, seed, s).exists()]
+    if not missing:
+        return
+    say(f"calibrating virtual subjects {missing} ({trials} trials each, simulated time)")
+    done = fan_out([Unit(f"calibrate/s{s:02d}", calibrate_unit, (str(out), seed, s, trials))
+                    for s in missing], workers=workers, scheduler=scheduler,
+                   desc="calibrations")
+    bad = failures(done)
+    if bad:
+        key, why = next(iter(bad.items()))
+        raise RuntimeError(f"{key} failed: {why['error']}\n{why['traceback']}")
+
+
+@functools.lru_cache(maxsize=8)
+def subject_stopper(setting: Setting, calibration: str | None, subject: int,
+                    seed: int) -> Any:
+    """The decoder and stopping rule of ``setting`` for ``subject``, built once per process
+    (it keeps no state between gaze windows: sharing it changes no decision)."""
+    return build_subject_stopper(setting, Path(calibration) if calibration else None,
+                                 subject, seed)
 
 
 @dataclass(frozen=True, slots=True)
@@ -583,34 +612,92 @@ def _play(task_name: str, sess: SimulatedSession, task: Any, placement: Placemen
 # The benchmark.
 
 
-def summarise(runs: list[RunResult]) -> dict[str, Any]:
-    ok = [r for r in runs if r.success]
-    times = [r.completion_s for r in ok if r.completion_s is not None]
+def run_record(task_name: str, setting: str, run: int, r: RunResult) -> dict[str, Any]:
+    """One run as the per-run list (``runs.json``) and the journal hold it."""
+    pl = r.placement
+    return {"setting": setting, "task": task_name, "run": run, "subject": r.subject,
+            "object": pl.object_name, "object_xy": list(pl.object_xy),
+            "box_xy": list(pl.box_xy), "success": r.success, "completion_s": r.completion_s,
+            "outcome": r.outcome, "trials": r.trials, "commands": r.commands_sent,
+            "wrong_decisions": r.wrong_decisions, "wall_s": r.wall_s}
+
+
+def task_unit(task_name: str, setting: Setting, run: int, subject: int, placement: Placement,
+              scenario_path: str, calibration: str | None, seed: int) -> dict[str, Any]:
+    """A unit: run ``run`` of ``task_name`` with ``setting``, a pure function of its
+    arguments; a set-up that physics would not allow is a record with ``skipped``."""
+    stopper = subject_stopper(setting, calibration, subject, seed)
+    try:
+        r = run_task(task_name, setting, subject, placement, Path(scenario_path),
+                     Path(calibration) if calibration else None, seed=seed, stopper=stopper)
+    except RuntimeError as e:
+        return {"setting": setting.name, "task": task_name, "run": run, "subject": subject,
+                "object": placement.object_name, "skipped": str(e)}
+    return run_record(task_name, setting.name, run, r)
+
+
+def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """A task's figures over its runs (records of :func:`run_record`)."""
+    ok = [r for r in runs if r["success"]]
+    times = [r["completion_s"] for r in ok if r["completion_s"] is not None]
     return {
         "runs": len(runs),
         "successes": len(ok),
         "success_rate": round(len(ok) / len(runs), 3) if runs else None,
         "completion_s": round(float(np.mean(times)), 2) if times else None,
         "completion_sd_s": round(float(np.std(times, ddof=1)), 2) if len(times) > 1 else None,
-        "trials_mean": round(float(np.mean([r.trials for r in runs])), 2) if runs else None,
-        "wrong_decisions_mean": round(float(np.mean([r.wrong_decisions for r in runs])), 2)
+        "trials_mean": round(float(np.mean([r["trials"] for r in runs])), 2) if runs else None,
+        "wrong_decisions_mean": round(float(np.mean([r["wrong_decisions"] for r in runs])), 2)
         if runs else None,
-        "failures": sorted({r.outcome for r in runs if not r.success}),
+        "failures": sorted({r["outcome"] for r in runs if not r["success"]}),
     }
+
+
+def _setting_json(setting: Setting) -> dict[str, Any]:
+    return {"method": setting.method, "steps_s": list(setting.steps_s),
+            "dynamic": setting.dynamic}
+
+
+def _say_run(say: Callable[[str], None], runs: int) -> Callable[[Any], None]:
+    def line(d: Any) -> None:
+        r = d.record
+        if not d.ok:
+            say(f"{d.key}: FAILED with an error ({d.error}); it is in failed_units")
+        elif "skipped" in r:
+            say(f"{r['setting']} {r['task']} run {r['run'] + 1}/{runs}: set-up failed "
+                f"({r['skipped']})")
+        else:
+            say(f"{r['setting']} {r['task']} run {r['run'] + 1}/{runs} (subject "
+                f"{r['subject']}, {r['object']}): {'ok' if r['success'] else 'FAILED'} "
+                f"{r['completion_s'] if r['success'] else r['outcome']} [{r['trials']} "
+                f"trials, {r['wrong_decisions']} wrong, {r['wall_s']:.1f} s wall]"
+                + (" (resumed)" if d.resumed else ""))
+    return line
 
 
 def bench_task(out: Path, runs: int = 10, tasks: tuple[str, ...] = TASKS,
                settings: tuple[Setting, ...] | None = None, subjects: int = 10, seed: int = 0,
                scenario_path: Path | None = None, calibration_trials: int = 60,
-               progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+               progress: Callable[[str], None] | None = None, *, workers: int = 1,
+               scheduler: str | None = None, journal: Path | None = None,
+               resume: Path | None = None) -> dict[str, Any]:
     """Run every task ``runs`` times per setting; returns the JSON-ready report.
 
     Run ``i`` of a task uses virtual subject ``i % subjects`` and placement
     ``i`` of a seeded sequence; both settings see the same subjects and
     placements, so their difference is the decoder's.  Calibrations (the
     paper's 60-trial session, in simulated time) are written to
-    ``out/calibration-seedS-sNN.npz`` and reused.
+    ``out/calibration-seedS-sNN.npz`` and reused.  Every (setting, task, run)
+    is one unit of :func:`telegrasp.shared.fanout.fan_out` (``workers``,
+    ``scheduler``, ``journal``, ``resume``): the report is the same whatever
+    runs them, apart from its wall times.
+
+    Raises
+    ------
+    telegrasp.shared.fanout.FanOutError
+        When ``resume`` is another sweep's journal or ``scheduler`` does not answer.
     """
+    from telegrasp.shared.fanout import Unit, failures, fan_out
     from telegrasp.shared.scenario import SCENARIO_DIR, load_scenario
 
     say = progress or (lambda s: None)
@@ -621,42 +708,43 @@ def bench_task(out: Path, runs: int = 10, tasks: tuple[str, ...] = TASKS,
     rng = np.random.default_rng(seed)
     placements = [draw_placement(rng) for _ in range(runs)]
     wall0 = time.perf_counter()
-    report: dict[str, Any] = {"runs_per_task": runs, "subjects": min(subjects, runs),
-                              "seed": seed, "objects": list(OBJECTS),
-                              "paper_table3": PAPER_TABLE3, "settings": {}}
-    all_runs: list[dict[str, Any]] = []
-    for setting in settings:
-        report["settings"][setting.name] = {"method": setting.method,
-                                            "steps_s": list(setting.steps_s),
-                                            "dynamic": setting.dynamic}
-        decoders = SubjectDecoders(out, setting, seed, calibration_trials, say)
-        per_task: dict[str, Any] = {}
+    header = {"bench": "task", "runs": runs, "tasks": list(tasks), "subjects": subjects,
+              "seed": seed, "scenario": str(scenario_path),
+              "calibration_trials": calibration_trials,
+              "settings": {st.name: _setting_json(st) for st in settings}}
+    if resume is not None:  # refuse another sweep's journal before calibrating anything
+        from telegrasp.shared.fanout import read_journal
+
+        read_journal(resume, header)
+    used = sorted({i % subjects for i in range(runs)})
+    if any(needs_calibration(st) for st in settings):
+        calibrate_subjects(out, seed, used, calibration_trials, workers=workers,
+                           scheduler=scheduler, progress=say)
+    units = []
+    for st in settings:
         for task_name in tasks:
-            results: list[RunResult] = []
             for i, pl in enumerate(placements):
                 subj = i % subjects
-                cal, stopper = decoders.get(subj)
-                try:
-                    r = run_task(task_name, setting, subj, pl, scenario_path, cal, seed=seed,
-                                 stopper=stopper)
-                except RuntimeError as e:  # a set-up that physics would not allow
-                    log.warning("%s %s run %d skipped: %s", setting.name, task_name, i, e)
-                    say(f"{setting.name} {task_name} run {i + 1}/{runs}: set-up failed ({e})")
-                    continue
-                results.append(r)
-                all_runs.append({"setting": setting.name, "task": task_name, "run": i,
-                                 "subject": subj, "object": pl.object_name,
-                                 "object_xy": list(pl.object_xy), "box_xy": list(pl.box_xy),
-                                 "success": r.success, "completion_s": r.completion_s,
-                                 "outcome": r.outcome, "trials": r.trials,
-                                 "commands": r.commands_sent,
-                                 "wrong_decisions": r.wrong_decisions, "wall_s": r.wall_s})
-                say(f"{setting.name} {task_name} run {i + 1}/{runs} (subject {subj}, "
-                    f"{pl.object_name}): {'ok' if r.success else 'FAILED'} "
-                    f"{r.completion_s if r.success else r.outcome} "
-                    f"[{r.trials} trials, {r.wrong_decisions} wrong, {r.wall_s:.1f} s wall]")
-            per_task[task_name] = summarise(results)
-        report[setting.name] = per_task
+                cal = str(calibration_path(out, seed, subj)) if needs_calibration(st) else None
+                units.append(Unit(f"{st.name}/{task_name}/{i}", task_unit,
+                                  (task_name, st, i, subj, pl, str(scenario_path), cal, seed)))
+    done = fan_out(units, workers=workers, scheduler=scheduler, journal=journal,
+                   resume=resume, header=header, on_done=_say_run(say, runs), desc="runs")
+    records = {d.key: d.record for d in done if d.ok}
+    report: dict[str, Any] = {"runs_per_task": runs, "subjects": min(subjects, runs),
+                              "seed": seed, "objects": list(OBJECTS),
+                              "paper_table3": PAPER_TABLE3,
+                              "settings": {st.name: _setting_json(st) for st in settings}}
+    all_runs: list[dict[str, Any]] = []
+    for st in settings:
+        per_task: dict[str, Any] = {}
+        for task_name in tasks:
+            mine = [records[k] for i in range(runs)
+                    if (k := f"{st.name}/{task_name}/{i}") in records]
+            ran = [r for r in mine if "skipped" not in r]
+            all_runs += ran
+            per_task[task_name] = summarise(ran)
+        report[st.name] = per_task
     if "paper" in report and "best" in report and "whole" in tasks:
         p, b = report["paper"]["whole"], report["best"]["whole"]
         third = float(PAPER_TABLE3["whole"]["completion_s"] or 0.0) / 3
@@ -666,9 +754,13 @@ def bench_task(out: Path, runs: int = 10, tasks: tuple[str, ...] = TASKS,
             "time_met": b["completion_s"] is not None and b["completion_s"] < third,
             "success_higher": (b["success_rate"] or 0) > (p["success_rate"] or 0),
         }
+    report["skipped_runs"] = {k: r["skipped"] for k, r in records.items() if "skipped" in r}
+    report["failed_units"] = failures(done)
     report["wall_s"] = round(time.perf_counter() - wall0, 1)
     (out / "runs.json").write_text(__import__("json").dumps(all_runs, indent=1))
     report["files"] = {"runs": str(out / "runs.json")}
+    if journal is not None:
+        report["files"]["journal"] = str(journal)
     try:
         report["files"]["plot"] = str(plot_report(report, out / "task-bench.png"))
     except Exception as e:  # a plot is a convenience; the numbers are the result
