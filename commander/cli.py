@@ -20,6 +20,7 @@ from typing import Annotated, Any
 import typer
 from telegrasp.commander.gui.config import RECORD_GUI, recorder_settings
 from telegrasp.shared.choices import LOG_LEVELS, choice
+from telegrasp.shared.fanout_options import ResumeOption, SchedulerOption, WorkersOption
 from telegrasp.shared.report import emit_json, write_json
 
 #: The words of the choice options (tests/test_cli_help.py keeps them equal to the
@@ -49,6 +50,18 @@ def _prune(d: dict[str, Any]) -> dict[str, Any]:
 def _exit_error(msg: str) -> None:
     typer.echo(f"error: {msg}", err=True)
     raise typer.Exit(2)
+
+
+def _unit_failure(failed: dict[str, dict[str, Any]], journal: Path) -> str:
+    """One line for a sweep none of whose units finished: the first one's error (a
+    user's mistake, e.g. a file that is not of the layout, as the message alone)."""
+    key, first = next(iter(failed.items()))
+    kind, _, text = (first["error"] or "").partition(": ")
+    msg = (text if kind in ("SourceError", "ValueError")
+           else f"{key}: {first['error']} (its traceback is in {journal})")
+    more = len(failed) - 1
+    return msg + (f" (and {more} more failed: {', '.join(list(failed)[1:4])}"
+                  f"{', ...' if more > 3 else ''})" if more else "")
 
 
 def _display_option(gui: Any, requested: str, fullscreen: bool,
@@ -547,15 +560,26 @@ def bench_decode(
         False, "--reference", help="Also compare TRCA with meegkit's and TDCA with metabci's "
         "(pip install 'telegrasp[reference]'), leave-one-block-out at each window; printed, "
         "and in the JSON as 'reference'."),
+    workers: WorkersOption = 1,
+    scheduler: SchedulerOption = None,
+    resume: ResumeOption = None,
 ) -> None:
-    """Accuracy, ITR and time per decision of every decoder, per subject and mean."""
+    """Accuracy, ITR and time per decision of every decoder, per subject and mean.
+
+    Each subject is a unit of its own (--workers, --scheduler); the finished ones
+    are journalled beside --json PATH (PATH.jsonl, else ./bench-decode.jsonl), which
+    --resume reads to skip them.
+    """
     from telegrasp.commander.decoding.bench import (
-        load_subjects,
+        file_refs,
+        load_subject,
         plot_report,
         run_bench,
-        simulated_subjects,
+        simulated_refs,
         summary_lines,
     )
+    from telegrasp.shared.fanout import journal_beside
+    from telegrasp.shared.fanout_options import run_units
 
     names = [d.strip() for d in decoders.split(",") if d.strip()]
     try:
@@ -564,31 +588,33 @@ def bench_decode(
         raise typer.BadParameter(f"--windows {windows!r} is not a comma-separated list of "
                                  "seconds, e.g. 0.5,1,2,4") from None
     if simulated > 0:
-        subjects = simulated_subjects(simulated, seed)
+        subjects = simulated_refs(simulated, seed)
         source = f"simulated paper preset, {simulated} subjects, seed {seed}"
     elif dataset is not None:
         from telegrasp.commander.eeg.base import SourceError
 
         try:
-            subjects = load_subjects(dataset)
+            subjects = file_refs(dataset)
         except SourceError as exc:
             _exit_error(str(exc))
         source = str(dataset)
     else:
         raise typer.BadParameter("give --dataset PATH or --simulated N")
-    try:
-        result = run_bench(subjects, source, names, wins, start, gaze_shift,
-                           [d.strip() for d in dynamic.split(",") if d.strip()],
-                           target_accuracy)
-    except ValueError as exc:  # e.g. a window that does not fit the recording's epochs
-        _exit_error(str(exc))
+    journal = journal_beside(json_out, Path.cwd(), "bench-decode")
+    result = run_bench(subjects, source, names, wins, start, gaze_shift,
+                       [d.strip() for d in dynamic.split(",") if d.strip()],
+                       target_accuracy, workers=workers, scheduler=scheduler,
+                       journal=journal, resume=resume, run=run_units)
+    if not result["per_subject"]:  # every subject failed: say why, in one line
+        _exit_error(_unit_failure(result["failed_units"], journal))
     for line in summary_lines(result, names):
         print(line)
     if reference:
         from telegrasp.commander.decoding.reference import compare, mean_comparison
 
         try:
-            per_ref = [compare(data, wins) for _, data in subjects]
+            per_ref = [compare(load_subject(ref), wins) for name, ref in subjects
+                       if name in result["per_subject"]]
         except ValueError as exc:
             _exit_error(str(exc))
         result["reference"] = mean_comparison(per_ref)

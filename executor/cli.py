@@ -14,6 +14,7 @@ from typing import Annotated
 import typer
 from telegrasp.shared.choices import LOG_LEVELS, choice
 from telegrasp.shared.config import ConfigError, load_config
+from telegrasp.shared.fanout_options import ResumeOption, SchedulerOption, WorkersOption
 from telegrasp.shared.logs import setup_logging
 from telegrasp.shared.report import emit_json
 
@@ -171,15 +172,23 @@ def bench_robot(
     solver_iterations: Annotated[int | None, typer.Option(
         "--solver-iterations",
         help="Override the solver iterations (default 150).")] = None,
+    workers: WorkersOption = 1,
+    scheduler: SchedulerOption = None,
+    resume: ResumeOption = None,
 ) -> None:
     """Grasp success matrix (posture x object x level over placements up to 1 cm
     off), move accuracy and duration, the paper cup's crush levels, and the
     real-time factor while a camera renders at 30 fps.
 
-    Progress goes to stderr; the JSON object is the last line of stdout.
+    Progress goes to stderr; the JSON object is the last line of stdout. Each grasp
+    trial is a unit of its own (--workers, --scheduler; the real-time factor is
+    measured before they start); the finished ones are journalled beside --json PATH
+    (PATH.jsonl, else ./bench-robot.jsonl), which --resume reads to skip them.
     """
     from telegrasp.executor.robot.bench import MATRIX_OBJECTS, OFFSETS_MM, run_bench, summarise
     from telegrasp.executor.robot.config import RobotConfig
+    from telegrasp.shared.fanout import FanOutError, journal_beside
+    from telegrasp.shared.fanout_options import run_units
     from telegrasp.shared.progress import progress as progress_bar
 
     setup_logging("warning")
@@ -197,9 +206,19 @@ def bench_robot(
         bar.set_postfix_str(msg)
         bar.update(1)
 
-    result = run_bench(config, quick=quick, rtf_seconds=rtf_seconds, progress=progress)
-    bar.close()
+    try:
+        result = run_bench(config, quick=quick, rtf_seconds=rtf_seconds, progress=progress,
+                           workers=workers, scheduler=scheduler, resume=resume,
+                           journal=journal_beside(json_path, Path.cwd(), "bench-robot"),
+                           run=run_units)
+    except FanOutError as exc:  # --resume names another sweep's journal
+        raise typer.BadParameter(str(exc)) from None
+    finally:
+        bar.close()
     typer.echo(summarise(result["grasp"]), err=True)
+    if result["failed_units"]:
+        typer.echo(f"{len(result['failed_units'])} grasp trial(s) failed and are not counted "
+                   f"(failed_units in the JSON): {', '.join(result['failed_units'])}", err=True)
     m = result["move"]
     typer.echo(
         f"moves: max error {m['max_error_mm']:.3f} mm, max duration {m['max_duration_s']:.3f}"

@@ -9,6 +9,7 @@ garble, so there it writes a plain line instead, at most every
 
 from __future__ import annotations
 
+import re
 import sys
 from typing import Any, TextIO
 
@@ -17,15 +18,19 @@ from tqdm import tqdm
 #: Least time between two plain progress lines, s.
 PLAIN_EVERY_S = 10.0
 
+#: The cursor moves tqdm draws a second bar below the first with (``ESC [ A``).
+_CURSOR = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
+
 
 class _Lines:
-    """A file for tqdm that turns each redraw (``\\r...``) into one plain line."""
+    """A file for tqdm that turns each redraw (``\\r...``) into one plain line (two bars at
+    once, e.g. a command's and its sweep's, are lines one after the other)."""
 
     def __init__(self, out: TextIO) -> None:
         self._out = out
 
     def write(self, s: str) -> int:
-        text = s.replace("\r", "").strip()
+        text = _CURSOR.sub("", s.replace("\r", "")).strip()
         if text:
             self._out.write(text + "\n")
         return len(s)

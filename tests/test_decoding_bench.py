@@ -44,9 +44,11 @@ def test_evaluate_shape_and_cross_validation() -> None:
         evaluate(d, ["cca"], [9.0])
 
 
-def test_cli_simulate_dataset_then_bench(tmp_path: Path) -> None:
+def test_cli_simulate_dataset_then_bench(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+                                        ) -> None:
     from telegrasp.lab.cli import app
 
+    monkeypatch.chdir(tmp_path)  # without --json the sweep's journal goes here
     runner = CliRunner()
     out = tmp_path / "sim"
     res = runner.invoke(app, ["simulate-dataset", "--preset", "exo", "--subjects", "2",

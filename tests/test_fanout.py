@@ -83,7 +83,9 @@ def test_a_unit_that_always_kills_its_worker_is_reported_not_retried_forever() -
     done = fan_out([Unit("u0", square_noise, (0,)), Unit("dies", always_dies, (1,))],
                    workers=2, retries=1)
     assert done[0].ok
-    assert not done[1].ok and done[1].attempts == 2
+    # charged only for the deaths while it ran alone; a first attempt beside u0 may or
+    # may not have been under way when the pool broke
+    assert not done[1].ok and done[1].attempts in (2, 3)
     assert "worker process died 2 times running it alone" in (done[1].error or "")
 
 

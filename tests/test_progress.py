@@ -38,3 +38,18 @@ def test_in_a_terminal_it_is_the_bar(monkeypatch) -> None:
     with progress(total=3, desc="frames", file=out, mininterval=0.0) as bar:
         bar.update(3)
     assert "\r" in out.getvalue()
+
+
+def test_off_a_terminal_two_bars_at_once_are_plain_lines(monkeypatch) -> None:
+    # a command's bar and its sweep's: tqdm moves the cursor to draw the second below
+    monkeypatch.setattr(progress_module, "PLAIN_EVERY_S", 0.0)
+    out = io.StringIO()
+    with progress(total=2, desc="bench", file=out, mininterval=0.0) as outer:
+        with progress(total=3, desc="units", file=out, mininterval=0.0) as inner:
+            for _ in range(3):
+                inner.update(1)
+        outer.update(2)
+    lines = out.getvalue().splitlines()
+    assert "\x1b" not in out.getvalue() and "\r" not in out.getvalue()
+    assert all(line.startswith(("bench:", "units:")) for line in lines), lines
+    assert any("3/3" in line for line in lines) and "2/2" in lines[-1]

@@ -14,6 +14,12 @@ evaluation uses them.
 ITR is Wolpaw's bits per selection times selections per minute, with each
 selection taking the window plus ``gaze_shift_s`` (the time from the cue to a
 usable window: the eyes move and the response builds up).
+
+Each subject is one unit of :mod:`telegrasp.shared.fanout` (:func:`bench_subject`,
+keyed by the subject's name): it loads its subject itself (an npz file, or a
+virtual subject simulated from the population seed and its index), so the
+subjects can be spread over local workers or a Dask cluster and a sweep can
+be resumed from its journal.
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ from telegrasp.commander.eeg.base import SourceError
 from telegrasp.commander.eeg.replay import load_npz_epochs
 from telegrasp.commander.signal.config import FilterConfig
 from telegrasp.commander.signal.filters import filter_epochs
+from telegrasp.shared.fanout import Done, Unit, failures, fan_out
 
 DEFAULT_DECODERS = ("cca", "cca_weighted", "fbcca", "trca", "tdca", "dsf")
 DEFAULT_WINDOWS = (0.5, 1.0, 2.0, 4.0)
@@ -263,38 +270,122 @@ def load_subjects(path: Path) -> list[tuple[str, dict[str, Any]]]:
 
 def simulated_subjects(n: int, seed: int) -> list[tuple[str, dict[str, Any]]]:
     """``n`` virtual subjects of the paper preset, as ``(name, contents)`` like files."""
+    from telegrasp.shared.progress import progress
+
+    return [(name, load_subject(ref))
+            for name, ref in progress(simulated_refs(n, seed), desc="simulating")]
+
+
+#: How a unit finds its subject: ``{"file": PATH}`` (an npz of the SSVEP-Exo layout) or
+#: ``{"simulated": INDEX, "seed": SEED}`` (a virtual subject of the paper preset).
+SubjectRef = dict[str, Any]
+
+
+def file_refs(path: Path) -> list[tuple[str, SubjectRef]]:
+    """``(file name, reference)`` for each npz at ``path`` (absolute paths, so a worker
+    elsewhere on a shared file system finds them too).
+
+    Raises
+    ------
+    SourceError
+        When there is no npz at ``path``.
+    """
+    return [(f.name, {"file": str(f.resolve())}) for f in dataset_files(path)]
+
+
+def simulated_refs(n: int, seed: int) -> list[tuple[str, SubjectRef]]:
+    """``(name, reference)`` of ``n`` virtual subjects of the paper preset."""
+    return [(f"sim-paper-{i:02d}", {"simulated": i, "seed": int(seed)}) for i in range(n)]
+
+
+def load_subject(ref: SubjectRef) -> dict[str, Any]:
+    """The contents of the subject ``ref`` names (see :data:`SubjectRef`).
+
+    Raises
+    ------
+    SourceError
+        When its file cannot be read or is not of the SSVEP-Exo layout.
+    """
+    if "file" in ref:
+        return load_npz_epochs(Path(ref["file"]))
     from telegrasp.commander.virtual.config import PAPER, PopulationConfig
     from telegrasp.commander.virtual.dataset import simulate_subject
-    from telegrasp.shared.progress import progress
 
-    return [(f"sim-paper-{i:02d}", simulate_subject(PAPER, PopulationConfig(), seed, i))
-            for i in progress(range(n), desc="simulating")]
+    return simulate_subject(PAPER, PopulationConfig(), int(ref["seed"]), int(ref["simulated"]))
 
 
-def run_bench(subjects: list[tuple[str, dict[str, Any]]], source: str, names: list[str],
+def bench_subject(ref: SubjectRef, names: list[str], windows: list[float],
+                  start: float | None, gaze_shift: float, dynamic: list[str],
+                  target_accuracy: float) -> dict[str, Any]:
+    """One unit of the benchmark: load the subject ``ref`` and :func:`evaluate` it; its
+    result plus ``n_classes`` (the subject's number of targets)."""
+    data = load_subject(ref)
+    out = evaluate(data, names, windows, start, gaze_shift, target_accuracy=target_accuracy,
+                   dynamic=dynamic)
+    out["n_classes"] = len(np.asarray(data["freqs"])) - 1
+    return out
+
+
+def subject_units(subjects: list[tuple[str, SubjectRef]], names: list[str],
+                  windows: list[float], start: float | None, gaze_shift: float,
+                  dynamic: list[str], target_accuracy: float) -> list[Unit]:
+    """One :class:`~telegrasp.shared.fanout.Unit` per subject, keyed by its name."""
+    return [Unit(name, bench_subject, (ref, list(names), list(windows), start, gaze_shift,
+                                       list(dynamic), target_accuracy))
+            for name, ref in subjects]
+
+
+def sweep_header(subjects: list[tuple[str, SubjectRef]], names: list[str],
+                 windows: list[float], start: float | None, gaze_shift: float,
+                 dynamic: list[str], target_accuracy: float) -> dict[str, Any]:
+    """Every setting the results depend on: the journal's header, so that ``--resume``
+    refuses the journal of another sweep."""
+    return {"bench": "decode", "subjects": dict(subjects), "decoders": list(names),
+            "windows_s": list(windows), "start_s": start, "gaze_shift_s": gaze_shift,
+            "dynamic": list(dynamic), "target_accuracy": target_accuracy}
+
+
+def _subject_line(d: Done, names: list[str], windows: list[float]) -> str:
+    """The line printed as a subject finishes: the first decoders' accuracy at the
+    longest window."""
+    if not d.ok:
+        return f"{d.key}: failed, {d.error}"
+    decs = d.record["decoders"]
+    line = "  ".join(f"{n}@{w}s={decs[n][f'{w:.1f}']['accuracy']:.2f}"
+                     for n in names[:3] for w in windows[-1:] if n in decs)
+    return f"{d.key}: {line}" + ("  (resumed)" if d.resumed else "")
+
+
+def run_bench(subjects: list[tuple[str, SubjectRef]], source: str, names: list[str],
               windows: list[float], start: float | None, gaze_shift: float,
-              dynamic: list[str], target_accuracy: float) -> dict[str, Any]:
+              dynamic: list[str], target_accuracy: float, *, workers: int = 1,
+              scheduler: str | None = None, journal: Path | None = None,
+              resume: Path | None = None,
+              run: Callable[..., list[Done]] = fan_out) -> dict[str, Any]:
     """Every decoder on every subject (progress on stderr); the report ``bench decode`` emits.
 
-    ``source`` says where the subjects came from (it is the report's ``dataset``).
+    ``subjects`` are ``(name, reference)`` (:func:`file_refs`, :func:`simulated_refs`);
+    ``source`` says where they came from (it is the report's ``dataset``).  The subjects
+    are units of :func:`~telegrasp.shared.fanout.fan_out` (``run``, with ``workers``,
+    ``scheduler``, ``journal`` and ``resume``); a subject that failed is left out of the
+    means and listed, with its traceback, in the report's ``failed_units``.
     """
-    from telegrasp.shared.progress import progress
+    from tqdm import tqdm
 
-    per = {}
-    bar = progress(subjects, desc="subjects")
-    for name, data in bar:
-        per[name] = evaluate(data, names, windows, start, gaze_shift,
-                             target_accuracy=target_accuracy, dynamic=dynamic)
-        line = "  ".join(f"{d}@{w}s={per[name]['decoders'][d][f'{w:.1f}']['accuracy']:.2f}"
-                         for d in names[:3] for w in windows[-1:] if d in per[name]['decoders'])
-        bar.write(f"{name}: {line}", file=sys.stderr)
-    mean = mean_over_subjects(per)
+    args = (subjects, names, windows, start, gaze_shift, dynamic, target_accuracy)
+    done = run(subject_units(*args), workers=workers, scheduler=scheduler, journal=journal,
+               resume=resume, header=sweep_header(*args), desc="subjects",
+               on_done=lambda d: tqdm.write(_subject_line(d, names, windows),
+                                            file=sys.stderr))
+    per = {d.key: d.record for d in done if d.ok}
+    mean = (mean_over_subjects(per) if per
+            else {"decoders": {}, "dynamic": {}, "no_control": {}})
     return {
         "dataset": source,
         "windows_s": windows,
         "start_s": start if start is not None else "file window_start, else 1.0",
         "itr_gaze_shift_s": gaze_shift,
-        "n_classes": len(np.asarray(subjects[0][1]["freqs"])) - 1 if subjects else 0,
+        "n_classes": next(iter(per.values()))["n_classes"] if per else 0,
         "cv": "leave-one-block-out over the file's session index (calibrated decoders)",
         "decoders": mean["decoders"],
         "dynamic": mean["dynamic"],
@@ -304,6 +395,8 @@ def run_bench(subjects: list[tuple[str, dict[str, Any]]], source: str, names: li
         "per_subject_dynamic": {k: v["dynamic"] for k, v in per.items()},
         # decoders left out, per subject, and why (e.g. one session: nothing to validate on)
         "skipped": {k: v["skipped"] for k, v in per.items() if v["skipped"]},
+        # subjects whose unit raised (left out of everything above), with the traceback
+        "failed_units": failures(done),
     }
 
 

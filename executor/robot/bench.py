@@ -4,6 +4,13 @@ Everything but the real-time factor runs in simulated time (as fast as the
 CPU allows); the real-time factor runs :class:`PyBulletRobot` unpaced for a
 few seconds while a camera renders through the physics thread's periodic hook
 and measures simulated seconds per wall-clock second.
+
+Each grasp trial (posture, object, level, placement) is one unit of
+:mod:`telegrasp.shared.fanout` (:func:`grasp_unit`, keyed
+``object/posture/Llevel/dx,dy``), so the matrix can be spread over local workers
+or a Dask cluster and resumed from its journal; the moves, the real-time factor
+(a wall-clock measurement, taken before any worker starts) and the cup check
+run in this process.
 """
 
 from __future__ import annotations
@@ -12,12 +19,14 @@ import importlib
 import importlib.util
 import threading
 import time
+from pathlib import Path
 from typing import Any, Callable, Iterable
 
 import numpy as np
 from telegrasp.executor.robot.config import RobotConfig
 from telegrasp.executor.robot.trials import run_grasp_trial, run_moves
 from telegrasp.protocol.commands import Axis, Posture, Translate
+from telegrasp.shared.fanout import Done, Unit, failures, fan_out, read_journal
 from telegrasp.shared.scenario import Scenario, load_scenario
 
 #: Camera used for the real-time-factor measurement when no project camera
@@ -41,6 +50,95 @@ MATRIX_OBJECTS = (
 Progress = Callable[[str], None]
 
 
+def grasp_key(obj: str, posture: Posture, level: int, offset: tuple[float, float]) -> str:
+    """The unit key of one grasp trial, e.g. ``cube/p/L2/-7,7``."""
+    return f"{obj}/{posture.value}/L{level}/{offset[0]:g},{offset[1]:g}"
+
+
+def grasp_unit(config: RobotConfig, scenario: Scenario, obj: str, posture: Posture,
+               level: int, offset: tuple[float, float]) -> dict[str, Any]:
+    """One unit of the matrix: :func:`run_grasp_trial` as a JSON-ready record
+    (``success`` is what the matrix counts)."""
+    r = run_grasp_trial(config, scenario, obj, posture, level, (offset[0], offset[1]))
+    return {"success": r.success, "ok": r.outcome.ok, "reason": r.outcome.reason,
+            "lift_mm": r.lift_mm, "slip_mm": r.slip_mm, "shift_mm": r.shift_mm,
+            "crushed": r.crushed, "normal_force_n": r.normal_force_n}
+
+
+def _cells(objects: Iterable[str], postures: Iterable[Posture], levels: Iterable[int]
+           ) -> list[tuple[str, Posture, int]]:
+    return [(obj, posture, level) for obj in objects for posture in postures
+            for level in levels]
+
+
+def grasp_units(config: RobotConfig, scenario: Scenario, objects: Iterable[str],
+                postures: Iterable[Posture], levels: Iterable[int],
+                offsets: tuple[tuple[float, float], ...]) -> list[Unit]:
+    """One :class:`~telegrasp.shared.fanout.Unit` per trial, in the matrix's order."""
+    return [Unit(grasp_key(obj, posture, level, off), grasp_unit,
+                 (config, scenario, obj, posture, level, (float(off[0]), float(off[1]))))
+            for obj, posture, level in _cells(objects, postures, levels) for off in offsets]
+
+
+def grasp_header(config: RobotConfig, scenario: Scenario, objects: Iterable[str],
+                 postures: Iterable[Posture], levels: Iterable[int],
+                 offsets: tuple[tuple[float, float], ...]) -> dict[str, Any]:
+    """Every setting the trials depend on: the journal's header, so that ``--resume``
+    refuses the journal of another sweep."""
+    return {"bench": "robot", "config": config.model_dump(mode="json"),
+            "scenario": scenario.model_dump(mode="json"), "objects": list(objects),
+            "postures": [p.value for p in postures], "levels": list(levels),
+            "offsets_mm": [list(o) for o in offsets]}
+
+
+def run_grasp_trials(
+    config: RobotConfig,
+    scenario: Scenario,
+    objects: Iterable[str] = MATRIX_OBJECTS,
+    postures: Iterable[Posture] = tuple(Posture),
+    levels: Iterable[int] = (1, 2, 3),
+    offsets: tuple[tuple[float, float], ...] = OFFSETS_MM,
+    progress: Progress | None = None,
+    *,
+    workers: int = 1,
+    scheduler: str | None = None,
+    journal: Path | None = None,
+    resume: Path | None = None,
+    run: Callable[..., list[Done]] = fan_out,
+) -> list[Done]:
+    """Every trial of the matrix through ``run`` (:func:`~telegrasp.shared.fanout.fan_out`
+    with ``workers``, ``scheduler``, ``journal``, ``resume``); ``progress`` hears of
+    each trial as it finishes."""
+    objects, postures, levels = list(objects), list(postures), list(levels)
+    cell = {grasp_key(obj, posture, level, off): f"{posture.value} {obj} L{level}"
+            for obj, posture, level in _cells(objects, postures, levels) for off in offsets}
+
+    def done(d: Done) -> None:
+        if progress:
+            progress(cell[d.key] if d.ok else f"{cell[d.key]} failed: {d.error}")
+
+    return run(grasp_units(config, scenario, objects, postures, levels, offsets),
+               workers=workers, scheduler=scheduler, journal=journal, resume=resume,
+               header=grasp_header(config, scenario, objects, postures, levels, offsets),
+               on_done=done, desc="grasp trials")
+
+
+def grasp_rows(done: list[Done], objects: Iterable[str] = MATRIX_OBJECTS,
+               postures: Iterable[Posture] = tuple(Posture), levels: Iterable[int] = (1, 2, 3),
+               offsets: tuple[tuple[float, float], ...] = OFFSETS_MM) -> list[dict[str, Any]]:
+    """Success counts per (posture, object, level) from the trials ``done``; a trial
+    that failed (raised) is not counted in ``trials``."""
+    by_key = {d.key: d for d in done}
+    rows = []
+    for obj, posture, level in _cells(objects, postures, levels):
+        ran = [by_key[grasp_key(obj, posture, level, off)] for off in offsets]
+        ran = [d for d in ran if d.ok]
+        rows.append({"posture": posture.value, "object": obj, "level": level,
+                     "trials": len(ran), "successes": sum(bool(d.record["success"])
+                                                          for d in ran)})
+    return rows
+
+
 def grasp_matrix(
     config: RobotConfig,
     scenario: Scenario,
@@ -49,20 +147,20 @@ def grasp_matrix(
     levels: Iterable[int] = (1, 2, 3),
     offsets: tuple[tuple[float, float], ...] = OFFSETS_MM,
     progress: Progress | None = None,
+    *,
+    workers: int = 1,
+    scheduler: str | None = None,
+    journal: Path | None = None,
+    resume: Path | None = None,
+    run: Callable[..., list[Done]] = fan_out,
 ) -> list[dict[str, Any]]:
-    """Success counts per (posture, object, level) over ``offsets``."""
-    rows = []
-    for obj in objects:
-        for posture in postures:
-            for level in levels:
-                ok = 0
-                for off in offsets:
-                    ok += run_grasp_trial(config, scenario, obj, posture, level, off).success
-                    if progress:
-                        progress(f"{posture.value} {obj} L{level}")
-                rows.append({"posture": posture.value, "object": obj, "level": level,
-                             "trials": len(offsets), "successes": ok})
-    return rows
+    """Success counts per (posture, object, level) over ``offsets`` (see
+    :func:`run_grasp_trials` and :func:`grasp_rows`)."""
+    objects, postures, levels = list(objects), list(postures), list(levels)
+    done = run_grasp_trials(config, scenario, objects, postures, levels, offsets, progress,
+                            workers=workers, scheduler=scheduler, journal=journal,
+                            resume=resume, run=run)
+    return grasp_rows(done, objects, postures, levels, offsets)
 
 
 def cup_check(config: RobotConfig, scenario: Scenario, posture: Posture = Posture.THREE_FINGER
@@ -174,13 +272,31 @@ def _camera_hook(robot: Any) -> tuple[str, Callable[[], int], Any]:
 
 
 def run_bench(config: RobotConfig, *, quick: bool = False, rtf_seconds: float = 5.0,
-              progress: Progress | None = None) -> dict[str, Any]:
-    """The whole benchmark as one JSON-ready dict."""
+              progress: Progress | None = None, objects: Iterable[str] = MATRIX_OBJECTS,
+              postures: Iterable[Posture] = tuple(Posture),
+              levels: Iterable[int] = (1, 2, 3), workers: int = 1,
+              scheduler: str | None = None, journal: Path | None = None,
+              resume: Path | None = None,
+              run: Callable[..., list[Done]] = fan_out) -> dict[str, Any]:
+    """The whole benchmark as one JSON-ready dict.
+
+    The grasp trials are units of ``run`` (:func:`run_grasp_trials`); a trial that failed
+    is left out of ``grasp`` and ``grasp_success_rate`` and listed, with its traceback,
+    in ``failed_units``.
+
+    Raises
+    ------
+    FanOutError
+        When ``resume`` is not this sweep's journal (before anything runs).
+    """
     import os
     import platform
 
     scenario = load_scenario(config.scenario)
     offsets = OFFSETS_MM[:2] if quick else OFFSETS_MM
+    objects, postures, levels = list(objects), list(postures), list(levels)
+    if resume is not None:  # refused now, not after the moves and the real-time factor
+        read_journal(resume, grasp_header(config, scenario, objects, postures, levels, offsets))
     out: dict[str, Any] = {
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
                     "processor": platform.processor() or platform.machine()},
@@ -192,17 +308,23 @@ def run_bench(config: RobotConfig, *, quick: bool = False, rtf_seconds: float = 
     out["move"] = move_accuracy(config)
     if progress:
         progress("moves done")
+    # a wall-clock measurement: before any worker competes for the CPU
     rtf = realtime_factor(config, rtf_seconds)
     out["realtime_factor"] = rtf["realtime_factor"]
     out["realtime"] = rtf
     if progress:
         progress(f"real-time factor {rtf['realtime_factor']:.2f}")
     out["cup"] = cup_check(config, scenario)
-    out["grasp"] = grasp_matrix(config, scenario, offsets=offsets, progress=progress)
+    done = run_grasp_trials(config, scenario, objects, postures, levels, offsets, progress,
+                            workers=workers, scheduler=scheduler, journal=journal,
+                            resume=resume, run=run)
+    out["grasp"] = grasp_rows(done, objects, postures, levels, offsets)
     total = sum(r["trials"] for r in out["grasp"])
     out["grasp_success_rate"] = sum(r["successes"] for r in out["grasp"]) / max(total, 1)
     out["elapsed_s"] = time.monotonic() - t0
     out["placements_mm"] = [list(o) for o in offsets]
+    # trials whose unit raised (left out of grasp and its rate), with the traceback
+    out["failed_units"] = failures(done)
     return out
 
 
@@ -222,5 +344,6 @@ def summarise(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["run_bench", "grasp_matrix", "cup_check", "move_accuracy", "realtime_factor",
-           "summarise", "np"]
+__all__ = ["run_bench", "grasp_matrix", "grasp_unit", "grasp_units", "grasp_rows",
+           "grasp_key", "grasp_header", "run_grasp_trials", "cup_check", "move_accuracy",
+           "realtime_factor", "summarise", "np"]
