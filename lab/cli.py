@@ -593,6 +593,43 @@ def bench_select(
     emit_json(report, json_path)
 
 
+def bench_sweep(
+    config: Annotated[Path, typer.Argument(
+        help="The sweep's TOML file: its [sweep] table and [sweep.grid] axes (an example: "
+        "configs/sweep.toml).")],
+    json_path: Annotated[Path | None, typer.Option(
+        "--json", help="Also write the report here.")] = None,
+    out: Annotated[Path, typer.Option(
+        "--out", help="Folder for the calibrations, the plot and the journal.")] =
+        Path("bench-sweep"),
+    workers: WorkersOption = 1,
+    scheduler: SchedulerOption = None,
+    resume: ResumeOption = None,
+    verbose: Annotated[bool, typer.Option(
+        "--verbose", "-v", help="Log the loop's and the robot's progress.")] = False,
+) -> None:
+    """The task benchmark over a grid of settings: one table, one plot, 95 % intervals.
+
+    Every combination of the grid's decoders, longest gaze windows, target
+    accuracies and subject counts runs the sweep's tasks with the same seeded
+    placements (simulated time, as ``bench task``).  Prints progress, the
+    table (success rate with its Wilson interval, mean completion time of the
+    successful runs with its t interval), then the report as JSON (``rows``).
+    """
+    from telegrasp.lab.sweep import load_sweep, run_sweep, table
+    from telegrasp.shared.config import ConfigError
+
+    setup_logging("info" if verbose else "warning")
+    try:
+        cfg = load_sweep(config)
+    except ConfigError as exc:
+        raise typer.BadParameter(" ".join(str(exc).split()), param_hint="CONFIG") from None
+    report = _fanned(lambda o, **kw: run_sweep(cfg, o, **kw), out, json_path, "sweep-runs",
+                     workers, scheduler, resume)
+    typer.echo(table(report["rows"]), err=True)
+    emit_json(report, json_path)
+
+
 # -- the app ----------------------------------------------------------------------------------
 
 
@@ -678,6 +715,7 @@ def _register() -> None:
     bench.command("gui")(bench_gui)
     bench.command("select")(bench_select)
     bench.command("task")(bench_task)
+    bench.command("sweep")(bench_sweep)
     bench.command("soak")(bench_soak)
     config_app.command("show")(config_show)
     app.add_typer(config_app, name="config")

@@ -217,7 +217,7 @@ def bench_select(out: Path, runs: int = 3, objects: tuple[str, ...] | None = Non
     header = {"bench": "select", "runs": runs, "objects": list(names), "seed": seed,
               "scenario": str(scenario_path), "substep": substep,
               "calibration_trials": calibration_trials,
-              "setting": {"name": setting.name, **tb._setting_json(setting)}}
+              "setting": {"name": setting.name, **tb.setting_json(setting)}}
     if resume is not None:
         read_journal(resume, header)
     cals: dict[int, str | None] = {subj: None for subj in range(runs)}
@@ -284,7 +284,7 @@ def bench_select(out: Path, runs: int = 3, objects: tuple[str, ...] | None = Non
     aimed = sum(r["aimed_grasps"] for r in sel_runs)
     ok = [r["completion_s"] for r in sel_runs if r["success"] and r["completion_s"] is not None]
     report: dict[str, Any] = {
-        "setting": {"name": setting.name, **tb._setting_json(setting)},
+        "setting": {"name": setting.name, **tb.setting_json(setting)},
         "runs_per_object": runs, "objects": list(names),
         "selection_accuracy": round(sum(r["correct"] for r in sel_runs) / decided, 3)
         if decided else None,

@@ -106,6 +106,8 @@ class Setting:
     method: str
     steps_s: tuple[float, ...]
     dynamic: bool
+    #: The dynamic stopping rule's target accuracy (margins learned from the calibration).
+    target_accuracy: float = 0.95
 
     @property
     def gaze_s(self) -> float:
@@ -121,11 +123,12 @@ def default_settings(best_gaze_s: float = 2.0) -> tuple[Setting, Setting]:
 
 
 def decoder_config(setting: Setting, calibration: Path | None) -> Any:
-    """The live decoder's settings for ``setting`` (the demo's target accuracy, 0.95)."""
+    """The live decoder's settings for ``setting`` (by default the demo's target accuracy,
+    0.95)."""
     from telegrasp.commander.decoding.config import DecoderConfig
 
     return DecoderConfig(method=setting.method, steps_s=setting.steps_s,
-                         dynamic=setting.dynamic, target_accuracy=0.95,
+                         dynamic=setting.dynamic, target_accuracy=setting.target_accuracy,
                          calibration=calibration if setting.method not in ("cca", "fbcca")
                          else None)
 
@@ -653,12 +656,12 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-def _setting_json(setting: Setting) -> dict[str, Any]:
+def setting_json(setting: Setting) -> dict[str, Any]:
     return {"method": setting.method, "steps_s": list(setting.steps_s),
-            "dynamic": setting.dynamic}
+            "dynamic": setting.dynamic, "target_accuracy": setting.target_accuracy}
 
 
-def _say_run(say: Callable[[str], None], runs: int) -> Callable[[Any], None]:
+def say_run(say: Callable[[str], None], runs: int) -> Callable[[Any], None]:
     def line(d: Any) -> None:
         r = d.record
         if not d.ok:
@@ -711,7 +714,7 @@ def bench_task(out: Path, runs: int = 10, tasks: tuple[str, ...] = TASKS,
     header = {"bench": "task", "runs": runs, "tasks": list(tasks), "subjects": subjects,
               "seed": seed, "scenario": str(scenario_path),
               "calibration_trials": calibration_trials,
-              "settings": {st.name: _setting_json(st) for st in settings}}
+              "settings": {st.name: setting_json(st) for st in settings}}
     if resume is not None:  # refuse another sweep's journal before calibrating anything
         from telegrasp.shared.fanout import read_journal
 
@@ -729,12 +732,12 @@ def bench_task(out: Path, runs: int = 10, tasks: tuple[str, ...] = TASKS,
                 units.append(Unit(f"{st.name}/{task_name}/{i}", task_unit,
                                   (task_name, st, i, subj, pl, str(scenario_path), cal, seed)))
     done = fan_out(units, workers=workers, scheduler=scheduler, journal=journal,
-                   resume=resume, header=header, on_done=_say_run(say, runs), desc="runs")
+                   resume=resume, header=header, on_done=say_run(say, runs), desc="runs")
     records = {d.key: d.record for d in done if d.ok}
     report: dict[str, Any] = {"runs_per_task": runs, "subjects": min(subjects, runs),
                               "seed": seed, "objects": list(OBJECTS),
                               "paper_table3": PAPER_TABLE3,
-                              "settings": {st.name: _setting_json(st) for st in settings}}
+                              "settings": {st.name: setting_json(st) for st in settings}}
     all_runs: list[dict[str, Any]] = []
     for st in settings:
         per_task: dict[str, Any] = {}
