@@ -630,6 +630,56 @@ def bench_sweep(
     emit_json(report, json_path)
 
 
+def bench_wan(
+    json_path: Annotated[Path | None, typer.Option(
+        "--json", help="Also write the report here.")] = None,
+    rtt_ms: Annotated[float, typer.Option(
+        "--rtt-ms", min=0.0, max=2000.0, help="Round trip of the link, ms.")] = 50.0,
+    jitter_ms: Annotated[float, typer.Option(
+        "--jitter-ms", min=0.0, max=500.0, help="Round-trip jitter (SD), ms.")] = 10.0,
+    loss: Annotated[float, typer.Option(
+        "--loss", min=0.0, max=0.5, help="Packets lost per direction, 0-0.5.")] = 0.02,
+    burst: Annotated[bool, typer.Option(
+        "--burst/--no-burst", help="Losses in bursts (Gilbert model, 4 packets on "
+        "average) instead of independent.")] = False,
+    rate_mbit: Annotated[float, typer.Option(
+        "--rate-mbit", min=0.0, help="Bandwidth cap per direction, Mbit/s (0: none).")] =
+        10.0,
+    seconds: Annotated[float, typer.Option(
+        "--seconds", min=5.0, max=3600.0, help="How long to measure, s.")] = 30.0,
+    command_every: Annotated[float, typer.Option(
+        "--command-every", min=0.2, help="A command every this many seconds.")] = 2.0,
+    cut_after: Annotated[float | None, typer.Option(
+        "--cut-after", min=1.0, help="Kill the link after this many seconds and report "
+        "how soon the commander declared the executor lost.")] = None,
+    seed: Annotated[int, typer.Option("--seed", min=0, help="The link's seed.")] = 0,
+    out: Annotated[Path | None, typer.Option(
+        "--out", help="Folder for the processes' logs (default: a temporary one).")] = None,
+) -> None:
+    """The executor and the commander on two hosts across an impaired link.
+
+    Two network namespaces joined through a third that runs a user-space
+    relay (delay, jitter, loss, bursts, a bandwidth cap; this kernel has no
+    netem); without namespaces (not root) the same on loopback, said in
+    ``topology``.  Measures commands (sent, executed once, in order, ack
+    p50/p99) and the video (capture -> decoded p50/p95/p99, longest freeze).
+    """
+    from telegrasp.lab.wan.bench import WanError, run_wan
+
+    try:
+        report = run_wan(rtt_ms, jitter_ms, loss, burst, rate_mbit or None, seconds, seed,
+                         command_every, cut_after, out,
+                         progress=lambda s: typer.echo(s, err=True))
+    except WanError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from None
+    c, v = report["commands"], report["video_latency_ms"] or {}
+    typer.echo(f"commands: {c['sent']} sent, {c['acked']} acked, executed once "
+               f"{c['executed_once']}, in order {c['in_order']}, ack {c['ack_ms']} ms; "
+               f"video {v} ms, longest freeze {report['freeze_ms_max']} ms", err=True)
+    emit_json(report, json_path)
+
+
 # -- the app ----------------------------------------------------------------------------------
 
 
@@ -717,6 +767,7 @@ def _register() -> None:
     bench.command("task")(bench_task)
     bench.command("sweep")(bench_sweep)
     bench.command("soak")(bench_soak)
+    bench.command("wan")(bench_wan)
     config_app.command("show")(config_show)
     app.add_typer(config_app, name="config")
     app.add_typer(bench, name="bench")

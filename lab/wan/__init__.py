@@ -1,0 +1,1 @@
+"""Commander and executor on two hosts of this machine, across an impaired link."""
