@@ -105,6 +105,9 @@ class SessionResult:
     #: Capture -> decoded latency of the video frames received, s (the newest
     #: ``VIDEO_LATENCIES`` of them; frames without a capture time are left out).
     video_latency_s: list[float] = field(default_factory=list)
+    #: The executor's clock offset from the heartbeats (``ClockOffset.as_dict()``:
+    #: offset_ms, uncertainty_ms, samples; None when the client never started).
+    clock_offset: dict[str, Any] | None = None
 
     @property
     def wrong_decisions(self) -> int:
@@ -470,6 +473,8 @@ class _Shell:
                 if got["eeg"]:
                     await self._off_loop(self.feed_eeg, session, got["eeg"], now)
                 self.intake(session, got, now)
+                if got["link"] and self.receiver is not None:  # heartbeat answers came
+                    self.receiver.set_clock_offset(self.client.core.clock.offset_s)
                 self.perform(session, await self._off_loop(session.handle_timer, now), now)
                 if session.finished:
                     self.result.ended_by = "operator_done"
@@ -485,6 +490,14 @@ class _Shell:
                 await inputs.wait(min(wake, self.settings.watch_s))
         finally:
             inputs.close()
+
+
+def _clock_fields(clock: dict[str, Any] | None) -> str:
+    """The end marker's record of the executor's clock offset (when one was estimated)."""
+    if not clock or clock.get("offset_ms") is None:
+        return ""
+    return (f" clock_offset_ms={clock['offset_ms']:.3f}"
+            f" clock_uncertainty_ms={clock['uncertainty_ms']:.3f}")
 
 
 def _settings(config: Any, eeg_stale_s: float | None, video_lost_s: float | None
@@ -605,6 +618,7 @@ async def run_commander(
         result.video_latency_s = list(shell._video_latencies)
         if shell.client is not None:
             result.heartbeats = shell.client.core.heartbeats
+            result.clock_offset = shell.client.core.clock.as_dict()
         if session is not None:
             result.fsm = session.state.fsm
             result.trials, result.commands = session.trials, session.commands
@@ -613,7 +627,8 @@ async def run_commander(
             if started:
                 shell.mark("markers", f"end by={result.ended_by or 'error'} trials="
                            f"{len(result.trials)} commands={len(result.commands)} "
-                           f"session_s={result.ended - result.started:.1f}", result.ended)
+                           f"session_s={result.ended - result.started:.1f}"
+                           f"{_clock_fields(result.clock_offset)}", result.ended)
         finally:
             if shell.client is not None:
                 await shell.client.close()

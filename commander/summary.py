@@ -78,7 +78,9 @@ def summary(result: SessionResult, operator: Operator[Any] | None = None,
         (whether one was simulated), ``object`` and ``box`` (its task),
         ``waited_s``, ``status_seen``, ``frames``, ``dropped_frames``,
         ``recorder_dropped_frames`` (left out of the GUI video, never from the screen),
-        ``robot`` (the last reported state) and ``files`` (the recordings).
+        ``executor_clock`` (its offset from this host's clock, estimated from the
+        heartbeats: offset_ms, uncertainty_ms, samples), ``robot`` (the last reported
+        state) and ``files`` (the recordings).
     """
     trials, commands = result.trials, result.commands
     n_answered = answered(commands)
@@ -127,6 +129,7 @@ def summary(result: SessionResult, operator: Operator[Any] | None = None,
         "frames": result.frames,
         "dropped_frames": result.dropped_frames,
         "recorder_dropped_frames": result.recorder_dropped_frames,
+        "executor_clock": result.clock_offset,
         "robot": None if robot is None else {
             "x_mm": robot.x_mm, "y_mm": robot.y_mm, "z_mm": robot.z_mm,
             "holding": robot.holding, "crushed": robot.crushed},

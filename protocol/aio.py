@@ -117,7 +117,8 @@ class CommandServer(asyncio.DatagramProtocol):
 
     def datagram_received(self, data: bytes, addr: Addr) -> None:
         try:
-            decision = self.core.receive(data, self.clock(), self.robot.state(), addr[0])
+            decision = self.core.receive(data, self.clock(), self.robot.state(), addr[0],
+                                         wall_us=time.time_ns() // 1000)
             if isinstance(decision, Send):
                 if decision.reason:
                     self._log(logging.INFO, f"refused {decision.reason}",
@@ -407,7 +408,7 @@ class CommandClient:
 
     # internals -------------------------------------------------------------------
     def _on_datagram(self, data: bytes) -> None:
-        self._publish(self.core.receive(data, time.monotonic()))
+        self._publish(self.core.receive(data, time.monotonic(), time.time()))
         self._wake.set()
 
     def _publish(self, events: list[Event]) -> None:
@@ -426,7 +427,7 @@ class CommandClient:
 
     async def _run(self) -> None:
         while True:
-            datagrams, events = self.core.poll(time.monotonic())
+            datagrams, events = self.core.poll(time.monotonic(), time.time())
             for data in datagrams:
                 if self._transport is not None:
                     self._transport.sendto(data)

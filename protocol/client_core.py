@@ -32,6 +32,7 @@ from collections import OrderedDict, deque
 from dataclasses import dataclass, field, replace
 from typing import Final, Union
 
+from telegrasp.protocol.clock_sync import ClockOffset
 from telegrasp.protocol.commands import Command, Stop
 from telegrasp.protocol.envelope import (
     Counters,
@@ -197,6 +198,9 @@ class ClientCore:
         This session's id (16 hex digits), random by default.
     heartbeats : HeartbeatGaps
         The gaps between the heartbeats this core has sent (filled by :meth:`poll`).
+    clock : ClockOffset
+        The executor's wall-clock offset from the heartbeat exchanges (§6.1), when
+        :meth:`poll` and :meth:`receive` are given this host's wall clock.
     """
 
     now: float
@@ -212,6 +216,7 @@ class ClientCore:
     state: RobotState | None = None
     lost: bool = False
     heartbeats: HeartbeatGaps = field(default_factory=HeartbeatGaps)
+    clock: ClockOffset = field(default_factory=ClockOffset)
 
     def __post_init__(self) -> None:
         self._seq = 0
@@ -224,6 +229,8 @@ class ClientCore:
         self._next_hb = self.now
         # heartbeats sent and not answered yet: seq -> when sent
         self._hb_out: OrderedDict[int, float] = OrderedDict()
+        # the same heartbeats' wall-clock send times, when the shell gives them
+        self._hb_wall: dict[int, float] = {}
 
     # -- API ----------------------------------------------------------------------
     def submit(self, command: Command, now: float) -> tuple[int, list[Event]]:
@@ -258,8 +265,9 @@ class ClientCore:
         """Acknowledged commands whose motion has not been reported ended."""
         return dict(self._awaiting_done)
 
-    def receive(self, data: bytes, now: float) -> list[Event]:
-        """Handle one datagram from the executor."""
+    def receive(self, data: bytes, now: float, wall: float | None = None) -> list[Event]:
+        """Handle one datagram from the executor (``wall``: this host's wall clock, s,
+        for the clock offset)."""
         self.counters.inc("received")
         try:
             text = check_text(data)
@@ -280,7 +288,12 @@ class ClientCore:
         if reply.sid != self.sid:
             self.counters.inc("dropped_foreign")
             return []
+        sent_wall = self._hb_wall.pop(reply.seq, None) \
+            if reply.kind is Kind.HBA and reply.seq is not None else None
         alive_at = self._answers(reply, now)
+        if alive_at is not None and sent_wall is not None and wall is not None \
+                and reply.clock_us is not None:
+            self.clock.add(sent_wall, reply.clock_us[0] / 1e6, reply.clock_us[1] / 1e6, wall)
         if alive_at is None:
             self.counters.inc("dropped_unsolicited")
             return []
@@ -311,8 +324,9 @@ class ClientCore:
         events.extend(self._recover_done(reply))
         return events
 
-    def poll(self, now: float) -> tuple[list[bytes], list[Event]]:
-        """Datagrams to send now and events that time produced."""
+    def poll(self, now: float, wall: float | None = None) -> tuple[list[bytes], list[Event]]:
+        """Datagrams to send now and events that time produced (``wall``: this host's
+        wall clock, s, for the clock offset)."""
         out: list[bytes] = []
         events: list[Event] = []
         silent_since = self._last_rx if self._last_rx is not None else self._started
@@ -338,12 +352,16 @@ class ClientCore:
             out.append(encode(Request(Kind.HB, self.sid, self._hb_seq, self.epoch), self.key))
             self._next_hb = now + self.heartbeat_s
             self._hb_out[self._hb_seq] = now
+            if wall is not None:
+                self._hb_wall[self._hb_seq] = wall
             self.heartbeats.sent(now)
             while self._hb_out and (
                 len(self._hb_out) > MAX_OUTSTANDING_HEARTBEATS
                 or now - next(iter(self._hb_out.values())) > self.lost_after_s
             ):
                 self._hb_out.popitem(last=False)
+            if len(self._hb_wall) > len(self._hb_out):  # forget the unanswered ones
+                self._hb_wall = {k: v for k, v in self._hb_wall.items() if k in self._hb_out}
         self.counters.inc("sent", len(out))
         return out, events
 

@@ -110,6 +110,10 @@ class Reply:
         The last completed command of this session and how it ended (``0``
         and ``-`` when none): lets the commander learn of a completion whose
         ``DONE`` datagram was lost.
+    clock_us : (int, int) or None
+        ``HBA`` only: the executor's wall clock when it received the heartbeat
+        and when it answered, microseconds since the Unix epoch (PROTOCOL.md
+        §6.1); None: not reported.
     """
 
     kind: Kind
@@ -120,6 +124,7 @@ class Reply:
     result: str | None = None
     done_seq: int = 0
     done_result: str = "-"
+    clock_us: tuple[int, int] | None = None
 
     def __str__(self) -> str:
         seq = "-" if self.seq is None else str(self.seq)
@@ -142,6 +147,8 @@ class Reply:
             parts.append(f"obj={_format_markers(s.objects)}")
         if s.boxes is not None:
             parts.append(f"box={_format_markers(s.boxes)}")
+        if self.clock_us is not None:
+            parts.append(f"clk={self.clock_us[0]}:{self.clock_us[1]}")
         return " ".join(parts)
 
 
@@ -181,6 +188,8 @@ _PIX = r"(?:0|[1-9][0-9]{0,3})"
 _MM = r"(?:0|-?[1-9][0-9]{0,3})"
 _MARKER = rf"[1-9][0-9]?:{_PIX}:{_PIX}:{_MM}:{_MM}"
 _MARKERS = rf"(?:-|{_MARKER}(?:,{_MARKER}){{0,15}})"
+# The executor's wall clock, microseconds since the Unix epoch (§6.1).
+_US = r"(?:0|[1-9][0-9]{0,17})"
 _REQ_HEAD = re.compile(rf"(CMD|HB) sid=({_SID}) seq=({_SEQ}) ep=({_EP})(?: body=(\S+))?")
 _REP_HEAD = re.compile(
     rf"(ACK|NAK|DONE|HBA) sid=({_SID}|-) seq=({_SEQ}|-) ep=({_EP})"
@@ -188,6 +197,7 @@ _REP_HEAD = re.compile(
     rf" pos=({_NUM}),({_NUM}),({_NUM}) post=([gpme]) grip=([0-3]) hold=([01]) crush=([01])"
     rf" busy=([01]) done=(0|{_SEQ}):({_CODE}|ok|-)"
     rf"(?: obj=({_MARKERS}))?(?: box=({_MARKERS}))?"
+    rf"(?: clk=({_US}):({_US}))?"
 )
 _LOOSE = re.compile(rf"(\w+) sid=({_SID}) seq=({_SEQ})")
 _BODY_RE = re.compile(_BODY)
@@ -371,7 +381,15 @@ def parse_reply(text: str) -> Reply:
         boxes=_parse_markers(m.group(17), "box"),
     )
     seq = None if m.group(3) == "-" else int(m.group(3))
-    return Reply(kind, m.group(2), seq, m.group(4), state, result, int(m.group(14)), m.group(15))
+    clock = None
+    if m.group(18) is not None:
+        if kind is not Kind.HBA:
+            raise WireError("MALFORMED", f"{kind.value} carries no clk token")
+        clock = (int(m.group(18)), int(m.group(19)))
+        if clock[1] < clock[0]:
+            raise WireError("MALFORMED", "clk answers before it received")
+    return Reply(kind, m.group(2), seq, m.group(4), state, result, int(m.group(14)),
+                 m.group(15), clock)
 
 
 @dataclass

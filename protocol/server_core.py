@@ -165,18 +165,24 @@ class ServerCore:
     _watchdog_fired: bool = True  # nothing to hold before the first datagram
     _budget: _Bucket = field(default_factory=lambda: _Bucket(ALLOWANCE_BYTES))
     _budgets: OrderedDict[Hashable, _Bucket] = field(default_factory=OrderedDict)
+    _wall_us: int | None = None  # the datagram being handled: its arrival, wall clock
 
     # -- receiving ------------------------------------------------------------------
     def receive(
-        self, data: bytes, now: float, state: RobotState, source: Hashable = None
+        self, data: bytes, now: float, state: RobotState, source: Hashable = None,
+        wall_us: int | None = None,
     ) -> Decision:
         """Decide what to do with one datagram (see module docstring).
 
         ``source`` names the sender (its address, say) for the reply budget:
         answers to datagrams that executed nothing are paid per source, so a
         flood from one address cannot starve another's first contact.
+        ``wall_us``: this host's wall clock at receipt, microseconds since the
+        Unix epoch; a heartbeat's answer then carries it (``clk=``, §6.1), as
+        both its receive and its send time (the answer is made at once).
         """
         self.counters.inc("received")
+        self._wall_us = wall_us
         arrival = _Arrival(len(data), source)
         try:
             text = check_text(data)
@@ -238,7 +244,8 @@ class ServerCore:
         # credit bounds what replays of it can draw all the same.
         if request.kind is Kind.HB:
             self.counters.inc("other_epoch_heartbeats")
-            hba = Reply(Kind.HBA, request.sid, request.seq, self.epoch, state)
+            hba = Reply(Kind.HBA, request.sid, request.seq, self.epoch, state,
+                        clock_us=self._clock())
             return self._stateless(hba, arrival, now, keep_markers=True)
         reply = Reply(Kind.NAK, request.sid, request.seq, self.epoch, state, "EPOCH")
         return self._stateless(reply, arrival, now, "EPOCH")
@@ -463,7 +470,12 @@ class ServerCore:
             result,
             session.done_seq,
             session.done_result,
+            self._clock() if kind is Kind.HBA else None,
         )
+
+    def _clock(self) -> tuple[int, int] | None:
+        w = self._wall_us
+        return None if w is None else (w, w)
 
     def _send(self, reply: Reply, reason: str | None = None) -> Send:
         if reason is not None:

@@ -24,6 +24,7 @@ def render() -> str:
         "auto-body": "Autonomous-mode extension: command bodies (§2.1)",
         "auto-reply": "Autonomous-mode extension: replies with markers (§4.1)",
         "auto-server": "Autonomous-mode extension: what the executor does with a datagram",
+        "clock-reply": "Clock extension: heartbeat answers with the executor's clock (§6.1)",
     }
     for layer, title in titles.items():
         lines += [f"#### {title}", "", "| name | datagram | key | expected |", "|---|---|---|---|"]

@@ -203,3 +203,27 @@ def test_two_hosts_reach_each_other_only_through_the_relay_and_vanish_after():
         names = (h.commander_ns, h.relay_ns, h.executor_ns)
     listed = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
     assert not any(n in listed for n in names)
+
+
+@pytestmark_ns
+@pytest.mark.slow
+@pytest.mark.realtime
+def test_bench_wan_carries_commands_once_in_order_and_the_video_across_the_link(tmp_path):
+    from telegrasp.lab.wan.bench import run_wan
+
+    r = run_wan(rtt_ms=40, jitter_ms=4, loss=0.02, rate_mbit=10, seconds=12, seed=3,
+                command_every_s=1.0, cut_after_s=8.0, work=tmp_path)
+    assert r["topology"].startswith("two network namespaces")
+    c = r["commands"]
+    assert c["sent"] >= 6 and c["acked"] == c["sent"]
+    assert c["executed_once"] and c["in_order"]
+    assert c["ack_ms"]["p50"] >= 40 - 1  # the relay's round trip, never less
+    v = r["video_latency_ms"]
+    assert r["video"]["frames"] > 60 and v["p50"] >= 20 - 1  # one way: half the RTT
+    cut = c["link_cut"]
+    assert cut["watchdog_held"]  # the executor held the robot when the link died
+    assert cut["lost_after_last_answer_s"] is not None
+    assert cut["lost_after_last_answer_s"] < 2.0  # lost_after_s is 1 s
+    assert r["relay"]["udp:47800"]["up"]["lost"] > 0  # the link did lose packets
+    listed = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
+    assert "tgc-" not in listed and "tge-" not in listed

@@ -141,6 +141,10 @@ class DecodedFrame:
         True for a keyframe.
     decode_s : float
         Decoder and RGB conversion time of this frame, s.
+    clock_offset_s : float
+        The executor's clock minus this host's when the frame arrived (the heartbeat
+        estimate, PROTOCOL.md §6.1; 0 when none): ``capture_time - clock_offset_s``
+        is the capture on this host's clock.
     """
 
     rgb: np.ndarray = field(repr=False)
@@ -151,11 +155,12 @@ class DecodedFrame:
     receive_time: float
     key: bool
     decode_s: float
+    clock_offset_s: float = 0.0
 
     @property
     def latency_s(self) -> float:
-        """Capture-to-decoded latency, s."""
-        return self.receive_time - self.capture_time
+        """Capture-to-decoded latency, s (across hosts: with the clock offset)."""
+        return self.receive_time - (self.capture_time - self.clock_offset_s)
 
 
 @dataclass(frozen=True)
@@ -265,6 +270,7 @@ class VideoReceiver:
         self._listeners: list[Callable[[DecodedFrame], None]] = []
         self._stream_listeners: list[Callable[[bytes, bool], None]] = []
         self._latency: deque[float] = deque(maxlen=config.latency_window)
+        self._clock_offset = 0.0
         self._decode: deque[float] = deque(maxlen=config.latency_window)
         self._connected = False
         self._connects = 0
@@ -336,6 +342,11 @@ class VideoReceiver:
     def connected(self) -> bool:
         """True while a TCP connection to the executor is open."""
         return self._connected
+
+    def set_clock_offset(self, offset_s: float | None) -> None:
+        """The executor's clock minus this host's, s (None: unknown, taken as 0), for
+        the latency of the frames from now on."""
+        self._clock_offset = 0.0 if offset_s is None else float(offset_s)
 
     def add_listener(self, fn: Callable[[DecodedFrame], None]) -> None:
         """Call ``fn(frame)`` on the receiver thread for every shown frame (keep it quick)."""
@@ -672,6 +683,7 @@ class VideoReceiver:
                 receive_time=receive,
                 key=key,
                 decode_s=decode_s,
+                clock_offset_s=self._clock_offset,
             )
             if not self._latest_taken:
                 self._dropped += 1
@@ -680,7 +692,7 @@ class VideoReceiver:
             self._latest_taken = bool(self._listeners)
             self._last_frame_mono = self._clock()
             if capture == capture:  # not NaN
-                self._latency.append((receive - capture) * 1e3)
+                self._latency.append(frame.latency_s * 1e3)
             self._decode.append(decode_s * 1e3)
             waiters = [w for w in self._waiters if frame.index > w[2]]
             self._waiters = [w for w in self._waiters if frame.index <= w[2]]

@@ -9,8 +9,9 @@ than the executor's, and the report says so (``topology``).
 
 Commands go over UDP (the protocol's own retransmission and sequence rule);
 the video is MPEG-TS over TCP, as the executor serves it.  The clocks are
-this machine's one kernel clock in every namespace, so the capture → decoded
-latency needs no offset estimate (``clock``).
+this machine's one kernel clock in every namespace: the heartbeat estimate of
+the executor's clock offset (PROTOCOL.md §6.1) should come out 0, and its
+distance from 0 is reported as ``clock_offset_error_ms``.
 """
 
 from __future__ import annotations
@@ -143,7 +144,7 @@ def run_wan(rtt_ms: float = 50.0, jitter_ms: float = 10.0, loss: float = 0.02,
                                          stderr=subprocess.STDOUT)
                 if cut_after_s is not None:
                     time.sleep(cut_after_s + 1.0)  # the probe is up within ~1 s
-                    relay.kill()  # the link dies at once: nothing more gets through
+                    _stop(relay)  # the link dies: it forwards nothing more, writes its counters
                     say(f"link cut after about {cut_after_s} s")
                 try:
                     probe.wait(timeout=seconds + 60)
@@ -157,6 +158,9 @@ def run_wan(rtt_ms: float = 50.0, jitter_ms: float = 10.0, loss: float = 0.02,
             _stop(relay)
             _stop(executor)
     measured = json.loads((work / "probe.json").read_text())
+    if cut_after_s is not None:  # the executor's watchdog saw the link die and held
+        measured["commands"]["link_cut"]["watchdog_held"] = \
+            "holding the robot" in _tail(work / "executor.log", 10**7)
     relay_stats = json.loads((work / "relay.json").read_text()) \
         if (work / "relay.json").exists() else None
     video = measured["video"]
@@ -172,9 +176,11 @@ def run_wan(rtt_ms: float = 50.0, jitter_ms: float = 10.0, loss: float = 0.02,
         "freezes_over_500ms": video["freezes_over_500ms"],
         "rejected_corrupt": video["rejected_corrupt"],
         "video": video,
-        "clock": "one kernel clock in every namespace: capture times need no offset "
-                 "(the heartbeat offset estimate is not built yet)",
-        "clock_offset_error_ms": None,
+        # every namespace runs on this machine's one kernel clock: the true offset is 0,
+        # so the estimate's distance from 0 is its error
+        "clock": measured["commands"]["executor_clock"],
+        "clock_offset_error_ms": None if measured["commands"]["executor_clock"]["offset_ms"]
+        is None else abs(measured["commands"]["executor_clock"]["offset_ms"]),
         "relay": relay_stats,
         "files": {"work": str(work)},
     }

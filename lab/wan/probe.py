@@ -108,6 +108,7 @@ async def _commands(args: argparse.Namespace, key: bytes | None,
         await asyncio.sleep(1.0)  # the last answers
     finally:
         watcher.cancel()
+        clock = client.core.clock.as_dict()
         await client.close()
     ok = [s for s in sent if s in acked]
     out: dict[str, Any] = {
@@ -116,6 +117,7 @@ async def _commands(args: argparse.Namespace, key: bytes | None,
         len(completed) == len(set(completed)),
         "in_order": completed == sorted(completed),
         "ack_ms": _pct([(acked[s] - sent[s]) * 1e3 for s in ok], (50, 99)),
+        "executor_clock": clock,
     }
     if args.cut_after is not None:
         cut = args.t0 + args.cut_after
