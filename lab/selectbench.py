@@ -167,9 +167,10 @@ def _mean(v: list[float]) -> float | None:
 
 
 def select_unit(object_name: str, setting: tb.Setting, subject: int, scenario_path: str,
-                calibration: str | None, seed: int) -> dict[str, Any]:
+                calibration: str | None, seed: int,
+                stopper_file: str | None = None) -> dict[str, Any]:
     """A unit: one run of the selection mode's whole task, as a JSON-ready record."""
-    stopper = tb.subject_stopper(setting, calibration, subject, seed)
+    stopper = tb.subject_stopper(setting, calibration, subject, seed, stopper_file)
     r = run_select(object_name, setting, subject, Path(scenario_path),
                    Path(calibration) if calibration else None, stopper, seed=seed)
     return asdict(r)
@@ -225,21 +226,25 @@ def bench_select(out: Path, runs: int = 3, objects: tuple[str, ...] | None = Non
         tb.calibrate_subjects(out, seed, list(range(runs)), calibration_trials,
                               workers=workers, scheduler=scheduler, progress=say)
         cals = {subj: str(tb.calibration_path(out, seed, subj)) for subj in range(runs)}
-    units = []
-    for name in names:
-        spec = scenario.object(name)
-        box = next(b for b in scenario.boxes if b.name == spec.box)
-        pl = tb.Placement(name, (float(spec.position_mm[0]), float(spec.position_mm[1])),
-                          (float(box.position_mm[0]), float(box.position_mm[1])))
-        for subj in range(runs):
-            units.append(Unit(f"select/{name}/{subj}", select_unit,
-                              (name, setting, subj, str(scenario_path), cals[subj], seed)))
-            if substep:
-                units.append(Unit(f"substep/{name}/{subj}", tb.task_unit,
-                                  ("whole", setting, subj, subj, pl, str(scenario_path),
-                                   cals[subj], seed)))
-    done = fan_out(units, workers=workers, scheduler=scheduler, journal=journal,
-                   resume=resume, header=header, on_done=_say_unit(say), desc="runs")
+    with tb.built_stoppers(out, [(setting, subj) for subj in range(runs)], seed,
+                           workers=workers, scheduler=scheduler) as built:
+        units = []
+        for name in names:
+            spec = scenario.object(name)
+            box = next(b for b in scenario.boxes if b.name == spec.box)
+            pl = tb.Placement(name, (float(spec.position_mm[0]), float(spec.position_mm[1])),
+                              (float(box.position_mm[0]), float(box.position_mm[1])))
+            for subj in range(runs):
+                b = built.get((setting.name, subj))
+                units.append(Unit(f"select/{name}/{subj}", select_unit,
+                                  (name, setting, subj, str(scenario_path), cals[subj], seed, b),
+                                  cost=0.5 * tb.TASK_COST["whole"]))
+                if substep:
+                    units.append(Unit(f"substep/{name}/{subj}", tb.task_unit,
+                                      ("whole", setting, subj, subj, pl, str(scenario_path),
+                                       cals[subj], seed, b), cost=tb.TASK_COST["whole"]))
+        done = fan_out(units, workers=workers, scheduler=scheduler, journal=journal,
+                       resume=resume, header=header, on_done=_say_unit(say), desc="runs")
     rec = {d.key: d.record for d in done if d.ok}
 
     per_object: dict[str, Any] = {}

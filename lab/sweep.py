@@ -172,18 +172,23 @@ def run_sweep(cfg: SweepConfig, out: Path, *, scenario_path: Path | None = None,
     if used:
         tb.calibrate_subjects(out, cfg.seed, used, cfg.calibration_trials, workers=workers,
                               scheduler=scheduler, progress=say)
-    units = []
-    for st, n in points:
-        for task in cfg.tasks:
-            for i, pl in enumerate(placements):
-                subj = i % n
-                cal = (str(tb.calibration_path(out, cfg.seed, subj))
-                       if tb.needs_calibration(st) else None)
-                units.append(Unit(f"{st.name}/{task}/{i}", tb.task_unit,
-                                  (task, st, i, subj, pl, str(scenario_path), cal, cfg.seed)))
-    done = fan_out(units, workers=workers, scheduler=scheduler, journal=journal,
-                   resume=resume, header=header, on_done=tb.say_run(say, cfg.runs),
-                   desc="runs")
+    pairs = [(st, i % n) for st, n in points for i in range(cfg.runs)]
+    with tb.built_stoppers(out, pairs, cfg.seed, workers=workers,
+                           scheduler=scheduler) as built:
+        units = []
+        for st, n in points:
+            for task in cfg.tasks:
+                for i, pl in enumerate(placements):
+                    subj = i % n
+                    cal = (str(tb.calibration_path(out, cfg.seed, subj))
+                           if tb.needs_calibration(st) else None)
+                    units.append(Unit(f"{st.name}/{task}/{i}", tb.task_unit,
+                                      (task, st, i, subj, pl, str(scenario_path), cal,
+                                       cfg.seed, built.get((st.name, subj))),
+                                      cost=tb.TASK_COST[task] * st.gaze_s))
+        done = fan_out(units, workers=workers, scheduler=scheduler, journal=journal,
+                       resume=resume, header=header, on_done=tb.say_run(say, cfg.runs),
+                       desc="runs")
     rec = {d.key: d.record for d in done if d.ok}
     rows = []
     for st, n in points:

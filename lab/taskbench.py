@@ -49,12 +49,16 @@ judged from the physics (ground truth), not from what the operator believes.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import itertools
 import logging
 import math
+import pickle
+import shutil
+import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -95,6 +99,9 @@ OBJECTS = ("standing_cylinder", "cube", "mug", "paper_cup")
 GRIPS = {"standing_cylinder": (Posture.THREE_FINGER, 2)}
 
 #: The trial budget of a sub-task before an attempt counts as failed.
+#: Rough relative wall time of a run of each task (the whole task's runs start first).
+TASK_COST = {"whole": 10.0, "task4": 6.0, "task3": 3.0, "task1": 1.5, "task2": 0.7}
+
 MAX_TRIALS = {"task1": 12, "task2": 6, "task3": 16, "task4": 12}
 
 
@@ -201,13 +208,68 @@ def calibrate_subjects(out: Path, seed: int, subjects: list[int], trials: int, *
         raise RuntimeError(f"{key} failed: {why['error']}\n{why['traceback']}")
 
 
-@functools.lru_cache(maxsize=8)
+@functools.lru_cache(maxsize=128)
 def subject_stopper(setting: Setting, calibration: str | None, subject: int,
-                    seed: int) -> Any:
-    """The decoder and stopping rule of ``setting`` for ``subject``, built once per process
-    (it keeps no state between gaze windows: sharing it changes no decision)."""
+                    seed: int, built: str | None = None) -> Any:
+    """The decoder and stopping rule of ``setting`` for ``subject``, once per process (it
+    keeps no state between gaze windows: sharing it changes no decision); read from
+    ``built`` (:func:`stopper_unit`'s file) when given, else built here."""
+    if built is not None:
+        with open(built, "rb") as f:
+            return pickle.load(f)  # noqa: S301 - this sweep's own file
     return build_subject_stopper(setting, Path(calibration) if calibration else None,
                                  subject, seed)
+
+
+def stopper_unit(setting: Setting, calibration: str, subject: int, seed: int,
+                 path: str) -> dict[str, Any]:
+    """A unit: build the calibrated decoder of ``setting`` for ``subject`` (a TDCA fit
+    and its stopping margins, seconds each) once for the whole sweep, into ``path``."""
+    import os
+
+    stopper = build_subject_stopper(setting, Path(calibration), subject, seed)
+    tmp = f"{path}.{os.getpid()}.tmp"
+    with open(tmp, "wb") as f:
+        pickle.dump(stopper, f)
+    os.replace(tmp, path)
+    return {"file": path}
+
+
+@contextlib.contextmanager
+def built_stoppers(out: Path, pairs: list[tuple[Setting, int]], seed: int, *,
+                   workers: int = 1, scheduler: str | None = None,
+                   ) -> Iterator[dict[tuple[str, int], str]]:
+    """The calibrated decoders of ``pairs`` (setting, subject), built once, fanned out, into
+    a folder of ``out`` that lives as long as the sweep (so no later code reads them);
+    ``{(setting name, subject): file}``.  One worker: none (each is built in-process).
+
+    Raises
+    ------
+    RuntimeError
+        When a build failed.
+    """
+    from telegrasp.shared.fanout import Unit, failures, fan_out
+
+    need = sorted({(st, n) for st, n in pairs if needs_calibration(st)},
+                  key=lambda p: (p[0].name, p[1]))
+    if (workers == 1 and not scheduler) or not need:
+        yield {}
+        return
+    folder = Path(tempfile.mkdtemp(prefix=".stoppers-", dir=out))
+    try:
+        files = {(st.name, n): str(folder / f"{st.method}-{i:03d}-s{n:02d}.pkl")
+                 for i, (st, n) in enumerate(need)}
+        done = fan_out([Unit(f"stopper/{st.name}/s{n:02d}", stopper_unit,
+                             (st, str(calibration_path(out, seed, n)), n, seed,
+                              files[(st.name, n)])) for st, n in need],
+                       workers=workers, scheduler=scheduler, desc="decoders")
+        bad = failures(done)
+        if bad:
+            key, why = next(iter(bad.items()))
+            raise RuntimeError(f"{key} failed: {why['error']}\n{why['traceback']}")
+        yield files
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 @dataclass(frozen=True, slots=True)
@@ -626,10 +688,13 @@ def run_record(task_name: str, setting: str, run: int, r: RunResult) -> dict[str
 
 
 def task_unit(task_name: str, setting: Setting, run: int, subject: int, placement: Placement,
-              scenario_path: str, calibration: str | None, seed: int) -> dict[str, Any]:
+              scenario_path: str, calibration: str | None, seed: int,
+              stopper_file: str | None = None) -> dict[str, Any]:
     """A unit: run ``run`` of ``task_name`` with ``setting``, a pure function of its
-    arguments; a set-up that physics would not allow is a record with ``skipped``."""
-    stopper = subject_stopper(setting, calibration, subject, seed)
+    arguments (``stopper_file``: the decoder :func:`built_stoppers` made for it, the same
+    as one built here); a set-up that physics would not allow is a record with
+    ``skipped``."""
+    stopper = subject_stopper(setting, calibration, subject, seed, stopper_file)
     try:
         r = run_task(task_name, setting, subject, placement, Path(scenario_path),
                      Path(calibration) if calibration else None, seed=seed, stopper=stopper)
@@ -723,16 +788,22 @@ def bench_task(out: Path, runs: int = 10, tasks: tuple[str, ...] = TASKS,
     if any(needs_calibration(st) for st in settings):
         calibrate_subjects(out, seed, used, calibration_trials, workers=workers,
                            scheduler=scheduler, progress=say)
-    units = []
-    for st in settings:
-        for task_name in tasks:
-            for i, pl in enumerate(placements):
-                subj = i % subjects
-                cal = str(calibration_path(out, seed, subj)) if needs_calibration(st) else None
-                units.append(Unit(f"{st.name}/{task_name}/{i}", task_unit,
-                                  (task_name, st, i, subj, pl, str(scenario_path), cal, seed)))
-    done = fan_out(units, workers=workers, scheduler=scheduler, journal=journal,
-                   resume=resume, header=header, on_done=say_run(say, runs), desc="runs")
+    with built_stoppers(out, [(st, n) for st in settings for n in used], seed,
+                        workers=workers, scheduler=scheduler) as built:
+        units = []
+        for st in settings:
+            for task_name in tasks:
+                for i, pl in enumerate(placements):
+                    subj = i % subjects
+                    cal = (str(calibration_path(out, seed, subj)) if needs_calibration(st)
+                           else None)
+                    units.append(Unit(f"{st.name}/{task_name}/{i}", task_unit,
+                                      (task_name, st, i, subj, pl, str(scenario_path), cal,
+                                       seed, built.get((st.name, subj))),
+                                      cost=TASK_COST[task_name]))
+        done = fan_out(units, workers=workers, scheduler=scheduler, journal=journal,
+                       resume=resume, header=header, on_done=say_run(say, runs),
+                       desc="runs")
     records = {d.key: d.record for d in done if d.ok}
     report: dict[str, Any] = {"runs_per_task": runs, "subjects": min(subjects, runs),
                               "seed": seed, "objects": list(OBJECTS),

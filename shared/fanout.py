@@ -57,13 +57,16 @@ class Unit:
     """One independent piece of a sweep: ``fn(*args, **kwargs)`` -> a JSON-ready record.
 
     ``fn`` must be a module-level function (a worker imports it by name); ``key`` is
-    unique in the sweep and the same every time the sweep is set up.
+    unique in the sweep and the same every time the sweep is set up.  ``cost`` is a
+    rough relative run time: workers start the costliest units first, so that a long
+    unit does not finish alone at the end (the results do not depend on it).
     """
 
     key: str
     fn: Callable[..., Any]
     args: tuple[Any, ...] = ()
     kwargs: Mapping[str, Any] = field(default_factory=dict)
+    cost: float = 1.0
 
 
 @dataclass
@@ -317,12 +320,12 @@ def fan_out(units: Iterable[Unit], *, workers: int = 1, scheduler: str | None = 
         todo = [u for u in units if u.key not in got]
         if not todo:
             engine: Iterator[Done] = iter(())
-        elif scheduler:
-            engine = _dask(todo, scheduler)
-        elif workers == 1:
+        elif workers == 1 and not scheduler:
             engine = _in_process(todo)
-        else:
-            engine = _local_pool(todo, workers, retries)
+        else:  # the costliest first (a stable sort: equal costs keep their order)
+            todo = sorted(todo, key=lambda u: -u.cost)
+            engine = (_dask(todo, scheduler) if scheduler
+                      else _local_pool(todo, workers, retries))
         for d in engine:
             got[d.key] = d
             if log is not None:

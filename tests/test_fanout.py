@@ -10,8 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from telegrasp.shared.fanout import Done, FanOutError, Unit, fan_out, failures, read_journal
+from telegrasp.shared.fanout import Done, FanOutError, Unit, failures, fan_out, read_journal
 
 
 def square_noise(seed: int, n: int = 200) -> dict[str, object]:
