@@ -10,12 +10,15 @@ knows when it sent the heartbeat (``T0``) and when the answer arrived
   clock), exact when the two directions took equally long and wrong by at
   most ``δ / 2`` otherwise.
 
-A queue on either side only adds delay, so the exchange with the least delay
-among the recent ones is the most trustworthy (NTP's minimum-delay filter,
-RFC 5905 §10): :class:`ClockOffset` keeps the last :data:`WINDOW` exchanges
-and reports the offset of the one with the least delay, with ``δ / 2`` of it
-as its uncertainty.  An executor capture time ``t`` is ``t − offset`` on the
-commander's clock.
+A queue on either side only adds delay, so the exchanges with the least
+delay among the recent ones are the most trustworthy (NTP's minimum-delay
+filter, RFC 5905 §10).  On a jittery path the single least-delayed exchange
+is still off by half its random asymmetry, so :class:`ClockOffset` keeps the
+last :data:`WINDOW` exchanges, takes the least-delayed quarter of them
+(:data:`KEEP`) and reports the median of their offsets; each of them is
+within its own ``δ / 2`` of the truth, so the median is within the largest
+of those, reported as the uncertainty.  An executor capture time ``t`` is
+``t − offset`` on the commander's clock.
 """
 
 from __future__ import annotations
@@ -23,8 +26,10 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass
 
-#: Exchanges the minimum-delay filter looks at (at 5 heartbeats/s: the last 6.4 s).
-WINDOW = 32
+#: Exchanges the minimum-delay filter looks at (at 5 heartbeats/s: the last 12.8 s).
+WINDOW = 64
+#: The share of them, least delayed first, whose offsets are combined.
+KEEP = 0.25
 
 
 @dataclass(frozen=True, slots=True)
@@ -61,20 +66,25 @@ class ClockOffset:
         self._recent.append(ex)
         self.samples += 1
 
-    def _best(self) -> Exchange | None:
-        return min(self._recent, key=lambda e: e.delay_s) if self._recent else None
+    def _best(self) -> list[Exchange]:
+        ranked = sorted(self._recent, key=lambda e: e.delay_s)
+        return ranked[:max(1, int(len(ranked) * KEEP))]
 
     @property
     def offset_s(self) -> float | None:
         """Executor clock − commander clock, s (None before the first exchange)."""
-        best = self._best()
-        return None if best is None else best.offset_s
+        best = sorted(e.offset_s for e in self._best())
+        if not best:
+            return None
+        mid = len(best) // 2
+        return best[mid] if len(best) % 2 else (best[mid - 1] + best[mid]) / 2
 
     @property
     def uncertainty_s(self) -> float | None:
-        """Half the best exchange's round-trip delay: the most the offset can be off, s."""
+        """The most the offset can be off, s: half the largest round trip of the
+        exchanges it was taken from."""
         best = self._best()
-        return None if best is None else best.delay_s / 2
+        return max(e.delay_s for e in best) / 2 if best else None
 
     def as_dict(self) -> dict[str, float | int | None]:
         """For stats and recordings: ``offset_ms``, ``uncertainty_ms``, ``samples``."""
@@ -84,4 +94,4 @@ class ClockOffset:
                 "samples": self.samples}
 
 
-__all__ = ["ClockOffset", "Exchange", "WINDOW"]
+__all__ = ["ClockOffset", "Exchange", "WINDOW", "KEEP"]

@@ -48,7 +48,7 @@ def test_the_minimum_delay_exchange_gives_the_offset_within_its_uncertainty():
     rng = random.Random(0)
     true, c = 3.217, ClockOffset()
     t = 1000.0
-    for _ in range(40):
+    for _ in range(64):
         up, down = 0.025 + rng.expovariate(1 / 0.010), 0.025 + rng.expovariate(1 / 0.010)
         t0 = t
         t1 = t0 + up + true
@@ -56,7 +56,7 @@ def test_the_minimum_delay_exchange_gives_the_offset_within_its_uncertainty():
         t3 = t2 - true + down
         c.add(t0, t1, t2, t3)
         t += 0.2
-    assert c.samples == 40
+    assert c.samples == 64
     assert abs(c.offset_s - true) < 0.005
     assert abs(c.offset_s - true) <= c.uncertainty_s
     assert 0.025 <= c.uncertainty_s < 0.035
@@ -98,3 +98,20 @@ def test_a_client_without_a_wall_clock_makes_no_estimate():
     assert isinstance(decision, Send) and b" clk=1000000:1000000" in decision.data
     client.receive(decision.data, 0.02)
     assert client.clock.samples == 0
+
+
+def test_on_a_jittery_path_the_least_delayed_quarter_beats_the_single_least_delayed():
+    """RTT 50 ms with 10 ms of round-trip jitter (bench wan's setting), 200 trials of 64
+    exchanges: the estimate is within 5 ms in almost every one."""
+    rng = random.Random(7)
+    errors = []
+    for _ in range(200):
+        c = ClockOffset()
+        for k in range(64):
+            up = max(0.0, 0.025 + rng.gauss(0, 0.007))
+            down = max(0.0, 0.025 + rng.gauss(0, 0.007))
+            t0 = 100.0 + 0.2 * k
+            c.add(t0, t0 + up + 1.5, t0 + up + 1.5, t0 + up + down)
+        errors.append(abs(c.offset_s - 1.5))
+    errors.sort()
+    assert errors[int(0.99 * len(errors))] < 0.005

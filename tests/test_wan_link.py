@@ -227,3 +227,18 @@ def test_bench_wan_carries_commands_once_in_order_and_the_video_across_the_link(
     assert r["relay"]["udp:47800"]["up"]["lost"] > 0  # the link did lose packets
     listed = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
     assert "tgc-" not in listed and "tge-" not in listed
+
+
+@pytest.mark.slow
+@pytest.mark.realtime
+def test_bench_wan_falls_back_to_loopback_and_says_so(tmp_path, monkeypatch):
+    from telegrasp.lab.wan import bench
+
+    monkeypatch.setattr(bench, "available", lambda: "pretend: not root")
+    r = bench.run_wan(rtt_ms=20, jitter_ms=0, loss=0.0, rate_mbit=None, seconds=8, seed=1,
+                      command_every_s=1.0, work=tmp_path)
+    assert r["topology"] == "loopback (no network namespaces: pretend: not root)"
+    c = r["commands"]
+    assert c["acked"] == c["sent"] >= 4 and c["executed_once"] and c["in_order"]
+    assert c["ack_ms"]["p50"] >= 20 - 1
+    assert r["clock_offset_error_ms"] is not None and r["clock_offset_error_ms"] < 5
