@@ -121,6 +121,11 @@ def demo(
         "compact", "--record-gui", help="The GUI video: compact (x264, about 14 MB a minute "
         "at 640x360, the flicker as on screen), lossless (RGB, about 140 MB a minute) or off "
         "(only the frame log).", **choice(RECORD_GUI)),
+    wan: str | None = typer.Option(
+        None, "--wan", metavar="RTT_MS,LOSS", help="Run the executor and the commander in "
+        "two network namespaces joined by an impaired link (RTT ms, jitter min(10, RTT/5) "
+        "ms, LOSS per direction, 10 Mbit/s; as bench wan), the commander headless; needs "
+        "root (else on loopback, said in the summary's wan.topology)."),
 ) -> None:
     """The whole task on this machine: executor subprocess, commander, virtual subject.
 
@@ -134,6 +139,33 @@ def demo(
     from telegrasp.lab.demo import DemoOptions, format_summary, run_demo
 
     setup_logging(log_level)
+    if wan is not None:
+        from telegrasp.lab.wan.bench import WanError
+        from telegrasp.lab.wan.demo import parse_wan, run_wan_demo
+
+        try:
+            rtt, loss = parse_wan(wan)
+        except ValueError as exc:
+            raise typer.BadParameter(str(exc), param_hint="--wan") from None
+        try:
+            summary = run_wan_demo(rtt, loss, out, object_name=object_name, subject=subject,
+                                   seed=seed, decoder=decoder, gaze_s=gaze_s, max_s=max_s,
+                                   calibration=calibration,
+                                   progress=lambda s: typer.echo(s, err=True))
+        except (WanError, ValueError, OSError) as exc:
+            _exit_error(f"{str(exc).splitlines()[0]} (the processes' logs: {out})")
+            return
+        typer.echo(f"across {summary['wan']['topology']}: "
+                   f"{'done' if summary['success'] else 'FAILED'} "
+                   f"({summary['outcome']}) in {summary['completion_s']} s, "
+                   f"{summary['trials']} trials, {summary['wrong_decisions']} wrong", err=True)
+        if json_path is not None:
+            json_path.parent.mkdir(parents=True, exist_ok=True)
+            json_path.write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+        typer.echo(json.dumps(summary))
+        if not summary["success"]:
+            sys.exit(1)
+        return
     try:
         opts = DemoOptions(out=out, gaze_s=gaze_s, decoder=decoder, calibration=calibration,
                            object_name=object_name, scenario=scenario, subject=subject,

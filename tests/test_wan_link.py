@@ -222,8 +222,8 @@ def test_bench_wan_carries_commands_once_in_order_and_the_video_across_the_link(
     assert r["video"]["frames"] > 60 and v["p50"] >= 20 - 1  # one way: half the RTT
     cut = c["link_cut"]
     assert cut["watchdog_held"]  # the executor held the robot when the link died
-    assert cut["lost_after_last_answer_s"] is not None
-    assert cut["lost_after_last_answer_s"] < 2.0  # lost_after_s is 1 s
+    assert cut["executor_lost_after_cut_s"] is not None
+    assert cut["executor_lost_after_cut_s"] < 2.0  # lost_after_s is 1 s
     assert r["relay"]["udp:47800"]["up"]["lost"] > 0  # the link did lose packets
     listed = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
     assert "tgc-" not in listed and "tge-" not in listed
@@ -242,3 +242,24 @@ def test_bench_wan_falls_back_to_loopback_and_says_so(tmp_path, monkeypatch):
     assert c["acked"] == c["sent"] >= 4 and c["executed_once"] and c["in_order"]
     assert c["ack_ms"]["p50"] >= 20 - 1
     assert r["clock_offset_error_ms"] is not None and r["clock_offset_error_ms"] < 5
+
+
+@pytestmark_ns
+@pytest.mark.slow
+@pytest.mark.realtime
+@pytest.mark.timeout(600)
+def test_the_demo_finishes_the_task_across_50_ms_and_2_percent_loss(tmp_path):
+    import json as _json
+
+    from telegrasp.lab.cli import app
+    from typer.testing import CliRunner
+
+    res = CliRunner().invoke(app, ["demo", "--wan", "50,0.02", "--out", str(tmp_path),
+                                   "--max-s", "300", "--json", str(tmp_path / "s.json")])
+    summary = _json.loads((tmp_path / "s.json").read_text()) if (tmp_path / "s.json").exists() \
+        else None
+    assert summary is not None, res.output
+    assert summary["wan"]["topology"].startswith("two network namespaces")
+    assert summary["success"], (summary["outcome"], res.output[-2000:])
+    assert res.exit_code == 0
+    assert summary["executor_clock"]["samples"] > 10

@@ -25,6 +25,7 @@ import tempfile
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -79,17 +80,33 @@ def _hosts() -> Iterator[tuple[Hosts | None, str]]:
                   f"{h.executor_ip}), veth pairs")
 
 
-def run_wan(rtt_ms: float = 50.0, jitter_ms: float = 10.0, loss: float = 0.02,
-            burst: bool = False, rate_mbit: float | None = 10.0, seconds: float = 30.0,
-            seed: int = 0, command_every_s: float = 2.0, cut_after_s: float | None = None,
-            work: Path | None = None,
-            progress: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """One measurement across the impaired link; the JSON-ready report.
+@dataclass
+class Link:
+    """A running executor behind a running relay: where the commander's side connects."""
+
+    topology: str
+    work: Path
+    key: Path
+    #: The executor as the commander reaches it: the relay's near side.
+    host: str
+    port: int
+    relay: subprocess.Popen[bytes]
+    executor: subprocess.Popen[bytes]
+    inside: Callable[[list[str]], list[str]]
+
+
+@contextmanager
+def wan_link(rtt_ms: float, jitter_ms: float, loss: float, burst: bool = False,
+             rate_mbit: float | None = None, seed: int = 0, work: Path | None = None,
+             progress: Callable[[str], None] | None = None) -> Iterator[Link]:
+    """The executor in its namespace and the relay in the middle one, running; what is
+    run with :attr:`Link.inside` runs in the commander's namespace.  Everything stops,
+    and the namespaces go, when it ends.
 
     Raises
     ------
     WanError
-        When the executor, the relay or the probe did not run.
+        When the executor or the relay did not start.
     """
     say = progress or (lambda s: None)
     work = work or Path(tempfile.mkdtemp(prefix="telegrasp-wan-"))
@@ -133,34 +150,59 @@ def run_wan(rtt_ms: float = 50.0, jitter_ms: float = 10.0, loss: float = 0.02,
             relay = _start(inside(r_ns, relay_args), work / "relay.log", "relay ready", 60)
             say(f"relay ready: RTT {rtt_ms} ms ± {jitter_ms} ms, loss {loss}"
                 f"{' (bursts)' if burst else ''}, {rate_mbit or 'no'} Mbit/s cap")
-            probe_args = [*py, "telegrasp.lab.wan.probe", "--executor", f"{r_ip}:{r_port}",
-                          "--video", f"{r_ip}:{r_port + 1}", "--key-file", str(key),
-                          "--seconds", str(seconds), "--command-every", str(command_every_s),
-                          "--json", str(work / "probe.json")]
-            if cut_after_s is not None:
-                probe_args += ["--cut-after", str(cut_after_s)]
-            with open(work / "probe.log", "wb") as out:
-                probe = subprocess.Popen(inside(c_ns, probe_args), stdout=out,
-                                         stderr=subprocess.STDOUT)
-                if cut_after_s is not None:
-                    time.sleep(cut_after_s + 1.0)  # the probe is up within ~1 s
-                    _stop(relay)  # the link dies: it forwards nothing more, writes its counters
-                    say(f"link cut after about {cut_after_s} s")
-                try:
-                    probe.wait(timeout=seconds + 60)
-                except subprocess.TimeoutExpired:
-                    probe.kill()
-                    raise WanError(f"probe still running after {seconds + 60:.0f} s:\n"
-                                   f"{_tail(work / 'probe.log')}") from None
-            if probe.returncode != 0:
-                raise WanError(f"probe failed ({probe.returncode}):\n{_tail(work / 'probe.log')}")
+            yield Link(topology, work, key, r_ip, r_port, relay, executor,
+                       lambda args: inside(c_ns, args))
         finally:
             _stop(relay)
             _stop(executor)
+
+
+def run_wan(rtt_ms: float = 50.0, jitter_ms: float = 10.0, loss: float = 0.02,
+            burst: bool = False, rate_mbit: float | None = 10.0, seconds: float = 30.0,
+            seed: int = 0, command_every_s: float = 2.0, cut_after_s: float | None = None,
+            work: Path | None = None,
+            progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """One measurement across the impaired link; the JSON-ready report.
+
+    Raises
+    ------
+    WanError
+        When the executor, the relay or the probe did not run.
+    """
+    say = progress or (lambda s: None)
+    with wan_link(rtt_ms, jitter_ms, loss, burst, rate_mbit, seed, work, say) as link:
+        work, topology = link.work, link.topology
+        probe_args = [sys.executable, "-m", "telegrasp.lab.wan.probe", "--executor",
+                      f"{link.host}:{link.port}", "--video", f"{link.host}:{link.port + 1}",
+                      "--key-file", str(link.key), "--seconds", str(seconds),
+                      "--command-every", str(command_every_s),
+                      "--json", str(work / "probe.json")]
+        if cut_after_s is not None:
+            probe_args += ["--cut-after", str(cut_after_s)]
+        with open(work / "probe.log", "wb") as out:
+            probe = subprocess.Popen(link.inside(probe_args), stdout=out,
+                                     stderr=subprocess.STDOUT)
+            cut_wall = None
+            if cut_after_s is not None:
+                time.sleep(cut_after_s + 1.0)  # the probe is up within ~1 s
+                cut_wall = time.time()
+                _stop(link.relay)  # the link dies: it forwards nothing more, writes counters
+                say(f"link cut after about {cut_after_s} s")
+            try:
+                probe.wait(timeout=seconds + 60)
+            except subprocess.TimeoutExpired:
+                probe.kill()
+                raise WanError(f"probe still running after {seconds + 60:.0f} s:\n"
+                               f"{_tail(work / 'probe.log')}") from None
+        if probe.returncode != 0:
+            raise WanError(f"probe failed ({probe.returncode}):\n{_tail(work / 'probe.log')}")
     measured = json.loads((work / "probe.json").read_text())
     if cut_after_s is not None:  # the executor's watchdog saw the link die and held
-        measured["commands"]["link_cut"]["watchdog_held"] = \
-            "holding the robot" in _tail(work / "executor.log", 10**7)
+        cut = measured["commands"]["link_cut"]
+        cut["watchdog_held"] = "holding the robot" in _tail(work / "executor.log", 10**7)
+        after = [t for t in cut.pop("executor_lost_at_wall") if cut_wall and t > cut_wall]
+        cut["executor_lost_after_cut_s"] = round(after[0] - cut_wall, 3) \
+            if after and cut_wall else None
     relay_stats = json.loads((work / "relay.json").read_text()) \
         if (work / "relay.json").exists() else None
     video = measured["video"]
@@ -186,4 +228,4 @@ def run_wan(rtt_ms: float = 50.0, jitter_ms: float = 10.0, loss: float = 0.02,
     }
 
 
-__all__ = ["run_wan", "WanError"]
+__all__ = ["run_wan", "wan_link", "Link", "WanError"]

@@ -15,9 +15,9 @@ and the live video receiver, and writes:
   ``freeze_ms_max``: the longest time with no new frame, ``frames``,
   ``rejected_corrupt`` (frames the decoder flagged, which the receiver's gate
   never shows) and the receiver's own counters;
-- with ``--cut-after S``: ``link_cut`` — the relay is told to die at S s (by
-  the bench), and ``lost_after_s``: how long after the last answer the client
-  declared the executor lost.
+- with ``--cut-after S``: ``link_cut`` — no command is sent after S s (the
+  bench stops the relay then) and ``executor_lost_at_wall``: when (wall clock)
+  the client declared the executor lost.
 
 Commands are small moves, ±10 mm along x in turn, one every
 ``--command-every`` s, so the robot stays near its start.
@@ -77,7 +77,6 @@ async def _commands(args: argparse.Namespace, key: bytes | None,
     lost: list[int] = []
     refused: list[int] = []
     lost_at: list[float] = []
-    last_answer = [time.monotonic()]
 
     async def watch() -> None:
         while True:
@@ -85,16 +84,14 @@ async def _commands(args: argparse.Namespace, key: bytes | None,
             now = time.monotonic()
             if isinstance(ev, Acked):
                 acked.setdefault(ev.seq, now)
-                last_answer[0] = now
             elif isinstance(ev, Completed):
                 completed.append(ev.seq)
-                last_answer[0] = now
             elif isinstance(ev, Lost):
                 lost.append(ev.seq)
             elif isinstance(ev, Refused):
                 refused.append(ev.seq)
             elif isinstance(ev, ExecutorLost):
-                lost_at.append(now)
+                lost_at.append(time.time())
 
     watcher = asyncio.create_task(watch())
     i = 0
@@ -119,12 +116,8 @@ async def _commands(args: argparse.Namespace, key: bytes | None,
         "ack_ms": _pct([(acked[s] - sent[s]) * 1e3 for s in ok], (50, 99)),
         "executor_clock": clock,
     }
-    if args.cut_after is not None:
-        cut = args.t0 + args.cut_after
-        after = [t for t in lost_at if t > cut]
-        out["link_cut"] = {"at_s": args.cut_after,
-                           "lost_after_last_answer_s": round(after[0] - last_answer[0], 3)
-                           if after else None}
+    if args.cut_after is not None:  # the bench cuts the link and knows when
+        out["link_cut"] = {"at_s": args.cut_after, "executor_lost_at_wall": lost_at}
     return out
 
 
