@@ -159,12 +159,7 @@ def demo(
                    f"{'done' if summary['success'] else 'FAILED'} "
                    f"({summary['outcome']}) in {summary['completion_s']} s, "
                    f"{summary['trials']} trials, {summary['wrong_decisions']} wrong", err=True)
-        if json_path is not None:
-            json_path.parent.mkdir(parents=True, exist_ok=True)
-            json_path.write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
-        typer.echo(json.dumps(summary))
-        if not summary["success"]:
-            sys.exit(1)
+        _demo_result(summary, json_path)
         return
     try:
         opts = DemoOptions(out=out, gaze_s=gaze_s, decoder=decoder, calibration=calibration,
@@ -177,6 +172,11 @@ def demo(
         _exit_error(str(exc))
         return
     typer.echo(format_summary(summary))
+    _demo_result(summary, json_path)
+
+
+def _demo_result(summary: dict[str, Any], json_path: Path | None) -> None:
+    """The demo's summary: into ``--json``, as the last line, exit 1 unless done."""
     if json_path is not None:
         json_path.parent.mkdir(parents=True, exist_ok=True)
         json_path.write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
