@@ -677,6 +677,11 @@ def bench_wan(
     rate_mbit: Annotated[float, typer.Option(
         "--rate-mbit", min=0.0, help="Bandwidth cap per direction, Mbit/s (0: none).")] =
         10.0,
+    duplicate: Annotated[float, typer.Option(
+        "--duplicate", min=0.0, max=0.5, help="Packets delivered twice, 0-0.5.")] = 0.0,
+    reorder: Annotated[float, typer.Option(
+        "--reorder", min=0.0, max=0.5, help="Packets held back 10 ms (overtaken by later "
+        "ones), 0-0.5.")] = 0.0,
     seconds: Annotated[float, typer.Option(
         "--seconds", min=5.0, max=3600.0, help="How long to measure, s.")] = 30.0,
     command_every: Annotated[float, typer.Option(
@@ -701,7 +706,8 @@ def bench_wan(
     try:
         report = run_wan(rtt_ms, jitter_ms, loss, burst, rate_mbit or None, seconds, seed,
                          command_every, cut_after, out,
-                         progress=lambda s: typer.echo(s, err=True))
+                         progress=lambda s: typer.echo(s, err=True), duplicate=duplicate,
+                         reorder=reorder)
     except WanError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None

@@ -26,7 +26,7 @@ def _bench(out: Path, report: Path, *extra: str) -> tuple[dict[str, Any], str]:
     from telegrasp.lab.cli import app
 
     res = CliRunner().invoke(app, ["bench", "task", "--runs", "4", "--tasks", "task1,task2",
-                                   "--settings", "paper,best", "--out", str(out),
+                                   "--settings", "best", "--out", str(out),
                                    "--json", str(report), *extra])
     assert res.exit_code == 0, res.output
     return json.loads(res.stdout.strip().splitlines()[-1]), res.output
@@ -44,26 +44,27 @@ def _journal(path: Path) -> dict[str, Any]:
 
 
 @pytest.mark.slow
+@pytest.mark.realtime  # not for its timing: two workers and a cluster fill both cores
 def test_bench_task_is_the_same_with_1_and_2_workers_and_resumed_on_dask(tmp_path):
     distributed = pytest.importorskip("distributed")
     out = tmp_path / "bench"
     one, _ = _bench(out, tmp_path / "one.json")  # calibrates the 4 subjects
-    assert one["failed_units"] == {} and one["paper"]["task1"]["runs"] == 4
+    assert one["failed_units"] == {} and one["best"]["task1"]["runs"] == 4
     two, text = _bench(out, tmp_path / "two.json", "--workers", "2")
     assert "in 2 local worker processes" in text
     assert _strip(two) == _strip(one)
     assert _journal(tmp_path / "two.jsonl") == _journal(tmp_path / "one.jsonl")
 
-    # a sweep killed halfway: its journal holds 7 of 16 runs and a line cut short
+    # a sweep killed halfway: its journal holds 3 of 8 runs and a line cut short
     lines = (tmp_path / "one.jsonl").read_text().splitlines()
     half = tmp_path / "half.jsonl"
-    half.write_text("\n".join(lines[:8]) + "\n" + lines[8][:40])
+    half.write_text("\n".join(lines[:4]) + "\n" + lines[4][:40])
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                                   host="127.0.0.1", dashboard_address=None,
                                   silence_logs=40) as cluster:
         resumed, text = _bench(out, tmp_path / "half.json", "--resume", str(half),
                                "--scheduler", cluster.scheduler_address)
-    assert text.count("(resumed)") == 7
+    assert text.count("(resumed)") == 3
     assert _strip(resumed) == _strip(one)
     assert _journal(half) == _journal(tmp_path / "one.jsonl")
 

@@ -98,7 +98,8 @@ class Link:
 @contextmanager
 def wan_link(rtt_ms: float, jitter_ms: float, loss: float, burst: bool = False,
              rate_mbit: float | None = None, seed: int = 0, work: Path | None = None,
-             progress: Callable[[str], None] | None = None) -> Iterator[Link]:
+             progress: Callable[[str], None] | None = None, *, duplicate: float = 0.0,
+             reorder: float = 0.0) -> Iterator[Link]:
     """The executor in its namespace and the relay in the middle one, running; what is
     run with :attr:`Link.inside` runs in the commander's namespace.  Everything stops,
     and the namespaces go, when it ends.
@@ -145,6 +146,10 @@ def wan_link(rtt_ms: float, jitter_ms: float, loss: float, burst: bool = False,
                           "--stats", str(work / "relay.json")]
             if burst:
                 relay_args.append("--burst")
+            if duplicate:
+                relay_args += ["--duplicate", str(duplicate)]
+            if reorder:
+                relay_args += ["--reorder", str(reorder)]
             if rate_mbit:
                 relay_args += ["--rate-mbit", str(rate_mbit)]
             relay = _start(inside(r_ns, relay_args), work / "relay.log", "relay ready", 60)
@@ -161,7 +166,8 @@ def run_wan(rtt_ms: float = 50.0, jitter_ms: float = 10.0, loss: float = 0.02,
             burst: bool = False, rate_mbit: float | None = 10.0, seconds: float = 30.0,
             seed: int = 0, command_every_s: float = 2.0, cut_after_s: float | None = None,
             work: Path | None = None,
-            progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+            progress: Callable[[str], None] | None = None, *, duplicate: float = 0.0,
+            reorder: float = 0.0) -> dict[str, Any]:
     """One measurement across the impaired link; the JSON-ready report.
 
     Raises
@@ -170,7 +176,8 @@ def run_wan(rtt_ms: float = 50.0, jitter_ms: float = 10.0, loss: float = 0.02,
         When the executor, the relay or the probe did not run.
     """
     say = progress or (lambda s: None)
-    with wan_link(rtt_ms, jitter_ms, loss, burst, rate_mbit, seed, work, say) as link:
+    with wan_link(rtt_ms, jitter_ms, loss, burst, rate_mbit, seed, work, say,
+                  duplicate=duplicate, reorder=reorder) as link:
         work, topology = link.work, link.topology
         probe_args = [sys.executable, "-m", "telegrasp.lab.wan.probe", "--executor",
                       f"{link.host}:{link.port}", "--video", f"{link.host}:{link.port + 1}",
@@ -209,7 +216,8 @@ def run_wan(rtt_ms: float = 50.0, jitter_ms: float = 10.0, loss: float = 0.02,
     return {
         "topology": topology,
         "rtt_ms": rtt_ms, "jitter_ms": jitter_ms, "loss": loss, "burst": burst,
-        "rate_mbit": rate_mbit, "seconds": seconds,
+        "rate_mbit": rate_mbit, "duplicate": duplicate, "reorder": reorder,
+        "seconds": seconds,
         "transport": "commands: UDP (retransmitted, sequence-numbered); video: MPEG-TS "
                      "over TCP",
         "commands": measured["commands"],
