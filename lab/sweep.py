@@ -154,7 +154,7 @@ def run_sweep(cfg: SweepConfig, out: Path, *, scenario_path: Path | None = None,
     telegrasp.shared.fanout.FanOutError
         When ``resume`` is another sweep's journal or ``scheduler`` does not answer.
     """
-    from telegrasp.shared.fanout import Unit, failures, fan_out, read_journal
+    from telegrasp.shared.fanout import failures, fan_out, read_journal
     from telegrasp.shared.scenario import SCENARIO_DIR
 
     say = progress or (lambda s: None)
@@ -175,17 +175,8 @@ def run_sweep(cfg: SweepConfig, out: Path, *, scenario_path: Path | None = None,
     pairs = [(st, i % n) for st, n in points for i in range(cfg.runs)]
     with tb.built_stoppers(out, pairs, cfg.seed, workers=workers,
                            scheduler=scheduler) as built:
-        units = []
-        for st, n in points:
-            for task in cfg.tasks:
-                for i, pl in enumerate(placements):
-                    subj = i % n
-                    cal = (str(tb.calibration_path(out, cfg.seed, subj))
-                           if tb.needs_calibration(st) else None)
-                    units.append(Unit(f"{st.name}/{task}/{i}", tb.task_unit,
-                                      (task, st, i, subj, pl, str(scenario_path), cal,
-                                       cfg.seed, built.get((st.name, subj))),
-                                      cost=tb.TASK_COST[task] * st.gaze_s))
+        units = tb.task_units(points, cfg.tasks, placements, out, cfg.seed, scenario_path,
+                              built)
         done = fan_out(units, workers=workers, scheduler=scheduler, journal=journal,
                        resume=resume, header=header, on_done=tb.say_run(say, cfg.runs),
                        desc="runs")

@@ -726,6 +726,26 @@ def setting_json(setting: Setting) -> dict[str, Any]:
             "dynamic": setting.dynamic, "target_accuracy": setting.target_accuracy}
 
 
+def task_units(points: list[tuple[Setting, int]], tasks: tuple[str, ...] | list[str],
+               placements: list[Placement], out: Path, seed: int, scenario_path: Path,
+               built: dict[tuple[str, int], str]) -> list[Any]:
+    """The units of a task sweep: per (setting, its subject count), task and placement
+    ``i``, run ``i`` with subject ``i mod subjects``, keyed ``setting/task/i``."""
+    from telegrasp.shared.fanout import Unit
+
+    units = []
+    for st, n in points:
+        for task_name in tasks:
+            for i, pl in enumerate(placements):
+                subj = i % n
+                cal = str(calibration_path(out, seed, subj)) if needs_calibration(st) else None
+                units.append(Unit(f"{st.name}/{task_name}/{i}", task_unit,
+                                  (task_name, st, i, subj, pl, str(scenario_path), cal, seed,
+                                   built.get((st.name, subj))),
+                                  cost=TASK_COST[task_name] * st.gaze_s))
+    return units
+
+
 def say_run(say: Callable[[str], None], runs: int) -> Callable[[Any], None]:
     def line(d: Any) -> None:
         r = d.record
@@ -765,7 +785,7 @@ def bench_task(out: Path, runs: int = 10, tasks: tuple[str, ...] = TASKS,
     telegrasp.shared.fanout.FanOutError
         When ``resume`` is another sweep's journal or ``scheduler`` does not answer.
     """
-    from telegrasp.shared.fanout import Unit, failures, fan_out
+    from telegrasp.shared.fanout import failures, fan_out
     from telegrasp.shared.scenario import SCENARIO_DIR, load_scenario
 
     say = progress or (lambda s: None)
@@ -790,17 +810,8 @@ def bench_task(out: Path, runs: int = 10, tasks: tuple[str, ...] = TASKS,
                            scheduler=scheduler, progress=say)
     with built_stoppers(out, [(st, n) for st in settings for n in used], seed,
                         workers=workers, scheduler=scheduler) as built:
-        units = []
-        for st in settings:
-            for task_name in tasks:
-                for i, pl in enumerate(placements):
-                    subj = i % subjects
-                    cal = (str(calibration_path(out, seed, subj)) if needs_calibration(st)
-                           else None)
-                    units.append(Unit(f"{st.name}/{task_name}/{i}", task_unit,
-                                      (task_name, st, i, subj, pl, str(scenario_path), cal,
-                                       seed, built.get((st.name, subj))),
-                                      cost=TASK_COST[task_name]))
+        units = task_units([(st, subjects) for st in settings], tasks, placements, out,
+                           seed, scenario_path, built)
         done = fan_out(units, workers=workers, scheduler=scheduler, journal=journal,
                        resume=resume, header=header, on_done=say_run(say, runs),
                        desc="runs")

@@ -165,8 +165,11 @@ class _Journal:
         path.parent.mkdir(parents=True, exist_ok=True)
         self.path = path
         if append:
+            with path.open("rb") as f:  # its last byte only
+                cut = f.seek(0, os.SEEK_END) > 0 and f.seek(-1, os.SEEK_END) >= 0 \
+                    and f.read(1) != b"\n"
             self._f = path.open("a", encoding="utf-8")
-            if path.stat().st_size and not path.read_bytes().endswith(b"\n"):
+            if cut:
                 self._f.write("\n")  # after the line a kill cut short
             return
         self._f = path.open("w", encoding="utf-8")

@@ -160,7 +160,7 @@ async def test_the_tcp_relay_carries_every_byte_in_order_through_loss():
         server.close()
     assert bytes(received) == data
     assert took >= 400_000 * 8 / 50e6  # the cap: 64 ms at least
-    assert relay.stats["up"].packets == -(-400_000 // 1448) or relay.stats["up"].packets > 276
+    assert relay.stats["up"].packets >= -(-400_000 // 1448)  # in segments of at most 1448
 
 
 pytestmark_ns = pytest.mark.skipif(available() is not None,

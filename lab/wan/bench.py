@@ -39,7 +39,7 @@ class WanError(RuntimeError):
     """A part of the bench did not start; the message names it and its log's tail."""
 
 
-def _tail(path: Path, n: int = 1500) -> str:
+def tail(path: Path, n: int = 1500) -> str:
     return path.read_text(errors="replace")[-n:] if path.exists() else "(no log)"
 
 
@@ -48,14 +48,14 @@ def _start(args: list[str], log: Path, ready: str, timeout: float) -> subprocess
     proc = subprocess.Popen(args, stdout=out, stderr=subprocess.STDOUT)
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        if ready in _tail(log, 10**6):
+        if ready in tail(log, 10**6):
             return proc
         if proc.poll() is not None:
             raise WanError(f"{log.stem} exited ({proc.returncode}) before it was ready:\n"
-                           f"{_tail(log)}")
+                           f"{tail(log)}")
         time.sleep(0.1)
     proc.kill()
-    raise WanError(f"{log.stem} not ready within {timeout:.0f} s:\n{_tail(log)}")
+    raise WanError(f"{log.stem} not ready within {timeout:.0f} s:\n{tail(log)}")
 
 
 def _stop(proc: subprocess.Popen[bytes] | None, timeout: float = 15.0) -> None:
@@ -200,13 +200,13 @@ def run_wan(rtt_ms: float = 50.0, jitter_ms: float = 10.0, loss: float = 0.02,
             except subprocess.TimeoutExpired:
                 probe.kill()
                 raise WanError(f"probe still running after {seconds + 60:.0f} s:\n"
-                               f"{_tail(work / 'probe.log')}") from None
+                               f"{tail(work / 'probe.log')}") from None
         if probe.returncode != 0:
-            raise WanError(f"probe failed ({probe.returncode}):\n{_tail(work / 'probe.log')}")
+            raise WanError(f"probe failed ({probe.returncode}):\n{tail(work / 'probe.log')}")
     measured = json.loads((work / "probe.json").read_text())
     if cut_after_s is not None:  # the executor's watchdog saw the link die and held
         cut = measured["commands"]["link_cut"]
-        cut["watchdog_held"] = "holding the robot" in _tail(work / "executor.log", 10**7)
+        cut["watchdog_held"] = "holding the robot" in tail(work / "executor.log", 10**7)
         after = [t for t in cut.pop("executor_lost_at_wall") if cut_wall and t > cut_wall]
         cut["executor_lost_after_cut_s"] = round(after[0] - cut_wall, 3) \
             if after and cut_wall else None

@@ -13,13 +13,14 @@ settings and the relay's counters beside it.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from telegrasp.lab.wan.bench import WanError, _tail, wan_link
+from telegrasp.lab.wan.bench import WanError, tail, wan_link
 
 
 def parse_wan(text: str) -> tuple[float, float]:
@@ -72,8 +73,6 @@ def run_wan_demo(rtt_ms: float, loss: float, out: Path, *, object_name: str, sub
             args += ["--calibration", str(calibration)]
         env_subject = {"TELEGRASP_COMMANDER__EEG__VIRTUAL__SUBJECT": str(subject),
                        "TELEGRASP_COMMANDER__EEG__VIRTUAL__SEED": str(seed)}
-        import os
-
         say("commander running across the link")
         with open(out / "commander.log", "wb") as log:
             try:
@@ -82,11 +81,11 @@ def run_wan_demo(rtt_ms: float, loss: float, out: Path, *, object_name: str, sub
                                       env={**os.environ, **env_subject}, check=False)
             except subprocess.TimeoutExpired:
                 raise WanError(f"commander still running after {max_s + 120:.0f} s:\n"
-                               f"{_tail(out / 'commander.log')}") from None
+                               f"{tail(out / 'commander.log')}") from None
         topology = link.topology
     if not (out / "summary.json").exists():
         raise WanError(f"the commander wrote no summary (exit {proc.returncode}):\n"
-                       f"{_tail(out / 'commander.log')}")
+                       f"{tail(out / 'commander.log')}")
     summary: dict[str, Any] = json.loads((out / "summary.json").read_text())
     relay = out / "link" / "relay.json"
     summary["wan"] = {"topology": topology, "rtt_ms": rtt_ms, "jitter_ms": jitter,

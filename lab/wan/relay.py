@@ -24,6 +24,7 @@ import asyncio
 import json
 import signal
 import sys
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -45,7 +46,8 @@ class Counters:
     bytes: int = 0
     lost: int = 0
     duplicated: int = 0
-    delays_ms: list[float] = field(default_factory=list)
+    #: The latest delays (bounded: a long video stream sends a thousand segments a second).
+    delays_ms: deque[float] = field(default_factory=lambda: deque(maxlen=200_000))
 
     def as_dict(self) -> dict[str, Any]:
         d = sorted(self.delays_ms)
