@@ -99,7 +99,11 @@ POSTURES: Final[Mapping[Posture, PostureSpec]] = {
     ),
     Posture.ENVELOPE: PostureSpec(
         spread=(0.0, 0.0),
-        open_shape={f: (-0.7, 0.2, 0.2) for f in FINGERS},
+        # The thumb opens less far and with its middle and distal joints curled: its tip
+        # stays 67 mm from the hand's axis (103 mm with the fingers' open shape), so at
+        # the 50 mm the operator's descents reach it clears an object 100 mm away
+        # instead of resting on it (tests/test_envelope_approach.py).
+        open_shape={"f1": (-0.7, 0.2, 0.2), "f2": (-0.7, 0.2, 0.2), "thumb": (-0.6, 0.5, 0.5)},
         close_velocity={f: (1.2, 0.9, 0.7) for f in FINGERS},
         torque_share={"f1": 1.0, "f2": 1.0, "thumb": 2.0},
         grip_synergy=(1.0, 0.75, 0.58),
