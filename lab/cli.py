@@ -686,6 +686,9 @@ def bench_wan(
         "--seconds", min=5.0, max=3600.0, help="How long to measure, s.")] = 30.0,
     command_every: Annotated[float, typer.Option(
         "--command-every", min=0.2, help="A command every this many seconds.")] = 2.0,
+    copies: Annotated[int, typer.Option(
+        "--copies", min=1, max=4, help="Datagrams per transmission of a command "
+        "(network.command_copies; 2 across a lossy link).")] = 1,
     cut_after: Annotated[float | None, typer.Option(
         "--cut-after", min=1.0, help="Kill the link after this many seconds and report "
         "how soon the commander declared the executor lost.")] = None,
@@ -707,7 +710,7 @@ def bench_wan(
         report = run_wan(rtt_ms, jitter_ms, loss, burst, rate_mbit or None, seconds, seed,
                          command_every, cut_after, out,
                          progress=lambda s: typer.echo(s, err=True), duplicate=duplicate,
-                         reorder=reorder)
+                         reorder=reorder, copies=copies)
     except WanError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None

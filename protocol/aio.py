@@ -363,6 +363,8 @@ class CommandClient:
             retransmit_max_s=network.retransmit_max_s,
             command_deadline_s=network.command_deadline_s,
             lost_after_s=network.lost_after_s,
+            command_copies=network.command_copies,
+            copy_gap_s=network.copy_gap_s,
         )
         client = cls(core)
         transport, _ = await loop.create_datagram_endpoint(

@@ -21,6 +21,14 @@ answered yet, the command in flight, or a command awaiting its ``DONE``.  A
 recorded reply replayed by someone on the network answers none of these, so
 it can neither keep a dead executor looking alive nor fake a restart.
 
+Across a wide-area link two things keep a command's answer near one round
+trip (PROTOCOL.md §5): the retransmission timeout follows the path's round
+trip, measured on the heartbeats (:class:`RoundTrip`, RFC 6298's smoothed
+estimate; never below ``retransmit_initial_s``), and with ``command_copies``
+> 1 each transmission of a command goes out that many times, ``copy_gap_s``
+apart, so one lost datagram (or one lost answer: the executor answers every
+copy that arrives after its verdict with the same cached reply) costs nothing.
+
 The asyncio shell calls :meth:`ClientCore.poll` at :meth:`ClientCore.next_timer`
 and after every :meth:`receive` / :meth:`submit`.
 """
@@ -172,6 +180,38 @@ class HeartbeatGaps:
         return f"HeartbeatGaps(count={self.count}, max_s={self.max_s:.4f}, kept={self.kept})"
 
 
+class RoundTrip:
+    """The link's round-trip time from heartbeat exchanges (RFC 6298 §2).
+
+    Heartbeats are never retransmitted, so every answer is a clean sample
+    (Karn's rule holds by construction).  :meth:`rto` is ``srtt + 4 rttvar``,
+    at least ``floor``; ``None`` before the first sample.
+    """
+
+    ALPHA: Final = 0.125
+    BETA: Final = 0.25
+
+    def __init__(self) -> None:
+        self.srtt: float | None = None
+        self.rttvar = 0.0
+        self.samples = 0
+
+    def add(self, rtt: float) -> None:
+        """One round-trip sample, s."""
+        self.samples += 1
+        if self.srtt is None:
+            self.srtt, self.rttvar = rtt, rtt / 2
+            return
+        self.rttvar = (1 - self.BETA) * self.rttvar + self.BETA * abs(self.srtt - rtt)
+        self.srtt = (1 - self.ALPHA) * self.srtt + self.ALPHA * rtt
+
+    def rto(self, floor: float) -> float | None:
+        """The retransmission timeout for this path, s (None before any sample)."""
+        if self.srtt is None:
+            return None
+        return max(floor, self.srtt + 4 * self.rttvar)
+
+
 @dataclass
 class _InFlight:
     seq: int
@@ -180,6 +220,8 @@ class _InFlight:
     next_send: float
     rto: float
     epoch_retries: int = 0
+    #: When the remaining copies of the last transmission go out.
+    copies_at: list[float] = field(default_factory=list)
 
 
 @dataclass
@@ -194,6 +236,11 @@ class ClientCore:
         Pre-shared HMAC key; replies that are not validly signed are dropped.
     heartbeat_s, retransmit_initial_s, retransmit_max_s, command_deadline_s, lost_after_s : float
         Timings in seconds, as in :class:`telegrasp.protocol.config.NetworkConfig`.
+        The first retransmission timeout is the measured path's (:attr:`rtt`), at
+        least ``retransmit_initial_s``; the back-off stops at ``retransmit_max_s``
+        or that first timeout, whichever is larger.
+    command_copies, copy_gap_s : int, float
+        Datagrams per transmission of a command, and the time between them, s.
     sid : str
         This session's id (16 hex digits), random by default.
     heartbeats : HeartbeatGaps
@@ -210,6 +257,8 @@ class ClientCore:
     retransmit_max_s: float = 0.2
     command_deadline_s: float = 1.0
     lost_after_s: float = 1.0
+    command_copies: int = 1
+    copy_gap_s: float = 0.01
     sid: str = field(default_factory=lambda: secrets.token_hex(8))
     counters: Counters = field(default_factory=Counters)
     epoch: str = "0"
@@ -217,6 +266,7 @@ class ClientCore:
     lost: bool = False
     heartbeats: HeartbeatGaps = field(default_factory=HeartbeatGaps)
     clock: ClockOffset = field(default_factory=ClockOffset)
+    rtt: RoundTrip = field(default_factory=RoundTrip)
 
     def __post_init__(self) -> None:
         self._seq = 0
@@ -340,13 +390,19 @@ class ClientCore:
             self._in_flight = flight = None
         if flight is None and self._queue:
             seq, command = self._queue.popleft()
-            flight = self._in_flight = _InFlight(seq, command, now, now, self.retransmit_initial_s)
+            rto = self.rtt.rto(self.retransmit_initial_s) or self.retransmit_initial_s
+            flight = self._in_flight = _InFlight(seq, command, now, now, rto)
         if flight is not None and now >= flight.next_send:
             out.append(self._encode_command(flight))
             if flight.next_send > flight.first_sent:
                 self.counters.inc("retransmits")
+            flight.copies_at = [now + k * self.copy_gap_s for k in range(1, self.command_copies)]
             flight.next_send = now + flight.rto
-            flight.rto = min(flight.rto * 1.5, self.retransmit_max_s)
+            flight.rto = min(flight.rto * 1.5, max(self.retransmit_max_s, flight.rto))
+        if flight is not None and flight.copies_at and now >= flight.copies_at[0]:
+            flight.copies_at.pop(0)
+            out.append(self._encode_command(flight))
+            self.counters.inc("command_copies")
         if now >= self._next_hb:
             self._hb_seq += 1
             out.append(encode(Request(Kind.HB, self.sid, self._hb_seq, self.epoch), self.key))
@@ -374,6 +430,7 @@ class ClientCore:
             )
         if self._in_flight is not None:
             times.append(self._in_flight.next_send)
+            times.extend(self._in_flight.copies_at[:1])
             times.append(self._in_flight.first_sent + self.command_deadline_s)
         elif self._queue:
             return float("-inf")
@@ -392,7 +449,10 @@ class ClientCore:
             return None
         if reply.kind is Kind.HBA:
             sent = self._hb_out.pop(reply.seq, None)  # each heartbeat is answered once
-            return sent if sent is not None and now - sent <= self.lost_after_s else None
+            if sent is None or now - sent > self.lost_after_s:
+                return None
+            self.rtt.add(now - sent)
+            return sent
         if reply.kind is Kind.DONE:
             return now if reply.seq in self._awaiting_done else None
         flight = self._in_flight

@@ -94,6 +94,17 @@ class NetworkConfig(BaseModel):
     command_deadline_s: float = Field(
         1.0, gt=0, le=60, description="Give up on a command not acknowledged within this time, s."
     )
+    command_copies: int = Field(
+        1,
+        ge=1,
+        le=4,
+        description="Datagrams per transmission of a command, copy_gap_s apart: 2 across a "
+        "lossy wide-area link, so one lost datagram or answer costs no retransmission "
+        "timeout (the executor runs a command once however many copies arrive), count.",
+    )
+    copy_gap_s: float = Field(
+        0.01, gt=0, le=0.5, description="Time between the copies of a command, s."
+    )
     lost_after_s: float = Field(
         1.0, gt=0, le=60, description="Report the executor lost after no reply for this long, s."
     )

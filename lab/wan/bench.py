@@ -167,7 +167,7 @@ def run_wan(rtt_ms: float = 50.0, jitter_ms: float = 10.0, loss: float = 0.02,
             seed: int = 0, command_every_s: float = 2.0, cut_after_s: float | None = None,
             work: Path | None = None,
             progress: Callable[[str], None] | None = None, *, duplicate: float = 0.0,
-            reorder: float = 0.0) -> dict[str, Any]:
+            reorder: float = 0.0, copies: int = 1) -> dict[str, Any]:
     """One measurement across the impaired link; the JSON-ready report.
 
     Raises
@@ -182,7 +182,7 @@ def run_wan(rtt_ms: float = 50.0, jitter_ms: float = 10.0, loss: float = 0.02,
         probe_args = [sys.executable, "-m", "telegrasp.lab.wan.probe", "--executor",
                       f"{link.host}:{link.port}", "--video", f"{link.host}:{link.port + 1}",
                       "--key-file", str(link.key), "--seconds", str(seconds),
-                      "--command-every", str(command_every_s),
+                      "--command-every", str(command_every_s), "--copies", str(copies),
                       "--json", str(work / "probe.json")]
         if cut_after_s is not None:
             probe_args += ["--cut-after", str(cut_after_s)]
@@ -218,8 +218,10 @@ def run_wan(rtt_ms: float = 50.0, jitter_ms: float = 10.0, loss: float = 0.02,
         "rtt_ms": rtt_ms, "jitter_ms": jitter_ms, "loss": loss, "burst": burst,
         "rate_mbit": rate_mbit, "duplicate": duplicate, "reorder": reorder,
         "seconds": seconds,
-        "transport": "commands: UDP (retransmitted, sequence-numbered); video: MPEG-TS "
+        "transport": f"commands: UDP (retransmitted, sequence-numbered, {copies} "
+                     f"cop{'y' if copies == 1 else 'ies'} per transmission); video: MPEG-TS "
                      "over TCP",
+        "command_copies": copies,
         "commands": measured["commands"],
         "video_latency_ms": video["latency_ms"],
         "freeze_ms_max": video["freeze_ms_max"],

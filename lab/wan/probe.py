@@ -70,7 +70,13 @@ async def _commands(args: argparse.Namespace, key: bytes | None,
     from telegrasp.protocol.config import NetworkConfig
 
     host, port = _addr(args.executor)
-    client = await CommandClient.connect(host, port, NetworkConfig(), key)
+    client = await CommandClient.connect(
+        host, port, NetworkConfig(command_copies=args.copies), key)
+    # as the commander does, send nothing before the executor has answered a heartbeat:
+    # the first command then carries the executor's epoch (else it is refused EPOCH
+    # and its answer takes two round trips, which the commander never sees)
+    while client.core.state is None and time.monotonic() < until:
+        await asyncio.sleep(0.01)
     sent: dict[int, float] = {}
     acked: dict[int, float] = {}
     completed: list[int] = []
@@ -162,6 +168,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--key-file", type=Path, default=None)
     p.add_argument("--seconds", type=float, default=30.0)
     p.add_argument("--command-every", type=float, default=2.0)
+    p.add_argument("--copies", type=int, default=1)
     p.add_argument("--cut-after", type=float, default=None)
     p.add_argument("--json", type=Path, required=True)
     args = p.parse_args(argv)
