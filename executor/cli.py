@@ -71,6 +71,14 @@ def executor(
         "--state-reset",
         help="With --state: discard the state file and begin a new world.",
     ),
+    beside_commander: bool = typer.Option(
+        False,
+        "--beside-commander",
+        help="This machine also runs the commander (a rehearsal on one host): the "
+        "physics and the encoder keep ordinary priority (robot.raise_priority and "
+        "video.raise_priority off) and the whole executor runs at nice 10, so the "
+        "commander's display keeps its refresh. On its own host, leave it off.",
+    ),
 ) -> None:
     """Run the executor: PyBullet robot, UDP command server and camera stream.
 
@@ -99,12 +107,18 @@ def executor(
         overrides["robot"] = {"scenario": str(scenario)}
     if key_file is not None:
         overrides["network"] = {"key_file": str(key_file)}
+    if beside_commander:
+        overrides.setdefault("robot", {})["raise_priority"] = False
+        overrides["video"] = {**overrides.get("video", {}), "raise_priority": False}
     try:
         cfg = load_config(ExecutorConfig, "executor", path=config, overrides=overrides)
         key = cfg.network.load_key()
     except (ConfigError, ValueError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
+
+    if beside_commander:
+        yield_the_cpu()
 
     async def main() -> None:
         stop = asyncio.Event()
@@ -122,6 +136,25 @@ def executor(
     except (ValueError, OSError) as exc:  # bad scenario, port in use, ...
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
+
+
+#: The niceness ``--beside-commander`` adds to the executor (its threads and the encoder
+#: process it starts inherit it).
+BESIDE_COMMANDER_NICE = 10
+
+
+def yield_the_cpu() -> None:
+    """Lower this process (and what it starts) to :data:`BESIDE_COMMANDER_NICE` (logged)."""
+    import logging
+    import os
+
+    try:
+        value = os.nice(BESIDE_COMMANDER_NICE)
+    except OSError as exc:  # pragma: no cover - raising niceness is always allowed
+        logging.getLogger(__name__).warning("could not lower the executor's priority: %s", exc)
+        return
+    logging.getLogger(__name__).info(
+        "beside the commander: nice %d, physics and encoder at ordinary priority", value)
 
 
 def bench_planner(
@@ -187,8 +220,8 @@ def bench_robot(
     """
     from telegrasp.executor.robot.bench import MATRIX_OBJECTS, OFFSETS_MM, run_bench, summarise
     from telegrasp.executor.robot.config import RobotConfig
-    from telegrasp.shared.fanout import FanOutError, journal_beside
-    from telegrasp.shared.fanout_options import run_units
+    from telegrasp.shared.fanout import journal_beside
+    from telegrasp.shared.fanout_options import run_units, usage_errors
     from telegrasp.shared.progress import progress as progress_bar
 
     setup_logging("warning")
@@ -207,12 +240,12 @@ def bench_robot(
         bar.update(1)
 
     try:
-        result = run_bench(config, quick=quick, rtf_seconds=rtf_seconds, progress=progress,
-                           workers=workers, scheduler=scheduler, resume=resume,
-                           journal=journal_beside(json_path, Path.cwd(), "bench-robot"),
-                           run=run_units)
-    except FanOutError as exc:  # --resume names another sweep's journal
-        raise typer.BadParameter(str(exc)) from None
+        with usage_errors():  # --resume names another sweep's journal
+            result = run_bench(config, quick=quick, rtf_seconds=rtf_seconds,
+                               progress=progress, workers=workers, scheduler=scheduler,
+                               resume=resume,
+                               journal=journal_beside(json_path, Path.cwd(), "bench-robot"),
+                               run=run_units)
     finally:
         bar.close()
     typer.echo(summarise(result["grasp"]), err=True)

@@ -83,13 +83,16 @@ class NetworkConfig(BaseModel):
         0.05,
         gt=0,
         le=5,
-        description="First retransmission timeout of an unacknowledged command, s.",
+        description="First retransmission timeout of an unacknowledged command, at least; "
+        "longer when the round trip measured on the heartbeats asks for it (srtt + 4 rttvar, "
+        "RFC 6298), s.",
     )
     retransmit_max_s: float = Field(
         0.2,
         gt=0,
         le=10,
-        description="Largest retransmission timeout after back-off (x1.5 per try), s.",
+        description="Largest retransmission timeout after back-off (x1.5 per try), or the "
+        "first one when that is longer, s.",
     )
     command_deadline_s: float = Field(
         1.0, gt=0, le=60, description="Give up on a command not acknowledged within this time, s."

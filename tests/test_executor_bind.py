@@ -121,3 +121,42 @@ def test_cli_refuses_unkeyed_wildcard_bind_in_one_line():
     assert lines[-1].startswith("error: no key configured"), out.stderr
     assert "--insecure-no-key" in lines[-1] and "Traceback" not in out.stderr
     assert "executor ready" not in out.stdout + out.stderr
+
+
+def test_beside_the_commander_the_executor_yields_the_cpu(monkeypatch):
+    """``--beside-commander``: no raised priorities for physics and encoder, and the
+    process lowered (the rehearsal rig's executor shares the commander's cores)."""
+    from telegrasp.executor import cli as executor_cli
+    from telegrasp.lab.cli import app
+
+    seen, yielded = {}, []
+
+    async def fake_run(cfg, key, stop, on_ready=None, *, insecure_no_key=False):
+        seen.update(robot=cfg.robot.raise_priority, video=cfg.video.raise_priority,
+                    video_bind=cfg.video.bind)
+
+    monkeypatch.setattr(runner, "run_executor", fake_run)
+    monkeypatch.setattr(executor_cli, "yield_the_cpu", lambda: yielded.append(True))
+    monkeypatch.delenv(KEY_ENV, raising=False)
+    out = CliRunner().invoke(app, ["executor", "--bind", "127.0.0.1:47800", "--insecure-no-key",
+                                   "--video-bind", "127.0.0.1:47809", "--beside-commander"])
+    assert out.exit_code == 0, out.output
+    assert seen == {"robot": False, "video": False, "video_bind": "127.0.0.1:47809"}
+    assert yielded == [True]
+    seen.clear()
+    yielded.clear()
+    out = CliRunner().invoke(app, ["executor", "--bind", "127.0.0.1:47800", "--insecure-no-key"])
+    assert out.exit_code == 0, out.output
+    assert seen["robot"] is True and seen["video"] is True and yielded == []
+
+
+def test_yield_the_cpu_lowers_the_process_and_its_children():
+    code = ("import os, subprocess, sys; from telegrasp.executor.cli import yield_the_cpu; "
+            "before = os.nice(0); yield_the_cpu(); "
+            "child = subprocess.run([sys.executable, '-c', 'import os; print(os.nice(0))'], "
+            "capture_output=True, text=True).stdout.strip(); "
+            "print(before, os.nice(0), child)")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                         text=True, timeout=60, check=True)
+    before, now, child = map(int, out.stdout.split())
+    assert now == min(19, before + 10) and child == now

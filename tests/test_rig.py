@@ -84,12 +84,6 @@ def _run(args: list[str], log: Path, env: dict[str, str], cwd: Path,
 @pytest.mark.slow
 @pytest.mark.realtime
 @pytest.mark.timeout(1200)
-# Known unreliable on the 2-core machine: 3 of 5 runs finished the task; in the others the
-# calibration succeeded but the commander, missing about a quarter of its flips beside the
-# executor's physics and encoder, decided wrongly (a release outside the box) or the
-# executor's envelope grasp failed until the operator gave up. Not strict: a pass shows.
-@pytest.mark.xfail(strict=False, reason="the rig's task fails in about 2 of 5 runs on 2 cores "
-                   "(missed flips under load, grasp reliability)")
 def test_rig_calibrates_over_the_screen_then_finishes_the_task(tmp_path: Path) -> None:
     pytest.importorskip("pylsl")
     pytest.importorskip("pygame")
@@ -103,8 +97,11 @@ def test_rig_calibrates_over_the_screen_then_finishes_the_task(tmp_path: Path) -
     port = free_port_pair()
     canvas = ["--width", "960", "--height", "540"]
     with xvfb(DISPLAY, "1280x720x24"):
+        # the executor stands for the robot's host: on this one it yields the CPU to the
+        # commander's display (docs/lab.md)
         executor = Background(["executor", "--bind", f"127.0.0.1:{port}", "--key-file", str(key),
-                               "--log-level", "info"], tmp_path / "executor.log", env, tmp_path)
+                               "--log-level", "info", "--beside-commander"],
+                              tmp_path / "executor.log", env, tmp_path)
         subject = Background(["simulate-eeg", "--watch-screen", DISPLAY, "--markers",
                               "telegrasp-markers", "--unit", "microvolts", "--name", eeg_name],
                              tmp_path / "subject.log", env, tmp_path)
@@ -121,7 +118,7 @@ def test_rig_calibrates_over_the_screen_then_finishes_the_task(tmp_path: Path) -
             assert report, report
             com = _run(["commander", "--executor", f"127.0.0.1:{port}", "--key-file", str(key),
                         "--eeg", "lsl", "--display", "window", *canvas, "--calibration",
-                        "cal.npz",
+                        "cal.npz", "--decoder", "tdca",
                         "--operator", "standing_cylinder", "--record", "runs", "--json",
                         "summary.json", "--max-s", "480"],
                        tmp_path / "commander.log", env, tmp_path, timeout=600)
