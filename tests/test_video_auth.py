@@ -440,10 +440,12 @@ def _free_port() -> int:
 
 
 # In the full suite on CI, video-view did not exit within 30 s of SIGINT in 2 of 2 runs
-# (2026-12-23); it passes alone, under a CPU hog and after the fan-out tests. The cause
-# is not found yet: not strict, so a pass shows.
+# (2026-12-23); it passes alone, under a CPU hog and after the fan-out tests. A process
+# started with SIGINT ignored or blocked (both inherited) behaved exactly so; video-view
+# now accepts Ctrl-C whatever it inherited (the test below), and a hang here reports the
+# child's signal masks. Not strict until a CI run shows that was the cause.
 @pytest.mark.xfail(strict=False, reason="video-view may not exit within 30 s of SIGINT in "
-                   "the full suite on CI; cause not found")
+                   "the full suite on CI (inherited SIGINT disposition suspected)")
 def test_video_view_authenticates_and_re_serves_plain_ts(make_executor) -> None:
     ex = make_executor()
     port = _free_port()
@@ -477,7 +479,17 @@ def test_video_view_authenticates_and_re_serves_plain_ts(make_executor) -> None:
         assert ex.server.stats().viewers == 1  # video-view itself, authenticated
     finally:
         cli.send_signal(signal.SIGINT)
-        out, err = cli.communicate(timeout=30)
+        try:
+            out, err = cli.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            status = Path(f"/proc/{cli.pid}/status")
+            masks = [line for line in (status.read_text().splitlines() if status.exists()
+                                       else []) if line.startswith(("SigBlk", "SigIgn",
+                                                                     "SigPnd", "ShdPnd"))]
+            cli.kill()
+            out, err = cli.communicate(timeout=10)
+            pytest.fail(f"video-view did not exit within 30 s of SIGINT; its signal masks "
+                        f"then: {masks}; stderr: {err[-2000:]}")
     assert cli.returncode == 0, err
     assert "re-serving the stream as plain MPEG-TS" in err
     lines = [json.loads(x) for x in out.splitlines() if x.startswith("{")]
@@ -525,3 +537,31 @@ def test_the_executor_pipeline_serves_with_its_key() -> None:
         rx.close()
         stranger.close()
         pipe.close()
+
+
+@pytest.mark.parametrize("how", ["ignored", "blocked"])
+def test_video_view_stops_on_ctrl_c_even_when_started_with_sigint_off(make_executor,
+                                                                      how) -> None:
+    """A background job of a script starts with SIGINT ignored, and a blocked SIGINT is
+    inherited too: video-view, which runs until Ctrl-C, must still stop on it."""
+    ex = make_executor()
+    off = ("signal.signal(signal.SIGINT, signal.SIG_IGN)" if how == "ignored" else
+           "signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})")
+    code = (f"import os, signal, sys; {off}; "
+            f"os.execv(sys.executable, [sys.executable, '-m', 'telegrasp.lab', 'video-view', "
+            f"'127.0.0.1:{ex.port}', '--seconds', '120', '--every', '0.5'])")
+    cli = subprocess.Popen([sys.executable, "-c", code],
+                           env={**os.environ, "TELEGRASP_KEY": LIVE_KEY.decode()}, cwd=ROOT,
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        first = cli.stdout.readline()  # a line of figures: it runs
+        assert first.startswith("{"), first
+    finally:
+        cli.send_signal(signal.SIGINT)
+        try:
+            out, err = cli.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            cli.kill()
+            cli.communicate(timeout=10)
+            pytest.fail(f"video-view started with SIGINT {how} did not stop on it")
+    assert cli.returncode == 0, err
