@@ -55,9 +55,11 @@ def _exit_error(msg: str) -> None:
 def _unit_failure(failed: dict[str, dict[str, Any]], journal: Path) -> str:
     """One line for a sweep none of whose units finished: the first one's error (a
     user's mistake, e.g. a file that is not of the layout, as the message alone)."""
+    from telegrasp.shared.fanout import error_type
+
     key, first = next(iter(failed.items()))
-    kind, _, text = (first["error"] or "").partition(": ")
-    msg = (text if kind in ("SourceError", "ValueError")
+    msg = (first["error"].partition(": ")[2]
+           if error_type(first["error"]) in ("SourceError", "ValueError")
            else f"{key}: {first['error']} (its traceback is in {journal})")
     more = len(failed) - 1
     return msg + (f" (and {more} more failed: {', '.join(list(failed)[1:4])}"

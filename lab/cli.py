@@ -473,18 +473,17 @@ def _fanned(run: Any, out: Path, json_path: Path | None, name: str, workers: int
             scheduler: str | None, resume: Path | None, **kw: Any) -> dict[str, Any]:
     """``run(out, ...)`` with its units fanned out; the journal beside ``--json`` (else in
     ``out``); a journal or scheduler that cannot serve is one line, exit 2."""
-    from telegrasp.shared.fanout import FanOutError, journal_beside
+    from telegrasp.shared.fanout import journal_beside
+    from telegrasp.shared.fanout_options import usage_errors
 
     journal = journal_beside(json_path, out, name)
     where = (f"on the Dask cluster at {scheduler}" if scheduler else
              f"in {workers} local worker processes" if workers > 1 else "in this process")
     typer.echo(f"units run {where}; finished ones are journalled in {journal}", err=True)
-    try:
+    with usage_errors():
         report: dict[str, Any] = run(out, progress=lambda s: typer.echo(s, err=True),
                                      workers=workers, scheduler=scheduler, journal=journal,
                                      resume=resume, **kw)
-    except FanOutError as exc:
-        raise typer.BadParameter(str(exc)) from None
     if report.get("failed_units"):
         typer.echo(f"{len(report['failed_units'])} unit(s) failed with an error, left out "
                    f"of the figures: {', '.join(report['failed_units'])} (tracebacks in the "

@@ -180,19 +180,17 @@ def _say_unit(say: Callable[[str], None]) -> Callable[[Any], None]:
     def line(d: Any) -> None:
         r = d.record
         if not d.ok:
-            say(f"{d.key}: FAILED with an error ({d.error}); it is in failed_units")
+            say(tb.unit_error_line(d))
         elif "decided" in r:
-            say(f"select {r['object_name']} (subject {r['subject']}): "
-                f"{'ok' if r['success'] else 'FAILED'} "
-                f"{r['completion_s'] if r['success'] else r['outcome']} [{r['trials']} "
-                f"trials, {r['decided'] - r['correct']} wrong, {r['wall_s']:.1f} s wall]")
+            say(f"select {r['object_name']} (subject {r['subject']}): {tb.run_result(r)} "
+                f"[{r['trials']} trials, {r['decided'] - r['correct']} wrong, "
+                f"{r['wall_s']:.1f} s wall]")
         elif "skipped" in r:
             say(f"substep {r['object']} (subject {r['subject']}): set-up failed "
                 f"({r['skipped']})")
         else:
-            say(f"substep {r['object']} (subject {r['subject']}): "
-                f"{'ok' if r['success'] else 'FAILED'} "
-                f"{r['completion_s'] if r['success'] else r['outcome']} [{r['trials']} trials]")
+            say(f"substep {r['object']} (subject {r['subject']}): {tb.run_result(r)} "
+                f"[{r['trials']} trials]")
     return line
 
 

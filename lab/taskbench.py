@@ -58,7 +58,7 @@ import pickle
 import shutil
 import tempfile
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -746,18 +746,27 @@ def task_units(points: list[tuple[Setting, int]], tasks: tuple[str, ...] | list[
     return units
 
 
+def unit_error_line(d: Any) -> str:
+    """The progress line of a unit that raised (its record is in ``failed_units``)."""
+    return f"{d.key}: FAILED with an error ({d.error}); it is in failed_units"
+
+
+def run_result(r: Mapping[str, Any]) -> str:
+    """``ok 38.2`` or ``FAILED <outcome>``: a run's result in a progress line."""
+    return f"ok {r['completion_s']}" if r["success"] else f"FAILED {r['outcome']}"
+
+
 def say_run(say: Callable[[str], None], runs: int) -> Callable[[Any], None]:
     def line(d: Any) -> None:
         r = d.record
         if not d.ok:
-            say(f"{d.key}: FAILED with an error ({d.error}); it is in failed_units")
+            say(unit_error_line(d))
         elif "skipped" in r:
             say(f"{r['setting']} {r['task']} run {r['run'] + 1}/{runs}: set-up failed "
                 f"({r['skipped']})")
         else:
             say(f"{r['setting']} {r['task']} run {r['run'] + 1}/{runs} (subject "
-                f"{r['subject']}, {r['object']}): {'ok' if r['success'] else 'FAILED'} "
-                f"{r['completion_s'] if r['success'] else r['outcome']} [{r['trials']} "
+                f"{r['subject']}, {r['object']}): {run_result(r)} [{r['trials']} "
                 f"trials, {r['wrong_decisions']} wrong, {r['wall_s']:.1f} s wall]"
                 + (" (resumed)" if d.resumed else ""))
     return line

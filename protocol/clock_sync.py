@@ -57,6 +57,7 @@ class ClockOffset:
         self._recent: deque[Exchange] = deque(maxlen=window)
         #: Exchanges seen since the start.
         self.samples = 0
+        self._estimate: tuple[float, float] | None = None  # (offset, uncertainty), cached
 
     def add(self, t0: float, t1: float, t2: float, t3: float) -> None:
         """One exchange; one whose times are out of order (a clock step) is ignored."""
@@ -65,26 +66,31 @@ class ClockOffset:
             return
         self._recent.append(ex)
         self.samples += 1
+        self._estimate = None  # computed again when next asked for
 
-    def _best(self) -> list[Exchange]:
-        ranked = sorted(self._recent, key=lambda e: e.delay_s)
-        return ranked[:max(1, int(len(ranked) * KEEP))]
+    def _compute(self) -> tuple[float, float] | None:
+        """(offset, uncertainty) from the window, once per exchange added."""
+        if self._estimate is None and self._recent:
+            ranked = sorted(self._recent, key=lambda e: e.delay_s)
+            best = ranked[:max(1, int(len(ranked) * KEEP))]
+            offsets = sorted(e.offset_s for e in best)
+            mid = len(offsets) // 2
+            median = offsets[mid] if len(offsets) % 2 else (offsets[mid - 1] + offsets[mid]) / 2
+            self._estimate = (median, max(e.delay_s for e in best) / 2)
+        return self._estimate
 
     @property
     def offset_s(self) -> float | None:
         """Executor clock − commander clock, s (None before the first exchange)."""
-        best = sorted(e.offset_s for e in self._best())
-        if not best:
-            return None
-        mid = len(best) // 2
-        return best[mid] if len(best) % 2 else (best[mid - 1] + best[mid]) / 2
+        est = self._compute()
+        return None if est is None else est[0]
 
     @property
     def uncertainty_s(self) -> float | None:
         """The most the offset can be off, s: half the largest round trip of the
         exchanges it was taken from."""
-        best = self._best()
-        return max(e.delay_s for e in best) / 2 if best else None
+        est = self._compute()
+        return None if est is None else est[1]
 
     def as_dict(self) -> dict[str, float | int | None]:
         """For stats and recordings: ``offset_ms``, ``uncertainty_ms``, ``samples``."""

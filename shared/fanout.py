@@ -88,6 +88,19 @@ class Done:
         return d
 
 
+def error_text(exc: BaseException) -> str:
+    """A unit's error as its record keeps it: ``"TypeName: message"``."""
+    return f"{type(exc).__name__}: {exc}"
+
+
+def error_type(error: str | None) -> str | None:
+    """The exception type's name in an :func:`error_text` (None for a worker that died)."""
+    if not error:
+        return None
+    kind, sep, _ = error.partition(": ")
+    return kind if sep and kind.isidentifier() else None
+
+
 def call_unit(fn: Callable[..., Any], args: tuple[Any, ...], kwargs: Mapping[str, Any]
               ) -> tuple[bool, Any, str | None, str | None, float]:
     """Run one unit where it lands (here or in a worker) with one BLAS thread:
@@ -99,7 +112,7 @@ def call_unit(fn: Callable[..., Any], args: tuple[Any, ...], kwargs: Mapping[str
         with threadpool_limits(limits=1):
             record = fn(*args, **dict(kwargs))
     except Exception as exc:  # the unit's failure is its result, the sweep goes on
-        return (False, None, f"{type(exc).__name__}: {exc}", traceback.format_exc(),
+        return (False, None, error_text(exc), traceback.format_exc(),
                 time.perf_counter() - t0)
     return True, record, None, None, time.perf_counter() - t0
 
@@ -268,7 +281,7 @@ def _dask(units: list[Unit], scheduler: str) -> Iterator[Done]:
             try:
                 ok, rec, err, tb, wall = fut.result()
             except Exception as exc:  # KilledWorker: its workers kept dying
-                yield Done(u.key, False, None, f"{type(exc).__name__}: {exc}",
+                yield Done(u.key, False, None, error_text(exc),
                            traceback.format_exc(), 1, 0.0)
                 continue
             yield Done(u.key, ok, rec, err, tb, 1, wall)
@@ -358,4 +371,4 @@ def journal_beside(json_path: Path | None, folder: Path, name: str) -> Path:
 
 
 __all__ = ["Unit", "Done", "FanOutError", "fan_out", "failures", "read_journal",
-           "journal_beside", "call_unit"]
+           "error_text", "error_type", "journal_beside", "call_unit"]

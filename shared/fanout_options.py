@@ -8,7 +8,8 @@ run as asked (a journal of another sweep, no scheduler) into one line, exit 2.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -29,17 +30,26 @@ ResumeOption = Annotated[Path | None, typer.Option(
     "finished units are not run again.")]
 
 
+@contextmanager
+def usage_errors() -> Iterator[None]:
+    """A :class:`~telegrasp.shared.fanout.FanOutError` inside (a journal of another sweep,
+    an unreachable scheduler) becomes ``typer.BadParameter``: one line naming the option,
+    exit 2."""
+    try:
+        yield
+    except FanOutError as exc:
+        raise typer.BadParameter(str(exc)) from None  # the message names the option
+
+
 def run_units(units: Iterable[Unit], *, workers: int, scheduler: str | None,
               resume: Path | None, journal: Path | None, header: Mapping[str, Any],
               on_done: Callable[[Done], None] | None = None,
               desc: str = "units") -> list[Done]:
     """:func:`~telegrasp.shared.fanout.fan_out` for a command: its errors become
     ``typer.BadParameter`` naming the option (exit 2, one line)."""
-    try:
+    with usage_errors():
         return fan_out(units, workers=workers, scheduler=scheduler, journal=journal,
                        resume=resume, header=header, on_done=on_done, desc=desc)
-    except FanOutError as exc:
-        raise typer.BadParameter(str(exc)) from None  # the message names the option
 
 
-__all__ = ["WorkersOption", "SchedulerOption", "ResumeOption", "run_units"]
+__all__ = ["WorkersOption", "SchedulerOption", "ResumeOption", "run_units", "usage_errors"]

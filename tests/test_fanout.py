@@ -151,3 +151,12 @@ def test_an_unreachable_scheduler_is_one_clear_error() -> None:
         port = s.getsockname()[1]
     with pytest.raises(FanOutError, match=f"tcp://127.0.0.1:{port}: no Dask scheduler"):
         fan_out(_units(1), scheduler=f"tcp://127.0.0.1:{port}")
+
+
+def test_a_units_error_names_its_type() -> None:
+    from telegrasp.shared.fanout import error_text, error_type
+
+    assert error_text(ValueError("bad: layout")) == "ValueError: bad: layout"
+    assert error_type(error_text(ValueError("bad: layout"))) == "ValueError"
+    assert error_type("its worker process died 4 times running it alone") is None
+    assert error_type(None) is None
