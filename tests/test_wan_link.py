@@ -225,7 +225,9 @@ def test_bench_wan_carries_commands_once_in_order_and_the_video_across_the_link(
     assert cut["executor_lost_after_cut_s"] is not None
     assert cut["executor_lost_after_cut_s"] < 2.0  # lost_after_s is 1 s
     up = r["relay"]["udp:47800"]["up"]  # everything went through the relay, delayed
-    assert up["packets"] > 50 and up["delay_ms"]["p50"] >= 20 - 1
+    # heartbeats (5 a second) and the commands until the cut, about 9 s after the probe
+    # started, less its start-up (a few seconds on a loaded machine): 50 were seen in CI
+    assert up["packets"] >= 25 + c["sent"] and up["delay_ms"]["p50"] >= 20 - 1
     listed = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
     assert "tgc-" not in listed and "tge-" not in listed
 
