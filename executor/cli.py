@@ -7,6 +7,8 @@ and ``bench planner`` (the simulated robot's benchmarks).
 from __future__ import annotations
 
 import asyncio
+import logging
+import os
 import signal
 from pathlib import Path
 from typing import Annotated
@@ -108,8 +110,8 @@ def executor(
     if key_file is not None:
         overrides["network"] = {"key_file": str(key_file)}
     if beside_commander:
-        overrides.setdefault("robot", {})["raise_priority"] = False
-        overrides["video"] = {**overrides.get("video", {}), "raise_priority": False}
+        for part in ("robot", "video"):
+            overrides.setdefault(part, {})["raise_priority"] = False
     try:
         cfg = load_config(ExecutorConfig, "executor", path=config, overrides=overrides)
         key = cfg.network.load_key()
@@ -144,15 +146,9 @@ BESIDE_COMMANDER_NICE = 10
 
 
 def yield_the_cpu() -> None:
-    """Lower this process (and what it starts) to :data:`BESIDE_COMMANDER_NICE` (logged)."""
-    import logging
-    import os
-
-    try:
-        value = os.nice(BESIDE_COMMANDER_NICE)
-    except OSError as exc:  # pragma: no cover - raising niceness is always allowed
-        logging.getLogger(__name__).warning("could not lower the executor's priority: %s", exc)
-        return
+    """Lower this process (and what it starts) by :data:`BESIDE_COMMANDER_NICE` (logged;
+    lowering one's own priority is always allowed)."""
+    value = os.nice(BESIDE_COMMANDER_NICE)
     logging.getLogger(__name__).info(
         "beside the commander: nice %d, physics and encoder at ordinary priority", value)
 

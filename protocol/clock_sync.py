@@ -23,6 +23,7 @@ of those, reported as the uncertainty.  An executor capture time ``t`` is
 
 from __future__ import annotations
 
+import statistics
 from collections import deque
 from dataclasses import dataclass
 
@@ -73,10 +74,8 @@ class ClockOffset:
         if self._estimate is None and self._recent:
             ranked = sorted(self._recent, key=lambda e: e.delay_s)
             best = ranked[:max(1, int(len(ranked) * KEEP))]
-            offsets = sorted(e.offset_s for e in best)
-            mid = len(offsets) // 2
-            median = offsets[mid] if len(offsets) % 2 else (offsets[mid - 1] + offsets[mid]) / 2
-            self._estimate = (median, max(e.delay_s for e in best) / 2)
+            self._estimate = (statistics.median(e.offset_s for e in best),
+                              max(e.delay_s for e in best) / 2)
         return self._estimate
 
     @property

@@ -30,15 +30,19 @@ MOVES = [(Axis.Y, -50), (Axis.X, -50), (Axis.Y, 50), (Axis.X, 50), (Axis.X, 50),
 
 def _approach(idle_s: float) -> tuple[Simulation, set[str]]:
     sim = Simulation(RobotConfig(realtime=False), load_scenario(SCENARIO_DIR / "default.toml"))
-    sim.run_for(0.5)
-    for axis, mm in MOVES:
-        assert _run(sim, Translate(axis, mm)).ok
+    try:
+        sim.run_for(0.5)
+        for axis, mm in MOVES:
+            assert _run(sim, Translate(axis, mm)).ok
+            sim.run_for(idle_s)
+        assert _run(sim, Release(E)).ok
         sim.run_for(idle_s)
-    assert _run(sim, Release(E)).ok
-    sim.run_for(idle_s)
-    for _ in range(3):
-        assert _run(sim, Translate(Axis.Z, -50)).ok
-        sim.run_for(idle_s)
+        for _ in range(3):
+            assert _run(sim, Translate(Axis.Z, -50)).ok
+            sim.run_for(idle_s)
+    except BaseException:
+        sim.close()  # the caller closes it when the approach went as planned
+        raise
     names = {o.body: n for n, o in sim.objects.items()}
     touched = {names[c[2]] for c in p.getContactPoints(bodyA=sim.robot,
                                                         physicsClientId=sim.client_id)
