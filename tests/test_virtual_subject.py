@@ -115,3 +115,29 @@ def test_bad_frames_are_refused() -> None:
         vs.present(0.5, np.ones(6))
     with pytest.raises(ValueError, match="block 9"):
         vs.look_at(9, 0.0)
+
+
+def test_a_real_time_source_presents_frames_from_its_start_not_from_zero() -> None:
+    """A real-time virtual source starts at its clock's ``now`` (``perf_counter``: the
+    machine's uptime).  Its first read once presented every frame since t = 0 (11.5 days
+    of uptime here: 64 million frames, seconds of work and gigabytes), so its first chunk
+    came late by that long."""
+    from telegrasp.commander.eeg.config import EEGConfig
+    from telegrasp.commander.eeg.registry import open_source
+
+    now = [1e6]  # seconds since boot
+
+    def clock() -> float:
+        now[0] += 0.02
+        return now[0]
+
+    src = open_source(EEGConfig(source="virtual"), realtime=True, clock=clock)
+    presented: list[np.ndarray] = []
+    real = src.subject.present_frames
+    src.subject.present_frames = lambda t, lum: (presented.append(t), real(t, lum))
+    with src:
+        chunk = src.read(timeout=0.0)
+    assert chunk is not None
+    t_flips = np.concatenate(presented)
+    assert t_flips.size <= 8, f"{t_flips.size} frames presented for one 40 ms chunk"
+    assert t_flips.min() >= 1e6

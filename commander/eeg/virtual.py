@@ -41,6 +41,8 @@ class VirtualSource(EEGSource):
                  clock: Callable[[], float] = time.perf_counter,
                  name: str = "telegrasp-virtual"):
         self.subject = subject
+        if stimulus is not None:
+            stimulus.start_at(subject.t0)  # a real-time subject starts at its clock's now
         self.stimulus = stimulus
         self.chunk_s = float(chunk_s)
         self.realtime = realtime

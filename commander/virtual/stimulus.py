@@ -57,6 +57,14 @@ class StimulusGenerator:
         self.markers.append(m)
         return m
 
+    def start_at(self, t: float) -> None:
+        """Produce no frame flipped before ``t``: the screen comes on at ``t``.
+
+        A source on a real-time clock starts at its ``now`` (``perf_counter``: the
+        machine's uptime, days of frames), not at zero.
+        """
+        self._next_flip = max(self._next_flip, int(np.ceil(t * self.refresh_hz - 1e-9)))
+
     def luminance(self, t_flips: np.ndarray) -> np.ndarray:
         """``(n, n_blocks)`` luminance in [0, 1] of frames flipped at ``t_flips (n,)``."""
         t = np.asarray(t_flips, dtype=np.float64)[:, None] - self.t_onset
