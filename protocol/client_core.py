@@ -24,7 +24,8 @@ it can neither keep a dead executor looking alive nor fake a restart.
 Across a wide-area link two things keep a command's answer near one round
 trip (PROTOCOL.md §5): the retransmission timeout follows the path's round
 trip, measured on the heartbeats (:class:`RoundTrip`, RFC 6298's smoothed
-estimate; never below ``retransmit_initial_s``), and with ``command_copies``
+estimate; never below ``retransmit_initial_s`` nor above half the command's
+deadline, so a command always gets a second transmission in time), and with ``command_copies``
 > 1 each transmission of a command goes out that many times, ``copy_gap_s``
 apart, so one lost datagram (or one lost answer: the executor answers every
 copy that arrives after its verdict with the same cached reply) costs nothing.
@@ -184,8 +185,8 @@ class RoundTrip:
     """The link's round-trip time from heartbeat exchanges (RFC 6298 §2).
 
     Heartbeats are never retransmitted, so every answer is a clean sample
-    (Karn's rule holds by construction).  :meth:`rto` is ``srtt + 4 rttvar``,
-    at least ``floor``; ``None`` before the first sample.
+    (Karn's rule holds by construction).  :meth:`rto` is ``srtt + 4 rttvar``
+    between a floor and a ceiling; the floor before the first sample.
     """
 
     ALPHA: Final = 0.125
@@ -205,11 +206,12 @@ class RoundTrip:
         self.rttvar = (1 - self.BETA) * self.rttvar + self.BETA * abs(self.srtt - rtt)
         self.srtt = (1 - self.ALPHA) * self.srtt + self.ALPHA * rtt
 
-    def rto(self, floor: float) -> float | None:
-        """The retransmission timeout for this path, s (None before any sample)."""
+    def rto(self, floor: float, ceiling: float = float("inf")) -> float:
+        """The retransmission timeout for this path, s: ``floor`` before any sample,
+        never below ``floor`` nor above ``ceiling`` (when the two cross, ``floor``)."""
         if self.srtt is None:
-            return None
-        return max(floor, self.srtt + 4 * self.rttvar)
+            return floor
+        return max(floor, min(ceiling, self.srtt + 4 * self.rttvar))
 
 
 @dataclass
@@ -237,7 +239,9 @@ class ClientCore:
     heartbeat_s, retransmit_initial_s, retransmit_max_s, command_deadline_s, lost_after_s : float
         Timings in seconds, as in :class:`telegrasp.protocol.config.NetworkConfig`.
         The first retransmission timeout is the measured path's (:attr:`rtt`), at
-        least ``retransmit_initial_s``; the back-off stops at ``retransmit_max_s``
+        least ``retransmit_initial_s`` and at most half of ``command_deadline_s``
+        (one spike of round trip, seconds long, must not leave a command a single
+        transmission before its deadline); the back-off stops at ``retransmit_max_s``
         or that first timeout, whichever is larger.
     command_copies, copy_gap_s : int, float
         Datagrams per transmission of a command, and the time between them, s.
@@ -390,7 +394,7 @@ class ClientCore:
             self._in_flight = flight = None
         if flight is None and self._queue:
             seq, command = self._queue.popleft()
-            rto = self.rtt.rto(self.retransmit_initial_s) or self.retransmit_initial_s
+            rto = self.rtt.rto(self.retransmit_initial_s, self.command_deadline_s / 2)
             flight = self._in_flight = _InFlight(seq, command, now, now, rto)
         if flight is not None and now >= flight.next_send:
             out.append(self._encode_command(flight))

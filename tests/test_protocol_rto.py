@@ -23,7 +23,7 @@ class _Executor(ServerCore):
 
 def test_round_trip_estimate_follows_rfc6298() -> None:
     rt = RoundTrip()
-    assert rt.rto(0.05) is None
+    assert rt.rto(0.05) == 0.05  # the floor until the first sample
     rt.add(0.1)
     assert rt.srtt == pytest.approx(0.1) and rt.rttvar == pytest.approx(0.05)
     assert rt.rto(0.05) == pytest.approx(0.3)  # srtt + 4 rttvar
@@ -32,6 +32,26 @@ def test_round_trip_estimate_follows_rfc6298() -> None:
     assert rt.srtt == pytest.approx(0.1, abs=1e-6)
     assert rt.rto(0.05) == pytest.approx(0.1, abs=1e-3)  # no variance left
     assert rt.rto(0.25) == 0.25  # never below the floor
+    assert rt.rto(0.05, ceiling=0.08) == pytest.approx(0.08)  # nor above the ceiling
+
+
+def test_a_round_trip_spike_still_leaves_a_retransmission_before_the_deadline() -> None:
+    """One exchange that took 3 s (a stalled host, a route flap) put the timeout at
+    ``srtt + 4 rttvar`` = 5 s and more: the next command was sent once and, if that one
+    datagram was lost, lost at its 1 s deadline without a second try."""
+    link = LossyLink(2, loss=0.0, dup=0.0, latency_s=0.01, jitter_s=0.0)
+    client, server, robot = ClientCore(now=0.0), ServerCore(), RecordingRobot()
+    t = _warm(client, server, robot, link, 1.0)
+    client.rtt.add(3.0)
+    assert client.rtt.srtt + 4 * client.rtt.rttvar > client.command_deadline_s
+    client.submit(Translate(Axis.X, 50), t)
+    start, sends = t, []
+    while t < start + client.command_deadline_s:  # the executor never hears it
+        out, _ = client.poll(t)
+        sends += [t for d in out if b" CMD " in d]
+        t = max(t + 1e-4, client.next_timer())
+    assert len(sends) >= 2, f"one transmission in {client.command_deadline_s} s"
+    assert sends[1] - sends[0] <= client.command_deadline_s / 2 + 1e-3
 
 
 def _warm(client: ClientCore, server: ServerCore, robot: RecordingRobot, link: LossyLink,
