@@ -21,7 +21,6 @@ An example: ``configs/sweep.toml``.
 from __future__ import annotations
 
 import itertools
-import math
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -121,28 +120,6 @@ def grid_settings(cfg: SweepConfig) -> list[tuple[tb.Setting, int]]:
     return out
 
 
-def wilson(successes: int, n: int, z: float = 1.959964) -> tuple[float, float] | None:
-    """The 95 % Wilson score interval of a success rate."""
-    if n == 0:
-        return None
-    p = successes / n
-    den = 1 + z * z / n
-    mid = (p + z * z / (2 * n)) / den
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return round(max(0.0, mid - half), 3), round(min(1.0, mid + half), 3)
-
-
-def mean_ci(values: list[float]) -> tuple[float, float] | None:
-    """The 95 % Student-t interval of a mean (None under two values)."""
-    from scipy import stats
-
-    if len(values) < 2:
-        return None
-    m, sd = float(np.mean(values)), float(np.std(values, ddof=1))
-    half = float(stats.t.ppf(0.975, len(values) - 1)) * sd / math.sqrt(len(values))
-    return round(m - half, 2), round(m + half, 2)
-
-
 def run_sweep(cfg: SweepConfig, out: Path, *, scenario_path: Path | None = None,
               workers: int = 1, scheduler: str | None = None, journal: Path | None = None,
               resume: Path | None = None,
@@ -186,19 +163,10 @@ def run_sweep(cfg: SweepConfig, out: Path, *, scenario_path: Path | None = None,
         for task in cfg.tasks:
             runs = [r for i in range(cfg.runs)
                     if (r := rec.get(f"{st.name}/{task}/{i}")) and "skipped" not in r]
-            ok = [r for r in runs if r["success"]]
-            times = [r["completion_s"] for r in ok if r["completion_s"] is not None]
             rows.append({
                 "setting": st.name, "decoder": st.method, "max_gaze_s": st.gaze_s,
                 "target_accuracy": st.target_accuracy, "subjects": n, "task": task,
-                "runs": len(runs), "successes": len(ok),
-                "success_rate": round(len(ok) / len(runs), 3) if runs else None,
-                "success_ci95": wilson(len(ok), len(runs)),
-                "completion_s": round(float(np.mean(times)), 2) if times else None,
-                "completion_ci95": mean_ci(times),
-                "wrong_decisions_mean": round(float(np.mean([r["wrong_decisions"]
-                                                             for r in runs])), 2)
-                if runs else None,
+                **tb.summarise(runs),
             })
     report: dict[str, Any] = {"sweep": cfg.model_dump(), "rows": rows,
                               "failed_units": failures(done),

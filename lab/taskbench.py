@@ -705,15 +705,21 @@ def task_unit(task_name: str, setting: Setting, run: int, subject: int, placemen
 
 
 def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
-    """A task's figures over its runs (records of :func:`run_record`)."""
+    """A task's figures over its runs (records of :func:`run_record`): the success rate
+    with its 95 % Wilson interval, the successful runs' mean completion time with its
+    95 % Student-t interval."""
+    from telegrasp.shared.stats import mean_ci, wilson
+
     ok = [r for r in runs if r["success"]]
     times = [r["completion_s"] for r in ok if r["completion_s"] is not None]
     return {
         "runs": len(runs),
         "successes": len(ok),
         "success_rate": round(len(ok) / len(runs), 3) if runs else None,
+        "success_ci95": wilson(len(ok), len(runs)),
         "completion_s": round(float(np.mean(times)), 2) if times else None,
         "completion_sd_s": round(float(np.std(times, ddof=1)), 2) if len(times) > 1 else None,
+        "completion_ci95": mean_ci(times),
         "trials_mean": round(float(np.mean([r["trials"] for r in runs])), 2) if runs else None,
         "wrong_decisions_mean": round(float(np.mean([r["wrong_decisions"] for r in runs])), 2)
         if runs else None,
@@ -863,7 +869,9 @@ def bench_task(out: Path, runs: int = 10, tasks: tuple[str, ...] = TASKS,
 
 
 def plot_report(report: dict[str, Any], path: Path) -> Path:
-    """Success rate and completion time per task beside the paper's Table 3."""
+    """Success rate and completion time per task beside the paper's Table 3, the
+    simulated settings with their 95 % intervals (Wilson; Student-t over the successful
+    runs); the paper's table gives no interval to draw."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -877,11 +885,18 @@ def plot_report(report: dict[str, Any], path: Path) -> Path:
     series = [("Kim et al. 2023 Table 3", PAPER_TABLE3)] + [(f"simulated: {n}", report[n])
                                                              for n in names]
     for k, (label, data) in enumerate(series):
-        sr = [100 * (data[t]["success_rate"] or 0) for t in tasks]
-        ct = [data[t]["completion_s"] or 0 for t in tasks]
-        a1.bar(x + k * width, sr, width, label=label)
-        a2.bar(x + k * width, ct, width, label=label)
-    for a, ylabel in ((a1, "success rate, %"), (a2, "completion time, s")):
+        for ax, key, ci_key, scale in ((a1, "success_rate", "success_ci95", 100.0),
+                                       (a2, "completion_s", "completion_ci95", 1.0)):
+            vals = np.array([scale * (data[t][key] or 0.0) for t in tasks])
+            cis = [data[t].get(ci_key) for t in tasks]
+            err = None
+            if any(cis):
+                lo = np.array([scale * c[0] if c else v for c, v in zip(cis, vals)])
+                hi = np.array([scale * c[1] if c else v for c, v in zip(cis, vals)])
+                err = np.vstack([vals - lo, hi - vals]).clip(min=0)
+            ax.bar(x + k * width, vals, width, yerr=err, capsize=3, label=label)
+    for a, ylabel in ((a1, "success rate, % (95 % Wilson CI)"),
+                      (a2, "completion time, s (95 % t CI, successful runs)")):
         a.set_xticks(x + width * len(names) / 2, tasks)
         a.set_ylabel(ylabel)
         a.grid(axis="y", alpha=0.3)

@@ -1,4 +1,5 @@
-"""Percentiles for the benchmarks and the live statistics, one convention everywhere.
+"""Percentiles for the benchmarks and the live statistics, one convention everywhere;
+the 95 % intervals the task benchmarks report.
 
 Every figure is numpy's default percentile (``method="linear"``): the value at
 rank ``q / 100 * (n - 1)`` of the sorted samples, interpolated linearly between
@@ -8,6 +9,7 @@ the middle two, and ``p100`` is the maximum.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Sequence
 
 import numpy as np
@@ -53,3 +55,25 @@ def percentiles(values: Iterable[float], qs: Sequence[float] = (50, 95),
         v = float(np.percentile(arr, q))
         out[f"p{q}"] = v if digits is None else round(v, digits)
     return out
+
+
+def wilson(successes: int, n: int, z: float = 1.959964) -> tuple[float, float] | None:
+    """The 95 % Wilson score interval of a success rate."""
+    if n == 0:
+        return None
+    p = successes / n
+    den = 1 + z * z / n
+    mid = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return round(max(0.0, mid - half), 3), round(min(1.0, mid + half), 3)
+
+
+def mean_ci(values: list[float]) -> tuple[float, float] | None:
+    """The 95 % Student-t interval of a mean (None under two values)."""
+    from scipy import stats
+
+    if len(values) < 2:
+        return None
+    m, sd = float(np.mean(values)), float(np.std(values, ddof=1))
+    half = float(stats.t.ppf(0.975, len(values) - 1)) * sd / math.sqrt(len(values))
+    return round(m - half, 2), round(m + half, 2)

@@ -6,7 +6,8 @@ import json
 from pathlib import Path
 
 import pytest
-from telegrasp.lab.sweep import grid_settings, load_sweep, mean_ci, wilson
+from telegrasp.lab.sweep import grid_settings, load_sweep
+from telegrasp.shared.stats import mean_ci, wilson
 from typer.testing import CliRunner
 
 TINY = """

@@ -105,3 +105,21 @@ def test_bench_task_cli_refuses_unknown_tasks_and_settings(tmp_path):
         res = CliRunner().invoke(app, ["bench", "task", "--out", str(tmp_path), *args])
         assert res.exit_code != 0
         assert "unknown" in res.output
+
+
+def test_a_tasks_summary_carries_its_95_percent_intervals(tmp_path):
+    """The plot and the report show how far 10 runs pin a rate and a time down."""
+    runs = [{"success": i < 9, "completion_s": 40.0 + 2 * i if i < 9 else None,
+             "trials": 13, "wrong_decisions": 0, "outcome": "in the box" if i < 9 else "dropped"}
+            for i in range(10)]
+    s = tb.summarise(runs)
+    assert s["success_rate"] == 0.9
+    lo, hi = s["success_ci95"]
+    assert lo == pytest.approx(0.596, abs=1e-3) and hi == pytest.approx(0.982, abs=1e-3)
+    lo, hi = s["completion_ci95"]  # 48 +- 2.306 * 5.477 / 3
+    assert lo == pytest.approx(48 - 4.21, abs=0.01) and hi == pytest.approx(48 + 4.21, abs=0.01)
+    report = {"runs_per_task": 10, "subjects": 10,
+              "paper": {t: s for t in tb.TASKS}, "best": {t: tb.summarise(runs[:1])
+                                                         for t in tb.TASKS}}
+    path = tb.plot_report(report, tmp_path / "task-bench.png")
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
