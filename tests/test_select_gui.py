@@ -180,3 +180,16 @@ def test_discs_keep_their_exact_luminance_over_the_marks():
     for b, v in zip(comp.layout.blocks, want, strict=True):
         disc = img[b.rows, b.cols][b.disc]
         assert (disc == v).all(), b.number
+
+
+def test_the_selection_legend_shows_every_screens_indicator_and_the_marks(tmp_path):
+    """The README's legend is drawn from the GUI's own colours, so it cannot drift."""
+    from telegrasp.commander.gui.snapshots import render_select_legend, write_select_legend
+    from telegrasp.commander.gui.symbols import GREEN, ORANGE, SELECT_INDICATOR
+
+    img = render_select_legend(960)
+    assert img.shape[1] == 960 and img.dtype == np.uint8
+    flat = img.reshape(-1, 3)
+    for colour in [bg for bg, _, _ in SELECT_INDICATOR.values()] + [GREEN, ORANGE]:
+        assert (flat == np.array(colour, np.uint8)).all(axis=1).sum() > 50, colour
+    assert write_select_legend(tmp_path).name == "select_legend.png"

@@ -154,6 +154,80 @@ def write_select_snapshots(out_dir: Path, width: int, height: int) -> list[Path]
             for screen in SELECT_SCREENS]
 
 
+#: What each selection screen's indicator says, for the legend.
+_SCREEN_MEANING: dict[select.Screen, str] = {
+    select.Screen.OBJECTS: "choose the object to grasp",
+    select.Screen.GRASPING: "the robot plans, grasps and lifts; stop or go on",
+    select.Screen.BOXES: "choose the box for the object in the hand",
+    select.Screen.PLACING: "the robot carries the object there and lets go",
+    select.Screen.STOPPING: "stop sent: waiting for the motion's end",
+}
+
+
+def render_select_legend(width: int = 960) -> np.ndarray:
+    """The selection mode's colours and marks, drawn with the GUI's own constants and
+    drawing code, ``(height, width, 3)`` uint8 RGB: the indicator per screen, the
+    decided-block ring, the ring of what the robot works on, a block's badge on its
+    stem beside an object, the ring of a candidate on the other page."""
+    from telegrasp.commander.gui.symbols import (
+        GREEN, GREY, MARK_COLOURS, ORANGE, SELECT_INDICATOR, WHITE, Layer, draw_badge)
+
+    scale = width / 960
+    row = int(round(46 * scale))
+    rows = len(SELECT_INDICATOR) + 4
+    height = row * rows + int(round(20 * scale))
+    lay = Layer(height, width, scale * 0.5)
+    u = 36 * scale  # the swatch column's width unit
+    x_text = 4.2 * u
+    text_h = 15 * scale
+
+    def caption(k: int, s: str) -> None:
+        lay.text(s, (x_text, row * (k + 0.5) + 10 * scale), text_h, WHITE, outline=False,
+                 align="left")
+
+    k = 0
+    for screen, (bg, label, ink) in SELECT_INDICATOR.items():
+        y = row * k + 10 * scale
+        lay.rect(0.3 * u, y + 4 * scale, 3.8 * u, y + row - 4 * scale, bg, -1)
+        lay.text(label, (2.05 * u, y + row / 2), text_h, ink, outline=False)
+        caption(k, f"indicator: {_SCREEN_MEANING[screen]}")
+        k += 1
+    cx = 2.05 * u
+    cy = row * (k + 0.5) + 10 * scale
+    lay.circle((cx, cy), 0.45 * u, (90, 90, 90), -1, outline=False)
+    lay.circle((cx, cy), 0.55 * u, GREEN, lay.th(10))
+    caption(k, "green ring on a block: the decided block, the trial's result")
+    k += 1
+    cy = row * (k + 0.5) + 10 * scale
+    r = 0.3 * u
+    lay.circle((cx, cy), 0.5 * r, (200, 30, 30), -1, outline=False)
+    lay.circle((cx, cy), 1.6 * r, ORANGE, lay.th(5))
+    caption(k, "orange ring in the video: the object or box the robot works on")
+    k += 1
+    cy = row * (k + 0.5) + 10 * scale
+    bx, by = cx + 1.0 * u, cy - 0.2 * u
+    lay.circle((cx - 0.6 * u, cy), 0.5 * r, (50, 180, 80), -1, outline=False)
+    lay.line((cx - 0.6 * u, cy), (bx, by), MARK_COLOURS[2], lay.th(4))
+    lay.circle((cx - 0.6 * u, cy), 0.3 * r, MARK_COLOURS[2], -1)
+    draw_badge(lay, (bx, by), 0.42 * u, 2, MARK_COLOURS[2])
+    caption(k, "badge on a stem: look at the block with this colour and number to choose it")
+    k += 1
+    cy = row * (k + 0.5) + 10 * scale
+    lay.circle((cx, cy), 0.5 * r, (60, 120, 220), -1, outline=False)
+    lay.circle((cx, cy), 0.45 * r, GREY, lay.th(3))
+    caption(k, "small grey ring: a candidate on the other page (look at \"next page\")")
+    img = lay.rgb
+    img[lay.mask == 0] = (40, 40, 46)
+    return img
+
+
+def write_select_legend(out_dir: Path, width: int = 960) -> Path:
+    """``out_dir/select_legend.png``."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    return _write_png(out_dir / "select_legend.png", render_select_legend(width))
+
+
 if __name__ == "__main__":
     import sys
 
@@ -163,3 +237,4 @@ if __name__ == "__main__":
         )
     for written in write_select_snapshots(Path(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])):
         print(written)
+    print(write_select_legend(Path(sys.argv[2]), int(sys.argv[3])))
