@@ -559,11 +559,13 @@ def object_held(sim: Any, name: str, start_z_mm: float) -> bool:
 def run_task(task_name: str, setting: Setting, subject: int, placement: Placement,
              scenario_path: Path, calibration: Path | None, seed: int = 0,
              max_sim_s: float = 300.0, robot_config: Any = None,
-             stopper: Any = None) -> RunResult:
+             stopper: Any = None,
+             watch: Callable[[SimulatedSession], None] | None = None) -> RunResult:
     """Run ``task_name`` once for virtual subject ``subject``; see the module's docstring.
 
     ``stopper`` is the decoder built for this subject and setting
     (:func:`build_stopper`), to share between runs; built here when None.
+    ``watch`` is called with the session after each of its periods (to look at it).
     """
     from telegrasp.commander.operator import SimulatedOperator
     from telegrasp.commander.virtual.config import VirtualSubjectConfig
@@ -607,7 +609,8 @@ def run_task(task_name: str, setting: Setting, subject: int, placement: Placemen
         lc = LoopConfig(gaze_s=setting.gaze_s)
         sess = SimulatedSession(sim, decoder, virtual, operator, initial, lc, stopper=stopper)
         try:
-            success, outcome = _play(task_name, sess, task, placement, box, z0, max_sim_s)
+            success, outcome = _play(task_name, sess, task, placement, box, z0, max_sim_s,
+                                     watch)
         finally:
             sess.close()
         end_t = sess.now
@@ -628,13 +631,16 @@ def _operator_task(scenario_path: Path, placement: Placement, box: Any) -> Any:
 
 
 def _play(task_name: str, sess: SimulatedSession, task: Any, placement: Placement, box: Any,
-          z0: float, max_sim_s: float) -> tuple[bool, str]:
+          z0: float, max_sim_s: float,
+          watch: Callable[[SimulatedSession], None] | None = None) -> tuple[bool, str]:
     """Drive the session until the task's end condition; returns (success, outcome)."""
     sim, name = sess.sim, placement.object_name
     budget = MAX_TRIALS.get(task_name)
     seen = 0
     while sess.elapsed < max_sim_s:
         sess.poll()
+        if watch is not None:
+            watch(sess)
         if sim.object_crushed(name):
             return False, f"{name} crushed"
         new = sess.events[seen:]

@@ -257,12 +257,22 @@ def test_the_demo_finishes_the_task_across_50_ms_and_2_percent_loss(tmp_path):
     from telegrasp.lab.cli import app
     from typer.testing import CliRunner
 
-    res = CliRunner().invoke(app, ["demo", "--wan", "50,0.02", "--out", str(tmp_path),
-                                   "--max-s", "300", "--json", str(tmp_path / "s.json")])
-    summary = _json.loads((tmp_path / "s.json").read_text()) if (tmp_path / "s.json").exists() \
-        else None
-    assert summary is not None, res.output
-    assert summary["wan"]["topology"].startswith("two network namespaces")
-    assert summary["success"], (summary["outcome"], res.output[-2000:])
+    # The whole task is stochastic (a wrong "release" drops the object outside its box;
+    # bench task's best setting succeeds in 90 % of runs): as in test_demo.py, one retry
+    # keeps the test about the link carrying the task, and both runs are shown.
+    failed = []
+    for attempt in range(2):
+        out = tmp_path / f"run{attempt}"
+        res = CliRunner().invoke(app, ["demo", "--wan", "50,0.02", "--out", str(out),
+                                       "--max-s", "300", "--json", str(out / "s.json")])
+        summary = _json.loads((out / "s.json").read_text()) if (out / "s.json").exists() \
+            else None
+        assert summary is not None, res.output
+        assert summary["wan"]["topology"].startswith("two network namespaces")
+        if summary["success"]:
+            break
+        failed.append({k: summary.get(k) for k in ("outcome", "trials", "wrong_decisions",
+                                                   "command_list")})
+    assert summary["success"], failed
     assert res.exit_code == 0
     assert summary["executor_clock"]["samples"] > 10

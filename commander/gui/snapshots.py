@@ -51,7 +51,7 @@ def snapshot_path(out_dir: Path, substep: Substep) -> Path:
     return Path(out_dir) / f"substep_{substep.value}.png"
 
 
-def _write_png(path: Path, img: np.ndarray) -> Path:
+def write_png(path: Path, img: np.ndarray) -> Path:
     """Write RGB ``img`` as a PNG at ``path``; raise :class:`OSError` if it cannot."""
     if not cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR),
                        [cv2.IMWRITE_PNG_COMPRESSION, 9]):
@@ -63,7 +63,7 @@ def write_snapshots(out_dir: Path, width: int, height: int) -> list[Path]:
     """Write one PNG per substep into ``out_dir``; returns the paths."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    return [_write_png(snapshot_path(out_dir, substep), render_snapshot(substep, width, height))
+    return [write_png(snapshot_path(out_dir, substep), render_snapshot(substep, width, height))
             for substep in Substep]
 
 
@@ -149,7 +149,7 @@ def write_select_snapshots(out_dir: Path, width: int, height: int) -> list[Path]
     """Write one PNG per selection screen into ``out_dir``; returns the paths."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    return [_write_png(select_snapshot_path(out_dir, screen),
+    return [write_png(select_snapshot_path(out_dir, screen),
                        render_select_snapshot(screen, width, height))
             for screen in SELECT_SCREENS]
 
@@ -225,7 +225,7 @@ def write_select_legend(out_dir: Path, width: int = 960) -> Path:
     """``out_dir/select_legend.png``."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    return _write_png(out_dir / "select_legend.png", render_select_legend(width))
+    return write_png(out_dir / "select_legend.png", render_select_legend(width))
 
 
 if __name__ == "__main__":
