@@ -28,6 +28,7 @@ from telegrasp.executor.robot.urdf import (
     FINGERS,
     FLEX_NAMES,
     THUMB_EFFORT,
+    write_mesh,
     write_models,
 )
 from telegrasp.executor.robot.world import ObjectState
@@ -314,10 +315,10 @@ class Scene:
             factor = 0.45 if squash is not None else 1.0
             height = h * (0.85 if squash is not None else 1.0)
             verts = cup_vertices(top, bottom, height, squash, factor)
+            mesh = write_mesh(verts, cup_indices(len(verts) // 2))
             return (p.createCollisionShape(p.GEOM_MESH, vertices=verts, physicsClientId=c),
-                    p.createVisualShape(p.GEOM_MESH, vertices=verts,
-                                        indices=cup_indices(len(verts) // 2),
-                                        rgbaColor=rgba, physicsClientId=c))
+                    p.createVisualShape(p.GEOM_MESH, fileName=str(mesh), rgbaColor=rgba,
+                                        physicsClientId=c))
         raise ValueError(f"no primitive shape for {obj.shape!r}")
 
     def _mug_shapes(self, size: list[float], rgba: list[float]) -> tuple[int, int]:

@@ -346,3 +346,27 @@ def write_models(folder: Path | None = None) -> ModelPaths:
             tmp.replace(path)  # atomic: a reader sees the old or the new file
         paths[name] = path
     return ModelPaths(**paths)
+
+
+def write_mesh(vertices: Sequence[Sequence[float]], indices: Sequence[int],
+               folder: Path | None = None) -> Path:
+    """Write a triangle mesh as a Wavefront OBJ file (once per content); returns its path.
+
+    A visual shape must come from a file: PyBullet's EGL renderer, which draws the
+    camera stream and the depth camera, cannot read a mesh given inline as vertices
+    and indices ("issue extracting mesh from COLLADA/STL file") and draws nothing, so
+    such an object was missing from the video.  ``indices`` are 0-based triangles.
+    """
+    lines = [f"v {x:.7f} {y:.7f} {z:.7f}" for x, y, z in vertices]
+    lines += [f"f {a + 1} {b + 1} {c + 1}"
+              for a, b, c in zip(indices[0::3], indices[1::3], indices[2::3])]
+    text = "\n".join(lines) + "\n"
+    digest = hashlib.sha256(text.encode()).hexdigest()[:16]
+    folder = folder or Path(tempfile.gettempdir()) / "telegrasp-meshes"
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"mesh-{digest}.obj"
+    if not path.exists() or path.read_text() != text:
+        tmp = path.with_suffix(f".tmp{id(text)}")
+        tmp.write_text(text)
+        tmp.replace(path)  # atomic: a reader sees the old or the new file
+    return path
