@@ -748,13 +748,14 @@ def gui_show(
 
 
 def gui_snapshots(
-    out: Path = typer.Option(Path("docs/img"), help="Folder for substep_<name>.png."),  # noqa: B008
-    width: int = typer.Option(960, help="Image width, px."),
-    height: int = typer.Option(540, help="Image height, px."),
+    out: Path = typer.Option(Path("tests/golden"), help="Folder for substep_<name>.png."),  # noqa: B008
+    width: int = typer.Option(480, help="Image width, px."),
+    height: int = typer.Option(270, help="Image height, px."),
 ) -> None:
-    """Write one still image per substep (README figures, test golden images).
+    """Write one still image per substep over the test pattern (the golden images).
 
-    Golden images: --out tests/golden --width 480 --height 270.
+    Golden images: --out tests/golden --width 480 --height 270. The README's
+    figures over the robot's camera: python -m telegrasp.lab.screens.
     """
     from telegrasp.commander.gui.snapshots import write_snapshots
 

@@ -139,7 +139,7 @@ def scene_screens(width: int = 960, height: int = 540,
 def write_scene_screens(out_dir: Path, width: int = 960, height: int = 540,
                         seed: int = 0) -> list[Path]:
     """Write ``out_dir/substep_<name>.png`` for every substep; returns the paths."""
-    from telegrasp.commander.gui.snapshots import write_png, snapshot_path
+    from telegrasp.commander.gui.snapshots import snapshot_path, write_png
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

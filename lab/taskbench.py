@@ -894,11 +894,11 @@ def plot_report(report: dict[str, Any], path: Path) -> Path:
         for ax, key, ci_key, scale in ((a1, "success_rate", "success_ci95", 100.0),
                                        (a2, "completion_s", "completion_ci95", 1.0)):
             vals = np.array([scale * (data[t][key] or 0.0) for t in tasks])
-            cis = [data[t].get(ci_key) for t in tasks]
+            cis: list[Any] = [data[t].get(ci_key) for t in tasks]
             err = None
             if any(cis):
-                lo = np.array([scale * c[0] if c else v for c, v in zip(cis, vals)])
-                hi = np.array([scale * c[1] if c else v for c, v in zip(cis, vals)])
+                lo = np.array([scale * c[0] if c else v for c, v in zip(cis, vals, strict=True)])
+                hi = np.array([scale * c[1] if c else v for c, v in zip(cis, vals, strict=True)])
                 err = np.vstack([vals - lo, hi - vals]).clip(min=0)
             ax.bar(x + k * width, vals, width, yerr=err, capsize=3, label=label)
     for a, ylabel in ((a1, "success rate, % (95 % Wilson CI)"),

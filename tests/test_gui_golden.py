@@ -3,7 +3,8 @@
 Regenerate (after an intended change, and look at every image):
 
     telegrasp gui-snapshots --out tests/golden --width 480 --height 270
-    telegrasp gui-snapshots --out docs/img --width 960 --height 540
+
+(the README's figures are the screens over the robot's camera: lab/screens.py).
 """
 
 from __future__ import annotations

@@ -2,13 +2,13 @@
 machine's load.
 
 The live robot (:class:`PyBulletRobot`, real-time pacing) runs the rig's cylinder
-approach and grasp beside four CPU-bound processes (two per core here), the operator's pauses between
-commands drawn at random; every command takes effect on a step boundary, and the
-test records which.  The same commands started on the same steps in a simulation
-stepped at full speed, alone, must leave every object and joint where the loaded
-run left them: a load that slows the physics thread only stretches wall time.
-(What does change an outcome is the simulated time between commands, an operator's
-pace: ``test_envelope_approach.py``.)
+approach and grasp beside four CPU-bound processes (two per core here), the
+operator's pauses between commands drawn at random; every command takes effect on
+a step boundary, and the test records which.  The same commands started on the
+same steps in a simulation stepped at full speed, alone, must leave every object
+and joint where the loaded run left them: a load that slows the physics thread
+only stretches wall time.  (What does change an outcome is the simulated time
+between commands, an operator's pace: ``test_envelope_approach.py``.)
 """
 
 from __future__ import annotations
@@ -66,7 +66,8 @@ def _live_under_load(seed: int) -> tuple[list[tuple[int, Command]], int, np.ndar
                     if reason is None:  # on the physics thread, between two steps
                         started.append((round(robot.sim_time / dt), cmd))
 
-                def finished(o: Outcome, done: threading.Event = done) -> None:
+                def finished(o: Outcome, done: threading.Event = done,
+                             outcome: list[Outcome] = outcome) -> None:
                     outcome.append(o)
                     done.set()
 

@@ -1,9 +1,11 @@
-"""One still image per substep: the golden images of the tests and the README's figures.
+"""One still image per substep: the golden images of the tests.
 
 Regenerate with::
 
     telegrasp gui-snapshots --out tests/golden --width 480 --height 270
-    telegrasp gui-snapshots --out docs/img --width 960 --height 540
+
+(The README's figures are the same screens over the robot's camera during a run of
+the task: ``python -m telegrasp.lab.screens docs/img 960 540``.)
 
 Each image shows the substep over a frame of the moving test pattern, the
 blocks at the luminance of flip time 0.3 s after onset, and the decided-block
@@ -170,7 +172,15 @@ def render_select_legend(width: int = 960) -> np.ndarray:
     decided-block ring, the ring of what the robot works on, a block's badge on its
     stem beside an object, the ring of a candidate on the other page."""
     from telegrasp.commander.gui.symbols import (
-        GREEN, GREY, MARK_COLOURS, ORANGE, SELECT_INDICATOR, WHITE, Layer, draw_badge)
+        GREEN,
+        GREY,
+        MARK_COLOURS,
+        ORANGE,
+        SELECT_INDICATOR,
+        WHITE,
+        Layer,
+        draw_badge,
+    )
 
     scale = width / 960
     row = int(round(46 * scale))

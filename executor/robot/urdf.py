@@ -359,7 +359,7 @@ def write_mesh(vertices: Sequence[Sequence[float]], indices: Sequence[int],
     """
     lines = [f"v {x:.7f} {y:.7f} {z:.7f}" for x, y, z in vertices]
     lines += [f"f {a + 1} {b + 1} {c + 1}"
-              for a, b, c in zip(indices[0::3], indices[1::3], indices[2::3])]
+              for a, b, c in zip(indices[0::3], indices[1::3], indices[2::3], strict=True)]
     text = "\n".join(lines) + "\n"
     digest = hashlib.sha256(text.encode()).hexdigest()[:16]
     folder = folder or Path(tempfile.gettempdir()) / "telegrasp-meshes"
