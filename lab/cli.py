@@ -714,7 +714,8 @@ def bench_wan(
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None
     c, v = report["commands"], report["video_latency_ms"] or {}
-    typer.echo(f"commands: {c['sent']} sent, {c['acked']} acked, executed once "
+    typer.echo(f"commands: {c['sent']} sent, {c['acked']} acked, {c['refused']} refused "
+               f"(the robot still moving, say), {c['lost']} lost, executed once "
                f"{c['executed_once']}, in order {c['in_order']}, ack {c['ack_ms']} ms; "
                f"video {v} ms, longest freeze {report['freeze_ms_max']} ms", err=True)
     emit_json(report, json_path)
