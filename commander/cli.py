@@ -107,6 +107,10 @@ def _add_commander(app: typer.Typer) -> None:
         gaze_s: float | None = typer.Option(
             None, "--gaze-s", min=0.25, max=10.0, help="Longest gaze window, s (paper: 4); "
             "dynamic stopping may decide earlier."),
+        paper: bool = typer.Option(
+            False, "--paper", help="Decode as Kim et al. 2023 did: standard CCA, a fixed 4 s "
+            "gaze, every block decided alike (no dynamic stopping, no stricter margin for the "
+            "release); instead of --decoder, --gaze-s and --calibration."),
         record: Path | None = typer.Option(  # noqa: B008
             None, "--record", help="Folder for the run's XDF recording, GUI video, frame log "
             "and summary: sub-ID_ses-N_task-grasp_run-K_eeg.xdf (…_gui.mkv, …_framelog.csv, "
@@ -209,6 +213,13 @@ def _add_commander(app: typer.Typer) -> None:
                                "calibration": str(calibration) if calibration else None}
         if gaze_s is not None:
             dec["steps_s"] = gaze_steps(gaze_s)
+        if paper:
+            from telegrasp.commander.decoding.config import PAPER_DECODER
+
+            if decoder is not None or gaze_s is not None or calibration is not None:
+                _exit_error("--paper sets the decoder, the gaze and the calibration (none): "
+                            "leave out --decoder, --gaze-s and --calibration")
+            dec = dict(PAPER_DECODER)
         overrides: dict[str, Any] = {
             "executor": executor, "decoder": dec,
             "video": {"url": video}, "gui": {"width": width, "height": height},

@@ -110,6 +110,11 @@ def demo(
     target_accuracy: float = typer.Option(
         0.95, "--target-accuracy", min=0.5, max=1.0, help="Accuracy that early (dynamic "
         "stopping) decisions must have had in calibration."),
+    paper: bool = typer.Option(
+        False, "--paper", help="Decode as Kim et al. 2023 did: standard CCA, a fixed 4 s "
+        "gaze, every block decided alike (no calibration, no dynamic stopping, no stricter "
+        "margin for the release); --decoder, --gaze-s, --calibration and --target-accuracy "
+        "are then not used."),
     mode: str = typer.Option(
         "substep", "--mode", help="substep: the substeps of Kim et al. 2023 (translate, "
         "posture, descend, grip force, to box); select: object selection (Reichert et al. "
@@ -150,7 +155,7 @@ def demo(
         try:
             summary = run_wan_demo(rtt, loss, out, object_name=object_name, subject=subject,
                                    seed=seed, decoder=decoder, gaze_s=gaze_s, max_s=max_s,
-                                   calibration=calibration,
+                                   calibration=calibration, paper=paper,
                                    progress=lambda s: typer.echo(s, err=True))
         except (WanError, ValueError, OSError) as exc:
             _exit_error(f"{str(exc).splitlines()[0]} (the processes' logs: {out})")
@@ -166,7 +171,7 @@ def demo(
                            object_name=object_name, scenario=scenario, subject=subject,
                            seed=seed, width=width, height=height, max_s=max_s,
                            target_accuracy=target_accuracy, mode=mode,
-                           record_gui=record_gui)
+                           record_gui=record_gui, paper=paper)
         summary = run_demo(opts, progress=lambda s: typer.echo(s, err=True))
     except (KeyError, ValueError, OSError, RuntimeError) as exc:
         _exit_error(str(exc))

@@ -43,10 +43,11 @@ import socket
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable
 
+from telegrasp.commander.decoding.config import PAPER_DECODER
 from telegrasp.commander.decoding.stopping import gaze_steps
 from telegrasp.commander.gui.config import recorder_settings
 from telegrasp.commander.loop import LoopConfig, SessionResult, run_commander
@@ -228,6 +229,9 @@ class DemoOptions:
     target_accuracy: float = 0.95
     mode: str = "substep"  # or "select": object selection, the executor grasps on its own
     record_gui: str = "compact"  # the GUI video: compact, lossless or off (commander's flag)
+    #: Decode as Kim et al. 2023 did (PAPER_DECODER: CCA, a fixed 4 s gaze, no dynamic
+    #: stopping, no stricter margin for the release), instead of decoder and gaze_s.
+    paper: bool = False
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -316,6 +320,9 @@ def run_session(opts: DemoOptions, progress: Any = None, *,
 
     scenario = opts.scenario or SCENARIO_DIR / "default.toml"
     task = task_from_scenario(scenario, opts.object_name)
+    if opts.paper:
+        opts = replace(opts, decoder=str(PAPER_DECODER["method"]),
+                       gaze_s=float(PAPER_DECODER["steps_s"][-1]), calibration=None)
     calibration = opts.calibration
     t_cal = 0.0
     base = load_config(CommanderConfig, "commander", overrides={
@@ -338,9 +345,10 @@ def run_session(opts: DemoOptions, progress: Any = None, *,
     cfg = load_config(CommanderConfig, "commander", overrides={
         "executor": f"127.0.0.1:{port}",
         "eeg": {"source": "virtual", "virtual": {"subject": opts.subject, "seed": opts.seed}},
-        "decoder": {"method": opts.decoder, "steps_s": gaze_steps(opts.gaze_s),
-                    "calibration": str(calibration) if calibration else None,
-                    "dynamic": True, "target_accuracy": opts.target_accuracy},
+        "decoder": dict(PAPER_DECODER) if opts.paper else {
+            "method": opts.decoder, "steps_s": gaze_steps(opts.gaze_s),
+            "calibration": str(calibration) if calibration else None,
+            "dynamic": True, "target_accuracy": opts.target_accuracy},
         "gui": {"width": opts.width, "height": opts.height},
         "recorder": recorder_settings(opts.record_gui),
     })
@@ -403,6 +411,7 @@ def summary(result: SessionResult, operator: SimulatedOperator | SelectOperator,
     s.update({
         "mode": opts.mode,
         "decoder": opts.decoder,
+        "paper": opts.paper,
         "gaze_s": opts.gaze_s,
         "calibration_s": round(t_cal, 2),
         "executor_start_s": round(t_ready, 2),

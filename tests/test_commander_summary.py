@@ -181,3 +181,27 @@ def test_the_summary_goes_to_stdout_with_json_dash_and_a_silent_executor_exits_1
     report = json.loads(r.stdout)
     assert report["success"] is False and report["outcome"] == "the executor never answered"
     assert "error: task not completed: the executor never answered" in r.stderr
+
+
+def test_paper_decodes_as_kim_et_al_and_refuses_a_decoder_beside_it(tmp_path):
+    """``--paper``: standard CCA, a fixed 4 s gaze, no dynamic stopping, no stricter margin
+    for the release, whatever the config file says; with --decoder it is a usage error."""
+    from telegrasp.lab.demo import free_port_pair
+
+    key_file, _ = _key_file(tmp_path)
+    cfg = tmp_path / "commander.toml"
+    cfg.write_text("[commander.decoder]\nmethod = \"tdca\"\ndynamic = true\n"
+                   "costly_accuracy = 0.995\n", encoding="utf-8")
+    port = free_port_pair()  # nobody listens there
+    base = [sys.executable, "-m", "telegrasp.lab", "commander", "--executor",
+            f"127.0.0.1:{port}", "--key-file", str(key_file), "--eeg", "virtual",
+            "--no-video", "--display", "headless", "--max-s", "1.0", "-c", str(cfg)]
+    r = subprocess.run(base + ["--paper", "--json", "-"], capture_output=True, text=True,
+                       cwd=ROOT, timeout=120)
+    report = json.loads(r.stdout)
+    assert (report["decoder"], report["gaze_s"], report["dynamic_stopping"],
+            report["costly_accuracy"], report["calibration"]) == ("cca", 4.0, False, None, None)
+    r = subprocess.run(base + ["--paper", "--decoder", "tdca"], capture_output=True,
+                       text=True, cwd=ROOT, timeout=120)
+    assert r.returncode == 2 and "--paper sets the decoder" in r.stderr
+    assert "Traceback" not in r.stderr

@@ -3,10 +3,22 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any, Final
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 from telegrasp.commander.decoding.registry import DECODERS
+
+#: Kim et al. 2023's decoding, which ``--paper`` restores: standard CCA over a fixed 4 s
+#: gaze window, every block decided alike.  The project's departures it undoes: a
+#: calibrated decoder (TDCA by default in the demo), dynamic stopping (a decision as soon
+#: as the calibration's margin for the target accuracy is reached) and the stricter
+#: margin for a costly block (the release over the box substep).  Spelled as overrides of
+#: :func:`telegrasp.shared.config.load_config`, which ignores a None and reads "none" as one.
+PAPER_DECODER: Final[dict[str, Any]] = {
+    "method": "cca", "steps_s": (4.0,), "dynamic": False, "costly_accuracy": "none",
+    "calibration": "none",
+}
 
 
 class DecoderConfig(BaseModel):

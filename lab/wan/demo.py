@@ -42,9 +42,10 @@ def parse_wan(text: str) -> tuple[float, float]:
 
 def run_wan_demo(rtt_ms: float, loss: float, out: Path, *, object_name: str, subject: int,
                  seed: int, decoder: str, gaze_s: float, max_s: float,
-                 calibration: Path | None = None,
+                 calibration: Path | None = None, paper: bool = False,
                  progress: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """The whole task across the link; the commander's summary plus ``wan``.
+    """The whole task across the link; the commander's summary plus ``wan``
+    (``paper``: the commander's ``--paper`` instead of ``decoder`` and ``gaze_s``).
 
     Raises
     ------
@@ -56,7 +57,7 @@ def run_wan_demo(rtt_ms: float, loss: float, out: Path, *, object_name: str, sub
 
     say = progress or (lambda s: None)
     out.mkdir(parents=True, exist_ok=True)
-    if calibration is None and decoder not in ("cca", "fbcca"):
+    if calibration is None and decoder not in ("cca", "fbcca") and not paper:
         calibration = out / "calibration.npz"
         say(f"calibrating virtual subject {subject} (simulated time)")
         calibrate_virtual(VirtualSubjectConfig(subject=subject, seed=seed), calibration)
@@ -65,11 +66,11 @@ def run_wan_demo(rtt_ms: float, loss: float, out: Path, *, object_name: str, sub
                   progress=say) as link:
         args = [sys.executable, "-m", "telegrasp.lab", "commander",
                 "--executor", f"{link.host}:{link.port}", "--key-file", str(link.key),
-                "--display", "headless", "--operator", object_name, "--decoder", decoder,
-                "--gaze-s", str(gaze_s), "--max-s", str(max_s),
-                "--json", str(out / "summary.json"), "--record", str(out / "runs"),
-                "--record-gui", "off", "--log-level", "info"]
-        if calibration is not None:
+                "--display", "headless", "--operator", object_name,
+                *(["--paper"] if paper else ["--decoder", decoder, "--gaze-s", str(gaze_s)]),
+                "--max-s", str(max_s), "--json", str(out / "summary.json"),
+                "--record", str(out / "runs"), "--record-gui", "off", "--log-level", "info"]
+        if calibration is not None and not paper:
             args += ["--calibration", str(calibration)]
         env_subject = {"TELEGRASP_COMMANDER__EEG__VIRTUAL__SUBJECT": str(subject),
                        "TELEGRASP_COMMANDER__EEG__VIRTUAL__SEED": str(seed)}
