@@ -759,7 +759,8 @@ def gui_show(
 
 
 def gui_snapshots(
-    out: Path = typer.Option(Path("tests/golden"), help="Folder for substep_<name>.png."),  # noqa: B008
+    out: Path = typer.Option(..., help="Folder for substep_<name>.png (the golden "  # noqa: B008
+                             "images: tests/golden)."),
     width: int = typer.Option(480, help="Image width, px."),
     height: int = typer.Option(270, help="Image height, px."),
 ) -> None:

@@ -25,9 +25,9 @@ Across a wide-area link two things keep a command's answer near one round
 trip (PROTOCOL.md §5): the retransmission timeout follows the path's round
 trip, measured on the heartbeats (:class:`RoundTrip`, RFC 6298's smoothed
 estimate; never below ``retransmit_initial_s`` nor above half the command's
-deadline, so a command always gets a second transmission in time), and with ``command_copies``
-> 1 each transmission of a command goes out that many times, ``copy_gap_s``
-apart, so one lost datagram (or one lost answer: the executor answers every
+deadline, so a command normally gets a second transmission before its deadline),
+and with ``command_copies`` > 1 each transmission of a command goes out that many
+times, ``copy_gap_s`` apart, so one lost datagram (or one lost answer: the executor answers every
 copy that arrives after its verdict with the same cached reply) costs nothing.
 
 The asyncio shell calls :meth:`ClientCore.poll` at :meth:`ClientCore.next_timer`

@@ -23,6 +23,8 @@ from telegrasp.shared.scenario import SCENARIO_DIR, load_scenario
 def view():
     v = RobotViewSpec(RobotConfig(), load_scenario(SCENARIO_DIR / "default.toml")).build()
     try:
+        # the defect is the EGL renderer's (TinyRenderer drew the cup): the test needs EGL
+        assert v._scene.egl is not None and v._scene.egl >= 0, "EGL plugin not loaded"
         yield v, Camera(v.client_id, CameraConfig(render_width=320, render_height=240),
                         (320, 240))
     finally:

@@ -120,12 +120,12 @@ def test_bad_frames_are_refused() -> None:
 def test_a_real_time_source_presents_frames_from_its_start_not_from_zero() -> None:
     """A real-time virtual source starts at its clock's ``now`` (``perf_counter``: the
     machine's uptime).  Its first read once presented every frame since t = 0 (11.5 days
-    of uptime here: 64 million frames, seconds of work and gigabytes), so its first chunk
-    came late by that long."""
+    of uptime: 64 million frames, seconds of work and gigabytes), so its first chunk came
+    late by that long (1e5 s here: 6.4 million frames, a gigabyte)."""
     from telegrasp.commander.eeg.config import EEGConfig
     from telegrasp.commander.eeg.registry import open_source
 
-    now = [1e6]  # seconds since boot
+    now = [1e5]  # seconds since boot
 
     def clock() -> float:
         now[0] += 0.02
@@ -140,4 +140,4 @@ def test_a_real_time_source_presents_frames_from_its_start_not_from_zero() -> No
     assert chunk is not None
     t_flips = np.concatenate(presented)
     assert t_flips.size <= 8, f"{t_flips.size} frames presented for one 40 ms chunk"
-    assert t_flips.min() >= 1e6
+    assert t_flips.min() >= src.subject.t0

@@ -259,12 +259,13 @@ def test_the_demo_finishes_the_task_across_50_ms_and_2_percent_loss(tmp_path):
 
     # The whole task is stochastic (a wrong "release" drops the object outside its box;
     # bench task's best setting succeeds in 90 % of runs): as in test_demo.py, one retry
-    # keeps the test about the link carrying the task, and both runs are shown.
+    # keeps the test about the link carrying the task, and both runs are shown; two runs
+    # of at most 200 s (about 50 s when it works) fit the 600 s timeout.
     failed = []
     for attempt in range(2):
         out = tmp_path / f"run{attempt}"
         res = CliRunner().invoke(app, ["demo", "--wan", "50,0.02", "--out", str(out),
-                                       "--max-s", "300", "--json", str(out / "s.json")])
+                                       "--max-s", "200", "--json", str(out / "s.json")])
         summary = _json.loads((out / "s.json").read_text()) if (out / "s.json").exists() \
             else None
         assert summary is not None, res.output

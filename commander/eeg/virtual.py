@@ -28,7 +28,8 @@ class VirtualSource(EEGSource):
     Parameters
     ----------
     subject : the virtual subject
-    stimulus : generator to drive before each chunk (None: frames come from elsewhere)
+    stimulus : generator to drive before each chunk (None: frames come from elsewhere);
+        set to produce no frame before the subject's first sample (``start_at``)
     chunk_s : chunk length in simulated mode, seconds
     realtime : pace by ``clock`` instead of advancing simulated time
     clock : seconds, same clock as the frames' flip times
@@ -42,7 +43,9 @@ class VirtualSource(EEGSource):
                  name: str = "telegrasp-virtual"):
         self.subject = subject
         if stimulus is not None:
-            stimulus.start_at(subject.t0)  # a real-time subject starts at its clock's now
+            # a real-time subject starts at its clock's now: the screen comes on then (the
+            # first visual latency's worth of samples sees no flicker yet)
+            stimulus.start_at(subject.t0)
         self.stimulus = stimulus
         self.chunk_s = float(chunk_s)
         self.realtime = realtime

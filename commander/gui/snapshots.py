@@ -167,8 +167,9 @@ _SCREEN_MEANING: dict[select.Screen, str] = {
 
 
 def render_select_legend(width: int = 960) -> np.ndarray:
-    """The selection mode's colours and marks, drawn with the GUI's own constants and
-    drawing code, ``(height, width, 3)`` uint8 RGB: the indicator per screen, the
+    """The selection mode's colours and marks, in the GUI's own colours and with its
+    badge-drawing code (the rings' sizes are this legend's), ``(height, width, 3)`` uint8
+    RGB: the indicator per screen, the
     decided-block ring, the ring of what the robot works on, a block's badge on its
     stem beside an object, the ring of a candidate on the other page."""
     from telegrasp.commander.gui.symbols import (
@@ -241,10 +242,13 @@ def write_select_legend(out_dir: Path, width: int = 960) -> Path:
 if __name__ == "__main__":
     import sys
 
+    if len(sys.argv) == 4 and sys.argv[1] == "--legend":
+        print(write_select_legend(Path(sys.argv[2]), int(sys.argv[3])))
+        raise SystemExit(0)
     if len(sys.argv) != 5 or sys.argv[1] != "--select":
         raise SystemExit(
-            "usage: python -m telegrasp.commander.gui.snapshots --select OUT_DIR WIDTH HEIGHT"
+            "usage: python -m telegrasp.commander.gui.snapshots --select OUT_DIR WIDTH HEIGHT\n"
+            "       python -m telegrasp.commander.gui.snapshots --legend OUT_DIR WIDTH"
         )
     for written in write_select_snapshots(Path(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])):
         print(written)
-    print(write_select_legend(Path(sys.argv[2]), int(sys.argv[3])))

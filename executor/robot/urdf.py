@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import os
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -339,13 +340,29 @@ def write_models(folder: Path | None = None) -> ModelPaths:
     folder.mkdir(parents=True, exist_ok=True)
     paths = {}
     for name, text in texts.items():
-        path = folder / f"{name}.urdf"
-        if not path.exists() or path.read_text() != text:
-            tmp = path.with_suffix(f".tmp{id(text)}")
-            tmp.write_text(text)
-            tmp.replace(path)  # atomic: a reader sees the old or the new file
-        paths[name] = path
+        paths[name] = _write_once(folder / f"{name}.urdf", text)
     return ModelPaths(**paths)
+
+
+def _write_once(path: Path, text: str) -> Path:
+    """Write ``text`` to ``path`` unless it holds that already; returns ``path``.
+
+    Atomic: the text goes to a temporary file of its own in the same folder (unique to
+    this call, so two processes writing the same model at once never share one), which
+    then replaces ``path``, so a reader sees the old or the new file, never half of one.
+    """
+    if path.exists() and path.read_text() == text:
+        return path
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.chmod(tmp, 0o644)  # mkstemp's 0600 would hide the model from other readers
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
 
 
 def write_mesh(vertices: Sequence[Sequence[float]], indices: Sequence[int],
@@ -364,9 +381,4 @@ def write_mesh(vertices: Sequence[Sequence[float]], indices: Sequence[int],
     digest = hashlib.sha256(text.encode()).hexdigest()[:16]
     folder = folder or Path(tempfile.gettempdir()) / "telegrasp-meshes"
     folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"mesh-{digest}.obj"
-    if not path.exists() or path.read_text() != text:
-        tmp = path.with_suffix(f".tmp{id(text)}")
-        tmp.write_text(text)
-        tmp.replace(path)  # atomic: a reader sees the old or the new file
-    return path
+    return _write_once(folder / f"mesh-{digest}.obj", text)
