@@ -238,7 +238,7 @@ class _Shell:
     # -- opening the parts ---------------------------------------------------------------
     def open_eeg(self) -> Any:
         """The EEG source (opened) and the decider on its signal buffer."""
-        from telegrasp.commander.decoding.config import build_stopper
+        from telegrasp.commander.decoding.config import build_stopper, check_calibration
         from telegrasp.commander.decoding.online import GazeDecider
         from telegrasp.commander.eeg.registry import open_source
         from telegrasp.commander.signal.online import SignalBuffer
@@ -260,6 +260,7 @@ class _Shell:
                               expected_rate=cfg.eeg.expected_rate_hz)
         freqs = np.array([b.freq_hz for b in cfg.gui.blocks.block])
         stopper = build_stopper(cfg.decoder, freqs, buffer.rate, src.info.ch_names)
+        check_calibration(stopper, cfg.decoder)  # never drive the robot near chance
         return GazeDecider(buffer, stopper, latency_s=cfg.decoder.latency_s)
 
     def open_recording(self, record_dir: Path, labels: RunLabels | None) -> None:

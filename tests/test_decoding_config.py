@@ -71,3 +71,41 @@ def test_no_control_from_rest_trials(calibration_file: Path) -> None:
     with pytest.raises(ValueError, match="rest trials"):
         build_stopper(DecoderConfig(method="cca", rest_pass=0.1), np.array(PAPER.freqs), 250.0,
                       PAPER.ch_names)
+
+
+def _session_file(path: Path, ssvep_uv: float) -> Path:
+    vs = make_subject(PAPER, PopulationConfig(ssvep_uv=ssvep_uv, ssvep_sd_db=0.0), 0, 0)
+    stim = StimulusGenerator(PAPER.freqs, PAPER.refresh_hz)
+    src = VirtualSource(vs, stim, chunk_s=0.1)
+    res = cal.run_session(src, np.array(PAPER.freqs), cal.CalibrationConfig(n_trials=30),
+                          on_cue=lambda k, t: vs.look_at(k if k >= 0 else None, t + 0.5),
+                          on_onset=lambda k, t: stim.onset(t, k),
+                          on_gaze_end=lambda k, t: vs.look_at(None, t))
+    return cal.save(res, path)
+
+
+def test_a_calibration_near_chance_is_refused_for_a_live_session(
+        calibration_file: Path, tmp_path: Path) -> None:
+    """A person (or a virtual subject) whose calibration decides near chance would drive
+    the robot at random: in the demo, subject 0 of population seed 8 (held-out TDCA 27 %
+    at 2 s) sent 80 trials' worth of commands, 64 of them wrong.  The live commander now
+    refuses such a calibration before anything is sent."""
+    from telegrasp.commander.decoding.config import check_calibration
+
+    freqs = np.array(PAPER.freqs)
+    good = DecoderConfig(method="tdca", calibration=calibration_file, steps_s=(0.5, 1.0, 2.0))
+    stopper = build_stopper(good, freqs, 250.0, PAPER.ch_names)
+    assert stopper.rule.held_out_accuracy is not None
+    assert stopper.rule.held_out_accuracy > 0.9
+    check_calibration(stopper, good)
+    weak = _session_file(tmp_path / "weak.npz", ssvep_uv=0.05)  # no SSVEP to speak of
+    for dynamic in (True, False):
+        cfg = good.model_copy(update={"calibration": weak, "dynamic": dynamic})
+        stopper = build_stopper(cfg, freqs, 250.0, PAPER.ch_names)
+        assert stopper.rule.held_out_accuracy < 0.6
+        with pytest.raises(ValueError, match=r"held-out trials right at 2 s \(chance 17%\)"):
+            check_calibration(stopper, cfg)
+    check_calibration(stopper, cfg.model_copy(update={"min_calibration_accuracy": None}))
+    # no calibration file (standard CCA), nothing to check
+    check_calibration(build_stopper(DecoderConfig(), freqs, 250.0, PAPER.ch_names),
+                      DecoderConfig())

@@ -52,6 +52,12 @@ class DecoderConfig(BaseModel):
         "if calibration never reached that, it is decided as any block).  None: like any "
         "block."
     )
+    min_calibration_accuracy: float | None = Field(
+        0.6, gt=0, le=1, description="Held-out accuracy the calibration must show at the "
+        "longest window before a live session may start (6 blocks: chance is 0.17); below "
+        "it the commander refuses, as a decoder that near chance would drive the robot at "
+        "random.  None: no check (offline replay and benchmarks do not check)."
+    )
     rest_pass: float | None = Field(
         None, gt=0, lt=1, description="No control: fraction of rest windows allowed to pass as "
         "a block (needs rest trials in calibration; None = always choose a block)."
@@ -101,6 +107,7 @@ def build_stopper(config: DecoderConfig, freqs: np.ndarray, rate: float,
     steps = config.steps_s
     margins = tuple(np.inf for _ in steps)
     strict: tuple[float, ...] | None = None
+    held_out: float | None = None
     c = None
     if config.calibration is None:
         if dec.calibrated:
@@ -121,18 +128,10 @@ def build_stopper(config: DecoderConfig, freqs: np.ndarray, rate: float,
             # rest trials are not shown to the decoder here: they set the no-control
             # threshold below, which must see them as new data
             dec.fit(X, c.y)
+        scores = _held_out_scores(config, dec, X, c.y, freqs, rate,
+                                  steps if config.dynamic else steps[-1:], kw)
+        held_out = float(np.mean(np.argmax(scores[-1], axis=1) == c.y))
         if config.dynamic:
-            scores = [np.empty((len(c.y), len(freqs))) for _ in steps]
-            if dec.calibrated and config.method != "cca_weighted":
-                # held-out scores (5-fold), or the thresholds would trust in-sample margins
-                folds = np.arange(len(c.y)) % 5
-                for f in range(5):
-                    tr, te = folds != f, folds == f
-                    d = make_decoder(config.method, freqs, rate, **kw).fit(X[tr], c.y[tr])
-                    for k, s in enumerate(steps):
-                        scores[k][te] = d.decision_function(X[te, :, :int(round(s * rate))])
-            else:
-                scores = [dec.decision_function(X[:, :, :int(round(s * rate))]) for s in steps]
             margins = learn_margins(scores, c.y, config.target_accuracy)
             if config.costly_accuracy is not None:
                 strict = learn_margins(scores, c.y, max(config.costly_accuracy,
@@ -150,4 +149,45 @@ def build_stopper(config: DecoderConfig, freqs: np.ndarray, rate: float,
         n = int(round(steps[-1] * rate))
         no_control = learn_no_control(dec.decision_function(c.X_rest[:, :, :n].astype(np.float64)),
                                       config.rest_pass)
-    return DynamicStopper(dec, StoppingRule(steps, margins, no_control, strict))
+    return DynamicStopper(dec, StoppingRule(steps, margins, no_control, strict, held_out))
+
+
+def _held_out_scores(config: DecoderConfig, dec: Any, X: np.ndarray, y: np.ndarray,
+                     freqs: np.ndarray, rate: float, steps: tuple[float, ...],
+                     kw: dict[str, Any]) -> list[np.ndarray]:
+    """The calibration trials' scores at each of ``steps``, each trial scored by a decoder
+    that did not learn from it (5-fold; a decoder that learns nothing scores them all),
+    or the thresholds and the accuracy would trust in-sample margins."""
+    from telegrasp.commander.decoding.registry import make_decoder
+
+    scores = [np.empty((len(y), len(freqs))) for _ in steps]
+    if dec.calibrated and config.method != "cca_weighted":
+        folds = np.arange(len(y)) % 5
+        for f in range(5):
+            tr, te = folds != f, folds == f
+            d = make_decoder(config.method, freqs, rate, **kw).fit(X[tr], y[tr])
+            for k, s in enumerate(steps):
+                scores[k][te] = d.decision_function(X[te, :, :int(round(s * rate))])
+        return scores
+    return [dec.decision_function(X[:, :, :int(round(s * rate))]) for s in steps]
+
+
+def check_calibration(stopper: Any, config: DecoderConfig) -> None:
+    """Refuse a live session whose calibration decides near chance.
+
+    Raises
+    ------
+    ValueError
+        When the calibration's held-out accuracy at the longest window is below
+        ``config.min_calibration_accuracy`` (nothing to check without a calibration).
+    """
+    acc = stopper.rule.held_out_accuracy
+    floor = config.min_calibration_accuracy
+    if acc is None or floor is None or acc >= floor:
+        return
+    chance = 1 / len(stopper.decoder.freqs)
+    raise ValueError(
+        f"calibration {config.calibration}: {config.method} decides {acc:.0%} of its "
+        f"held-out trials right at {config.steps_s[-1]:g} s (chance {chance:.0%}), below the "
+        f"{floor:.0%} a session needs (decoder.min_calibration_accuracy): the robot would "
+        "move at random; check the signal (telegrasp eeg-check) and calibrate again")

@@ -45,12 +45,15 @@ class StoppingRule:
         box) must reach these, learned at a higher target accuracy; below them
         the stopper keeps gazing, and at the last step decides "no control"
         rather than risk it.
+    held_out_accuracy : the calibration's held-out accuracy at the last step (None: no
+        calibration)
     """
 
     steps_s: tuple[float, ...]
     margins: tuple[float, ...]
     no_control: float | None = None
     strict_margins: tuple[float, ...] | None = None
+    held_out_accuracy: float | None = None
 
 
 def learn_margins(scores_by_step: Sequence[np.ndarray], y: np.ndarray,
