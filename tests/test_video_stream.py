@@ -175,8 +175,9 @@ def test_second_viewer_joins_mid_stream_quickly(gop_cache: bool) -> None:
                 # It decoded the replayed GOP (from its half-second-old keyframe) and
                 # caught up: a fresh frame is shown at once. On a quiet machine that is
                 # the very first frame shown; on a loaded one the keyframe may arrive
-                # alone and be shown first, so the test asks for catching up quickly.
-                assert st.frames_received > 5
+                # alone and be shown first, so the test asks for catching up quickly
+                # (CI once read the stats when 4 of the replayed frames were in).
+                assert wait_for(lambda: rx2.stats().frames_received > 5, 2.0)
                 assert wait_for(lambda: any(f.latency_s < 0.4 for f in got), 1.0)
             else:
                 assert got[0].key  # it started at the forced keyframe

@@ -55,7 +55,7 @@ class DecoderConfig(BaseModel):
     min_calibration_accuracy: float | None = Field(
         0.6, gt=0, le=1, description="Held-out accuracy the calibration must show at the "
         "longest window before a live session may start (6 blocks: chance is 0.17); below "
-        "it the commander refuses, as a decoder that near chance would drive the robot at "
+        "it the commander refuses, as a decoder near chance would drive the robot at "
         "random.  None: no check (offline replay and benchmarks do not check)."
     )
     rest_pass: float | None = Field(
