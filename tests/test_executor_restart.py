@@ -28,7 +28,13 @@ import pytest
 from telegrasp.commander.operator import task_from_scenario
 from telegrasp.lab.demo import ExecutorProcess, free_port_pair
 from telegrasp.protocol.aio import CommandClient
-from telegrasp.protocol.client_core import Acked, Completed, ExecutorBack, ExecutorLost
+from telegrasp.protocol.client_core import (
+    Acked,
+    Completed,
+    ExecutorBack,
+    ExecutorLost,
+    Refused,
+)
 from telegrasp.protocol.commands import Axis, Grasp, Translate
 from telegrasp.protocol.config import NetworkConfig
 from telegrasp.protocol.state import RobotState
@@ -217,8 +223,13 @@ def test_the_commander_across_an_executor_kill_and_restart(tmp_path: Path) -> No
             # a command after the restart works, once the commander has stopped and the
             # motion it began last has ended (on a busy machine the commander's last
             # command can come just before its time limit)
-            await _idle(watcher, 10.0)
-            done = await watcher.request(Translate(Axis.Z, -50), until_done=True)
+            # (the newest state the watcher has may predate that command's start, so a
+            # BUSY refusal waits for the robot again; CI saw one)
+            for _ in range(3):
+                await _idle(watcher, 10.0)
+                done = await watcher.request(Translate(Axis.Z, -50), until_done=True)
+                if not (isinstance(done, Refused) and done.reason == "BUSY"):
+                    break
             return result, events, epoch1, watcher.core.epoch, t_kill, t_up, done
         finally:
             if not run.done():
