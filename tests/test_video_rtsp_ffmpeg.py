@@ -78,6 +78,11 @@ def test_ffmpegs_own_rtsp_listener_receives_the_hevc_push(tmp_path: Path) -> Non
         pusher.start()
         try:
             _feed(enc, 90, seed=3)  # 3 s
+            # the encoder and the pusher may still be working through the fed frames on a
+            # loaded machine (CI counted 39 sent at this point once)
+            until = time.monotonic() + 5.0
+            while pusher.stats().frames_sent <= 60 and time.monotonic() < until:
+                time.sleep(0.05)
             assert pusher.stats().frames_sent > 60, pusher.stats()
         finally:
             pusher.close()
