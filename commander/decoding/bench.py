@@ -27,6 +27,7 @@ from __future__ import annotations
 import sys
 import time
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -326,10 +327,29 @@ def bench_subject(ref: SubjectRef, names: list[str], windows: list[float],
     return out
 
 
+@dataclass(frozen=True)
+class Transfer:
+    """``bench decode --train``: the people the calibrated decoders are trained on, the
+    new user's labelled trials per class added (``calibration_trials``) and whether each
+    person is recentred (see :mod:`telegrasp.commander.decoding.transferbench`)."""
+
+    train: tuple[tuple[str, SubjectRef], ...]
+    calibration_trials: int = 0
+    recentre: bool = True
+
+
 def subject_units(subjects: list[tuple[str, SubjectRef]], names: list[str],
                   windows: list[float], start: float | None, gaze_shift: float,
-                  dynamic: list[str], target_accuracy: float) -> list[Unit]:
+                  dynamic: list[str], target_accuracy: float,
+                  transfer: Transfer | None = None) -> list[Unit]:
     """One :class:`~telegrasp.shared.fanout.Unit` per subject, keyed by its name."""
+    if transfer is not None:
+        from telegrasp.commander.decoding.transferbench import bench_transfer_subject
+
+        return [Unit(name, bench_transfer_subject,
+                     (ref, list(transfer.train), list(names), list(windows), start,
+                      gaze_shift, transfer.calibration_trials, transfer.recentre))
+                for name, ref in subjects]
     return [Unit(name, bench_subject, (ref, list(names), list(windows), start, gaze_shift,
                                        list(dynamic), target_accuracy))
             for name, ref in subjects]
@@ -337,12 +357,19 @@ def subject_units(subjects: list[tuple[str, SubjectRef]], names: list[str],
 
 def sweep_header(subjects: list[tuple[str, SubjectRef]], names: list[str],
                  windows: list[float], start: float | None, gaze_shift: float,
-                 dynamic: list[str], target_accuracy: float) -> dict[str, Any]:
+                 dynamic: list[str], target_accuracy: float,
+                 transfer: Transfer | None = None) -> dict[str, Any]:
     """Every setting the results depend on: the journal's header, so that ``--resume``
     refuses the journal of another sweep."""
-    return {"bench": "decode", "subjects": dict(subjects), "decoders": list(names),
-            "windows_s": list(windows), "start_s": start, "gaze_shift_s": gaze_shift,
-            "dynamic": list(dynamic), "target_accuracy": target_accuracy}
+    head: dict[str, Any] = {"bench": "decode", "subjects": dict(subjects), "decoders": list(names),
+                            "windows_s": list(windows), "start_s": start,
+                            "gaze_shift_s": gaze_shift, "dynamic": list(dynamic),
+                            "target_accuracy": target_accuracy}
+    if transfer is not None:
+        head["transfer"] = {"train": dict(transfer.train),
+                            "calibration_trials": transfer.calibration_trials,
+                            "recentre": transfer.recentre}
+    return head
 
 
 def _subject_line(d: Done, names: list[str], windows: list[float]) -> str:
@@ -360,7 +387,7 @@ def run_bench(subjects: list[tuple[str, SubjectRef]], source: str, names: list[s
               windows: list[float], start: float | None, gaze_shift: float,
               dynamic: list[str], target_accuracy: float, *, workers: int = 1,
               scheduler: str | None = None, journal: Path | None = None,
-              resume: Path | None = None,
+              resume: Path | None = None, transfer: Transfer | None = None,
               run: Callable[..., list[Done]] = fan_out) -> dict[str, Any]:
     """Every decoder on every subject (progress on stderr); the report ``bench decode`` emits.
 
@@ -368,11 +395,14 @@ def run_bench(subjects: list[tuple[str, SubjectRef]], source: str, names: list[s
     ``source`` says where they came from (it is the report's ``dataset``).  The subjects
     are units of :func:`~telegrasp.shared.fanout.fan_out` (``run``, with ``workers``,
     ``scheduler``, ``journal`` and ``resume``); a subject that failed is left out of the
-    means and listed, with its traceback, in the report's ``failed_units``.
+    means and listed, with its traceback, in the report's ``failed_units``.  With
+    ``transfer`` the calibrated decoders are trained on other people instead
+    (:class:`Transfer`), and the report also has ``train``, ``calibration_trials`` and
+    ``recentre``.
     """
     from tqdm import tqdm
 
-    args = (subjects, names, windows, start, gaze_shift, dynamic, target_accuracy)
+    args = (subjects, names, windows, start, gaze_shift, dynamic, target_accuracy, transfer)
     done = run(subject_units(*args), workers=workers, scheduler=scheduler, journal=journal,
                resume=resume, header=sweep_header(*args), desc="subjects",
                on_done=lambda d: tqdm.write(_subject_line(d, names, windows),
@@ -380,7 +410,7 @@ def run_bench(subjects: list[tuple[str, SubjectRef]], source: str, names: list[s
     per = {d.key: d.record for d in done if d.ok}
     mean = (mean_over_subjects(per) if per
             else {"decoders": {}, "dynamic": {}, "no_control": {}})
-    return {
+    report = {
         "dataset": source,
         "windows_s": windows,
         "start_s": start if start is not None else "file window_start, else 1.0",
@@ -398,6 +428,14 @@ def run_bench(subjects: list[tuple[str, SubjectRef]], source: str, names: list[s
         # subjects whose unit raised (left out of everything above), with the traceback
         "failed_units": failures(done),
     }
+    if transfer is not None:
+        report["cv"] = ("calibrated decoders trained on the --train people (the subject left "
+                        "out), plus the subject's first calibration_trials labelled trials per "
+                        "class; scored on the subject's other labelled trials")
+        report["train"] = [name for name, _ in transfer.train]
+        report["calibration_trials"] = transfer.calibration_trials
+        report["recentre"] = transfer.recentre
+    return report
 
 
 def summary_lines(report: dict[str, Any], names: list[str]) -> list[str]:

@@ -133,7 +133,14 @@ class DynamicStopper:
             return Decision(Outcome.UNDECIDED, None, np.zeros(0), 0.0, n_have / self.decoder.rate,
                             "window shorter than the first step")
         n = self._n[last]
-        s = self.decoder.decision_function(window[:, :n])
+        d = self._decide(window[:, :n], last, costly)
+        observe = getattr(self.decoder, "observe", None)
+        if observe is not None and d.outcome is not Outcome.UNDECIDED:
+            observe(window[:, :n])  # a decoder that adapts to its user (unlabelled) sees it
+        return d
+
+    def _decide(self, window: np.ndarray, last: int, costly: frozenset[int]) -> Decision:
+        s = self.decoder.decision_function(window)
         m = float(margin(s))
         top = int(np.argmax(s))
         step_s = self.rule.steps_s[last]
@@ -163,6 +170,16 @@ class DynamicStopper:
         """
         choice = np.full(len(X), -1)
         when = np.full(len(X), self.max_s)
+        if hasattr(self.decoder, "observe"):
+            # it adapts to the user trial by trial: one trial after the other, in order
+            for j, x in enumerate(X):
+                for n in self._n:
+                    d = self.decide(x[:, :n])
+                    if d.outcome is not Outcome.UNDECIDED:
+                        break
+                choice[j] = -1 if d.block is None else d.block
+                when[j] = d.window_s
+            return choice, when
         pending = np.ones(len(X), bool)
         for i, n in enumerate(self._n):
             if not pending.any():
