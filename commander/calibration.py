@@ -133,6 +133,10 @@ class CalibrationResult:
     onsets : (n_trials,) gaze onset times on the EEG clock
     selection : "cued" (labels are the cued targets) or "free" (the operator's reports)
     discarded : free-selection trials the operator reported no block for (not in ``X``)
+    pretrained_from : the people a pretrained file was made from (``telegrasp pretrain``);
+        empty for a calibration of the user
+    groups, rest_groups : (n_trials,), (n_rest,) index into ``pretrained_from`` of each
+        trial's person (empty for a calibration of the user)
     """
 
     X: np.ndarray
@@ -149,6 +153,14 @@ class CalibrationResult:
     X_rest: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 0), np.float32))
     selection: str = "cued"
     discarded: int = 0
+    pretrained_from: tuple[str, ...] = ()
+    groups: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    rest_groups: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+
+    @property
+    def pretrained(self) -> bool:
+        """True for a file made from other people's data (no calibration of the user)."""
+        return bool(self.pretrained_from)
 
     def report(self) -> str:
         """Short human-readable report."""
@@ -595,6 +607,9 @@ def save(result: CalibrationResult, path: Path) -> Path:
         latency_s=np.array(result.latency_s), X_rest=result.X_rest,
         accuracy=np.array(json.dumps(result.accuracy)), format=np.array("telegrasp-calibration-1"),
         selection=np.array(result.selection), discarded=np.array(result.discarded),
+        pretrained_from=np.array(result.pretrained_from, dtype=str),
+        groups=np.asarray(result.groups, np.int16),
+        rest_groups=np.asarray(result.rest_groups, np.int16),
     )
     return path
 
@@ -641,7 +656,11 @@ def load(path: Path, ch_names: tuple[str, ...] | None = None, freqs: Any = None,
                              json.loads(str(d["accuracy"])), d["onsets"],
                              float(d["latency_s"]), d["X_rest"],
                              str(d["selection"]) if "selection" in d.files else "cued",
-                             int(d["discarded"]) if "discarded" in d.files else 0)
+                             int(d["discarded"]) if "discarded" in d.files else 0,
+                             tuple(str(p) for p in d["pretrained_from"])
+                             if "pretrained_from" in d.files else (),
+                             *(d[k].astype(np.int64) if k in d.files else np.zeros(0, np.int64)
+                               for k in ("groups", "rest_groups")))
 
 
 def plot(result: CalibrationResult, path: Path) -> Path:

@@ -26,6 +26,8 @@ from telegrasp.shared.report import emit_json, write_json
 #: The words of the choice options (tests/test_cli_help.py keeps them equal to the
 #: registries they name, which are not imported here to keep the command line quick).
 DECODERS = ("cca", "cca_weighted", "fbcca", "trca", "tdca", "dsf")
+#: The decoders that learn from trials (a pretrained file can be made for them).
+TRAINED_DECODERS = ("trca", "tdca", "dsf")
 EEG_SOURCES = ("virtual", "lsl", "brainflow", "npz", "xdf")
 DISPLAYS = ("auto", "window", "headless")
 MODE_NAMES = ("substep", "select")
@@ -573,6 +575,16 @@ def bench_decode(
         False, "--reference", help="Also compare TRCA with meegkit's and TDCA with metabci's "
         "(pip install 'telegrasp[reference]'), leave-one-block-out at each window; printed, "
         "and in the JSON as 'reference'."),
+    train: Annotated[Path | None, typer.Option(
+        "--train", help="Train the calibrated decoders on these people instead (an npz or "
+        "a folder of them; a subject also in --dataset is left out of its own training) "
+        "and test each --dataset subject with none of its labelled trials.")] = None,
+    calibration_trials: int = typer.Option(
+        0, "--calibration-trials", min=0, help="With --train: also train on the first K "
+        "labelled trials per class of the tested subject (not scored)."),
+    recentre: bool = typer.Option(
+        True, "--recentre/--no-recentre", help="With --train: recentre each person's EEG "
+        "(the tested one causally, as live)."),
     workers: WorkersOption = 1,
     scheduler: SchedulerOption = None,
     resume: ResumeOption = None,
@@ -581,7 +593,8 @@ def bench_decode(
 
     Each subject is a unit of its own (--workers, --scheduler); the finished ones
     are journalled beside --json PATH (PATH.jsonl, else ./bench-decode.jsonl), which
-    --resume reads to skip them.
+    --resume reads to skip them.  With --train the calibrated decoders are trained on
+    other people (no dynamic stopping or "no control" then).
     """
     from telegrasp.commander.decoding.bench import (
         file_refs,
@@ -613,11 +626,24 @@ def bench_decode(
         source = str(dataset)
     else:
         raise typer.BadParameter("give --dataset PATH or --simulated N")
+    transfer = None
+    if train is not None:
+        from telegrasp.commander.decoding.bench import Transfer
+        from telegrasp.commander.eeg.base import SourceError
+
+        if reference:
+            _exit_error("--reference compares within-subject decoders: leave out --train")
+        try:
+            transfer = Transfer(tuple(file_refs(train)), calibration_trials, recentre)
+        except SourceError as exc:
+            _exit_error(f"--train: {exc}")
+    elif calibration_trials:
+        _exit_error("--calibration-trials needs --train (the people to train on)")
     journal = journal_beside(json_out, Path.cwd(), "bench-decode")
     result = run_bench(subjects, source, names, wins, start, gaze_shift,
                        [d.strip() for d in dynamic.split(",") if d.strip()],
                        target_accuracy, workers=workers, scheduler=scheduler,
-                       journal=journal, resume=resume, run=run_units)
+                       journal=journal, resume=resume, transfer=transfer, run=run_units)
     if not result["per_subject"]:  # every subject failed: say why, in one line
         _exit_error(_unit_failure(result["failed_units"], journal))
     for line in summary_lines(result, names):
@@ -645,6 +671,48 @@ def bench_decode(
         except OSError as exc:
             _exit_error(f"cannot write {png}: {exc}")
     emit_json(result, json_out)
+
+
+def pretrain_cmd(
+    dataset: Annotated[Path, typer.Option(
+        "--dataset", help="Other people's recordings: a folder of npz files of the SSVEP-Exo "
+        "layout (one person each; real, or from telegrasp simulate-dataset).")],
+    out: Annotated[Path, typer.Option("--out", help="The pretrained file to write.")],
+    decoder: str = typer.Option("dsf", "--decoder", help="The calibrated decoder it is for.",
+                                **choice(TRAINED_DECODERS)),
+    start: float | None = typer.Option(
+        None, "--start", help="Window start after the files' t = 0, s (default: their "
+        "window_start, else 1 s); the commander's decoder.latency_s must equal it."),
+    length: float = typer.Option(4.0, "--length", help="Window length kept, s (at least the "
+                                 "commander's longest step)."),
+) -> None:
+    """A decoder file from other people's data, for a user with no calibration.
+
+    `telegrasp commander --calibration FILE --decoder D` fits D on these people's
+    trials, each person recentred (their EEG mapped to an identity mean
+    covariance), and recentres the user's own EEG as it comes, from their first
+    gaze on; no labelled trial of the user is needed. The stopping margins come
+    from leave-one-person-out scores. Prints the leave-one-person-out accuracy:
+    what a new user can expect.
+    """
+    from telegrasp.commander import calibration as cal
+    from telegrasp.commander.eeg.base import SourceError
+    from telegrasp.commander.pretrain import pretrain, report
+
+    if not length > 0:
+        _exit_error("--length must be above 0")
+    try:
+        result = pretrain(dataset, decoder, start_s=start, length_s=length,
+                          progress=lambda m: typer.echo(m, err=True))
+    except SourceError as exc:
+        _exit_error(str(exc))
+        return
+    typer.echo(report(result))
+    try:
+        cal.save(result, out)
+    except OSError as exc:
+        _exit_error(f"cannot write {out}: {exc.strerror or exc}")
+    typer.echo(f"wrote {out}")
 
 
 # -- the GUI ------------------------------------------------------------------------------
@@ -1027,6 +1095,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     app.command("simulate-dataset")(simulate_dataset)
     app.command("simulate-eeg")(simulate_eeg)
     app.command("calibrate")(calibrate)
+    app.command("pretrain")(pretrain_cmd)
     app.command("check-flicker")(check_flicker_cmd)
     app.command("gui-record")(gui_record)
     app.command("gui-show")(gui_show)

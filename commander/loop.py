@@ -108,6 +108,9 @@ class SessionResult:
     #: The executor's clock offset from the heartbeats (``ClockOffset.as_dict()``:
     #: offset_ms, uncertainty_ms, samples; None when the client never started).
     clock_offset: dict[str, Any] | None = None
+    #: The people a pretrained decoder was trained on (empty: the user's own calibration,
+    #: or none); the user's EEG is then recentred as it comes.
+    pretrained_from: tuple[str, ...] = ()
 
     @property
     def wrong_decisions(self) -> int:
@@ -261,6 +264,11 @@ class _Shell:
         freqs = np.array([b.freq_hz for b in cfg.gui.blocks.block])
         stopper = build_stopper(cfg.decoder, freqs, buffer.rate, src.info.ch_names)
         check_calibration(stopper, cfg.decoder)  # never drive the robot near chance
+        self.result.pretrained_from = tuple(getattr(stopper.decoder, "groups_", ()))
+        if self.result.pretrained_from:
+            log.info("decoder %s pretrained on %d other people (%s): no calibration of this "
+                     "user; their EEG is recentred as it comes", cfg.decoder.method,
+                     len(self.result.pretrained_from), ", ".join(self.result.pretrained_from))
         return GazeDecider(buffer, stopper, latency_s=cfg.decoder.latency_s)
 
     def open_recording(self, record_dir: Path, labels: RunLabels | None) -> None:

@@ -74,7 +74,8 @@ def summary(result: SessionResult, operator: Operator[Any] | None = None,
         completing command's end; None unless done), ``session_s``, ``trials``,
         ``commands``, ``answered``, ``command_list``, ``wrong_decisions``,
         ``no_decision_trials``, ``mean_gaze_s``, ``mode``, ``eeg_source``,
-        ``decoder``, ``gaze_s``, ``calibration`` (path or None), ``operator``
+        ``decoder``, ``gaze_s``, ``calibration`` (path or None), ``pretrained_from`` (the
+        people a pretrained decoder learned from) and ``calibration_note``, ``operator``
         (whether one was simulated), ``object`` and ``box`` (its task),
         ``waited_s``, ``status_seen``, ``frames``, ``dropped_frames``,
         ``recorder_dropped_frames`` (left out of the GUI video, never from the screen),
@@ -123,6 +124,10 @@ def summary(result: SessionResult, operator: Operator[Any] | None = None,
         "dynamic_stopping": getattr(decoder, "dynamic", None),
         "costly_accuracy": getattr(decoder, "costly_accuracy", None),
         "calibration": str(calibration) if calibration is not None else None,
+        "pretrained_from": list(result.pretrained_from),
+        "calibration_note": (
+            f"pretrained on {len(result.pretrained_from)} other people: no calibration of "
+            "this user, whose EEG was recentred as it came" if result.pretrained_from else None),
         "operator": operator is not None,
         "object": getattr(task, "object_name", None),
         "box": getattr(task, "box_name", None),
@@ -152,7 +157,8 @@ def format_summary(s: dict[str, Any]) -> str:
         f"{s['no_decision_trials']}",
         f"EEG {s['eeg_source']}, decoder {s['decoder']}, gaze up to {s['gaze_s']} s"
         + (f" (mean {s['mean_gaze_s']} s)" if s["mean_gaze_s"] is not None else "")
-        + f", calibration {s['calibration'] or 'none'}",
+        + f", calibration {s['calibration'] or 'none'}"
+        + (f" ({s['calibration_note']})" if s.get("calibration_note") else ""),
         f"GUI frames: {s['frames']} presented, {s['dropped_frames']} dropped"
         + (f", {s['recorder_dropped_frames']} left out of the recording"
            if s.get("recorder_dropped_frames") else ""),

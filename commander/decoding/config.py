@@ -109,6 +109,7 @@ def build_stopper(config: DecoderConfig, freqs: np.ndarray, rate: float,
     strict: tuple[float, ...] | None = None
     held_out: float | None = None
     c = None
+    people = None
     if config.calibration is None:
         if dec.calibrated:
             raise ValueError(f"decoder {config.method!r} needs a calibration file "
@@ -124,12 +125,19 @@ def build_stopper(config: DecoderConfig, freqs: np.ndarray, rate: float,
         X = c.X.astype(np.float64)
         if config.method == "cca_weighted":
             dec.set_params(weights=np.asarray(c.weights, float))
+        elif dec.calibrated and c.pretrained:
+            # other people's trials: each person recentred, the user recentred as they go
+            from telegrasp.commander.decoding.transfer import RecentredDecoder
+
+            people = np.asarray(c.pretrained_from)[c.groups]
+            dec = RecentredDecoder(freqs, rate, base=config.method).fit(X, c.y, groups=people)
         elif dec.calibrated:
             # rest trials are not shown to the decoder here: they set the no-control
             # threshold below, which must see them as new data
             dec.fit(X, c.y)
         scores = _held_out_scores(config, dec, X, c.y, freqs, rate,
-                                  steps if config.dynamic else steps[-1:], kw)
+                                  steps if config.dynamic else steps[-1:], kw,
+                                  people if c.pretrained else None)
         held_out = float(np.mean(np.argmax(scores[-1], axis=1) == c.y))
         if config.dynamic:
             margins = learn_margins(scores, c.y, config.target_accuracy)
@@ -143,6 +151,9 @@ def build_stopper(config: DecoderConfig, freqs: np.ndarray, rate: float,
                     strict = (*strict[:-1], last if np.isfinite(last) else 0.0)
     no_control = None
     if config.rest_pass is not None:
+        if c is not None and c.pretrained:
+            raise ValueError("rest_pass needs a calibration of the user (telegrasp calibrate "
+                             "--rest-trials N), not a pretrained file")
         if c is None or len(c.X_rest) == 0:
             raise ValueError("rest_pass needs a calibration with rest trials "
                              "(telegrasp calibrate --rest-trials N)")
@@ -154,13 +165,20 @@ def build_stopper(config: DecoderConfig, freqs: np.ndarray, rate: float,
 
 def _held_out_scores(config: DecoderConfig, dec: Any, X: np.ndarray, y: np.ndarray,
                      freqs: np.ndarray, rate: float, steps: tuple[float, ...],
-                     kw: dict[str, Any]) -> list[np.ndarray]:
+                     kw: dict[str, Any], groups: np.ndarray | None = None) -> list[np.ndarray]:
     """The calibration trials' scores at each of ``steps``, each trial scored by a decoder
-    that did not learn from it (5-fold; a decoder that learns nothing scores them all),
-    or the thresholds and the accuracy would trust in-sample margins."""
+    that did not learn from it (5-fold; a decoder that learns nothing scores them all;
+    a pretrained one, leave-one-person-out over ``groups``), or the thresholds and the
+    accuracy would trust in-sample margins."""
     from telegrasp.commander.decoding.registry import make_decoder
 
     scores = [np.empty((len(y), len(freqs))) for _ in steps]
+    if groups is not None and hasattr(dec, "observe"):
+        # pretrained on other people: how sure it is on someone it never saw
+        from telegrasp.commander.decoding.transfer import held_out_person_scores
+
+        return held_out_person_scores(config.method, freqs, rate, X, y, groups,
+                                      [int(round(s * rate)) for s in steps])
     if dec.calibrated and config.method != "cca_weighted":
         folds = np.arange(len(y)) % 5
         for f in range(5):
