@@ -683,8 +683,8 @@ def pretrain_cmd(
     start: float | None = typer.Option(
         None, "--start", help="Window start after the files' t = 0, s (default: their "
         "window_start, else 1 s); the commander's decoder.latency_s must equal it."),
-    length: float = typer.Option(4.0, "--length", help="Window length kept, s (at least the "
-                                 "commander's longest step)."),
+    length: float = typer.Option(4.0, "--length", min=0.5, help="Window length kept, s (at "
+                                 "least the commander's longest step)."),
 ) -> None:
     """A decoder file from other people's data, for a user with no calibration.
 
@@ -699,12 +699,10 @@ def pretrain_cmd(
     from telegrasp.commander.eeg.base import SourceError
     from telegrasp.commander.pretrain import pretrain, report
 
-    if not length > 0:
-        _exit_error("--length must be above 0")
     try:
         result = pretrain(dataset, decoder, start_s=start, length_s=length,
                           progress=lambda m: typer.echo(m, err=True))
-    except SourceError as exc:
+    except (SourceError, ValueError) as exc:  # a file's contents (e.g. a class with no trials)
         _exit_error(str(exc))
         return
     typer.echo(report(result))

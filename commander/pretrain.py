@@ -61,10 +61,20 @@ def pretrain(dataset: Path, base: str = "dsf", filters: FilterConfig | None = No
             raise SourceError(f"{f.name} has channels {list(ch)} and frequencies "
                               f"{freqs.tolist()} Hz, {first['file'].name} has "
                               f"{list(first['ch'])} and {first['freqs'].tolist()} Hz")
-        W, yw, r, start_used = person_windows(d, filters, start_s, length_s)
+        try:
+            W, yw, r, start = person_windows(d, filters, start_s, length_s)
+        except SourceError as exc:
+            raise SourceError(f"{f.name}: {exc}") from None
         X, y, R = W[yw >= 0], yw[yw >= 0], W[yw < 0]
+        if y.size and (y.max() >= len(freqs) or yw.min() < -1):
+            raise SourceError(f"{f.name}: labels {sorted(set((yw + 1).tolist()))} do not fit "
+                              f"its {len(freqs)} frequencies (0 rest, 1..{len(freqs)})")
         if rate and abs(r - rate) > 1e-6:
             raise SourceError(f"{f.name} filters to {r} Hz, the others to {rate} Hz")
+        if i and abs(start - start_used) > 1e-9:
+            raise SourceError(f"{f.name} starts its windows {start:g} s after t = 0, "
+                              f"{files[0].name} {start_used:g} s: give --start")
+        start_used = start
         rate = r
         Xs.append(X)
         ys.append(y)
@@ -76,7 +86,9 @@ def pretrain(dataset: Path, base: str = "dsf", filters: FilterConfig | None = No
     X, y, g = np.concatenate(Xs), np.concatenate(ys), np.concatenate(gs)
     R, rg = np.concatenate(rests), np.concatenate(rgs)
     freqs = first["freqs"]
-    windows = [w for w in REPORT_WINDOWS if w <= length_s + 1e-9]
+    windows = sorted({w for w in REPORT_WINDOWS if w <= length_s + 1e-9} | {length_s})
+    # as the commander will: each person recentred with their rest trials, rest shown to
+    # the decoders that use it, each held-out person scored causally
     scores = held_out_person_scores(base, freqs, rate, X.astype(np.float64), y, g,
                                     [int(round(w * rate)) for w in windows],
                                     R.astype(np.float64), rg)

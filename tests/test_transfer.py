@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -87,8 +88,59 @@ def test_the_stopper_shows_the_user_a_window_only_once_it_is_decided() -> None:
     assert d.outcome is Outcome.UNDECIDED and dec.observed_s == 0.0
     d = stopper.decide(X[0][:, :250])
     assert d.outcome is Outcome.BLOCK and dec.observed_s == pytest.approx(1.0)
-    choice, when = stopper.simulate(X[:6])
-    assert dec.observed_s == pytest.approx(7.0) and (when == 1.0).all() and (choice >= 0).all()
+    choice, when = stopper.simulate(X[:6])  # a new user: from the start
+    assert dec.observed_s == pytest.approx(6.0) and (when == 1.0).all() and (choice >= 0).all()
+
+
+def _live(damage: Any) -> tuple[Any, RecentredDecoder, float]:
+    """A gaze decider on a live virtual source's buffer, its decoder pretrained on two
+    simulated people; ``damage(i, chunk)`` may spoil chunk ``i``."""
+    from telegrasp.commander.decoding.online import GazeDecider
+    from telegrasp.commander.decoding.transferbench import person_windows
+    from telegrasp.commander.eeg.virtual import VirtualSource
+    from telegrasp.commander.signal.config import FilterConfig, QualityConfig
+    from telegrasp.commander.signal.online import SignalBuffer
+    from telegrasp.commander.virtual.stimulus import StimulusGenerator
+    from telegrasp.commander.virtual.subject import make_subject
+
+    Xs, ys, gs = [], [], []
+    for i in range(2):
+        W, y, _, _ = person_windows(simulate_subject(PAPER, PopulationConfig(), 7, i),
+                                    FilterConfig(), 0.14, 2.0)
+        Xs.append(W[y >= 0])
+        ys.append(y[y >= 0])
+        gs.append(np.full(int((y >= 0).sum()), i))
+    dec = RecentredDecoder(PAPER.freqs, RATE, base="dsf").fit(
+        np.concatenate(Xs), np.concatenate(ys), groups=np.concatenate(gs))
+    vs = make_subject(PAPER, PopulationConfig(ssvep_uv=20.0), 0, 0)
+    stim = StimulusGenerator(PAPER.freqs, PAPER.refresh_hz)
+    src = VirtualSource(vs, stim, chunk_s=0.1)
+    buf = SignalBuffer(src.info, FilterConfig(), QualityConfig())
+    decider = GazeDecider(buf, DynamicStopper(dec, StoppingRule((1.0, 2.0), (np.inf, np.inf))))
+    vs.look_at(4, 0.5)
+    stim.onset(1.0, 4)
+    t, i = 0.0, 0
+    while t < 3.5:
+        c = damage(i, src.read())
+        if c is not None:
+            buf.feed(c)
+        t = float(src.now)
+        i += 1
+    return decider, dec, t
+
+
+def test_a_bad_window_is_never_shown_to_the_users_reference() -> None:
+    def nan(i: int, c: Any) -> Any:
+        if i == 15 and c is not None:
+            c.data[2, 1] = np.nan
+        return c
+
+    decider, dec, now = _live(nan)
+    d = decider.decide(1.0, now)
+    assert d.outcome is Outcome.SIGNAL_BAD and dec.observed_s == 0.0
+    decider, dec, now = _live(lambda i, c: c)
+    d = decider.decide(1.0, now)
+    assert d.outcome is Outcome.BLOCK and dec.observed_s == pytest.approx(2.0)
 
 
 def test_the_real_recordings_of_other_people_beat_standard_cca(ssvep_exo: Path) -> None:
@@ -164,9 +216,18 @@ def test_pretrain_refuses_bad_input_in_one_line(tmp_path: Path) -> None:
     one = tmp_path / "one"
     one.mkdir()
     np.savez(one / "s.npz", **simulate_subject(PAPER, PopulationConfig(), 7, 0))
+    two = tmp_path / "two"
+    two.mkdir()
+    a = simulate_subject(PAPER, PopulationConfig(), 7, 0)
+    np.savez(two / "a.npz", **a)
+    np.savez(two / "b.npz", **{**simulate_subject(PAPER, PopulationConfig(), 7, 1),
+                               "window_start": np.array(0.5)})
     for args, words in (
             (["--dataset", str(tmp_path / "absent")], "no .npz files"),
-            (["--dataset", str(one)], "at least 2 people")):
+            (["--dataset", str(one)], "at least 2 people"),
+            (["--dataset", str(two)], "give --start"),
+            (["--dataset", str(two), "--start", "4.9"], "a.npz: a 4 s window"),
+            (["--dataset", str(two), "--length", "0.3"], "--length")):
         p = subprocess.run([sys.executable, "-m", "telegrasp.lab", "pretrain", *args, "--out",
                             str(tmp_path / "o.npz")], capture_output=True, text=True,
                            timeout=120)
@@ -179,15 +240,21 @@ def test_bench_decode_trains_on_other_people(tmp_path: Path) -> None:
     for i in range(3):
         np.savez(d / f"subject{i + 1:02d}.npz", **simulate_subject(PAPER, PopulationConfig(),
                                                                     7, i))
+    copy = tmp_path / "copy"  # the same people under the same names elsewhere
+    copy.mkdir()
+    for f in d.iterdir():
+        (copy / f.name).write_bytes(f.read_bytes())
     out = tmp_path / "r.json"
     p = subprocess.run([sys.executable, "-m", "telegrasp.lab", "bench", "decode", "--dataset",
-                        str(d), "--train", str(d), "--decoders", "cca,tdca", "--windows", "1",
+                        str(d), "--train", str(copy), "--decoders", "cca,tdca", "--windows", "1",
                         "--calibration-trials", "2", "--json", str(out)],
                        capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr
     r = json.loads(out.read_text())
     assert r["calibration_trials"] == 2 and r["recentre"] is True
     assert r["train"] == ["subject01.npz", "subject02.npz", "subject03.npz"]
+    for name, people in r["per_subject_train"].items():  # never itself, nor its copy
+        assert name not in people and len(people) == 2, r["per_subject_train"]
     assert set(r["decoders"]) == {"cca", "tdca"}
     assert {"accuracy", "itr_bpm", "decision_ms"} <= set(r["decoders"]["tdca"]["1.0"])
     assert r["decoders"]["tdca"]["1.0"]["accuracy"] > 0.5

@@ -433,6 +433,8 @@ def run_bench(subjects: list[tuple[str, SubjectRef]], source: str, names: list[s
                         "out), plus the subject's first calibration_trials labelled trials per "
                         "class; scored on the subject's other labelled trials")
         report["train"] = [name for name, _ in transfer.train]
+        # whom each subject's decoders learned from (never the subject, nor a copy of it)
+        report["per_subject_train"] = {k: v["train"] for k, v in per.items()}
         report["calibration_trials"] = transfer.calibration_trials
         report["recentre"] = transfer.recentre
     return report

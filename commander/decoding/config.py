@@ -109,7 +109,8 @@ def build_stopper(config: DecoderConfig, freqs: np.ndarray, rate: float,
     strict: tuple[float, ...] | None = None
     held_out: float | None = None
     c = None
-    people = None
+    people: np.ndarray | None = None
+    rest: dict[str, Any] = {}
     if config.calibration is None:
         if dec.calibrated:
             raise ValueError(f"decoder {config.method!r} needs a calibration file "
@@ -123,21 +124,28 @@ def build_stopper(config: DecoderConfig, freqs: np.ndarray, rate: float,
             raise ValueError(f"calibration windows start {c.latency_s} s after the onset, the "
                              f"decoder's latency_s is {config.latency_s} s")
         X = c.X.astype(np.float64)
+        if c.pretrained and (config.method == "cca_weighted" or not dec.calibrated):
+            raise ValueError(f"{config.calibration} is pretrained on other people: it is for "
+                             f"the decoders that learn from trials (trca, tdca, dsf), not "
+                             f"{config.method}")
         if config.method == "cca_weighted":
             dec.set_params(weights=np.asarray(c.weights, float))
-        elif dec.calibrated and c.pretrained:
+        elif c.pretrained:
             # other people's trials: each person recentred, the user recentred as they go
             from telegrasp.commander.decoding.transfer import RecentredDecoder
 
             people = np.asarray(c.pretrained_from)[c.groups]
-            dec = RecentredDecoder(freqs, rate, base=config.method).fit(X, c.y, groups=people)
+            rest = {"X_rest": c.X_rest.astype(np.float64),
+                    "rest_groups": np.asarray(c.pretrained_from)[c.rest_groups]}
+            dec = RecentredDecoder(freqs, rate, base=config.method).fit(X, c.y, groups=people,
+                                                                         **rest)
         elif dec.calibrated:
             # rest trials are not shown to the decoder here: they set the no-control
             # threshold below, which must see them as new data
             dec.fit(X, c.y)
         scores = _held_out_scores(config, dec, X, c.y, freqs, rate,
                                   steps if config.dynamic else steps[-1:], kw,
-                                  people if c.pretrained else None)
+                                  None if people is None else (people, rest))
         held_out = float(np.mean(np.argmax(scores[-1], axis=1) == c.y))
         if config.dynamic:
             margins = learn_margins(scores, c.y, config.target_accuracy)
@@ -165,11 +173,13 @@ def build_stopper(config: DecoderConfig, freqs: np.ndarray, rate: float,
 
 def _held_out_scores(config: DecoderConfig, dec: Any, X: np.ndarray, y: np.ndarray,
                      freqs: np.ndarray, rate: float, steps: tuple[float, ...],
-                     kw: dict[str, Any], groups: np.ndarray | None = None) -> list[np.ndarray]:
+                     kw: dict[str, Any],
+                     groups: tuple[np.ndarray, dict[str, Any]] | None = None) -> list[np.ndarray]:
     """The calibration trials' scores at each of ``steps``, each trial scored by a decoder
     that did not learn from it (5-fold; a decoder that learns nothing scores them all;
-    a pretrained one, leave-one-person-out over ``groups``), or the thresholds and the
-    accuracy would trust in-sample margins."""
+    a pretrained one, leave-one-person-out over ``groups``: each trial's person and the
+    rest trials with theirs), or the thresholds and the accuracy would trust in-sample
+    margins."""
     from telegrasp.commander.decoding.registry import make_decoder
 
     scores = [np.empty((len(y), len(freqs))) for _ in steps]
@@ -177,8 +187,9 @@ def _held_out_scores(config: DecoderConfig, dec: Any, X: np.ndarray, y: np.ndarr
         # pretrained on other people: how sure it is on someone it never saw
         from telegrasp.commander.decoding.transfer import held_out_person_scores
 
-        return held_out_person_scores(config.method, freqs, rate, X, y, groups,
-                                      [int(round(s * rate)) for s in steps])
+        people, rest = groups
+        return held_out_person_scores(config.method, freqs, rate, X, y, people,
+                                      [int(round(s * rate)) for s in steps], **rest)
     if dec.calibrated and config.method != "cca_weighted":
         folds = np.arange(len(y)) % 5
         for f in range(5):
@@ -204,6 +215,13 @@ def check_calibration(stopper: Any, config: DecoderConfig) -> None:
     if acc is None or floor is None or acc >= floor:
         return
     chance = 1 / len(stopper.decoder.freqs)
+    if getattr(stopper.decoder, "groups_", None):
+        raise ValueError(
+            f"pretrained file {config.calibration}: {config.method} decides {acc:.0%} of the "
+            f"trials of people it did not learn from right at {config.steps_s[-1]:g} s "
+            f"(chance {chance:.0%}), below the {floor:.0%} a session needs "
+            "(decoder.min_calibration_accuracy): pretrain on more or better recordings, "
+            "or calibrate this user (telegrasp calibrate)")
     raise ValueError(
         f"calibration {config.calibration}: {config.method} decides {acc:.0%} of its "
         f"held-out trials right at {config.steps_s[-1]:g} s (chance {chance:.0%}), below the "

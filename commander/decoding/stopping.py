@@ -161,7 +161,8 @@ class DynamicStopper:
         return Decision(Outcome.UNDECIDED, None, s, m, step_s, "margin below threshold")
 
     def simulate(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Run the rule over whole trials ``X (n, C, N >= max)``, as if growing online.
+        """Run the rule over whole trials ``X (n, C, N >= max)``, as if growing online (for
+        a decoder that adapts to its user, ``X`` are a new user's trials in order).
 
         Returns
         -------
@@ -171,7 +172,9 @@ class DynamicStopper:
         choice = np.full(len(X), -1)
         when = np.full(len(X), self.max_s)
         if hasattr(self.decoder, "observe"):
-            # it adapts to the user trial by trial: one trial after the other, in order
+            # it adapts to the user trial by trial: a new user's trials, one after the
+            # other, in order
+            self.decoder.reset_user()
             for j, x in enumerate(X):
                 for n in self._n:
                     d = self.decide(x[:, :n])

@@ -67,6 +67,7 @@ class RecentredDecoder(Decoder):
     groups_ : the training persons' names, in order of first appearance
     """
 
+    name = "recentred"
     calibrated = True
 
     def __init__(self, freqs: Any, rate: float, base: str = "dsf", prior_s: float = 4.0) -> None:
@@ -74,17 +75,18 @@ class RecentredDecoder(Decoder):
         self.base = base
         self.prior_s = prior_s
 
-    @property
-    def name(self) -> str:  # type: ignore[override]
-        return f"{self.base}+recentred"
+    def _inner(self) -> Decoder:
+        """The fitted base decoder, else a fresh one of ``base`` (for its class traits)."""
+        fitted = getattr(self, "decoder_", None)
+        return fitted if fitted is not None else make_decoder(self.base, self.freqs, self.rate)
 
     @property
     def phase_locked(self) -> bool:  # type: ignore[override]
-        return bool(make_decoder(self.base, self.freqs, self.rate).phase_locked)
+        return bool(self._inner().phase_locked)
 
     @property
     def uses_rest(self) -> bool:  # type: ignore[override]
-        return bool(make_decoder(self.base, self.freqs, self.rate).uses_rest)
+        return bool(self._inner().uses_rest)
 
     def fit(self, X: np.ndarray, y: np.ndarray, X_rest: np.ndarray | None = None,
             groups: Any = None, rest_groups: Any = None) -> RecentredDecoder:
@@ -141,6 +143,8 @@ class RecentredDecoder(Decoder):
     def observe(self, X: np.ndarray) -> None:
         """Add the user's windows ``X (C, N)`` or ``(n, C, N)`` to their reference (no
         labels needed)."""
+        if not hasattr(self, "decoder_"):
+            raise NotFittedError(f"{self.name} must be fitted before it observes a user")
         Xb, _ = as_batch(X)
         S, n = scatter(Xb)
         self._S = S if self._S is None else self._S + S
@@ -175,18 +179,20 @@ class RecentredDecoder(Decoder):
 def new_user_scores(decoder: RecentredDecoder, X: np.ndarray, steps_n: list[int],
                     scored: np.ndarray | None = None) -> list[np.ndarray]:
     """Scores ``(n, n_classes)`` at each window length of ``steps_n`` for the trials
-    ``X (n, C, N)`` of one new user, in order, as the live path sees them: each trial
-    recentred by the trials before it plus itself, and observed (at its longest window)
-    once scored.  ``scored`` (bool, ``(n,)``) limits which trials are scored (the others,
-    e.g. rest trials, are only observed); unscored rows are NaN."""
-    decoder.reset_user()
+    ``X (n, C, N)`` of one new user, in order, as a live decoder with windows of that
+    length sees them: each trial recentred by the windows of the trials before it plus
+    itself, and its window observed once scored (a live session observes the window
+    each trial was decided on, nothing after it).  ``scored`` (bool, ``(n,)``) limits
+    which trials are scored (the others, e.g. rest trials, are only observed); unscored
+    rows are NaN."""
     scored = np.ones(len(X), bool) if scored is None else np.asarray(scored, bool)
     out = [np.full((len(X), decoder.n_classes), np.nan) for _ in steps_n]
-    for i, x in enumerate(X):
-        if scored[i]:
-            for k, n in enumerate(steps_n):
+    for k, n in enumerate(steps_n):
+        decoder.reset_user()
+        for i, x in enumerate(X):
+            if scored[i]:
                 out[k][i] = decoder.decision_function(x[:, :n])
-        decoder.observe(x[:, :max(steps_n)])
+            decoder.observe(x[:, :n])
     decoder.reset_user()
     return out
 

@@ -14,6 +14,7 @@ per class it was given.
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -95,7 +96,7 @@ def evaluate_transfer(train: list[tuple[str, dict[str, Any]]], data: dict[str, A
     people = list(train)
     if not people:
         raise SourceError("no training person (the subject was the only one in --train)")
-    Xs, ys, gs = [], [], []
+    Xs, ys, gs, Rs, rgs = [], [], [], [], []
     for i, (p, d) in enumerate(people):
         f = np.asarray(d["freqs"], np.float64)[1:]
         if [str(c) for c in d["ch_names"]] != ch or len(f) != n_cls or not np.allclose(f, freqs):
@@ -106,18 +107,28 @@ def evaluate_transfer(train: list[tuple[str, dict[str, Any]]], data: dict[str, A
         Xs.append(Wp[yp >= 0])
         ys.append(yp[yp >= 0])
         gs.append(np.full(int((yp >= 0).sum()), i))
+        Rs.append(Wp[yp < 0])
+        rgs.append(np.full(int((yp < 0).sum()), i))
     target = y_all >= 0
     calib = np.zeros(len(y_all), bool)
     K = int(calibration_trials)
+    test = target.copy()
     if K:
         calib[np.nonzero(target)[0][first_per_class(y_all[target], K, n_cls)]] = True
+        # copied to weigh as one training person (TRCA would take the copies' noise for
+        # signal; the benchmark's figures are DSF's)
         rep = max(1, int(round(np.mean([len(v) for v in ys]) / (K * n_cls))))
         Xs += [W[calib]] * rep
         ys += [y_all[calib]] * rep
         gs += [np.full(int(calib.sum()), len(people))] * rep
+        # scored: the trials after the last calibration trial (none learned from later ones)
+        test[:np.nonzero(calib)[0].max() + 1] = False
+        if not test.any():
+            raise ValueError(f"--calibration-trials {K} leaves no labelled trial after them "
+                             "to test")
     X, y, g = (np.concatenate(Xs).astype(np.float64), np.concatenate(ys),
                np.concatenate(gs))
-    test = target & ~calib
+    R, rg = np.concatenate(Rs).astype(np.float64), np.concatenate(rgs)
     Wf = W.astype(np.float64)
     steps = [int(round(w * rate)) for w in windows]
     out: dict[str, Any] = {"decoders": {}, "dynamic": {}, "no_control": {}, "skipped": {},
@@ -125,10 +136,13 @@ def evaluate_transfer(train: list[tuple[str, dict[str, Any]]], data: dict[str, A
     for dname in decoders:
         dec = make_decoder(dname, freqs, rate)
         if dec.calibrated and recentre:
-            dec = RecentredDecoder(freqs, rate, base=dname).fit(X, y, groups=g)
+            dec = RecentredDecoder(freqs, rate, base=dname).fit(X, y, R, groups=g,
+                                                                 rest_groups=rg)
             scores = new_user_scores(dec, Wf, steps, scored=test)
         else:
-            if dec.calibrated:
+            if dec.calibrated and dec.uses_rest:
+                dec.fit(X, y, R)
+            elif dec.calibrated:
                 dec.fit(X, y)
             scores = [dec.decision_function(Wf[test][:, :, :n]) for n in steps]
             scores = [_spread(s, test) for s in scores]
@@ -153,11 +167,13 @@ def bench_transfer_subject(ref: dict[str, Any], train: list[tuple[str, dict[str,
                            gaze_shift: float, calibration_trials: int,
                            recentre: bool) -> dict[str, Any]:
     """One unit of ``bench decode --train``: load the subject and the training people (the
-    subject itself left out) and :func:`evaluate_transfer`; its result plus ``n_classes``."""
+    subject itself left out, by path and by file name, so a copy of it is too) and
+    :func:`evaluate_transfer`; its result plus ``n_classes``."""
     from telegrasp.commander.decoding.bench import load_subject
 
     data = load_subject(ref)
-    people = [(p, load_subject(r)) for p, r in train if r != ref]
+    own = Path(ref["file"]).name if "file" in ref else None
+    people = [(p, load_subject(r)) for p, r in train if r != ref and p != own]
     out = evaluate_transfer(people, data, names, windows, start, gaze_shift,
                             calibration_trials, recentre)
     out["n_classes"] = len(np.asarray(data["freqs"])) - 1
