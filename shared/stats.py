@@ -57,15 +57,25 @@ def percentiles(values: Iterable[float], qs: Sequence[float] = (50, 95),
     return out
 
 
+def wilson_bounds(successes: np.ndarray | int, n: np.ndarray | int,
+                  z: float = 1.959964) -> tuple[np.ndarray, np.ndarray]:
+    """Wilson score interval ``(low, high)`` of success rates ``successes / n`` (``n > 0``),
+    elementwise; ``z`` sets the coverage (1.96: 95 % two-sided; 1.0: 84 % one-sided)."""
+    k = np.asarray(successes, float)
+    m = np.asarray(n, float)
+    p = k / m
+    den = 1 + z * z / m
+    mid = (p + z * z / (2 * m)) / den
+    half = z * np.sqrt(p * (1 - p) / m + z * z / (4 * m * m)) / den
+    return np.maximum(0.0, mid - half), np.minimum(1.0, mid + half)
+
+
 def wilson(successes: int, n: int, z: float = 1.959964) -> tuple[float, float] | None:
     """The 95 % Wilson score interval of a success rate."""
     if n == 0:
         return None
-    p = successes / n
-    den = 1 + z * z / n
-    mid = (p + z * z / (2 * n)) / den
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return round(max(0.0, mid - half), 3), round(min(1.0, mid + half), 3)
+    lo, hi = wilson_bounds(successes, n, z)
+    return round(float(lo), 3), round(float(hi), 3)
 
 
 def mean_ci(values: list[float]) -> tuple[float, float] | None:

@@ -181,6 +181,25 @@ def test_dynamic_stopping_decides_early_on_clear_evidence() -> None:
     assert d.outcome is Outcome.BLOCK and d.block is not None
 
 
+def test_a_margin_needs_more_than_a_lucky_handful_of_right_decisions() -> None:
+    """Five right decisions at the top margins are no evidence of 95 % precision (the point
+    estimate, 5/5, took them for it); sixty are."""
+    rng = np.random.default_rng(0)
+
+    def scores(n_right: int, n_wrong: int) -> tuple[np.ndarray, np.ndarray]:
+        m = np.concatenate([np.linspace(3, 2, n_right), np.linspace(1, 0.1, n_wrong)])
+        s = np.zeros((len(m), 3))
+        s[:, 0] = m  # class 0 on top by the margin
+        y = np.concatenate([np.zeros(n_right, int), rng.integers(1, 3, n_wrong)])
+        return s, y
+
+    s, y = scores(5, 20)
+    assert np.isfinite(learn_margins([s], y, 0.95, z=0.0)[0])
+    assert learn_margins([s], y, 0.95)[0] == np.inf
+    s, y = scores(60, 20)
+    assert 1.0 <= learn_margins([s], y, 0.95)[0] <= 2.0  # all sixty, at most one wrong
+
+
 def test_no_control_when_looking_at_no_block() -> None:
     X, y = trials(4, 2.0, 0.6, phase_locked=False, seed=11)
     rest, _ = trials(4, 2.0, 0.0, phase_locked=False, seed=12)  # looking at no block
