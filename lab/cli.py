@@ -516,6 +516,10 @@ def bench_task(
     best_gaze_s: Annotated[float, typer.Option(
         "--best-gaze-s", min=0.5, max=8.0, help="Longest gaze window of the best "
         "setting, s.")] = 2.0,
+    best_final_accuracy: Annotated[float | None, typer.Option(
+        "--best-final-accuracy", min=0.2, max=1.0, help="The best setting's "
+        "decoder.final_accuracy: a decision at the longest window must reach the margin "
+        "learned at this accuracy, or nothing is sent (default: decide anyway).")] = None,
     seed: Annotated[int, typer.Option(
         "--seed", min=0, help="Seed of the placements and of the virtual subjects.")] = 0,
     verbose: Annotated[bool, typer.Option(
@@ -542,7 +546,7 @@ def bench_task(
     if bad or not chosen:
         raise typer.BadParameter(f"unknown task(s) {bad}; choose from {list(TASKS)}",
                                  param_hint="--tasks")
-    known = {s.name: s for s in default_settings(best_gaze_s)}
+    known = {s.name: s for s in default_settings(best_gaze_s, best_final_accuracy)}
     names = [s.strip() for s in settings.split(",") if s.strip()]
     bad = [n for n in names if n not in known]
     if bad or not names:

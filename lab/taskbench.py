@@ -115,18 +115,23 @@ class Setting:
     dynamic: bool
     #: The dynamic stopping rule's target accuracy (margins learned from the calibration).
     target_accuracy: float = 0.95
+    #: The margin a decision at the longest window must reach, learned at this accuracy
+    #: (None: the longest window decides anyway).
+    final_accuracy: float | None = None
 
     @property
     def gaze_s(self) -> float:
         return self.steps_s[-1]
 
 
-def default_settings(best_gaze_s: float = 2.0) -> tuple[Setting, Setting]:
+def default_settings(best_gaze_s: float = 2.0,
+                     best_final_accuracy: float | None = None) -> tuple[Setting, Setting]:
     """``paper`` (standard CCA, fixed 4 s) and ``best`` (TDCA, dynamic stopping)."""
     from telegrasp.lab.demo import gaze_steps
 
     return (Setting("paper", "cca", (4.0,), False),
-            Setting("best", "tdca", gaze_steps(best_gaze_s), True))
+            Setting("best", "tdca", gaze_steps(best_gaze_s), True,
+                    final_accuracy=best_final_accuracy))
 
 
 def decoder_config(setting: Setting, calibration: Path | None) -> Any:
@@ -136,6 +141,7 @@ def decoder_config(setting: Setting, calibration: Path | None) -> Any:
 
     return DecoderConfig(method=setting.method, steps_s=setting.steps_s,
                          dynamic=setting.dynamic, target_accuracy=setting.target_accuracy,
+                         final_accuracy=setting.final_accuracy,
                          calibration=calibration if setting.method not in ("cca", "fbcca")
                          else None)
 
@@ -735,7 +741,8 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
 
 def setting_json(setting: Setting) -> dict[str, Any]:
     return {"method": setting.method, "steps_s": list(setting.steps_s),
-            "dynamic": setting.dynamic, "target_accuracy": setting.target_accuracy}
+            "dynamic": setting.dynamic, "target_accuracy": setting.target_accuracy,
+            "final_accuracy": setting.final_accuracy}
 
 
 def task_units(points: list[tuple[Setting, int]], tasks: tuple[str, ...] | list[str],

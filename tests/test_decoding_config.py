@@ -55,6 +55,15 @@ def test_build_refuses_other_montage_and_missing_file(calibration_file: Path) ->
         build_stopper(DecoderConfig(method="dsf"), np.array(PAPER.freqs), 250.0, PAPER.ch_names)
 
 
+def test_a_final_accuracy_learns_the_longest_windows_margin(calibration_file: Path) -> None:
+    base = dict(method="cca", calibration=calibration_file, steps_s=(1.0, 2.0), dynamic=True)
+    plain = build_stopper(DecoderConfig(**base), np.array(PAPER.freqs), 250.0, PAPER.ch_names)
+    assert plain.rule.final_margin is None
+    sure = build_stopper(DecoderConfig(**base, final_accuracy=0.8), np.array(PAPER.freqs),
+                         250.0, PAPER.ch_names)
+    assert sure.rule.final_margin is not None and sure.rule.final_margin >= 0
+
+
 def test_no_control_from_rest_trials(calibration_file: Path) -> None:
     from telegrasp.commander.decoding.base import Outcome
 

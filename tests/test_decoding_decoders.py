@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from telegrasp.commander.decoding.base import NotFittedError, Outcome
+from telegrasp.commander.decoding.base import NotFittedError, Outcome, margin
 from telegrasp.commander.decoding.cca import (
     CCADecoder,
     FBCCADecoder,
@@ -198,6 +198,22 @@ def test_a_margin_needs_more_than_a_lucky_handful_of_right_decisions() -> None:
     assert learn_margins([s], y, 0.95)[0] == np.inf
     s, y = scores(60, 20)
     assert 1.0 <= learn_margins([s], y, 0.95)[0] <= 2.0  # all sixty, at most one wrong
+
+
+def test_a_final_margin_sends_nothing_when_the_longest_window_is_unsure() -> None:
+    X, y = trials(6, 2.0, 0.25, phase_locked=False, seed=12)
+    cca = CCADecoder(FREQS, RATE)
+    steps = (1.0, 2.0)
+    m = margin(cca.decision_function(X))
+    cut = float(np.median(m))
+    rule = StoppingRule(steps, (np.inf, np.inf), final_margin=cut)
+    stopper = DynamicStopper(cca, rule)
+    choice, _ = stopper.simulate(X)
+    assert ((choice == -1) == (m < cut)).all()  # unsure: no control, nothing sent
+    d = stopper.decide(X[int(np.argmin(m))])
+    assert d.outcome is Outcome.NO_CONTROL and "not sure enough" in d.reason
+    d = stopper.decide(X[int(np.argmax(m))])
+    assert d.outcome is Outcome.BLOCK
 
 
 def test_no_control_when_looking_at_no_block() -> None:

@@ -52,6 +52,13 @@ class DecoderConfig(BaseModel):
         "if calibration never reached that, it is decided as any block).  None: like any "
         "block."
     )
+    final_accuracy: float | None = Field(
+        None, gt=0, le=1, description="With dynamic stopping: accuracy a decision at the "
+        "longest window must have had in calibration; below its margin nothing is sent "
+        "(no control) and the operator looks again, as a wrong block costs a correction "
+        "as well (if calibration never reached it, the longest window decides anyway).  "
+        "None: the longest window decides whatever the margin, as in Kim et al."
+    )
     min_calibration_accuracy: float | None = Field(
         0.6, gt=0, le=1, description="Held-out accuracy the calibration must show at the "
         "longest window before a live session may start (6 blocks: chance is 0.17); below "
@@ -107,6 +114,7 @@ def build_stopper(config: DecoderConfig, freqs: np.ndarray, rate: float,
     steps = config.steps_s
     margins = tuple(np.inf for _ in steps)
     strict: tuple[float, ...] | None = None
+    final: float | None = None
     held_out: float | None = None
     c = None
     people: np.ndarray | None = None
@@ -149,6 +157,9 @@ def build_stopper(config: DecoderConfig, freqs: np.ndarray, rate: float,
         held_out = float(np.mean(np.argmax(scores[-1], axis=1) == c.y))
         if config.dynamic:
             margins = learn_margins(scores, c.y, config.target_accuracy)
+            if config.final_accuracy is not None:
+                last = learn_margins(scores[-1:], c.y, config.final_accuracy)[0]
+                final = last if np.isfinite(last) else None
             if config.costly_accuracy is not None:
                 strict = learn_margins(scores, c.y, max(config.costly_accuracy,
                                                         config.target_accuracy))
@@ -168,7 +179,8 @@ def build_stopper(config: DecoderConfig, freqs: np.ndarray, rate: float,
         n = int(round(steps[-1] * rate))
         no_control = learn_no_control(dec.decision_function(c.X_rest[:, :, :n].astype(np.float64)),
                                       config.rest_pass)
-    return DynamicStopper(dec, StoppingRule(steps, margins, no_control, strict, held_out))
+    return DynamicStopper(dec, StoppingRule(steps, margins, no_control, strict, held_out,
+                                            final))
 
 
 def _held_out_scores(config: DecoderConfig, dec: Any, X: np.ndarray, y: np.ndarray,

@@ -48,6 +48,8 @@ class StoppingRule:
         rather than risk it.
     held_out_accuracy : the calibration's held-out accuracy at the last step (None: no
         calibration)
+    final_margin : the margin a decision at the last step must reach (None: it decides
+        whatever the margin); below it the outcome is "no control" and nothing is sent
     """
 
     steps_s: tuple[float, ...]
@@ -55,6 +57,7 @@ class StoppingRule:
     no_control: float | None = None
     strict_margins: tuple[float, ...] | None = None
     held_out_accuracy: float | None = None
+    final_margin: float | None = None
 
 
 #: How sure the margins must be of their precision: the lower end of its Wilson
@@ -171,6 +174,9 @@ class DynamicStopper:
             if self.rule.no_control is not None and s[top] < self.rule.no_control:
                 return Decision(Outcome.NO_CONTROL, None, s, m, step_s,
                                 "top score below the no-control threshold")
+            if self.rule.final_margin is not None and m < self.rule.final_margin:
+                return Decision(Outcome.NO_CONTROL, None, s, m, step_s,
+                                "not sure enough at the longest window: nothing sent")
             return Decision(Outcome.BLOCK, top, s, m, step_s, "maximum window")
         if m >= self.rule.margins[last]:
             return Decision(Outcome.BLOCK, top, s, m, step_s, "margin reached")
@@ -211,6 +217,8 @@ class DynamicStopper:
                 accept = np.ones(len(idx), bool)
                 if self.rule.no_control is not None:
                     accept = s[np.arange(len(idx)), top] >= self.rule.no_control
+                if self.rule.final_margin is not None:
+                    accept &= m >= self.rule.final_margin
             else:
                 accept = m >= self.rule.margins[i]
             sel = idx[accept]
