@@ -77,6 +77,16 @@ def test_an_executor_that_never_answered_fails():
     assert "FAILED (the executor never answered)" in format_summary(summary(silent))
 
 
+def test_a_decoder_pretrained_on_other_people_is_said_so() -> None:
+    r = _result([_cmd(1.0, "[O,T,x,50]")])
+    assert summary(r)["pretrained_from"] == [] and summary(r)["calibration_note"] is None
+    r.pretrained_from = ("a.npz", "b.npz")
+    s = summary(r)
+    assert s["pretrained_from"] == ["a.npz", "b.npz"]
+    assert "pretrained on 2 other people: no calibration of this user" in s["calibration_note"]
+    assert s["calibration_note"] in format_summary(s)
+
+
 def _key_file(folder: Path) -> tuple[Path, bytes]:
     """A fresh pre-shared key and its file (mode 600, as the commander requires)."""
     key = secrets.token_urlsafe(32).encode()
