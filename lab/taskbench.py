@@ -105,6 +105,10 @@ TASK_COST = {"whole": 10.0, "task4": 6.0, "task3": 3.0, "task1": 1.5, "task2": 0
 MAX_TRIALS = {"task1": 12, "task2": 6, "task3": 16, "task4": 12}
 
 
+#: The outcome of a run whose calibration the live commander would refuse.
+REFUSED = "refused: calibration near chance (decoder.min_calibration_accuracy)"
+
+
 @dataclass(frozen=True, slots=True)
 class Setting:
     """A decoder setting to compare."""
@@ -572,7 +576,11 @@ def run_task(task_name: str, setting: Setting, subject: int, placement: Placemen
     ``stopper`` is the decoder built for this subject and setting
     (:func:`build_stopper`), to share between runs; built here when None.
     ``watch`` is called with the session after each of its periods (to look at it).
+    A calibration the live commander would refuse (near chance,
+    ``decoder.min_calibration_accuracy``) is refused here too: the run fails at once
+    with the outcome :data:`REFUSED` and no trial.
     """
+    from telegrasp.commander.decoding.config import check_calibration
     from telegrasp.commander.operator import SimulatedOperator
     from telegrasp.commander.virtual.config import VirtualSubjectConfig
     from telegrasp.executor.robot.config import RobotConfig
@@ -580,6 +588,13 @@ def run_task(task_name: str, setting: Setting, subject: int, placement: Placemen
     from telegrasp.shared.scenario import load_scenario
 
     wall0 = time.perf_counter()
+    if stopper is None:
+        stopper = build_subject_stopper(setting, calibration, subject, seed)
+    try:
+        check_calibration(stopper, decoder_config(setting, calibration))
+    except ValueError:  # as a live session: nothing is sent, the robot never moves
+        return RunResult(task_name, setting.name, subject, placement, False, None, REFUSED,
+                         0, 0, 0, 0.0, round(time.perf_counter() - wall0, 2))
     scene, box = placed_scene(load_scenario(scenario_path), placement)
     # the substep mode needs no perception: switched off, the physics is the same and the
     # scans after each motion cost no wall time

@@ -123,3 +123,18 @@ def test_a_tasks_summary_carries_its_95_percent_intervals(tmp_path):
                                                          for t in tb.TASKS}}
     path = tb.plot_report(report, tmp_path / "task-bench.png")
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_calibration_near_chance_is_refused_as_a_live_session_would() -> None:
+    """The run fails at once, no trial, no command, the robot never moves."""
+    from telegrasp.commander.decoding.cca import CCADecoder
+    from telegrasp.commander.decoding.stopping import DynamicStopper, StoppingRule
+    from telegrasp.commander.virtual.config import PAPER as PRESET
+
+    weak = DynamicStopper(CCADecoder(PRESET.freqs, 250.0),
+                          StoppingRule(BEST.steps_s, tuple(np.inf for _ in BEST.steps_s),
+                                       held_out_accuracy=0.2))
+    pl = tb.Placement("cube", (0.0, 100.0), (200.0, 100.0))
+    r = tb.run_task("whole", BEST, 0, pl, SCENARIO, None, stopper=weak)
+    assert not r.success and r.outcome == tb.REFUSED
+    assert r.trials == 0 and r.commands == 0 and r.sim_s == 0.0
