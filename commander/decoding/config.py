@@ -63,7 +63,8 @@ class DecoderConfig(BaseModel):
         0.6, gt=0, le=1, description="Held-out accuracy the calibration must show at the "
         "longest window before a live session may start (6 blocks: chance is 0.17); below "
         "it the commander refuses, as a decoder near chance would drive the robot at "
-        "random.  None: no check (offline replay and benchmarks do not check)."
+        "random (bench task refuses such runs alike).  None: no check (replay and bench "
+        "decode do not check)."
     )
     rest_pass: float | None = Field(
         None, gt=0, lt=1, description="No control: fraction of rest windows allowed to pass as "
